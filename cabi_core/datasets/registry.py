@@ -1,0 +1,353 @@
+"""The registry of the paper's 27 D4RL datasets (plus the toy ``riskworld-random``).
+
+One :class:`DatasetSpec` per dataset carries everything the rest of the library needs to know
+about it without opening a file: the D4RL id, file name and URL, the gymnasium evaluation env,
+dims, episode horizon, the D4RL reference scores (for the normalised score) and the CABI
+per-base-learner settings of the paper's appendix Table 7 (rollout horizons and real-data ratio).
+
+Names follow the paper (``hopper-medium``, ``pen-human``); the D4RL ids (``hopper-medium-v0``)
+are accepted everywhere a name is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
+
+import numpy as np
+
+MUJOCO_TASKS = ("halfcheetah", "hopper", "walker2d")
+MUJOCO_KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+ADROIT_TASKS = ("pen", "door", "relocate", "hammer")
+ADROIT_KINDS = ("human", "cloned", "expert")
+BASE_LEARNERS = ("td3_bc", "bcq", "iql")
+
+# D4RL reference returns (d4rl/infos.py, REF_MIN_SCORE / REF_MAX_SCORE; identical for every
+# dataset of a task). Kept even where a random policy here does not reproduce REF_MIN (hopper).
+REF_SCORES: dict[str, tuple[float, float]] = {
+    "pen": (96.262799, 3076.8331017826877),
+    "door": (-56.512833, 2880.5693087298737),
+    "relocate": (-6.425911, 4233.877797728884),
+    "hammer": (-274.856578, 12794.134825156867),
+    "halfcheetah": (-280.178953, 12135.0),
+    "hopper": (-20.272305, 3234.3),
+    "walker2d": (1.629008, 4592.3),
+}
+
+ENV_IDS = {
+    "halfcheetah": "HalfCheetah-v4",
+    "hopper": "Hopper-v4",
+    "walker2d": "Walker2d-v4",
+    "pen": "AdroitHandPen-v1",
+    "door": "AdroitHandDoor-v1",
+    "relocate": "AdroitHandRelocate-v1",
+    "hammer": "AdroitHandHammer-v1",
+}
+
+DIMS = {  # (obs_dim, act_dim)
+    "halfcheetah": (17, 6),
+    "hopper": (11, 3),
+    "walker2d": (17, 6),
+    "pen": (45, 24),
+    "door": (39, 28),
+    "relocate": (39, 30),
+    "hammer": (46, 26),
+}
+
+HORIZONS = {  # episode step limit used for evaluation (and by D4RL's -v0/-v1 envs)
+    "halfcheetah": 1000,
+    "hopper": 1000,
+    "walker2d": 1000,
+    "pen": 100,
+    "door": 200,
+    "relocate": 200,
+    "hammer": 200,
+}
+
+_MUJOCO_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco/"
+_ADROIT_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/hand_dapg/"
+
+# D4RL's own file names for the v0 MuJoCo sets (d4rl/infos.py DATASET_URLS).
+_MUJOCO_FILE_KIND = {
+    "random": "random",
+    "medium": "medium",
+    "expert": "expert",
+    "medium-replay": "mixed",
+    "medium-expert": "medium_expert",
+}
+
+
+def _d4rl_file_name(task: str, kind: str) -> str:
+    if task in MUJOCO_TASKS:
+        prefix = "walker" if (task == "walker2d" and kind == "medium-replay") else task
+        return f"{prefix}_{_MUJOCO_FILE_KIND[kind]}.hdf5"
+    if kind == "human":
+        return f"{task}-v0_demos_clipped.hdf5"
+    if kind == "expert":
+        return f"{task}-v0_expert_clipped.hdf5"
+    if kind == "cloned":
+        return f"{task}-demos-v0-bc-combined.hdf5"
+    raise ValueError(f"no D4RL file for {task}-{kind}")
+
+
+@dataclass(frozen=True)
+class LearnerSettings:
+    """CABI settings of one (dataset, base learner) cell: appendix Table 7."""
+
+    forward_horizon: int
+    backward_horizon: int
+    real_ratio: float  # eta: fraction of each mini-batch drawn from the real data
+
+
+# ---- appendix Table 7 ----------------------------------------------------------------------
+# Rollout horizons follow the notes taken from the paper's Table 7 (../shared/docs/cabi-notes.md):
+# 3/3 for most datasets, 1/1 for pen-* and hammer-expert, 5/5 for hammer-human.
+#
+# ASSUMPTION (eta): the per-dataset real-data ratios of Table 7 could not be retrieved here (the
+# paper PDF is not reachable; the authors' code dmksjfl/CABI has no per-dataset table). We use the
+# authors' code defaults: td3_bc_config.real_data_ratio = 0.7, bcq_config.real_data_ratio = 0.9.
+# IQL is not in the authors' code: 0.7 (TD3_BC's value) is an assumption. Override per cell in
+# the experiment config where the true Table 7 value is known.
+ETA_DEFAULTS = {"td3_bc": 0.7, "bcq": 0.9, "iql": 0.7}
+ETA_IS_ASSUMED = True
+
+
+def _table7_horizon(task: str, kind: str) -> int:
+    if task == "pen":
+        return 1
+    if task == "hammer" and kind == "expert":
+        return 1
+    if task == "hammer" and kind == "human":
+        return 5
+    return 3
+
+
+def _table7(task: str, kind: str) -> dict[str, LearnerSettings]:
+    h = _table7_horizon(task, kind)
+    return {
+        learner: LearnerSettings(forward_horizon=h, backward_horizon=h, real_ratio=eta)
+        for learner, eta in ETA_DEFAULTS.items()
+    }
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """Static facts about one dataset (no file access)."""
+
+    name: str  # paper name, e.g. 'hopper-medium'
+    task: str  # 'hopper'
+    kind: str  # 'medium'
+    domain: str  # 'mujoco' | 'adroit' | 'toy'
+    d4rl_id: str | None  # 'hopper-medium-v0' (None for toy sets)
+    file_name: str | None  # D4RL's file name, e.g. 'hopper_medium.hdf5'
+    url: str | None  # D4RL's official download URL
+    env_id: str  # gymnasium id of the evaluation env ('' for RiskWorld: not registered)
+    obs_dim: int
+    act_dim: int
+    horizon: int  # episode step limit
+    ref_min: float
+    ref_max: float
+    learner_settings: Mapping[str, LearnerSettings] = field(default_factory=dict)
+    minari_id: str | None = None  # e.g. 'D4RL/door/human-v2' (not byte-identical to v0)
+    rebuild: str = ""  # how it can be rebuilt offline ('' when it cannot)
+
+    # Convenience accessors for Table 7 -------------------------------------------------------
+    def settings(self, learner: str) -> LearnerSettings:
+        key = learner.lower().replace("-", "_").replace("+", "_")
+        if key not in self.learner_settings:
+            raise ValueError(
+                f"unknown base learner {learner!r} for {self.name}; "
+                f"valid: {sorted(self.learner_settings)}"
+            )
+        return self.learner_settings[key]
+
+    def forward_horizon(self, learner: str) -> int:
+        return self.settings(learner).forward_horizon
+
+    def backward_horizon(self, learner: str) -> int:
+        return self.settings(learner).backward_horizon
+
+    def real_ratio(self, learner: str) -> float:
+        return self.settings(learner).real_ratio
+
+    @property
+    def can_rebuild(self) -> bool:
+        return bool(self.rebuild)
+
+    def normalized_score(self, returns):
+        return _normalize(returns, self.ref_min, self.ref_max)
+
+
+def _rebuild_hint(task: str, kind: str) -> str:
+    name = f"{task}-{kind}"
+    if kind == "human":
+        return ""
+    if kind == "random":
+        return f"python -m flows.rebuild --task {name}"
+    if kind in ("expert", "medium"):
+        return f"python -m flows.rebuild --task {name} --policy POLICY.npz"
+    if kind == "medium-expert":
+        return (
+            f"python -m flows.rebuild --task {name} --policy MEDIUM.npz --expert-policy EXPERT.npz"
+        )
+    if kind == "medium-replay":
+        return f"python -m flows.rebuild --task {name}  (trains SAC; hours)"
+    if kind == "cloned":
+        return f"python -m flows.rebuild --task {name} --human-file {task}-v0_demos_clipped.hdf5"
+    return ""
+
+
+def _make_spec(task: str, kind: str) -> DatasetSpec:
+    domain = "mujoco" if task in MUJOCO_TASKS else "adroit"
+    base = _MUJOCO_URL if domain == "mujoco" else _ADROIT_URL
+    file_name = _d4rl_file_name(task, kind)
+    obs_dim, act_dim = DIMS[task]
+    ref_min, ref_max = REF_SCORES[task]
+    return DatasetSpec(
+        name=f"{task}-{kind}",
+        task=task,
+        kind=kind,
+        domain=domain,
+        d4rl_id=f"{task}-{kind}-v0",
+        file_name=file_name,
+        url=base + file_name,
+        env_id=ENV_IDS[task],
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        horizon=HORIZONS[task],
+        ref_min=ref_min,
+        ref_max=ref_max,
+        learner_settings=_table7(task, kind),
+        minari_id=f"D4RL/{task}/{kind}-v2" if domain == "adroit" else None,
+        rebuild=_rebuild_hint(task, kind),
+    )
+
+
+_SPECS: dict[str, DatasetSpec] = {
+    f"{t}-{k}": _make_spec(t, k)
+    for t, kinds in ((t, MUJOCO_KINDS) for t in MUJOCO_TASKS)
+    for k in kinds
+}
+_SPECS.update({f"{t}-{k}": _make_spec(t, k) for t in ADROIT_TASKS for k in ADROIT_KINDS})
+
+#: The 27 datasets of the paper, in the paper's order (MuJoCo then Adroit).
+PAPER_DATASETS: tuple[str, ...] = tuple(_SPECS)
+
+RISKWORLD_NAME = "riskworld-random"
+_TOY_CACHE: dict[str, DatasetSpec] = {}
+
+
+def _riskworld_spec() -> DatasetSpec:
+    """Built on first use: the RiskWorld env module is imported lazily (it is optional here)."""
+    if RISKWORLD_NAME not in _TOY_CACHE:
+        from cabi_core.envs import riskworld as rw  # lazy: owned by the core module
+
+        env = rw.RiskWorldEnv()
+        try:
+            obs_dim = int(np.prod(env.observation_space.shape))
+            act_dim = int(np.prod(env.action_space.shape))
+            spec_limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
+            cfg = getattr(env, "config", None)
+            horizon = int(
+                spec_limit
+                or getattr(cfg, "horizon", None)
+                or getattr(cfg, "max_steps", None)
+                or getattr(cfg, "max_episode_steps", None)
+                or getattr(env, "max_episode_steps", None)
+                or 0
+            )
+        finally:
+            env.close()
+        _TOY_CACHE[RISKWORLD_NAME] = DatasetSpec(
+            name=RISKWORLD_NAME,
+            task="riskworld",
+            kind="random",
+            domain="toy",
+            d4rl_id=None,
+            file_name=None,
+            url=None,
+            env_id="",
+            obs_dim=obs_dim,
+            act_dim=act_dim,
+            horizon=horizon,
+            ref_min=float(rw.RISKWORLD_REF_MIN),
+            ref_max=float(rw.RISKWORLD_REF_MAX),
+            learner_settings={
+                learner: LearnerSettings(3, 3, eta) for learner, eta in ETA_DEFAULTS.items()
+            },
+            rebuild="generated on the fly (cabi_core.datasets.riskworld.collect_random_dataset)",
+        )
+    return _TOY_CACHE[RISKWORLD_NAME]
+
+
+def valid_names() -> list[str]:
+    return [*PAPER_DATASETS, RISKWORLD_NAME]
+
+
+def canonical_name(name: str) -> str:
+    """'hopper-medium-v0' / 'Hopper-Medium' / 'hopper_medium' → 'hopper-medium'."""
+    if not isinstance(name, str):
+        raise ValueError(f"dataset name must be a string, got {type(name).__name__}")
+    key = name.strip().lower().replace("_", "-")
+    for suffix in ("-v0", "-v1", "-v2"):
+        if key.endswith(suffix):
+            key = key[: -len(suffix)]
+            break
+    return key
+
+
+def get_spec(name: str) -> DatasetSpec:
+    """The spec of a dataset, by paper name or D4RL id; ValueError listing valid names otherwise."""
+    key = canonical_name(name)
+    if key in _SPECS:
+        return _SPECS[key]
+    if key == RISKWORLD_NAME:
+        return _riskworld_spec()
+    raise ValueError(
+        f"unknown dataset {name!r}. Valid names (the D4RL ids '<name>-v0' are accepted too): "
+        + ", ".join(valid_names())
+    )
+
+
+def all_specs(include_toy: bool = False) -> list[DatasetSpec]:
+    """The 27 paper datasets (and ``riskworld-random`` with ``include_toy=True``)."""
+    specs = [_SPECS[n] for n in PAPER_DATASETS]
+    if include_toy:
+        specs.append(_riskworld_spec())
+    return specs
+
+
+TASKS: tuple[str, ...] = (*MUJOCO_TASKS, *ADROIT_TASKS)
+
+
+def ref_scores(name_or_task: str) -> tuple[float, float]:
+    """(REF_MIN, REF_MAX) for a task ('hopper'), dataset ('hopper-medium') or D4RL id."""
+    key = canonical_name(name_or_task)
+    if key in REF_SCORES:
+        return REF_SCORES[key]
+    if key == "riskworld":
+        key = RISKWORLD_NAME
+    spec = get_spec(key)
+    return spec.ref_min, spec.ref_max
+
+
+def _normalize(returns, ref_min: float, ref_max: float):
+    arr = np.asarray(returns, dtype=np.float64)
+    score = 100.0 * (arr - ref_min) / (ref_max - ref_min)
+    return float(score) if score.ndim == 0 else score
+
+
+def normalized_score(name_or_task: str, returns):
+    """D4RL normalised score 100·(R − REF_MIN)/(REF_MAX − REF_MIN); scalar in, scalar out."""
+    lo, hi = ref_scores(name_or_task)
+    return _normalize(returns, lo, hi)
+
+
+def specs_for_task(task: str) -> list[DatasetSpec]:
+    task = canonical_name(task)
+    return [s for s in all_specs() if s.task == task]
+
+
+def names_matching(names: Iterable[str]) -> list[str]:
+    """Canonicalise a list of names (raises on the first unknown one)."""
+    return [get_spec(n).name for n in names]
