@@ -1,0 +1,97 @@
+"""The three model-free base learners CABI is measured through, behind one small interface.
+
+    learner = make_learner("td3_bc", obs_dim, act_dim, "cabi_code", seed=0)
+    learner.prepare(real_transitions, episode_returns)   # state stats / reward scale, real data only
+    metrics = learner.update(batch)                      # one gradient step on a Batch
+    actions = learner.act(observations)                  # deterministic evaluation policy
+    state = learner.state_dict()                         # everything needed to continue exactly
+
+``config`` may be a preset name (see ``PRESETS``), a dict of overrides on the default config,
+a config object, or None for the default. One module per learner: td3_bc, bcq, iql.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import torch
+
+from cabi_core.agents import bcq, iql, td3_bc
+from cabi_core.agents.base import Batch, Learner, LearnerConfig
+from cabi_core.agents.bcq import BCQ, BCQConfig
+from cabi_core.agents.iql import IQL, IQLConfig
+from cabi_core.agents.td3_bc import TD3BC, TD3BCConfig
+
+LEARNERS: dict[str, tuple[type[Learner], type[LearnerConfig]]] = {
+    "td3_bc": (TD3BC, TD3BCConfig),
+    "bcq": (BCQ, BCQConfig),
+    "iql": (IQL, IQLConfig),
+}
+
+PRESETS: dict[str, dict[str, LearnerConfig]] = {
+    "td3_bc": td3_bc.PRESETS,
+    "bcq": bcq.PRESETS,
+    "iql": iql.PRESETS,
+}
+
+DEFAULT_PRESET = {"td3_bc": "paper", "bcq": "paper", "iql": "mujoco"}
+
+
+def resolve_config(
+    name: str,
+    config: str | Mapping[str, Any] | LearnerConfig | None = None,
+    **overrides: Any,
+) -> LearnerConfig:
+    """A learner's config from a preset name, a dict of settings, a config object or None."""
+    if name not in LEARNERS:
+        raise KeyError(f"unknown learner {name!r}; choose from {sorted(LEARNERS)}")
+    _, config_cls = LEARNERS[name]
+    if config is None:
+        config = DEFAULT_PRESET[name]
+    if isinstance(config, str):
+        try:
+            base = PRESETS[name][config]
+        except KeyError:
+            raise KeyError(f"{name} has no preset {config!r}; presets: {sorted(PRESETS[name])}") from None
+    elif isinstance(config, Mapping):
+        base = config_cls(**config)
+    elif isinstance(config, config_cls):
+        base = config
+    else:
+        raise TypeError(f"config for {name} must be a preset name, dict or {config_cls.__name__}")
+    return base.model_copy(update=overrides) if overrides else base
+
+
+def make_learner(
+    name: str,
+    obs_dim: int,
+    act_dim: int,
+    config: str | Mapping[str, Any] | LearnerConfig | None = None,
+    seed: int = 0,
+) -> Learner:
+    """Build a learner with its networks initialised from ``seed`` (the global torch RNG is
+    seeded here, so call this before seeding the training RNGs)."""
+    cls, _ = LEARNERS[name] if name in LEARNERS else (None, None)
+    cfg = resolve_config(name, config)
+    # validate overrides through the config class (model_copy(update=) skips validation)
+    cfg = type(cfg).model_validate(cfg.model_dump())
+    torch.manual_seed(seed)
+    return cls(obs_dim, act_dim, cfg)  # type: ignore[misc]
+
+
+__all__ = [
+    "Batch",
+    "Learner",
+    "LearnerConfig",
+    "LEARNERS",
+    "PRESETS",
+    "DEFAULT_PRESET",
+    "TD3BC",
+    "TD3BCConfig",
+    "BCQ",
+    "BCQConfig",
+    "IQL",
+    "IQLConfig",
+    "make_learner",
+    "resolve_config",
+]

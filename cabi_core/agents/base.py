@@ -1,0 +1,214 @@
+"""What every base learner shares: the batch type, the learner interface, and three small helpers.
+
+A learner is updated on a :class:`Batch` of torch tensors and acts on numpy observations. Data-
+dependent preprocessing (state normalisation, reward scaling) is fitted once on the *real* data
+by :meth:`Learner.prepare` and then applied inside ``update`` and ``act`` to every batch, real and
+imagined rows alike, so imagined samples always get exactly the treatment real ones get.
+
+Everything a learner needs to continue bit-for-bit (networks, target networks, optimisers,
+schedules, its update counter, the preprocessing constants) is in ``state_dict()``: plain dicts
+of tensors and Python numbers that ``torch.load(weights_only=True)`` accepts.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal, Sequence
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict
+from torch import nn
+
+from cabi_core.transitions import Transitions
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A mini-batch as float32 tensors; ``rewards`` and ``terminals`` are 1-D of length B."""
+
+    observations: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_observations: torch.Tensor
+    terminals: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.observations.shape[0]
+
+    @staticmethod
+    def from_transitions(t: Transitions) -> "Batch":
+        return Batch(
+            torch.as_tensor(t.observations),
+            torch.as_tensor(t.actions),
+            torch.as_tensor(t.rewards),
+            torch.as_tensor(t.next_observations),
+            torch.as_tensor(t.terminals),
+        )
+
+
+class LearnerConfig(BaseModel):
+    """Settings every learner has. Subclasses add their own; unknown keys are an error."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    discount: float = 0.99
+    tau: float = 0.005
+    max_action: float = 1.0
+    # State normalisation with the real data's mean/std (TD3_BC's recipe): applied to real and
+    # imagined observations in update() and to the environment's observations in act().
+    normalize_states: bool = False
+    state_std_eps: float = 1e-3
+    # "return_range": r ← r · 1000 / (max − min episode return of the dataset) (IQL on MuJoCo).
+    reward_scaling: Literal["none", "return_range"] = "none"
+
+
+def mlp(
+    in_dim: int,
+    out_dim: int,
+    hidden: Sequence[int],
+    *,
+    dropout: float = 0.0,
+) -> nn.Sequential:
+    """Linear → ReLU (→ Dropout) for each hidden width, then a linear output layer."""
+    layers: list[nn.Module] = []
+    d = in_dim
+    for h in hidden:
+        layers += [nn.Linear(d, h), nn.ReLU()]
+        if dropout > 0:
+            layers.append(nn.Dropout(dropout))
+        d = h
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak averaging: θ_target ← (1 − τ) θ_target + τ θ."""
+    for tp, sp in zip(target.parameters(), source.parameters()):
+        tp.lerp_(sp, tau)
+
+
+def return_range_scale(episode_returns: np.ndarray) -> float:
+    """IQL's MuJoCo reward scale: 1000 / (max − min) of the dataset's episode returns."""
+    returns = np.asarray(episode_returns, dtype=np.float64)
+    if returns.size < 2:
+        raise ValueError("reward scaling by return range needs at least two episode returns")
+    spread = float(returns.max() - returns.min())
+    if spread <= 0:
+        raise ValueError("episode returns are all equal: the return-range scale is undefined")
+    return 1000.0 / spread
+
+
+class Learner(ABC):
+    """The interface the training loop sees. Subclasses set ``name`` and build their networks."""
+
+    name: ClassVar[str]
+    config: LearnerConfig
+
+    def __init__(self, obs_dim: int, act_dim: int, config: LearnerConfig) -> None:
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.config = config
+        self.total_updates = 0
+        self.obs_mean = torch.zeros(obs_dim)
+        self.obs_std = torch.ones(obs_dim)
+        self.reward_scale = 1.0
+
+    # -- preprocessing, fitted on the real data only ------------------------------------------
+    def prepare(self, real: Transitions, episode_returns: np.ndarray | None = None) -> None:
+        """Fit the state statistics and reward scale on the real dataset (call once, before training)."""
+        if self.config.normalize_states:
+            obs = real.observations.astype(np.float64)
+            self.obs_mean = torch.as_tensor(obs.mean(0), dtype=torch.float32)
+            self.obs_std = torch.as_tensor(obs.std(0) + self.config.state_std_eps, dtype=torch.float32)
+        if self.config.reward_scaling == "return_range":
+            if episode_returns is None:
+                raise ValueError(f"{self.name}: reward_scaling='return_range' needs episode_returns")
+            self.reward_scale = return_range_scale(episode_returns)
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        if not self.config.normalize_states:
+            return obs
+        return (obs - self.obs_mean) / self.obs_std
+
+    def preprocess(self, batch: Batch) -> Batch:
+        """The batch as the networks see it: normalised states, scaled rewards."""
+        rewards = batch.rewards * self.reward_scale if self.reward_scale != 1.0 else batch.rewards
+        return Batch(
+            self.normalize(batch.observations),
+            batch.actions,
+            rewards,
+            self.normalize(batch.next_observations),
+            batch.terminals,
+        )
+
+    # -- the learner proper --------------------------------------------------------------------
+    @abstractmethod
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One gradient step on a raw batch; returns detached 0-dim tensors (call float() to log)."""
+
+    @abstractmethod
+    def _act(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic actions for already-normalised observations (B, obs_dim)."""
+
+    @torch.no_grad()
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        """Evaluation policy on raw environment observations, (obs_dim,) or (B, obs_dim)."""
+        obs = torch.as_tensor(np.asarray(observations, dtype=np.float32))
+        single = obs.ndim == 1
+        if single:
+            obs = obs[None]
+        self.train_mode(False)
+        try:
+            actions = self._act(self.normalize(obs))
+        finally:
+            self.train_mode(True)
+        out = actions.clamp(-self.config.max_action, self.config.max_action).numpy()
+        return out[0] if single else out
+
+    def modules(self) -> dict[str, nn.Module]:
+        """Named networks (including targets), for checkpointing and train/eval mode switches."""
+        return {k: v for k, v in vars(self).items() if isinstance(v, nn.Module)}
+
+    def optimizers(self) -> dict[str, Any]:
+        """Named optimisers and lr schedulers (anything with state_dict/load_state_dict)."""
+        return {
+            k: v
+            for k, v in vars(self).items()
+            if isinstance(v, (torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler))
+        }
+
+    def train_mode(self, flag: bool) -> None:
+        for m in self.modules().values():
+            m.train(flag)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "config": self.config.model_dump(mode="json"),
+            "total_updates": self.total_updates,
+            "obs_mean": self.obs_mean.clone(),
+            "obs_std": self.obs_std.clone(),
+            "reward_scale": float(self.reward_scale),
+            "modules": {k: m.state_dict() for k, m in self.modules().items()},
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state["name"] != self.name:
+            raise ValueError(f"checkpoint is for learner {state['name']!r}, not {self.name!r}")
+        if state["config"] != self.config.model_dump(mode="json"):
+            raise ValueError(
+                f"{self.name}: checkpoint config differs from this learner's config:\n"
+                f"  checkpoint: {state['config']}\n  this:       {self.config.model_dump(mode='json')}"
+            )
+        self.total_updates = int(state["total_updates"])
+        self.obs_mean = state["obs_mean"].clone()
+        self.obs_std = state["obs_std"].clone()
+        self.reward_scale = float(state["reward_scale"])
+        for k, m in self.modules().items():
+            m.load_state_dict(state["modules"][k])
+        for k, o in self.optimizers().items():
+            o.load_state_dict(state["optimizers"][k])

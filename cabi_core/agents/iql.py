@@ -1,0 +1,171 @@
+"""IQL (Kostrikov, Nair & Levine, 2022): implicit Q-learning, following the official defaults.
+
+Three networks, updated in this order on every batch (the official update order):
+
+1. V(s) by expectile regression towards the target critics: minimise
+       L_τ(min_j Q'_j(s, a) − V(s)),   L_τ(u) = |τ − 1(u < 0)| · u²
+   so V approximates an upper expectile of Q over the data's actions, never querying
+   actions outside the data.
+2. The actor by advantage-weighted regression (β the inverse temperature):
+       maximise  mean exp(min(β (min_j Q'_j(s, a) − V(s)), log 100)) · log π(a | s)
+   π(a | s) = N(tanh(f(s)), exp(log σ)) with a state-independent log σ ∈ [−5, 2]; the actor lr is
+   cosine-decayed to 0 over ``max_steps``; dropout on the actor's hidden layers is a setting.
+3. Twin critics by TD regression onto r + γ (1 − d) V(s'); Polyak-averaged target critics.
+
+The policy acts with the Gaussian's mean. Presets (official IQL configs):
+
+- ``mujoco`` — τ = 0.7, β = 3.0, no dropout, rewards × 1000 / (max − min episode return) (default).
+- ``adroit`` — τ = 0.7, β = 0.5, actor dropout 0.1, rewards unscaled.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import ClassVar, Literal
+
+import torch
+from torch import nn
+
+from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
+
+EXP_ADV_MAX = 100.0
+
+
+class IQLConfig(LearnerConfig):
+    expectile: float = 0.7
+    beta: float = 3.0  # inverse temperature of the advantage weights ("temperature" in the official code)
+    actor_dropout: float = 0.0
+    hidden_dim: int = 256
+    n_hidden: int = 2
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    value_lr: float = 3e-4
+    actor_lr_schedule: Literal["cosine", "constant"] = "cosine"
+    max_steps: int = 1_000_000  # length of the cosine schedule: set it to the run's step count
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    reward_scaling: Literal["none", "return_range"] = "return_range"
+
+
+PRESETS: dict[str, IQLConfig] = {
+    "mujoco": IQLConfig(),
+    "adroit": IQLConfig(beta=0.5, actor_dropout=0.1, reward_scaling="none"),
+}
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """Mean asymmetric squared loss |τ − 1(u < 0)| u² of u = target − prediction.
+
+    Its minimiser over a constant prediction is the τ-expectile of the target's distribution.
+    """
+    weight = torch.where(diff > 0, expectile, 1.0 - expectile)
+    return (weight * diff.pow(2)).mean()
+
+
+class GaussianActor(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], dropout: float,
+                 log_std_min: float, log_std_max: float) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim, hidden, dropout=dropout)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        mean = torch.tanh(self.net(obs))
+        std = self.log_std.clamp(self.log_std_min, self.log_std_max).exp()
+        return torch.distributions.Normal(mean, std.expand_as(mean))
+
+
+class Critic(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim + act_dim, 1, hidden)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, act], dim=-1)).squeeze(-1)
+
+
+class Value(nn.Module):
+    def __init__(self, obs_dim: int, hidden: list[int]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, 1, hidden)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+class IQL(Learner):
+    name: ClassVar[str] = "iql"
+    config: IQLConfig
+
+    def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig | None = None) -> None:
+        super().__init__(obs_dim, act_dim, config or IQLConfig())
+        c = self.config
+        hidden = [c.hidden_dim] * c.n_hidden
+        self.actor = GaussianActor(obs_dim, act_dim, hidden, c.actor_dropout, c.log_std_min, c.log_std_max)
+        self.value = Value(obs_dim, hidden)
+        self.critic1 = Critic(obs_dim, act_dim, hidden)
+        self.critic2 = Critic(obs_dim, act_dim, hidden)
+        self.critic1_target = copy.deepcopy(self.critic1)
+        self.critic2_target = copy.deepcopy(self.critic2)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+        self.value_opt = torch.optim.Adam(self.value.parameters(), lr=c.value_lr)
+        self.critic_opt = torch.optim.Adam(
+            [*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr
+        )
+        t_max = c.max_steps if c.actor_lr_schedule == "cosine" else 10**12
+        self.actor_sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, T_max=max(1, t_max))
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        c = self.config
+        b = self.preprocess(batch)
+        self.total_updates += 1
+
+        with torch.no_grad():
+            target_q = torch.min(
+                self.critic1_target(b.observations, b.actions),
+                self.critic2_target(b.observations, b.actions),
+            )
+
+        # 1. Value: expectile regression onto the target critics.
+        v = self.value(b.observations)
+        adv = target_q - v
+        value_loss = expectile_loss(adv, c.expectile)
+        self.value_opt.zero_grad(set_to_none=True)
+        value_loss.backward()
+        self.value_opt.step()
+
+        # 2. Actor: advantage-weighted regression with the updated value.
+        with torch.no_grad():
+            adv = target_q - self.value(b.observations)
+            weights = torch.exp(adv * c.beta).clamp(max=EXP_ADV_MAX)
+        log_prob = self.actor(b.observations).log_prob(b.actions).sum(-1)
+        actor_loss = -(weights * log_prob).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        self.actor_sched.step()
+
+        # 3. Critics: TD regression onto r + γ (1 − d) V(s').
+        with torch.no_grad():
+            td_target = b.rewards + c.discount * (1.0 - b.terminals) * self.value(b.next_observations)
+        q1 = self.critic1(b.observations, b.actions)
+        q2 = self.critic2(b.observations, b.actions)
+        critic_loss = ((q1 - td_target).pow(2) + (q2 - td_target).pow(2)).mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        soft_update(self.critic1_target, self.critic1, c.tau)
+        soft_update(self.critic2_target, self.critic2, c.tau)
+        return {
+            "value_loss": value_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+            "critic_loss": critic_loss.detach(),
+            "adv_mean": adv.mean(),
+            "q1": q1.detach().mean(),
+        }
+
+    def _act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs).mean
+

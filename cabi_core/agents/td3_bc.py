@@ -1,0 +1,123 @@
+"""TD3+BC (Fujimoto & Gu, 2021): TD3 with a behaviour-cloning term in the actor loss.
+
+    critic:  Q_i(s, a) → r + γ (1 − d) min_j Q'_j(s', clip(π'(s') + clip(ε, ±c), ±max_a)),  ε ~ N(0, σ²)
+    actor (every `policy_freq` critic steps):
+             minimise  −λ · mean Q_1(s, π(s)) + mean (π(s) − a)²,   λ = α / mean |Q_1(s, π(s))|  (no grad)
+
+States are normalised with the real data's mean/std (``normalize_states``); with CABI the BC
+term covers the whole mixed batch, imagined rows included. Presets:
+
+- ``paper``     — the TD3+BC paper: 2 hidden layers × 256 (default).
+- ``cabi_code`` — the authors' CABI release: 3 hidden layers × 256.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
+
+
+class TD3BCConfig(LearnerConfig):
+    alpha: float = 2.5
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_freq: int = 2
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    hidden_dim: int = 256
+    n_hidden: int = 2
+    normalize_states: bool = True
+
+
+PRESETS: dict[str, TD3BCConfig] = {
+    "paper": TD3BCConfig(),
+    "cabi_code": TD3BCConfig(n_hidden=3),
+}
+
+
+class Actor(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], max_action: float) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim, hidden)
+        self.max_action = max_action
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.max_action * torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Q(s, a) → (B,)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim + act_dim, 1, hidden)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, act], dim=-1)).squeeze(-1)
+
+
+class TD3BC(Learner):
+    name: ClassVar[str] = "td3_bc"
+    config: TD3BCConfig
+
+    def __init__(self, obs_dim: int, act_dim: int, config: TD3BCConfig | None = None) -> None:
+        super().__init__(obs_dim, act_dim, config or TD3BCConfig())
+        c = self.config
+        hidden = [c.hidden_dim] * c.n_hidden
+        self.actor = Actor(obs_dim, act_dim, hidden, c.max_action)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic1 = Critic(obs_dim, act_dim, hidden)
+        self.critic2 = Critic(obs_dim, act_dim, hidden)
+        self.critic1_target = copy.deepcopy(self.critic1)
+        self.critic2_target = copy.deepcopy(self.critic2)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+        self.critic_opt = torch.optim.Adam(
+            [*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr
+        )
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        c = self.config
+        b = self.preprocess(batch)
+        self.total_updates += 1
+
+        # Critic: clipped double-Q target with target-policy smoothing.
+        with torch.no_grad():
+            noise = (torch.randn_like(b.actions) * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
+            next_act = (self.actor_target(b.next_observations) + noise).clamp(-c.max_action, c.max_action)
+            target_q = torch.min(
+                self.critic1_target(b.next_observations, next_act),
+                self.critic2_target(b.next_observations, next_act),
+            )
+            target_q = b.rewards + c.discount * (1.0 - b.terminals) * target_q
+        q1 = self.critic1(b.observations, b.actions)
+        q2 = self.critic2(b.observations, b.actions)
+        critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        metrics = {"critic_loss": critic_loss.detach(), "q1": q1.detach().mean()}
+
+        # Actor and targets, every policy_freq critic updates.
+        if self.total_updates % c.policy_freq == 0:
+            pi = self.actor(b.observations)
+            q = self.critic1(b.observations, pi)
+            lmbda = c.alpha / q.abs().mean().detach()
+            bc_loss = F.mse_loss(pi, b.actions)
+            actor_loss = -lmbda * q.mean() + bc_loss
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            soft_update(self.critic1_target, self.critic1, c.tau)
+            soft_update(self.critic2_target, self.critic2, c.tau)
+            soft_update(self.actor_target, self.actor, c.tau)
+            metrics.update(actor_loss=actor_loss.detach(), bc_loss=bc_loss.detach())
+        return metrics
+
+    def _act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs)

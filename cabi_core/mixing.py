@@ -1,0 +1,105 @@
+"""The η mix: mini-batches of round(η·N) real and N − round(η·N) imagined transitions.
+
+η = 1 is the plain learner on the real data. Imagined rows always carry done = 0 (CABI never
+predicts termination), whatever their stored ``terminals`` column says. Rows are drawn uniformly
+with replacement from each source by one seeded ``numpy.random.Generator``, whose state is part
+of the checkpoint so a resumed run draws the same batches.
+
+Rounding is half-up (⌊η·N + ½⌋), not Python's half-to-even ``round``; the real rows come first
+in each batch, then the imagined ones.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cabi_core.agents.base import Batch
+from cabi_core.transitions import FIELDS, Transitions
+
+
+def split_counts(eta: float, batch_size: int) -> tuple[int, int]:
+    """(real, imagined) rows per batch: ⌊η·N + ½⌋ and the rest."""
+    if not 0.0 <= eta <= 1.0:
+        raise ValueError(f"eta must be in [0, 1], got {eta}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be positive, got {batch_size}")
+    n_real = int(math.floor(eta * batch_size + 0.5))
+    return n_real, batch_size - n_real
+
+
+def _as_tensors(t: Transitions, zero_terminals: bool = False) -> dict[str, torch.Tensor]:
+    out = {name: torch.from_numpy(np.ascontiguousarray(getattr(t, name))) for name in FIELDS}
+    if zero_terminals:
+        out["terminals"] = torch.zeros_like(out["terminals"])
+    return out
+
+
+class MixedSampler:
+    """Draws η-mixed batches from a real and an (optional) imagined buffer."""
+
+    def __init__(
+        self,
+        real: Transitions,
+        imagined: Transitions | None,
+        *,
+        eta: float = 1.0,
+        batch_size: int = 256,
+        seed: int | np.random.Generator = 0,
+    ) -> None:
+        self.n_real, self.n_imagined = split_counts(eta, batch_size)
+        self.eta, self.batch_size = eta, batch_size
+        if len(real) == 0 and self.n_real:
+            raise ValueError("the real buffer is empty")
+        if self.n_imagined and (imagined is None or len(imagined) == 0):
+            raise ValueError(f"eta={eta} asks for {self.n_imagined} imagined rows per batch, "
+                             "but no imagined transitions were given")
+        if imagined is not None and (imagined.obs_dim, imagined.act_dim) != (real.obs_dim, real.act_dim):
+            raise ValueError("imagined transitions have other dimensions than the real ones")
+        self.real = _as_tensors(real)
+        self.imagined = _as_tensors(imagined, zero_terminals=True) if self.n_imagined else None
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+
+    def sample(self) -> Batch:
+        parts = []
+        if self.n_real:
+            idx = torch.from_numpy(self.rng.integers(0, len(self.real["rewards"]), self.n_real))
+            parts.append({k: v.index_select(0, idx) for k, v in self.real.items()})
+        if self.n_imagined:
+            assert self.imagined is not None
+            idx = torch.from_numpy(self.rng.integers(0, len(self.imagined["rewards"]), self.n_imagined))
+            parts.append({k: v.index_select(0, idx) for k, v in self.imagined.items()})
+        if len(parts) == 1:
+            cols = parts[0]
+        else:
+            cols = {k: torch.cat([p[k] for p in parts]) for k in FIELDS}
+        return Batch(**cols)
+
+    # RNG state as plain dicts/ints (torch.load(weights_only=True) accepts them).
+    def state_dict(self) -> dict[str, Any]:
+        return {"eta": self.eta, "batch_size": self.batch_size, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if (state["eta"], state["batch_size"]) != (self.eta, self.batch_size):
+            raise ValueError(f"sampler state is for eta={state['eta']}, batch={state['batch_size']}")
+        self.rng.bit_generator.state = state["rng"]
+
+
+def load_imagined(path: str | Path) -> Transitions:
+    """Read an imagined buffer: a Zarr group with arrays observations, actions, rewards,
+    next_observations, terminals (any other arrays in the group are ignored)."""
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r")
+    missing = [name for name in FIELDS if name not in group]
+    if missing:
+        raise KeyError(f"imagined buffer {path} lacks arrays {missing}")
+    cols = {name: np.asarray(group[name][...]) for name in FIELDS}
+    for name in ("rewards", "terminals"):
+        if cols[name].ndim == 2 and cols[name].shape[1] == 1:
+            cols[name] = cols[name][:, 0]
+    return Transitions(**cols)

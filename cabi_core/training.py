@@ -1,0 +1,195 @@
+"""The training loop: η-mixed updates, seeded evaluation every M steps, a checkpoint at every
+evaluation, and exact resume from the last checkpoint.
+
+One run (learner × data × seed) is ``train(learner, sampler, evaluator, config, checkpoint_path)``.
+If ``checkpoint_path`` holds a checkpoint of the same run, training continues from it; because
+the checkpoint carries the learner's complete state (networks, targets, optimisers, schedules,
+update counter), the sampler's Generator state and every process-wide RNG state, and evaluation
+runs on its own forked RNG, a run killed at any moment and restarted ends with the same weights
+and evaluations as an uninterrupted run (bitwise on CPU with a fixed torch thread count).
+
+``train_offline`` is the convenience entry point used by the flow: real (+ imagined) data, an
+environment factory and a normaliser in, a :class:`TrainResult` out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict
+from tqdm.auto import tqdm
+
+from cabi_core.agents import Learner, LearnerConfig, make_learner
+from cabi_core.checkpoint import global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
+from cabi_core.evaluation import EnvFactory, EvaluationResult, Normalizer, evaluate
+from cabi_core.mixing import MixedSampler
+from cabi_core.transitions import Transitions
+
+CHECKPOINT_FORMAT = 1
+
+# evaluator(policy, eval_seed) → EvaluationResult
+Evaluator = Callable[[Callable[[np.ndarray], np.ndarray], int], EvaluationResult]
+
+
+class TrainConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    steps: int = 1_000_000
+    batch_size: int = 256
+    eta: float = 1.0
+    eval_every: int = 5000
+    eval_episodes: int = 10
+    last_evals: int = 10  # the result's "mean of the last few evaluations"
+    seed: int = 0
+
+
+@dataclass
+class TrainResult:
+    steps: int  # updates done so far
+    completed: bool  # False when stopped early (stop_after)
+    evals: list[dict[str, Any]] = field(default_factory=list)  # every evaluation, in order
+    resumed_from: int | None = None  # step of the checkpoint this process started from
+    last_evals: int = 10
+
+    @property
+    def final_score(self) -> float | None:
+        return self.evals[-1]["score"] if self.evals else None
+
+    @property
+    def last_mean_score(self) -> float | None:
+        if not self.evals:
+            return None
+        return float(np.mean([e["score"] for e in self.evals[-self.last_evals:]]))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "steps": self.steps,
+            "completed": self.completed,
+            "final_score": self.final_score,
+            "last_mean_score": self.last_mean_score,
+            "last_evals": self.last_evals,
+            "resumed_from": self.resumed_from,
+            "evals": self.evals,
+        }
+
+
+def derive_seed(*parts: int) -> int:
+    """A 32-bit seed from integer parts (e.g. run seed and step), independent across parts."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint32)[0])
+
+
+def seed_everything(seed: int) -> None:
+    import random
+
+    torch.manual_seed(seed)
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+
+
+def train(
+    learner: Learner,
+    sampler: MixedSampler,
+    evaluator: Evaluator,
+    config: TrainConfig,
+    *,
+    checkpoint_path: str | Path | None = None,
+    stop_after: int | None = None,
+    progress: bool = True,
+    run_info: Mapping[str, Any] | None = None,
+) -> TrainResult:
+    """Run (or continue) a training run to ``config.steps`` updates.
+
+    ``stop_after``: return after the first checkpoint at or beyond that step (simulates a kill).
+    ``run_info``: JSON-able description stored in (and checked against) the checkpoint.
+    """
+    if (config.batch_size, config.eta) != (sampler.batch_size, sampler.eta):
+        raise ValueError("sampler batch size / eta differ from the training config")
+    ckpt = Path(checkpoint_path) if checkpoint_path is not None else None
+    run_id = {"train": config.model_dump(mode="json"), "info": dict(run_info or {})}
+    step, evals, resumed_from = 0, [], None
+    if ckpt is not None and ckpt.exists():
+        state = load_checkpoint(ckpt)
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{ckpt}: unknown checkpoint format {state.get('format')!r}")
+        if state["run"] != run_id:
+            raise ValueError(f"{ckpt} belongs to another run:\n  {state['run']}\n  vs {run_id}")
+        learner.load_state_dict(state["learner"])
+        sampler.load_state_dict(state["sampler"])
+        set_global_rng_state(state["rng"])
+        step, evals, resumed_from = int(state["step"]), list(state["evals"]), int(state["step"])
+    else:
+        seed_everything(derive_seed(config.seed, 0))
+
+    bar = tqdm(total=config.steps, initial=step, disable=not progress, desc=learner.name,
+               mininterval=1.0, dynamic_ncols=True)
+    if evals:
+        bar.set_postfix(score=f"{evals[-1]['score']:.1f}", refresh=False)
+    metrics: dict[str, torch.Tensor] = {}
+    try:
+        while step < config.steps:
+            metrics = learner.update(sampler.sample())
+            step += 1
+            bar.update(1)
+            if step % config.eval_every == 0 or step == config.steps:
+                result = evaluator(learner.act, derive_seed(config.seed, 1, step))
+                record = {"step": step, **result.to_dict(),
+                          "train": {k: float(v) for k, v in metrics.items()}}
+                evals.append(record)
+                bar.set_postfix(score=f"{record['score']:.1f}")
+                if ckpt is not None:
+                    save_checkpoint(
+                        {
+                            "format": CHECKPOINT_FORMAT,
+                            "run": run_id,
+                            "step": step,
+                            "learner": learner.state_dict(),
+                            "sampler": sampler.state_dict(),
+                            "rng": global_rng_state(),
+                            "evals": evals,
+                        },
+                        ckpt,
+                    )
+                if stop_after is not None and step >= stop_after and step < config.steps:
+                    return TrainResult(step, False, evals, resumed_from, config.last_evals)
+    finally:
+        bar.close()
+    return TrainResult(step, True, evals, resumed_from, config.last_evals)
+
+
+def train_offline(
+    base: str,
+    real: Transitions,
+    *,
+    env_factory: EnvFactory,
+    train_config: TrainConfig,
+    learner_config: str | Mapping[str, Any] | LearnerConfig | None = None,
+    imagined: Transitions | None = None,
+    episode_returns: np.ndarray | None = None,
+    normalizer: Normalizer | None = None,
+    checkpoint_path: str | Path | None = None,
+    stop_after: int | None = None,
+    progress: bool = True,
+    run_info: Mapping[str, Any] | None = None,
+) -> tuple[Learner, TrainResult]:
+    """Build the learner (IQL's cosine schedule set to the run's length), fit its preprocessing
+    on the real data, and train it on the η mix with seeded evaluations."""
+    from cabi_core.agents import resolve_config
+
+    cfg = resolve_config(base, learner_config)
+    if "max_steps" in type(cfg).model_fields:
+        cfg = cfg.model_copy(update={"max_steps": train_config.steps})
+    c = train_config
+    learner = make_learner(base, real.obs_dim, real.act_dim, cfg, seed=derive_seed(c.seed, 2))
+    learner.prepare(real, episode_returns)
+    sampler = MixedSampler(real, imagined, eta=c.eta, batch_size=c.batch_size, seed=derive_seed(c.seed, 3))
+
+    def evaluator(policy, eval_seed: int) -> EvaluationResult:
+        return evaluate(policy, env_factory, episodes=c.eval_episodes, seed=eval_seed, normalizer=normalizer)
+
+    result = train(learner, sampler, evaluator, c, checkpoint_path=checkpoint_path,
+                   stop_after=stop_after, progress=progress, run_info=run_info)
+    return learner, result
