@@ -1,0 +1,63 @@
+"""Evaluation environments: ``make_env(name_or_task)`` gives the env a dataset is scored on.
+
+* MuJoCo: ``Hopper-v4``, ``HalfCheetah-v4``, ``Walker2d-v4`` (1000 steps);
+* Adroit: ``AdroitHand*-v1`` with D4RL's reward recomputed from the simulator state and pen's
+  end-on-drop rule, horizons pen 100 / door, hammer, relocate 200 (:mod:`cabi_core.envs.adroit`);
+* RiskWorld: :class:`cabi_core.envs.riskworld.RiskWorldEnv` (imported lazily).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from cabi_core.envs.adroit import ADROIT_ENV_IDS, make_adroit_env
+from cabi_core.envs.mujoco import MUJOCO_ENV_IDS, make_mujoco_env
+
+__all__ = ["make_env", "resolve_task", "TASKS"]
+
+TASKS = (*MUJOCO_ENV_IDS, *ADROIT_ENV_IDS, "riskworld")
+_ENV_ID_TO_TASK = {v.lower(): k for k, v in {**MUJOCO_ENV_IDS, **ADROIT_ENV_IDS}.items()}
+
+
+def resolve_task(name_or_task: str) -> str:
+    """'hopper', 'hopper-medium', 'hopper-medium-v0', 'Hopper-v4', 'riskworld-random' → task."""
+    key = str(name_or_task).strip().lower()
+    if key in _ENV_ID_TO_TASK:
+        return _ENV_ID_TO_TASK[key]
+    if key in TASKS:
+        return key
+    from cabi_core.datasets.registry import canonical_name, get_spec
+
+    key = canonical_name(key)
+    if key in TASKS:
+        return key
+    if key.startswith("riskworld"):
+        return "riskworld"
+    try:
+        return get_spec(key).task
+    except ValueError:
+        raise ValueError(
+            f"unknown task or dataset {name_or_task!r}; tasks: {', '.join(TASKS)} "
+            "(dataset names like 'hopper-medium' and D4RL ids are accepted too)"
+        ) from None
+
+
+def make_env(name_or_task: str, seed: int | None = None, **kwargs) -> gym.Env:
+    """The evaluation env of a task or dataset; with ``seed``, reset and action space are seeded.
+
+    With a seed the env is reset once here (``env.reset(seed=seed)``), so later plain
+    ``env.reset()`` calls continue that seeded stream.
+    """
+    task = resolve_task(name_or_task)
+    if task in MUJOCO_ENV_IDS:
+        env = make_mujoco_env(task, **kwargs)
+    elif task in ADROIT_ENV_IDS:
+        env = make_adroit_env(task, **kwargs)
+    else:
+        from cabi_core.envs.riskworld import RiskWorldEnv  # lazy: owned by the core module
+
+        env = RiskWorldEnv(**kwargs)
+    if seed is not None:
+        env.reset(seed=int(seed))
+        env.action_space.seed(int(seed))
+    return env
