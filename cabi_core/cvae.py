@@ -1,0 +1,207 @@
+"""CVAE rollout policies: forward pi_f(a | s) and backward pi_b(a | s').
+
+Both are the same conditional VAE, conditioned on a different state (s for forward rollouts,
+s' for backward ones). Sampling draws z ~ N(0, I) clipped to [-0.5, 0.5] ("stochastic
+inference" in the authors' code), which keeps sampled actions near the data's modes.
+
+Training length: the authors' code trains for only 200 gradient steps, which we measured to be
+far from converged (``benchmarks/cvae_length.py``). We train up to ``max_steps``, evaluate the
+held-out loss every ``eval_every`` steps, keep the best snapshot, and stop early after
+``patience`` evaluations without improvement.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+
+from cabi_core.transitions import Transitions
+
+Direction = Literal["forward", "backward"]
+
+
+class CVAEConfig(BaseModel):
+    """Rollout-policy settings; architecture and loss as the authors' code."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    hidden_units: int = Field(750, ge=1)
+    hidden_layers: int = Field(2, ge=1)
+    latent_factor: int = Field(2, ge=1, description="latent dim = latent_factor x action dim")
+    kl_weight: float = Field(0.5, ge=0)
+    lr: float = Field(1e-3, gt=0)
+    batch_size: int = Field(256, ge=1)
+    max_steps: int = Field(20_000, ge=1, description="upper bound on gradient steps")
+    eval_every: int = Field(500, ge=1)
+    patience: int | None = Field(6, ge=1, description="evaluations without improvement before stopping")
+    holdout_fraction: float = Field(0.1, gt=0, lt=1)
+    holdout_max: int = Field(5000, ge=1)
+    latent_clip: float = Field(0.5, gt=0, description="|z| bound at sampling")
+    log_std_min: float = -4.0
+    log_std_max: float = 15.0
+
+
+def _mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
+    dims = [in_dim] + [hidden] * layers
+    mods: list[nn.Module] = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        mods += [nn.Linear(a, b), nn.ReLU()]
+    mods.append(nn.Linear(dims[-1], out_dim))
+    return nn.Sequential(*mods)
+
+
+class ConditionalVAE(nn.Module):
+    """Encoder E(c, a) -> N(mu, sigma) over z; decoder D(c, z) -> max_action * tanh(.)."""
+
+    def __init__(self, cond_dim: int, act_dim: int, max_action: np.ndarray, config: CVAEConfig):
+        super().__init__()
+        self.latent_dim = config.latent_factor * act_dim
+        self.encoder = _mlp(cond_dim + act_dim, 2 * self.latent_dim, config.hidden_units, config.hidden_layers)
+        self.decoder = _mlp(cond_dim + self.latent_dim, act_dim, config.hidden_units, config.hidden_layers)
+        self.register_buffer("max_action", torch.as_tensor(max_action, dtype=torch.float32))
+        self.log_std_bounds = (config.log_std_min, config.log_std_max)
+        self.latent_clip = config.latent_clip
+
+    def encode(self, cond: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.encoder(torch.cat([cond, actions], -1)).chunk(2, -1)
+        return mean, log_std.clamp(*self.log_std_bounds)
+
+    def decode(self, cond: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.max_action * torch.tanh(self.decoder(torch.cat([cond, z], -1)))
+
+    def loss(self, cond: torch.Tensor, actions: torch.Tensor, kl_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(total loss, reconstruction MSE) with the reparameterised latent."""
+        mean, log_std = self.encode(cond, actions)
+        std = log_std.exp()
+        z = mean + std * torch.randn_like(std)
+        recon = ((self.decode(cond, z) - actions) ** 2).mean()
+        kl = -0.5 * (1 + 2 * log_std - mean**2 - std**2).mean()
+        return recon + kl_weight * kl, recon
+
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        z = torch.randn(len(cond), self.latent_dim, generator=generator)
+        return self.decode(cond, z.clamp(-self.latent_clip, self.latent_clip))
+
+
+@dataclass
+class RolloutPolicy:
+    """A fitted CVAE and which state it conditions on."""
+
+    direction: Direction
+    config: CVAEConfig
+    network: ConditionalVAE
+
+    @torch.no_grad()
+    def sample(self, states: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return self.network.sample(states, generator)
+
+    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict]:
+        arrays = {k: v.detach().numpy().copy() for k, v in self.network.state_dict().items()}
+        cond_dim = self.network.encoder[0].in_features - self.network.max_action.numel()
+        meta = {
+            "direction": self.direction,
+            "config": self.config.model_dump(mode="json"),
+            "cond_dim": cond_dim,
+            "act_dim": self.network.max_action.numel(),
+        }
+        return arrays, meta
+
+    @staticmethod
+    def from_arrays(arrays: dict[str, np.ndarray], meta: dict) -> "RolloutPolicy":
+        config = CVAEConfig(**meta["config"])
+        net = ConditionalVAE(int(meta["cond_dim"]), int(meta["act_dim"]), arrays["max_action"], config)
+        net.load_state_dict({k: torch.as_tensor(v) for k, v in arrays.items()})
+        return RolloutPolicy(meta["direction"], config, net.eval())
+
+
+@dataclass
+class CVAEFitReport:
+    steps_run: int
+    best_step: int
+    eval_steps: list[int]
+    holdout_loss: list[float]
+    holdout_recon: list[float]
+    best_holdout_loss: float
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _pairs(data: Transitions, direction: Direction) -> tuple[torch.Tensor, torch.Tensor]:
+    cond = data.observations if direction == "forward" else data.next_observations
+    return torch.as_tensor(cond), torch.as_tensor(data.actions)
+
+
+def fit_rollout_policy(
+    data: Transitions,
+    direction: Direction,
+    max_action: np.ndarray | float,
+    config: CVAEConfig | None = None,
+    seed: int = 0,
+    progress: Callable[[int, float], None] | None = None,
+) -> tuple[RolloutPolicy, CVAEFitReport]:
+    """Fit pi_f(a | s) (forward) or pi_b(a | s') (backward), keeping the best held-out snapshot."""
+    config = config or CVAEConfig()
+    if len(data) < 2:
+        raise ValueError(f"need at least 2 transitions to fit a CVAE, got {len(data)}")
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    n_hold = min(int(len(data) * config.holdout_fraction) + 1, config.holdout_max, len(data) - 1)
+    perm = torch.randperm(len(data), generator=gen)
+    cond, act = _pairs(data, direction)
+    c_hold, a_hold = cond[perm[:n_hold]], act[perm[:n_hold]]
+    c_train, a_train = cond[perm[n_hold:]], act[perm[n_hold:]]
+    max_action = np.broadcast_to(np.asarray(max_action, np.float32), (data.act_dim,)).copy()
+    net = ConditionalVAE(data.obs_dim, data.act_dim, max_action, config)
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
+
+    best_loss, best_step, best_state = math.inf, 0, copy.deepcopy(net.state_dict())
+    evals, losses, recons = [], [], []
+    stale, step = 0, 0
+    start = time.perf_counter()
+    while step < config.max_steps:
+        idx = torch.randint(len(c_train), (config.batch_size,), generator=gen)
+        loss, _ = net.loss(c_train[idx], a_train[idx], config.kl_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        if step % config.eval_every == 0 or step == config.max_steps:
+            h_loss, h_recon = _holdout(net, c_hold, a_hold, config, seed)
+            evals.append(step)
+            losses.append(h_loss)
+            recons.append(h_recon)
+            if progress is not None:
+                progress(step, h_loss)
+            if h_loss < best_loss:
+                best_loss, best_step, stale = h_loss, step, 0
+                best_state = copy.deepcopy(net.state_dict())
+            else:
+                stale += 1
+                if config.patience is not None and stale >= config.patience:
+                    break
+    net.load_state_dict(best_state)
+    report = CVAEFitReport(step, best_step, evals, losses, recons, best_loss, time.perf_counter() - start)
+    return RolloutPolicy(direction, config, net.eval()), report
+
+
+@torch.no_grad()
+def _holdout(
+    net: ConditionalVAE, cond: torch.Tensor, act: torch.Tensor, config: CVAEConfig, seed: int
+) -> tuple[float, float]:
+    """Held-out ELBO loss and reconstruction MSE, with a fixed latent draw so evals compare."""
+    state = torch.random.get_rng_state()
+    torch.manual_seed(seed + 1)
+    loss, recon = net.loss(cond, act, config.kl_weight)
+    torch.random.set_rng_state(state)
+    return float(loss), float(recon)

@@ -1,0 +1,427 @@
+"""Probabilistic dynamics ensembles, forward p(s', r | s, a) and backward p(s, r | s', a).
+
+One ``GaussianEnsemble`` holds every member's weights in stacked tensors, so a training step of
+all members is one batched matmul per layer (each member sees its own bootstrap batch). A
+``DynamicsModel`` wraps it with the direction's meaning:
+
+- forward:  input (s, a),  output s' = s + delta and r
+- backward: input (s', a), output s  = s' + delta and r(s, a)
+
+Both directions therefore share one code path: an *anchor* state and an action go in, the
+*other* state and the reward come out. Inference picks one elite per sample and runs each
+member only on its own samples, so no member computes outputs that are thrown away.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from torch import nn
+
+from cabi_core.transitions import Transitions
+
+Direction = Literal["forward", "backward"]
+
+
+class DynamicsConfig(BaseModel):
+    """Ensemble settings; defaults are CABI's (appendix + the authors' code, cabi-notes.md)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    ensemble_size: int = Field(7, ge=1)
+    num_elites: int = Field(5, ge=1)
+    hidden_layers: int = Field(4, ge=1)
+    hidden_units: int = Field(400, ge=1)
+    lr: float = Field(1e-3, gt=0)
+    weight_decay: float = Field(7.5e-5, ge=0, description="L2 on the weights (Adam, coupled)")
+    lr_decay: float = Field(0.99, gt=0, le=1, description="lr multiplied by this after every epoch")
+    batch_size: int = Field(256, ge=1)
+    epochs: int = Field(100, ge=1, description="appendix A and code: 100 (code uses 80 on Adroit)")
+    early_stop_patience: int | None = Field(
+        None, ge=1, description="code option: stop after this many epochs with no member improving"
+    )
+    holdout_fraction: float = Field(0.2, gt=0, lt=1)
+    holdout_max: int = Field(1000, ge=1)
+    max_logstd_init: float = 1.0
+    min_logstd_init: float = -5.0
+    logstd_bound_penalty: float = Field(0.01, ge=0)
+    bootstrap: bool = Field(True, description="each member trains on its own bootstrap resample")
+    normalize_inputs: bool = Field(
+        False, description="standardise inputs with training statistics (the authors' code does not)"
+    )
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32", description="bf16 autocast for training matmuls (a speed setting, off by default)"
+    )
+
+    @model_validator(mode="after")
+    def _elites_fit(self) -> "DynamicsConfig":
+        if self.num_elites > self.ensemble_size:
+            raise ValueError(
+                f"num_elites ({self.num_elites}) cannot exceed ensemble_size ({self.ensemble_size})"
+            )
+        return self
+
+
+def holdout_size(n: int, config: DynamicsConfig) -> int:
+    """min(20 % of N + 1, 1000), as the authors' code splits its data."""
+    return min(int(n * config.holdout_fraction) + 1, config.holdout_max, n - 1)
+
+
+class EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: (E, B, in) -> (E, B, out)."""
+
+    def __init__(self, members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
+        self.bias = nn.Parameter(torch.zeros(members, 1, out_features))
+        # Truncated-normal init with std 1/(2 sqrt(in)), as MBPO-family ensembles use.
+        nn.init.trunc_normal_(self.weight, std=1.0 / (2.0 * math.sqrt(in_features)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+    def forward_member(self, x: torch.Tensor, member: int) -> torch.Tensor:
+        """One member on a plain (B, in) batch."""
+        return torch.addmm(self.bias[member, 0], x, self.weight[member])
+
+
+class GaussianEnsemble(nn.Module):
+    """E MLPs (Swish) with a diagonal Gaussian head and learnable soft log-std bounds."""
+
+    def __init__(self, in_dim: int, out_dim: int, config: DynamicsConfig) -> None:
+        super().__init__()
+        e, h = config.ensemble_size, config.hidden_units
+        dims = [in_dim] + [h] * config.hidden_layers
+        self.hidden = nn.ModuleList(EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.head = EnsembleLinear(e, h, 2 * out_dim)
+        self.max_logstd = nn.Parameter(torch.full((out_dim,), config.max_logstd_init))
+        self.min_logstd = nn.Parameter(torch.full((out_dim,), config.min_logstd_init))
+        self.register_buffer("input_mean", torch.zeros(in_dim))
+        self.register_buffer("input_std", torch.ones(in_dim))
+        self.out_dim = out_dim
+
+    def _bound(self, raw_logstd: torch.Tensor) -> torch.Tensor:
+        # Soft clamp into [min, max] with softplus, so gradients never vanish at the bounds.
+        logstd = self.max_logstd - nn.functional.softplus(self.max_logstd - raw_logstd)
+        return self.min_logstd + nn.functional.softplus(logstd - self.min_logstd)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """All members: x (E, B, in) -> mean, logstd (E, B, out)."""
+        h = (x - self.input_mean) / self.input_std
+        for layer in self.hidden:
+            h = nn.functional.silu(layer(h))
+        mean, raw = self.head(h).chunk(2, dim=-1)
+        return mean, self._bound(raw)
+
+    def forward_member(self, x: torch.Tensor, member: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """One member: x (B, in) -> mean, logstd (B, out)."""
+        h = (x - self.input_mean) / self.input_std
+        for layer in self.hidden:
+            h = nn.functional.silu(layer.forward_member(h, member))
+        mean, raw = self.head.forward_member(h, member).chunk(2, dim=-1)
+        return mean, self._bound(raw)
+
+    def weight_parameters(self) -> list[nn.Parameter]:
+        return [p for layer in [*self.hidden, self.head] for p in (layer.weight,)]
+
+    def member_state(self, member: int) -> dict[str, torch.Tensor]:
+        """A copy of one member's slice of every stacked tensor (for best-snapshot keeping)."""
+        return {
+            name: p[member].detach().clone()
+            for name, p in self.named_parameters()
+            if p.dim() == 3
+        }
+
+    def load_member_state(self, member: int, state: dict[str, torch.Tensor]) -> None:
+        with torch.no_grad():
+            params = dict(self.named_parameters())
+            for name, value in state.items():
+                params[name][member].copy_(value)
+
+
+def gaussian_nll(mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-member NLL (without the constant): mean over batch of sum over dims. Shape (E,)."""
+    inv_var = torch.exp(-2.0 * logstd)
+    per_dim = 0.5 * (mean - target) ** 2 * inv_var + logstd
+    return per_dim.sum(-1).mean(-1)
+
+
+@dataclass
+class DynamicsModel:
+    """A fitted ensemble with its direction and elites; all the imagination code needs."""
+
+    direction: Direction
+    obs_dim: int
+    act_dim: int
+    config: DynamicsConfig
+    network: GaussianEnsemble
+    elites: list[int]
+    holdout_mse: list[float] = field(default_factory=list)
+
+    @property
+    def num_elites(self) -> int:
+        return len(self.elites)
+
+    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict]:
+        """Weights as one array per tensor, and the attrs needed to rebuild the model."""
+        arrays = {k: v.detach().numpy().copy() for k, v in self.network.state_dict().items()}
+        meta = {
+            "direction": self.direction,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "config": self.config.model_dump(mode="json"),
+            "elites": self.elites,
+            "holdout_mse": self.holdout_mse,
+        }
+        return arrays, meta
+
+    @staticmethod
+    def from_arrays(arrays: dict[str, np.ndarray], meta: dict) -> "DynamicsModel":
+        config = DynamicsConfig(**meta["config"])
+        obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
+        net = GaussianEnsemble(obs_dim + act_dim, obs_dim + 1, config)
+        net.load_state_dict({k: torch.as_tensor(v) for k, v in arrays.items()})
+        return DynamicsModel(
+            meta["direction"], obs_dim, act_dim, config, net.eval(),
+            [int(e) for e in meta["elites"]], list(meta.get("holdout_mse", [])),
+        )
+
+    def _inputs(self, anchor: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return torch.cat([anchor, actions], dim=-1)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        anchor: torch.Tensor,
+        actions: torch.Tensor,
+        elite_pos: torch.Tensor,
+        generator: torch.Generator | None = None,
+        deterministic: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One Gaussian sample per row from the elite at position ``elite_pos[row]``.
+
+        Returns (other_state, reward): s' for a forward model, s for a backward one.
+        Each elite is evaluated only on the rows assigned to it.
+        """
+        x = self._inputs(anchor, actions)
+        out = torch.empty(len(x), self.obs_dim + 1, dtype=x.dtype)
+        for pos, member in enumerate(self.elites):
+            rows = (elite_pos == pos).nonzero(as_tuple=True)[0]
+            if len(rows) == 0:
+                continue
+            mean, logstd = self.network.forward_member(x[rows], member)
+            if not deterministic:
+                noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+                mean = mean + noise * logstd.exp()
+            out[rows] = mean
+        return anchor + out[:, :-1], out[:, -1]
+
+    @torch.no_grad()
+    def elite_means(self, anchor: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Every elite's mean prediction of [other_state, reward]: (num_elites, B, obs + 1)."""
+        x = self._inputs(anchor, actions)
+        means = [self.network.forward_member(x, m)[0] for m in self.elites]
+        stacked = torch.stack(means)
+        state = anchor.unsqueeze(0) + stacked[..., :-1]
+        return torch.cat([state, stacked[..., -1:]], dim=-1)
+
+    @torch.no_grad()
+    def holdout_errors(self, data: Transitions) -> np.ndarray:
+        """MSE of each member's mean on ``data`` (targets as in training): shape (E,)."""
+        x, y = make_training_pairs(data, self.direction)
+        e = self.config.ensemble_size
+        mean, _ = self.network(x.unsqueeze(0).expand(e, -1, -1))
+        return ((mean - y) ** 2).mean(dim=(1, 2)).numpy()
+
+
+def split_holdout(data: Transitions, config: DynamicsConfig, seed: int) -> tuple[Transitions, Transitions]:
+    """(train, hold-out): a seeded random split with ``holdout_size`` rows held out."""
+    perm = torch.randperm(len(data), generator=torch.Generator().manual_seed(seed)).numpy()
+    n_hold = holdout_size(len(data), config)
+    return data.take(perm[n_hold:]), data.take(perm[:n_hold])
+
+
+def rank_elites(holdout_mse: list[float] | np.ndarray, num_elites: int) -> list[int]:
+    """The ``num_elites`` members with the lowest hold-out MSE, best first."""
+    return [int(i) for i in np.argsort(np.asarray(holdout_mse), kind="stable")[:num_elites]]
+
+
+def reselect_elites(model: DynamicsModel, holdout: Transitions) -> DynamicsModel:
+    """The same ensemble with elites re-ranked on ``holdout`` (e.g. after members changed)."""
+    errors = model.holdout_errors(holdout)
+    return DynamicsModel(
+        model.direction, model.obs_dim, model.act_dim, model.config, model.network,
+        rank_elites(errors, model.config.num_elites), [float(e) for e in errors],
+    )
+
+
+def make_training_pairs(data: Transitions, direction: Direction) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inputs [anchor, a] and targets [other - anchor, r] for a direction."""
+    obs = torch.as_tensor(data.observations)
+    nxt = torch.as_tensor(data.next_observations)
+    act = torch.as_tensor(data.actions)
+    rew = torch.as_tensor(data.rewards).unsqueeze(-1)
+    anchor, other = (obs, nxt) if direction == "forward" else (nxt, obs)
+    return torch.cat([anchor, act], -1), torch.cat([other - anchor, rew], -1)
+
+
+@dataclass
+class FitReport:
+    """What happened during fitting: per-epoch curves, the snapshots kept, the speed."""
+
+    epochs_run: int
+    train_loss: list[float]
+    holdout_mse: list[list[float]]  # per epoch, per member
+    best_holdout_mse: list[float]  # per member, of the kept snapshot
+    best_epoch: list[int]
+    elites: list[int]
+    train_samples: int
+    holdout_samples: int
+    seconds: float
+    samples_per_second: float
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+ProgressFn = Callable[[int, float, float], None]  # (epoch, train loss, best elite holdout mse)
+
+
+def fit_dynamics(
+    data: Transitions,
+    direction: Direction,
+    config: DynamicsConfig | None = None,
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> tuple[DynamicsModel, FitReport]:
+    """Fit an ensemble on ``data`` in one direction; keep each member's best hold-out snapshot.
+
+    The hold-out split (min(20 % + 1, 1000) transitions) is drawn with ``seed``; elites are the
+    ``num_elites`` members with the lowest hold-out MSE of the mean at their kept snapshot.
+    """
+    config = config or DynamicsConfig()
+    if len(data) < 2:
+        raise ValueError(f"need at least 2 transitions to fit dynamics, got {len(data)}")
+    train, hold = split_holdout(data, config, seed)
+    n_hold = len(hold)
+    gen = torch.Generator().manual_seed(seed + 1)
+    torch.manual_seed(seed)
+    x_train, y_train = make_training_pairs(train, direction)
+    x_hold, y_hold = make_training_pairs(hold, direction)
+
+    net = GaussianEnsemble(x_train.shape[1], y_train.shape[1], config)
+    if config.normalize_inputs:
+        net.input_mean.copy_(x_train.mean(0))
+        net.input_std.copy_(x_train.std(0).clamp_min(1e-6))
+    optimiser = _make_optimiser(net, config)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=config.lr_decay)
+    e, n = config.ensemble_size, len(x_train)
+    best = [math.inf] * e
+    best_epoch = [-1] * e
+    snapshots = [net.member_state(m) for m in range(e)]
+    train_curve: list[float] = []
+    hold_curve: list[list[float]] = []
+    stale = 0
+    start = time.perf_counter()
+    samples = 0
+    for epoch in range(config.epochs):
+        loss_sum, steps = 0.0, 0
+        for idx in _epoch_batches(n, e, config, gen):
+            loss = _train_step(net, optimiser, x_train[idx], y_train[idx], config)
+            loss_sum, steps, samples = loss_sum + loss, steps + 1, samples + idx.numel()
+        scheduler.step()
+        mse = _member_mse(net, x_hold, y_hold)
+        improved = False
+        for m in range(e):
+            if mse[m] < best[m]:
+                best[m], best_epoch[m], improved = mse[m], epoch, True
+                snapshots[m] = net.member_state(m)
+        train_curve.append(loss_sum / max(steps, 1))
+        hold_curve.append(mse)
+        if progress is not None:
+            progress(epoch, train_curve[-1], float(np.mean(sorted(best)[: config.num_elites])))
+        stale = 0 if improved else stale + 1
+        if config.early_stop_patience is not None and stale >= config.early_stop_patience:
+            break
+    seconds = time.perf_counter() - start
+    for m in range(e):
+        net.load_member_state(m, snapshots[m])
+    elites = rank_elites(best, config.num_elites)
+    model = DynamicsModel(
+        direction, data.obs_dim, data.act_dim, config, net.eval(), elites, [float(b) for b in best]
+    )
+    report = FitReport(
+        epochs_run=len(train_curve),
+        train_loss=train_curve,
+        holdout_mse=hold_curve,
+        best_holdout_mse=[float(b) for b in best],
+        best_epoch=best_epoch,
+        elites=elites,
+        train_samples=len(train),
+        holdout_samples=n_hold,
+        seconds=seconds,
+        samples_per_second=samples / max(seconds, 1e-9),
+    )
+    return model, report
+
+
+def _make_optimiser(net: GaussianEnsemble, config: DynamicsConfig) -> torch.optim.Optimizer:
+    decayed = {id(p) for p in net.weight_parameters()}
+    return torch.optim.Adam(
+        [
+            {"params": net.weight_parameters(), "weight_decay": config.weight_decay},
+            {"params": [p for p in net.parameters() if id(p) not in decayed], "weight_decay": 0.0},
+        ],
+        lr=config.lr,
+    )
+
+
+def _epoch_batches(n: int, members: int, config: DynamicsConfig, gen: torch.Generator):
+    """Per-member index batches (E, B): a fresh bootstrap resample (or permutation) per epoch."""
+    if config.bootstrap:
+        order = torch.randint(n, (members, n), generator=gen)
+    else:
+        order = torch.stack([torch.randperm(n, generator=gen) for _ in range(members)])
+    for start in range(0, n, config.batch_size):
+        yield order[:, start : start + config.batch_size]
+
+
+def _train_step(
+    net: GaussianEnsemble,
+    optimiser: torch.optim.Optimizer,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    config: DynamicsConfig,
+) -> float:
+    autocast = (
+        torch.autocast("cpu", dtype=torch.bfloat16) if config.precision == "bf16" else nullcontext()
+    )
+    with autocast:
+        mean, logstd = net(x)
+    nll = gaussian_nll(mean.float(), logstd.float(), y).sum()
+    bounds = config.logstd_bound_penalty * (net.max_logstd.mean() - net.min_logstd.mean())
+    loss = nll + bounds
+    optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    optimiser.step()
+    return float(nll.detach()) / x.shape[0]
+
+
+@torch.no_grad()
+def _member_mse(net: GaussianEnsemble, x: torch.Tensor, y: torch.Tensor) -> list[float]:
+    e = net.head.weight.shape[0]
+    mean, _ = net(x.unsqueeze(0).expand(e, -1, -1))
+    return ((mean - y) ** 2).mean(dim=(1, 2)).tolist()
+
+
+def clone_model(model: DynamicsModel) -> DynamicsModel:
+    """A deep copy (tests plant errors into copies)."""
+    return copy.deepcopy(model)

@@ -1,0 +1,283 @@
+"""Imagination: forward and backward model rollouts and the filters that decide what is kept.
+
+Every method of the paper's comparison runs through ``imagine``; they differ only in which
+directions roll out and which score ranks the samples of each rollout step:
+
+| method    | directions         | kept per step                                            |
+|-----------|--------------------|----------------------------------------------------------|
+| forward   | forward            | all                                                      |
+| reverse   | backward           | all (ROMI-like)                                          |
+| bomi      | forward + backward | all (CABI with k = 100)                                  |
+| cabi      | forward + backward | the k % with the smallest double-check deviation         |
+| ev        | forward + backward | the k % with the smallest ensemble variance (EV-k)       |
+
+Double check (forward step): a ~ pi_f(s); elite i drawn per sample; (s', r) ~ p_fwd,i(s, a);
+s~ ~ p_bwd,i(s', a) with the *same elite position* i; deviation = mean_d (s - s~)^2. Backward
+steps mirror it. Rollouts continue from all next states, rejected ones included; every imagined
+transition has done = 0, and backward rollouts are stored as ordinary forward-time tuples
+(s, a, r, s').
+
+EV-k ranks by the variance, across the generating ensemble's elites, of their mean predicted
+state, averaged over state dimensions: the forward ensemble for forward steps, the backward one
+for backward steps.
+
+Amounts follow the authors' code: ``rounds`` rounds of ``rollout_batch`` start states per
+direction into a FIFO buffer of the newest ``capacity`` samples. Rounds are independent (each
+draws fresh start states from the real data), so rounds whose every sample the FIFO would push
+out are skipped (``skip_discarded_rounds``): the kept buffer has the same distribution at a
+fraction of the cost.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from cabi_core.cvae import RolloutPolicy
+from cabi_core.dynamics import DynamicsModel
+from cabi_core.transitions import Transitions
+
+Method = Literal["forward", "reverse", "bomi", "cabi", "ev"]
+METHOD_NAMES = ("forward", "reverse", "bomi", "cabi", "ev")
+DIRECTION_CODES = {"forward": 0, "backward": 1}
+
+
+class ImaginationConfig(BaseModel):
+    """Rollout amounts and the filter; defaults are the authors' code (cabi-notes.md)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    method: Method = "cabi"
+    keep_percent: float = Field(20.0, ge=0, le=100, description="k: share kept per step (cabi, ev)")
+    forward_horizon: int = Field(3, ge=1)
+    backward_horizon: int = Field(3, ge=1)
+    rollout_batch: int = Field(60_000, ge=1, description="start states per direction per round")
+    rounds: int = Field(200, ge=1)
+    capacity: int = Field(2_000_000, ge=1, description="FIFO model buffer: newest samples kept")
+    reward_penalty: float = Field(
+        0.0, ge=0, description="MOPO-style r - lambda * disagreement; the authors' code uses 3.0"
+    )
+    skip_discarded_rounds: bool = True
+
+    @model_validator(mode="before")
+    @classmethod
+    def _method_default_k(cls, values: dict) -> dict:
+        """k defaults to 20 for the filtered methods; the unfiltered ones keep everything."""
+        if not isinstance(values, dict):
+            return values
+        values = dict(values)
+        method = values.get("method", "cabi")
+        k = values.get("keep_percent")
+        if method in ("forward", "reverse", "bomi"):
+            if k is not None and float(k) != 100.0:
+                raise ValueError(f"method {method!r} keeps every sample (k = 100); got keep_percent={k}")
+            values["keep_percent"] = 100.0
+        elif k is None:
+            values["keep_percent"] = 20.0
+        return values
+
+    @property
+    def directions(self) -> tuple[str, ...]:
+        return {"forward": ("forward",), "reverse": ("backward",)}.get(
+            self.method, ("forward", "backward")
+        )
+
+    def kept_per_step(self) -> int:
+        return int(round(self.rollout_batch * self.keep_percent / 100.0))
+
+    def yield_per_round(self) -> int:
+        horizons = {"forward": self.forward_horizon, "backward": self.backward_horizon}
+        return sum(horizons[d] for d in self.directions) * self.kept_per_step()
+
+    def effective_rounds(self) -> int:
+        """Rounds actually run: all of them, or only those whose output the FIFO keeps."""
+        per_round = self.yield_per_round()
+        if per_round == 0:
+            return 0
+        if not self.skip_discarded_rounds:
+            return self.rounds
+        return min(self.rounds, math.ceil(self.capacity / per_round))
+
+
+def parse_method(name: str, keep_percent: float | None = None) -> dict:
+    """CLI names to settings: 'cabi', 'bomi', 'forward', 'reverse', 'ev' or 'evK' (e.g. 'ev20')."""
+    name = name.strip().lower()
+    out: dict = {}
+    if name.startswith("ev") and name[2:].replace(".", "", 1).isdigit():
+        name, out["keep_percent"] = "ev", float(name[2:])
+        if keep_percent is not None and keep_percent != out["keep_percent"]:
+            raise ValueError(f"method ev{name[2:]} fixes k; it conflicts with keep_percent={keep_percent}")
+    if name not in METHOD_NAMES:
+        raise ValueError(
+            f"unknown imagination method {name!r}; choose from forward, reverse, bomi, cabi, ev, evK (e.g. ev20)"
+        )
+    out["method"] = name
+    if keep_percent is not None:
+        out.setdefault("keep_percent", keep_percent)
+    return out
+
+
+@dataclass
+class ImaginationModels:
+    """The four fitted pieces; a method uses only the ones its directions and filter need."""
+
+    forward_model: DynamicsModel | None = None
+    backward_model: DynamicsModel | None = None
+    forward_policy: RolloutPolicy | None = None
+    backward_policy: RolloutPolicy | None = None
+
+    def require(self, config: ImaginationConfig) -> None:
+        need = {"forward": ["forward_model", "forward_policy"], "backward": ["backward_model", "backward_policy"]}
+        missing = [n for d in config.directions for n in need[d] if getattr(self, n) is None]
+        if config.method == "cabi":
+            missing += [n for n in ("forward_model", "backward_model") if getattr(self, n) is None]
+        if missing:
+            raise ValueError(f"method {config.method!r} needs {sorted(set(missing))}")
+        elites = {m.num_elites for m in (self.forward_model, self.backward_model) if m is not None}
+        if config.method == "cabi" and len(elites) > 1:
+            raise ValueError("the double check pairs elites by position: both ensembles need the same number of elites")
+
+
+ProgressFn = Callable[[int, int], None]  # (round done, rounds total)
+
+
+def imagine(
+    data: Transitions,
+    models: ImaginationModels,
+    config: ImaginationConfig | None = None,
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> Transitions:
+    """Generate the model buffer D_model from the real ``data``.
+
+    Extras per sample: ``direction`` (0 forward, 1 backward), ``step`` (1-based rollout step),
+    ``deviation`` (double-check deviation; NaN when the other direction's model is absent),
+    ``variance`` (elite-mean variance; NaN unless computed), ``round`` and ``elite`` (the
+    member of the generating ensemble that produced the sample).
+    """
+    config = config or ImaginationConfig()
+    models.require(config)
+    gen = torch.Generator().manual_seed(seed)
+    parts: list[Transitions] = []
+    total = config.effective_rounds()
+    for r in range(total):
+        for direction in config.directions:
+            parts.extend(_rollout(data, models, config, direction, r, gen))
+        if progress is not None:
+            progress(r + 1, total)
+    if not parts:
+        return _empty(data)
+    buffer = Transitions.concat(parts)
+    if len(buffer) > config.capacity:
+        buffer = buffer.take(slice(len(buffer) - config.capacity, None))
+    return buffer
+
+
+def _rollout(
+    data: Transitions,
+    models: ImaginationModels,
+    config: ImaginationConfig,
+    direction: str,
+    round_index: int,
+    gen: torch.Generator,
+) -> list[Transitions]:
+    """One round in one direction: H steps from ``rollout_batch`` real start states."""
+    forward = direction == "forward"
+    model = models.forward_model if forward else models.backward_model
+    checker = models.backward_model if forward else models.forward_model
+    policy = models.forward_policy if forward else models.backward_policy
+    horizon = config.forward_horizon if forward else config.backward_horizon
+    pool = data.observations if forward else data.next_observations
+    starts = torch.randint(len(pool), (config.rollout_batch,), generator=gen)
+    anchor = torch.as_tensor(pool)[starts]
+    keep = config.kept_per_step()
+    model_elites = torch.as_tensor(model.elites)
+    out: list[Transitions] = []
+    for step in range(1, horizon + 1):
+        actions = policy.sample(anchor, gen)
+        elite_pos = torch.randint(model.num_elites, (len(anchor),), generator=gen)
+        other, reward = model.sample(anchor, actions, elite_pos, gen)
+        deviation = _deviation(checker, anchor, other, actions, elite_pos, gen)
+        need_spread = config.method == "ev" or config.reward_penalty > 0
+        variance, disagreement = _spread(model, anchor, actions) if need_spread else (None, None)
+        if config.reward_penalty > 0:
+            reward = reward - config.reward_penalty * disagreement
+        score = {"cabi": deviation, "ev": variance}.get(config.method)
+        rows = _select(score, keep, len(anchor))
+        states, next_states = (anchor, other) if forward else (other, anchor)
+        nan = torch.full((len(anchor),), float("nan"))
+        out.append(
+            Transitions(
+                states[rows].numpy(),
+                actions[rows].numpy(),
+                reward[rows].numpy(),
+                next_states[rows].numpy(),
+                np.zeros(len(rows), np.float32),
+                extras={
+                    "direction": np.full(len(rows), DIRECTION_CODES[direction], np.int8),
+                    "step": np.full(len(rows), step, np.int16),
+                    "deviation": (nan if deviation is None else deviation)[rows].numpy(),
+                    "variance": (nan if variance is None else variance)[rows].numpy(),
+                    "round": np.full(len(rows), round_index, np.int32),
+                    "elite": model_elites[elite_pos[rows]].numpy().astype(np.int8),
+                },
+            )
+        )
+        anchor = other  # continue from every next state, rejected ones too
+    return out
+
+
+def _deviation(
+    checker: DynamicsModel | None,
+    anchor: torch.Tensor,
+    other: torch.Tensor,
+    actions: torch.Tensor,
+    elite_pos: torch.Tensor,
+    gen: torch.Generator,
+) -> torch.Tensor | None:
+    """Reconstruct the anchor through the other direction's model (same elite position)."""
+    if checker is None:
+        return None
+    reconstructed, _ = checker.sample(other, actions, elite_pos, gen)
+    return ((anchor - reconstructed) ** 2).mean(-1)
+
+
+def _spread(
+    model: DynamicsModel, anchor: torch.Tensor, actions: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(variance across elites of the mean state, max distance of an elite mean from the average)."""
+    states = model.elite_means(anchor, actions)[..., :-1]
+    average = states.mean(0, keepdim=True)
+    variance = states.var(0, unbiased=False).mean(-1)
+    disagreement = (states - average).norm(dim=-1).max(0).values
+    return variance, disagreement
+
+
+def _select(score: torch.Tensor | None, keep: int, n: int) -> torch.Tensor:
+    """Indices of the ``keep`` smallest scores (all rows when unfiltered), in row order."""
+    if score is None or keep >= n:
+        return torch.arange(n)
+    if keep == 0:
+        return torch.empty(0, dtype=torch.long)
+    rows = torch.topk(score, keep, largest=False, sorted=False).indices
+    return rows.sort().values
+
+
+def _empty(data: Transitions) -> Transitions:
+    z = lambda *shape: np.zeros(shape, np.float32)  # noqa: E731
+    return Transitions(
+        z(0, data.obs_dim), z(0, data.act_dim), z(0), z(0, data.obs_dim), z(0),
+        extras={
+            "direction": np.zeros(0, np.int8),
+            "step": np.zeros(0, np.int16),
+            "deviation": z(0),
+            "variance": z(0),
+            "round": np.zeros(0, np.int32),
+            "elite": np.zeros(0, np.int8),
+        },
+    )

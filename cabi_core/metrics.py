@@ -1,0 +1,59 @@
+"""Measurements of imagined data: errors against a true simulator, and RiskWorld region shares."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from cabi_core.envs import riskworld
+from cabi_core.transitions import Transitions
+
+StepFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def true_one_step_errors(buffer: Transitions, step: StepFn) -> tuple[np.ndarray, np.ndarray]:
+    """Per transition: ||s' - f(s, a)||_2 and |r - r(s, a)| against a true one-step function.
+
+    Backward-generated tuples are checked the same way, in forward time: the real simulator is
+    stepped from the imagined s with the sampled a and compared with the s' they lead to.
+    """
+    true_next, true_reward, _ = step(buffer.observations, buffer.actions)
+    state_err = np.linalg.norm(buffer.next_observations - true_next, axis=-1)
+    reward_err = np.abs(buffer.rewards - true_reward)
+    return state_err, reward_err
+
+
+def generated_states(buffer: Transitions) -> np.ndarray:
+    """The state each imagined tuple invented: s' for forward steps, s for backward ones."""
+    direction = buffer.extras.get("direction")
+    if direction is None:
+        return buffer.next_observations
+    backward = (np.asarray(direction) == 1)[:, None]
+    return np.where(backward, buffer.observations, buffer.next_observations)
+
+
+def riskworld_stats(buffer: Transitions, config: riskworld.RiskWorldConfig | None = None) -> dict[str, float]:
+    """The RiskWorld table's row for one buffer.
+
+    ``danger_share`` / ``outside_share`` are over next states s' (the issue's definition);
+    ``gen_*`` repeat them over the states the models invented (s' forward, s backward).
+    """
+    n = len(buffer)
+    if n == 0:
+        nan = float("nan")
+        return dict(samples=0, danger_share=nan, outside_share=nan, true_state_error=nan,
+                    true_reward_error=nan, gen_danger_share=nan, gen_outside_share=nan)
+    state_err, reward_err = true_one_step_errors(
+        buffer, lambda s, a: riskworld.true_step(s, a, config)
+    )
+    nxt, gen = buffer.next_observations, generated_states(buffer)
+    return dict(
+        samples=n,
+        danger_share=float(riskworld.in_danger(nxt).mean()),
+        outside_share=float((~riskworld.inside_domain(nxt)).mean()),
+        true_state_error=float(state_err.mean()),
+        true_reward_error=float(reward_err.mean()),
+        gen_danger_share=float(riskworld.in_danger(gen).mean()),
+        gen_outside_share=float((~riskworld.inside_domain(gen)).mean()),
+    )

@@ -1,0 +1,115 @@
+"""Zarr artefacts: named arrays plus JSON attrs in a group, committed by one final attrs update.
+
+A group counts as done only when its attrs say ``complete: true`` (written last, after every
+array), so a reader never mistakes a half-written group for a result. Model weights are stored
+one array per tensor; transitions one array per column.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import socket
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import zarr
+
+from cabi_core.transitions import Transitions
+
+
+def open_root(path: str | Path, mode: str = "a") -> zarr.Group:
+    """The root group of a store; a local path or an fsspec URL."""
+    return zarr.open_group(str(path), mode=mode)
+
+
+def begin_group(root: zarr.Group, name: str) -> zarr.Group:
+    """Wipe ``name`` and mark it incomplete before any array is written."""
+    if name in root:
+        del root[name]
+    group = root.require_group(name)
+    group.attrs.update({"complete": False})
+    return group
+
+
+def commit_group(group: zarr.Group, attrs: Mapping[str, Any]) -> None:
+    """Make the group count as done: one attrs update carrying ``complete: true``."""
+    group.attrs.update({**_jsonable(attrs), "complete": True, "committed_at": time.time()})
+
+
+def is_complete(root: zarr.Group, name: str) -> bool:
+    return name in root and bool(root[name].attrs.get("complete", False))
+
+
+def write_arrays(group: zarr.Group, arrays: Mapping[str, np.ndarray]) -> None:
+    for name, value in arrays.items():
+        value = np.ascontiguousarray(value)
+        chunks = (max(1, min(len(value), 65_536)),) + value.shape[1:] if value.ndim else ()
+        group.create_array(name, data=value, chunks=chunks or None, overwrite=True)
+
+
+def read_arrays(group: zarr.Group) -> dict[str, np.ndarray]:
+    return {name: np.asarray(group[name][...]) for name in sorted(group.array_keys())}
+
+
+def write_transitions(group: zarr.Group, data: Transitions) -> None:
+    write_arrays(group, data.arrays())
+
+
+def read_transitions(group: zarr.Group) -> Transitions:
+    return Transitions.from_arrays(read_arrays(group))
+
+
+def provenance(**extra: Any) -> dict[str, Any]:
+    """Who made an artefact and with what: code and library versions, host, time."""
+    import torch
+
+    import cabi_core
+
+    info = {
+        "cabi_version": cabi_core.__version__,
+        "git_commit": _git_commit(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "zarr": zarr.__version__,
+        "host": socket.gethostname(),
+        "torch_threads": torch.get_num_threads(),
+    }
+    info.update(extra)
+    return _jsonable(info)
+
+
+def _git_commit() -> str | None:
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _jsonable(value: Any) -> Any:
+    """Round-trip through JSON so attrs hold only plain types (numpy scalars become floats)."""
+    return json.loads(json.dumps(value, default=_default))
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    if hasattr(obj, "model_dump"):
+        return obj.model_dump(mode="json")
+    raise TypeError(f"cannot store {type(obj).__name__} in attrs")

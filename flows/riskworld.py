@@ -1,0 +1,123 @@
+"""The RiskWorld study (CABI appendix A, Figure 4), measured rather than only pictured.
+
+    python -m flows.riskworld --out DIR [--seed S] [--preset paper|quick]
+
+Trains forward/backward ensembles and rollout CVAEs on RiskWorld-random (10^4 random steps,
+100 epochs), imagines 10^4 transitions with each method at horizon 3, and writes
+DIR/riskworld.png (the Figure 4 panels), DIR/riskworld.csv (region shares and true one-step
+errors per method) and DIR/artefacts.zarr (every dataset, model and buffer, with provenance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from prefect import flow
+
+from cabi_core.cvae import CVAEConfig
+from cabi_core.dynamics import DynamicsConfig
+from cabi_core.envs.riskworld import MAX_ACTION, RiskWorldConfig
+from cabi_core.imagination import ImaginationConfig, parse_method
+from tasks.riskworld import collect_dataset_task, report_task
+from tasks.stages import fit_cvae_task, fit_dynamics_task, imagine_task
+
+METHODS = ("forward", "reverse", "bomi", "cabi", "ev20")
+
+
+class RiskWorldStudy(BaseModel):
+    """Everything the study depends on; ``paper`` values by default."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    out: Path
+    seed: int = Field(0, ge=0)
+    dataset_steps: int = Field(10_000, ge=100)
+    samples: int = Field(10_000, ge=1, description="imagined transitions kept per method")
+    horizon: int = Field(3, ge=1, description="forward and backward horizon (appendix A: 3)")
+    keep_percent: float = Field(20.0, gt=0, le=100)
+    rollout_batch: int = Field(1000, ge=1)
+    methods: tuple[str, ...] = METHODS
+    dynamics: DynamicsConfig = DynamicsConfig(epochs=100)
+    cvae: CVAEConfig = CVAEConfig()
+    env: RiskWorldConfig = RiskWorldConfig()
+    threads: int = Field(default_factory=lambda: max(1, min(2, os.cpu_count() or 1)), ge=1)
+
+    @field_validator("methods")
+    @classmethod
+    def _known(cls, methods: tuple[str, ...]) -> tuple[str, ...]:
+        for m in methods:
+            parse_method(m)
+        return methods
+
+    def imagination(self, label: str) -> ImaginationConfig:
+        spec = parse_method(label)
+        if spec["method"] == "cabi":
+            spec["keep_percent"] = self.keep_percent
+        base = ImaginationConfig(**spec, forward_horizon=self.horizon, backward_horizon=self.horizon,
+                                 rollout_batch=self.rollout_batch, capacity=self.samples, rounds=1)
+        rounds = math.ceil(self.samples / max(base.yield_per_round(), 1))
+        return base.model_copy(update={"rounds": rounds})
+
+
+def quick_preset(**overrides) -> RiskWorldStudy:
+    """Small networks and budgets: the whole study in well under a minute (tests, demos)."""
+    values = dict(
+        dataset_steps=2000, samples=2000, rollout_batch=500,
+        dynamics=DynamicsConfig(ensemble_size=4, num_elites=3, hidden_layers=2, hidden_units=64, epochs=8),
+        cvae=CVAEConfig(hidden_units=64, max_steps=400, eval_every=100),
+    )
+    values.update(overrides)
+    return RiskWorldStudy(**values)
+
+
+@flow(name="riskworld", log_prints=True)
+def riskworld_flow(study: RiskWorldStudy) -> dict:
+    torch.set_num_threads(study.threads)
+    study.out.mkdir(parents=True, exist_ok=True)
+    store_path = str(study.out / "artefacts.zarr")
+    seed = study.seed
+    data = collect_dataset_task(store_path, study.dataset_steps, seed, study.env)
+    for i, direction in enumerate(("forward", "backward")):
+        fit_dynamics_task(store_path, data, direction, study.dynamics, seed + 100 * i)
+        fit_cvae_task(store_path, data, direction, [MAX_ACTION, MAX_ACTION], study.cvae, seed + 100 * i + 1)
+    groups = {"dataset": data}
+    for label in study.methods:
+        groups[label] = imagine_task(store_path, data, label, study.imagination(label), seed)
+    result = report_task(store_path, groups, str(study.out), seed, study.env)
+    (study.out / "study.json").write_text(json.dumps(study.model_dump(mode="json"), indent=2))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--preset", choices=["paper", "quick"], default="paper")
+    parser.add_argument("--epochs", type=int, help="override the dynamics epochs")
+    parser.add_argument("--boundary", choices=["clip", "stay"], help="RiskWorld edge rule")
+    parser.add_argument("--reward-on", choices=["next", "current"], help="RiskWorld reward rule")
+    args = parser.parse_args(argv)
+    try:
+        env = RiskWorldConfig(**{k: v for k, v in {"boundary": args.boundary, "reward_on": args.reward_on}.items() if v})
+        study = (quick_preset if args.preset == "quick" else RiskWorldStudy)(out=args.out, seed=args.seed, env=env)
+        if args.epochs is not None:
+            study = study.model_copy(update={"dynamics": study.dynamics.model_copy(update={"epochs": args.epochs})})
+            study = RiskWorldStudy.model_validate(study.model_dump())
+    except ValidationError as err:
+        print(f"error: invalid settings: {err}", file=sys.stderr)
+        return 2
+    result = riskworld_flow(study)
+    print(json.dumps({"csv": result["csv"], "figure": result["figure"], "seed": study.seed}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
