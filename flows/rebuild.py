@@ -1,0 +1,100 @@
+"""Prefect flow: rebuild one D4RL dataset offline with D4RL's recipe, in cached stages.
+
+    python -m flows.rebuild --task hopper-expert --policy FILE [--steps N] [--out DIR] [--seed S]
+    python -m flows.rebuild --task hopper-medium-expert --policy MEDIUM.npz --expert-policy EXPERT.npz
+    python -m flows.rebuild --task door-cloned --human-file door-v0_demos_clipped.hdf5
+    python -m flows.rebuild --task hopper-random
+
+The output is ``<out>/<name>.hdf5`` in D4RL layout (``--out`` default: ``$CABI_REBUILT_DIR`` or
+``~/.cabi/rebuilt``, where ``load_dataset`` looks for rebuilt copies). Intermediate stage files go
+to ``<out>/.stages/``. Rerunning with the same inputs reuses committed stages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from prefect import flow
+
+from cabi_core.datasets import rebuild as rb
+from cabi_core.datasets.registry import get_spec
+from tasks.rebuild import cloned_stage, collect_stage, medium_expert_stage, medium_replay_stage
+
+
+@flow(name="cabi-rebuild")
+def rebuild_flow(
+    task: str,
+    policy: str | None = None,
+    expert_policy: str | None = None,
+    human_file: str | None = None,
+    steps: int | None = None,
+    seed: int = 0,
+    out: str | None = None,
+    progress: bool = False,
+    sac_kwargs: dict | None = None,
+) -> dict:
+    spec = get_spec(task)
+    recipe = rb.recipe_for(spec.name)
+    out_path = rb.default_out_path(spec, out)
+    stages = out_path.parent / ".stages"
+    if recipe == "random":
+        ref = collect_stage(spec.name, str(out_path), policy=None, steps=steps, seed=seed, progress=progress)
+    elif recipe in ("policy", "adroit-expert"):
+        if not policy:
+            raise rb.RebuildError(f"{spec.name} needs --policy FILE (an mlp-policy/1 .npz)")
+        ref = collect_stage(spec.name, str(out_path), policy=policy, steps=steps, seed=seed, progress=progress)
+    elif recipe == "medium-expert":
+        if not policy or not expert_policy:
+            raise rb.RebuildError(f"{spec.name} needs --policy MEDIUM.npz and --expert-policy EXPERT.npz")
+        med = collect_stage(f"{spec.task}-medium", str(stages / f"{spec.task}-medium.hdf5"),
+                            policy=policy, steps=steps, seed=seed, progress=progress)
+        exp = collect_stage(f"{spec.task}-expert", str(stages / f"{spec.task}-expert.hdf5"),
+                            policy=expert_policy, steps=steps, seed=seed + 1000, progress=progress)
+        ref = medium_expert_stage(spec.name, med, exp, str(out_path), seed=seed)
+    elif recipe == "cloned":
+        if not human_file:
+            raise rb.RebuildError(f"{spec.name} needs --human-file {spec.task}-v0_demos_clipped.hdf5")
+        ref = cloned_stage(spec.name, human_file, str(out_path), steps=steps, seed=seed, progress=progress)
+    elif recipe == "medium-replay":
+        ref = medium_replay_stage(spec.name, str(out_path), seed=seed, sac_kwargs=sac_kwargs, progress=progress)
+    else:
+        raise rb.RebuildError(f"{spec.name}: nothing to rebuild (recipe {recipe})")
+    return ref
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m flows.rebuild", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert (or hopper-expert-v0)")
+    p.add_argument("--policy", help="mlp-policy/1 .npz (expert/medium; the medium one for medium-expert)")
+    p.add_argument("--expert-policy", help="expert mlp-policy/1 .npz for medium-expert")
+    p.add_argument("--human-file", help="D4RL human HDF5 for the cloned recipe")
+    p.add_argument("--steps", type=int, help="rows to collect (default: D4RL's size)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="output directory")
+    p.add_argument("--sac-steps", type=int, help="medium-replay: SAC environment steps")
+    p.add_argument("--progress", action="store_true")
+    a = p.parse_args(argv)
+    try:
+        rb.recipe_for(a.task)
+    except (rb.RebuildError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(1)
+    sac = {"total_steps": a.sac_steps} if a.sac_steps else None
+    try:
+        ref = rebuild_flow(task=a.task, policy=a.policy, expert_policy=a.expert_policy, human_file=a.human_file,
+                           steps=a.steps, seed=a.seed, out=a.out, progress=a.progress, sac_kwargs=sac)
+    except rb.RebuildError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(ref, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
