@@ -1,0 +1,189 @@
+"""Exact resume: a run stopped (or SIGKILLed) after a checkpoint and restarted ends with bitwise
+the same weights and evaluations as an uninterrupted run (CPU, one torch thread).
+
+Run as a script (``python tests/test_resume.py CKPT OUT``) it is the worker of the SIGKILL test.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from cabi_core.agents import make_learner
+from cabi_core.checkpoint import load_checkpoint, save_checkpoint
+from cabi_core.evaluation import evaluate
+from cabi_core.mixing import MixedSampler
+from cabi_core.training import TrainConfig, train, train_offline
+from cabi_core.transitions import Transitions
+
+torch.set_num_threads(1)
+
+TINY = {
+    "td3_bc": {"hidden_dim": 16},
+    "bcq": {"vae_hidden": (16, 16), "actor_hidden": (16, 16), "critic_hidden": (16, 16)},
+    "iql": {"hidden_dim": 16, "actor_dropout": 0.1, "max_steps": 60, "reward_scaling": "return_range"},
+}
+
+
+class Bandit(gym.Env):
+    """One step: s ~ U[−1, 1]², reward −(a − 0.5 s₀)², then terminated."""
+
+    observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.s = self.np_random.uniform(-1, 1, 2).astype(np.float32)
+        return self.s, {}
+
+    def step(self, action):
+        r = -float((np.asarray(action)[0] - 0.5 * self.s[0]) ** 2)
+        return self.s, r, True, False, {}
+
+
+def data(n: int, seed: int) -> Transitions:
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, (n, 1))
+    rew = -((act - 0.5 * obs[:, :1]) ** 2)[:, 0]
+    nxt = rng.uniform(-1, 1, (n, 2))
+    return Transitions(obs, act, rew, nxt, (rng.random(n) < 0.3).astype(np.float32))
+
+
+REAL, IMAGINED = data(500, 0), data(300, 1)
+
+
+def run(base: str, ckpt: Path | None, steps: int = 60, stop_after: int | None = None, seed: int = 3):
+    """A fresh process-like start: new learner and sampler objects each call."""
+    cfg = TrainConfig(steps=steps, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3,
+                      last_evals=2, seed=seed)
+    return train_offline(base, REAL, env_factory=Bandit, train_config=cfg, learner_config=TINY[base],
+                         imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
+                         normalizer=lambda r: 100 * (r + 1), checkpoint_path=ckpt,
+                         stop_after=stop_after, progress=False)
+
+
+def weights(learner) -> dict[str, torch.Tensor]:
+    out = {}
+    for name, module in learner.modules().items():
+        for k, v in module.state_dict().items():
+            out[f"{name}.{k}"] = v
+    for name, opt in learner.optimizers().items():
+        for pid, st in opt.state_dict().get("state", {}).items():
+            for k, v in st.items():
+                out[f"{name}.{pid}.{k}"] = torch.as_tensor(v)
+    return out
+
+
+def assert_bitwise_equal(a, b):
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+@pytest.mark.parametrize("base", ["td3_bc", "bcq", "iql"])
+def test_stop_and_resume_is_bitwise_identical(base, tmp_path):
+    full, full_res = run(base, tmp_path / "full.pt")
+    assert full_res.completed and [e["step"] for e in full_res.evals] == [20, 40, 60]
+
+    ckpt = tmp_path / "resumed.pt"
+    _, part = run(base, ckpt, stop_after=20)
+    assert not part.completed and part.steps == 20
+    _, part = run(base, ckpt, stop_after=40)  # resumed once, stopped again
+    assert part.resumed_from == 20 and part.steps == 40
+    resumed, res = run(base, ckpt)
+    assert res.completed and res.resumed_from == 40
+
+    assert_bitwise_equal(full, resumed)
+    assert res.evals == full_res.evals  # same evaluation records, incl. training metrics
+    assert res.final_score == full_res.final_score == full_res.evals[-1]["score"]
+    assert res.last_mean_score == pytest.approx(np.mean([e["score"] for e in full_res.evals[-2:]]))
+    # a different seed really is a different run
+    other, _ = run(base, None, seed=4)
+    assert not all(torch.equal(x, y) for x, y in zip(weights(full).values(), weights(other).values()))
+
+
+def test_checkpoint_of_another_run_is_refused(tmp_path):
+    ckpt = tmp_path / "c.pt"
+    run("td3_bc", ckpt, stop_after=20)
+    with pytest.raises(ValueError, match="another run"):
+        run("td3_bc", ckpt, seed=99)
+
+
+def test_checkpoint_holds_every_state(tmp_path):
+    ckpt = tmp_path / "c.pt"
+    run("iql", ckpt, stop_after=20)
+    state = load_checkpoint(ckpt)  # weights_only=True
+    assert state["step"] == 20 and len(state["evals"]) == 1
+    learner = state["learner"]
+    assert {"actor", "value", "critic1", "critic2", "critic1_target", "critic2_target"} <= set(learner["modules"])
+    assert {"actor_opt", "value_opt", "critic_opt", "actor_sched"} <= set(learner["optimizers"])
+    assert learner["total_updates"] == 20 and learner["reward_scale"] == pytest.approx(500.0)
+    assert {"torch", "python", "numpy_legacy"} <= set(state["rng"])
+    assert state["sampler"]["rng"]["bit_generator"] == "PCG64"
+
+
+def test_atomic_write_keeps_previous_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "c.pt"
+    save_checkpoint({"step": 1, "w": torch.ones(3)}, path)
+
+    def torn_save(obj, f):
+        f.write(b"half a checkpoint")
+        raise KeyboardInterrupt  # killed mid-write
+
+    monkeypatch.setattr(torch, "save", torn_save)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint({"step": 2, "w": torch.zeros(3)}, path)
+    monkeypatch.undo()
+    assert load_checkpoint(path)["step"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["c.pt"]  # no temp file left behind
+
+
+def test_sigkill_and_restart(tmp_path):
+    """A real subprocess killed with SIGKILL at a random moment after its first checkpoint."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    worker = [sys.executable, __file__]
+    full = tmp_path / "full"
+    subprocess.run([*worker, str(tmp_path / "full.pt"), str(full)], check=True, env=env, timeout=120)
+
+    ckpt, out = tmp_path / "k.pt", tmp_path / "killed"
+    proc = subprocess.Popen([*worker, str(ckpt), str(out)], env=env)
+    deadline = time.time() + 120
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the worker finished before it could be killed"
+    killed_at = load_checkpoint(ckpt)["step"]
+    assert 0 < killed_at < 600
+    subprocess.run([*worker, str(ckpt), str(out)], check=True, env=env, timeout=120)
+    a, b = torch.load(full, weights_only=True), torch.load(out, weights_only=True)
+    assert b["resumed_from"] is not None and b["resumed_from"] >= killed_at
+    assert a["evals"] == b["evals"]
+    assert a["weights"].keys() == b["weights"].keys()
+    for k in a["weights"]:
+        assert torch.equal(a["weights"][k], b["weights"][k]), k
+
+
+def _worker(ckpt: str, out: str) -> None:
+    torch.set_num_threads(1)
+    cfg = TrainConfig(steps=600, batch_size=32, eta=0.5, eval_every=25, eval_episodes=2, seed=11)
+    learner, res = train_offline("td3_bc", REAL, env_factory=Bandit, train_config=cfg,
+                                 learner_config={"hidden_dim": 32}, imagined=IMAGINED,
+                                 checkpoint_path=ckpt, progress=False)
+    torch.save({"weights": weights(learner), "evals": res.evals, "resumed_from": res.resumed_from}, out)
+
+
+if __name__ == "__main__":
+    _worker(sys.argv[1], sys.argv[2])
