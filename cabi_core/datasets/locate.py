@@ -22,6 +22,7 @@ sha256 in a ``<file>.json`` sidecar.
 from __future__ import annotations
 
 import hashlib
+import http.client
 import json
 import os
 import re
@@ -305,7 +306,7 @@ def download_file(
                 if 400 <= exc.code < 500:
                     raise DownloadError(f"{url}: HTTP {exc.code} {exc.reason}") from exc
                 last_error = exc
-            except (urllib.error.URLError, OSError, DownloadError) as exc:
+            except (urllib.error.URLError, OSError, http.client.HTTPException, DownloadError) as exc:
                 last_error = exc
                 if isinstance(exc, urllib.error.URLError) and not part.exists():
                     # DNS failure / refused on the first try: offline, do not wait for retries

@@ -1,0 +1,123 @@
+"""Evaluation envs: horizons, D4RL's Adroit rewards, pen's end-on-drop, the door-human replay."""
+
+import numpy as np
+import pytest
+
+from cabi_core.envs import make_env, resolve_task
+from cabi_core.envs.adroit import d4rl_reward, pen_dropped, replay_demos
+
+
+@pytest.mark.parametrize(
+    "name,env_id,horizon,obs_dim",
+    [
+        ("pen", "AdroitHandPen-v1", 100, 45),
+        ("door-human", "AdroitHandDoor-v1", 200, 39),
+        ("hammer-expert-v0", "AdroitHandHammer-v1", 200, 46),
+        ("relocate", "AdroitHandRelocate-v1", 200, 39),
+        ("hopper-medium", "Hopper-v4", 1000, 11),
+        ("HalfCheetah-v4", "HalfCheetah-v4", 1000, 17),
+        ("walker2d", "Walker2d-v4", 1000, 17),
+    ],
+)
+def test_make_env_ids_and_horizons(name, env_id, horizon, obs_dim):
+    env = make_env(name, seed=0)
+    assert env.spec.id == env_id and env.spec.max_episode_steps == horizon
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == (obs_dim,)
+    env.close()
+
+
+def test_resolve_task_errors():
+    assert resolve_task("walker2d-medium-replay-v0") == "walker2d"
+    with pytest.raises(ValueError, match="unknown task"):
+        resolve_task("cartpole")
+
+
+def _palm_target_distance(task, u):
+    palm = u.data.site_xpos[u.grasp_site_id if task == "door" else u.S_grasp_site_id]
+    if task == "door":
+        other = u.data.site_xpos[u.handle_site_id]
+    else:
+        other = u.data.xpos[u.obj_body_id]
+    return float(np.linalg.norm(palm - other))
+
+
+@pytest.mark.parametrize("task", ["door", "hammer", "relocate", "pen"])
+def test_d4rl_reward_vs_gymnasium(task):
+    """gymnasium-robotics 1.4.2 adds +0.1·distance where D4RL subtracts it; pen agrees."""
+    env = make_env(task, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(15):
+        _, r, term, _, info = env.step(rng.uniform(-1, 1, env.action_space.shape))
+        assert r == pytest.approx(d4rl_reward(task, env))
+        if task == "pen":
+            assert r == pytest.approx(info["env_reward"])
+        else:
+            expected = info["env_reward"] - 0.2 * _palm_target_distance(task, env.unwrapped)
+            assert r == pytest.approx(expected, abs=1e-9)
+        if term:
+            break
+    env.close()
+
+
+def test_pen_ends_when_dropped():
+    env = make_env("pen", seed=0)
+    rng = np.random.default_rng(0)
+    for t in range(100):
+        _, r, term, trunc, info = env.step(rng.uniform(-1, 1, 24))
+        if term:
+            break
+    assert term and not trunc and t < 99
+    assert info["pen_dropped"] and pen_dropped(env)
+    assert env.unwrapped.data.xpos[env.unwrapped.obj_body_id][2] < 0.075
+    assert r < -3  # D4RL's −5 drop penalty is in the reward
+
+
+def test_pen_not_ended_while_held():
+    env = make_env("pen", seed=0)
+    _, _, term, _, _ = env.step(np.zeros(24))
+    assert not term and not pen_dropped(env)
+
+
+def test_pen_episode_is_100_steps_when_not_dropped():
+    env = make_env("pen", seed=0)
+    u = env.unwrapped
+    steps = 0
+    trunc = term = False
+    while not (term or trunc):
+        # keep the pen aloft by resetting its pose each step: only the time limit can end it
+        qpos, qvel = u.data.qpos.copy(), u.data.qvel.copy()
+        qpos[-6:] = 0.0
+        qvel[-6:] = 0.0
+        u.set_state(qpos, qvel)
+        _, _, term, trunc, _ = env.step(np.zeros(24))
+        steps += 1
+    assert trunc and not term and steps == 100
+
+
+def test_door_human_replay_short(shared_dir):
+    """The first demos of D4RL's door-human replayed from infos/qpos, qvel reproduce its rewards."""
+    from cabi_core.datasets.d4rl import read_d4rl_file
+
+    path = shared_dir / "data" / "d4rl" / "door-v0_demos_clipped.hdf5"
+    if not path.is_file():
+        pytest.skip("door-human file not in shared data")
+    res = replay_demos(read_d4rl_file(path), "door", max_demos=3)
+    np.testing.assert_allclose(res.onestep_returns, res.file_returns, rtol=1e-3)
+    np.testing.assert_allclose(res.replay_returns, res.file_returns, rtol=0.05)
+
+
+@pytest.mark.slow
+def test_door_human_replay_all_25(shared_dir):
+    from cabi_core.datasets.d4rl import read_d4rl_file
+
+    path = shared_dir / "data" / "d4rl" / "door-v0_demos_clipped.hdf5"
+    if not path.is_file():
+        pytest.skip("door-human file not in shared data")
+    res = replay_demos(read_d4rl_file(path), "door")
+    assert len(res.file_returns) == 25
+    assert res.file_returns.mean() == pytest.approx(795.66, abs=0.05)
+    assert res.onestep_returns.mean() == pytest.approx(res.file_returns.mean(), rel=0.01)
+    assert res.replay_returns.mean() == pytest.approx(res.file_returns.mean(), rel=0.02)
+    # per demo: one-step replays within 1% (a float32 state can flip a bonus threshold once)
+    np.testing.assert_allclose(res.onestep_returns, res.file_returns, rtol=0.011)
