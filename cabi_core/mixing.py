@@ -91,10 +91,13 @@ class MixedSampler:
 
 def load_imagined(path: str | Path) -> Transitions:
     """Read an imagined buffer: a Zarr group with arrays observations, actions, rewards,
-    next_observations, terminals (any other arrays in the group are ignored)."""
+    next_observations, terminals (any other arrays in the group are ignored). A group whose
+    attrs say ``complete: false`` (a stage that never committed) is refused."""
     import zarr
 
     group = zarr.open_group(str(path), mode="r")
+    if group.attrs.get("complete") is False:
+        raise ValueError(f"imagined buffer {path} is not committed (attrs complete: false)")
     missing = [name for name in FIELDS if name not in group]
     if missing:
         raise KeyError(f"imagined buffer {path} lacks arrays {missing}")

@@ -193,3 +193,20 @@ def train_offline(
     result = train(learner, sampler, evaluator, c, checkpoint_path=checkpoint_path,
                    stop_after=stop_after, progress=progress, run_info=run_info)
     return learner, result
+
+
+def save_results(result: TrainResult, out_dir: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
+    """Write ``results.json`` (summary, every evaluation) and ``curve.csv`` (step, score,
+    mean_return) into ``out_dir``; returns the JSON path."""
+    import json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    payload = {**dict(extra or {}), **result.to_dict()}
+    tmp = out / ".results.json.tmp"
+    tmp.write_text(json.dumps(payload, indent=2, default=str))
+    tmp.replace(out / "results.json")
+    lines = ["step,score,mean_return,std_return"]
+    lines += [f"{e['step']},{e['score']:.6g},{e['mean_return']:.6g},{e['std_return']:.6g}" for e in result.evals]
+    (out / "curve.csv").write_text("\n".join(lines) + "\n")
+    return out / "results.json"

@@ -1,0 +1,94 @@
+"""Prefect flow: one base learner alone on a registry dataset, with or without a CABI buffer.
+
+    python -m flows.train --task hopper-expert --base td3_bc --seed 0
+    python -m flows.train --task door-human --base bcq --steps 200000 --seed 1
+    python -m flows.train --task hopper-medium --base iql --imagined runs/x.zarr/imagination --eta 0.7 --seed 0
+
+η defaults to 1 (the plain learner) without --imagined and to the dataset's Table 7 value with
+it. Results go to ``<out>/<dataset>/<base>-<preset>-eta<η>-<steps>[-im<hash>]/seed<S>/``: results.json
+(final score, mean of the last evaluations, every evaluation), curve.csv, checkpoint.pt. Rerunning
+the same command after a crash resumes from the checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from prefect import flow
+
+from tasks.train import train_agent_task
+
+BASES = ("td3_bc", "bcq", "iql")
+
+
+@flow(name="cabi-train")
+def train_flow(
+    task: str,
+    base: str,
+    seed: int,
+    steps: int = 1_000_000,
+    eta: float | None = None,
+    imagined: str | None = None,
+    preset: str | None = None,
+    learner_overrides: dict[str, Any] | None = None,
+    eval_every: int = 5000,
+    eval_episodes: int = 10,
+    last_evals: int = 10,
+    out: str = "runs/train",
+    dataset_dir: str | None = None,
+    dataset_file: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    return train_agent_task(
+        task, base, seed=seed, steps=steps, eta=eta, imagined=imagined, preset=preset,
+        learner_overrides=learner_overrides, eval_every=eval_every, eval_episodes=eval_episodes,
+        last_evals=last_evals, out=out, dataset_dir=dataset_dir, dataset_file=dataset_file,
+        progress=progress,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m flows.train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert or door-human")
+    p.add_argument("--base", required=True, choices=BASES)
+    p.add_argument("--seed", type=int, required=True)
+    p.add_argument("--steps", type=int, default=1_000_000)
+    p.add_argument("--eta", type=float, help="real fraction of each batch (default: 1, or Table 7 with --imagined)")
+    p.add_argument("--imagined", help="Zarr group of imagined transitions")
+    p.add_argument("--preset", help="learner preset (td3_bc/bcq: paper|cabi_code; iql: mujoco|adroit)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one learner setting (JSON value), e.g. --set alpha=5 --set n_hidden=3")
+    p.add_argument("--eval-every", type=int, default=5000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--last-evals", type=int, default=10)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--out", default="runs/train")
+    p.add_argument("--dataset-dir")
+    p.add_argument("--dataset-file")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    overrides = {}
+    for item in a.set:
+        key, _, value = item.partition("=")
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    import torch
+
+    torch.set_num_threads(a.threads)
+    result = train_flow(
+        task=a.task, base=a.base, seed=a.seed, steps=a.steps, eta=a.eta, imagined=a.imagined,
+        preset=a.preset, learner_overrides=overrides or None, eval_every=a.eval_every,
+        eval_episodes=a.eval_episodes, last_evals=a.last_evals, out=a.out, dataset_dir=a.dataset_dir,
+        dataset_file=a.dataset_file, progress=not a.no_progress,
+    )
+    print(json.dumps(result, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
