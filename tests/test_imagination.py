@@ -1,0 +1,159 @@
+"""Imagination: the double check keeps exactly the k % it should, and rejects planted errors."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from cabi_core.cvae import CVAEConfig, fit_rollout_policy
+from cabi_core.dynamics import DynamicsConfig, fit_dynamics
+from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine, parse_method
+from cabi_core.metrics import true_one_step_errors
+from tests.helpers import linear_gaussian, linear_step
+
+DYN = DynamicsConfig(ensemble_size=4, num_elites=3, hidden_layers=2, hidden_units=64, epochs=25)
+POL = CVAEConfig(hidden_units=64, max_steps=600, eval_every=200)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    data = linear_gaussian(3000, noise=0.02, seed=0)
+    fwd, _ = fit_dynamics(data, "forward", DYN, seed=0)
+    bwd, _ = fit_dynamics(data, "backward", DYN, seed=1)
+    pf, _ = fit_rollout_policy(data, "forward", 1.0, POL, seed=2)
+    pb, _ = fit_rollout_policy(data, "backward", 1.0, POL, seed=3)
+    return data, ImaginationModels(fwd, bwd, pf, pb)
+
+
+def cfg(method: str, **kw) -> ImaginationConfig:
+    base = dict(rollout_batch=500, rounds=1, capacity=10**6)
+    base.update(kw)
+    return ImaginationConfig(**parse_method(method), **base)
+
+
+def groups(buf):
+    key = buf.extras["direction"].astype(int) * 100 + buf.extras["step"].astype(int)
+    return {k: np.flatnonzero(key == k) for k in np.unique(key)}
+
+
+def test_double_check_keeps_exactly_the_k_percent_lowest_deviation(setup):
+    data, models = setup
+    everything = imagine(data, models, cfg("bomi"), seed=7)
+    kept = imagine(data, models, cfg("cabi", keep_percent=20), seed=7)
+    assert len(everything) == 2 * 3 * 500 and len(kept) == 2 * 3 * 100
+    all_groups, kept_groups = groups(everything), groups(kept)
+    assert set(all_groups) == set(kept_groups) == {1, 2, 3, 101, 102, 103}
+    for key, rows in all_groups.items():
+        dev_all = everything.extras["deviation"][rows]
+        dev_kept = kept.extras["deviation"][kept_groups[key]]
+        assert len(dev_kept) == 100
+        np.testing.assert_allclose(np.sort(dev_kept), np.sort(dev_all)[:100])
+        # the kept rows are the very same samples (same seed, same rollouts)
+        chosen = rows[np.argsort(dev_all, kind="stable")[:100]]
+        np.testing.assert_allclose(
+            np.sort(kept.next_observations[kept_groups[key]], axis=0),
+            np.sort(everything.next_observations[chosen], axis=0),
+        )
+
+
+def test_planted_model_errors_are_rejected(setup):
+    data, models = setup
+    spoiled = copy.deepcopy(models.forward_model)
+    bad = spoiled.elites[1:]  # two of the three elites predict next states 0.3 off
+    with torch.no_grad():
+        for m in bad:
+            spoiled.network.head.bias[m, 0, :3] += 0.3
+    planted = ImaginationModels(spoiled, models.backward_model, models.forward_policy, models.backward_policy)
+    c = dict(forward_horizon=1, backward_horizon=1, rollout_batch=3000)
+    unchecked = imagine(data, planted, cfg("bomi", **c), seed=1)
+    checked = imagine(data, planted, cfg("cabi", keep_percent=20, **c), seed=1)
+    fwd_u = unchecked.take(unchecked.extras["direction"] == 0)
+    fwd_c = checked.take(checked.extras["direction"] == 0)
+    share_bad_u = np.isin(fwd_u.extras["elite"], bad).mean()
+    share_bad_c = np.isin(fwd_c.extras["elite"], bad).mean()
+    assert share_bad_u == pytest.approx(2 / 3, abs=0.05)
+    assert share_bad_c < 0.05, share_bad_c
+    err_u, _ = true_one_step_errors(fwd_u, linear_step)
+    err_c, _ = true_one_step_errors(fwd_c, linear_step)
+    assert err_c.mean() < 0.5 * err_u.mean()
+
+
+def test_backward_rollouts_are_forward_time_tuples(setup):
+    data, models = setup
+    buf = imagine(data, models, cfg("reverse"), seed=3)
+    assert set(np.unique(buf.extras["direction"])) == {1}
+    err, rew_err = true_one_step_errors(buf, linear_step)
+    flipped = buf.__class__(buf.next_observations, buf.actions, buf.rewards, buf.observations, buf.terminals)
+    err_flipped, _ = true_one_step_errors(flipped, linear_step)
+    assert err.mean() < 0.1 and err.mean() < 0.25 * err_flipped.mean()
+    assert rew_err.mean() < 0.3  # sampled rewards: same level as the forward model here
+    # Step 1 ends at real next states of the dataset; later steps end where the last began.
+    first = buf.take(buf.extras["step"] == 1)
+    real = {tuple(r) for r in data.next_observations.round(6)}
+    assert all(tuple(r) in real for r in first.next_observations.round(6))
+    second = buf.take(buf.extras["step"] == 2)
+    np.testing.assert_allclose(np.sort(second.next_observations, 0), np.sort(first.observations, 0))
+
+
+def test_forward_only_and_done_flags(setup):
+    data, models = setup
+    buf = imagine(data, ImaginationModels(models.forward_model, None, models.forward_policy, None), cfg("forward"), seed=0)
+    assert len(buf) == 3 * 500
+    assert set(np.unique(buf.extras["direction"])) == {0}
+    assert (buf.terminals == 0).all()
+    assert np.isnan(buf.extras["deviation"]).all()  # no backward model: no check possible
+    step1 = buf.take(buf.extras["step"] == 1)
+    real = {tuple(r) for r in data.observations.round(6)}
+    assert all(tuple(r) in real for r in step1.observations.round(6))
+
+
+def test_ev_keeps_the_lowest_variance(setup):
+    data, models = setup
+    # A tiny reward penalty makes the unfiltered run compute the same variances, same RNG.
+    everything = imagine(data, models, cfg("bomi", reward_penalty=1e-12), seed=4)
+    kept = imagine(data, models, cfg("ev20"), seed=4)
+    ga, gk = groups(everything), groups(kept)
+    for key, rows in ga.items():
+        np.testing.assert_allclose(
+            np.sort(kept.extras["variance"][gk[key]]), np.sort(everything.extras["variance"][rows])[:100]
+        )
+
+
+def test_reward_penalty_subtracts_disagreement(setup):
+    data, models = setup
+    plain = imagine(data, models, cfg("bomi", reward_penalty=1e-12), seed=5)
+    penalised = imagine(data, models, cfg("bomi", reward_penalty=3.0), seed=5)
+    diff = plain.rewards - penalised.rewards
+    assert (diff >= 0).all() and diff.mean() > 0
+    np.testing.assert_allclose(plain.next_observations, penalised.next_observations)
+
+
+def test_fifo_capacity_and_skipped_rounds(setup):
+    data, models = setup
+    c = cfg("cabi", keep_percent=20, rounds=50, capacity=1000, forward_horizon=1, backward_horizon=1)
+    assert c.yield_per_round() == 200 and c.effective_rounds() == 5
+    buf = imagine(data, models, c, seed=0)
+    assert len(buf) == 1000
+    no_skip = c.model_copy(update={"rounds": 7, "skip_discarded_rounds": False})
+    buf = imagine(data, models, no_skip, seed=0)
+    assert len(buf) == 1000 and buf.extras["round"].min() == 2  # oldest two rounds pushed out
+    paper = ImaginationConfig()
+    assert paper.yield_per_round() == 72_000 and paper.effective_rounds() == 28
+
+
+def test_k_zero_gives_an_empty_buffer(setup):
+    data, models = setup
+    assert len(imagine(data, models, cfg("cabi", keep_percent=0), seed=0)) == 0
+
+
+def test_bad_settings_are_refused(setup):
+    data, models = setup
+    with pytest.raises(ValueError, match="keeps every sample"):
+        ImaginationConfig(method="bomi", keep_percent=20)
+    with pytest.raises(ValueError, match="unknown imagination method"):
+        parse_method("sideways")
+    with pytest.raises(ValueError):
+        ImaginationConfig(keep_percent=120)
+    with pytest.raises(ValueError, match="needs"):
+        imagine(data, ImaginationModels(models.forward_model, None, models.forward_policy, None), cfg("cabi"))
