@@ -159,3 +159,19 @@ def test_flow_medium_expert_end_to_end(tmp_path, shared_dir):
     assert (tmp_path / ".stages" / "hopper-medium.hdf5").is_file()
     ds = load_dataset("hopper-medium-expert", dataset_dir=tmp_path, download=False)
     assert ds.source == "rebuilt" and ds.metadata["cabi_recipe"] == "medium-expert"
+
+
+def test_medium_replay_sac_tiny_budget(tmp_path):
+    res = rebuild("hopper-medium-replay", out=tmp_path, seed=0,
+                  sac_kwargs={"total_steps": 300, "start_steps": 100, "batch_size": 32, "hidden": 32,
+                              "eval_every": 300, "eval_episodes": 1, "policy_out": str(tmp_path / "sac.npz")})
+    raw = read_d4rl_file(res.path, obs_dim=11, act_dim=3)
+    assert len(raw) == 300 and raw.metadata["cabi_recipe"] == "medium-replay"
+    assert raw.metadata["sac_env_steps"] == 300
+    assert raw.terminals.sum() >= 1  # early SAC hopper falls
+    assert "qpos" in raw.infos
+    from cabi_core.policies import load_policy
+
+    pol = load_policy(tmp_path / "sac.npz")
+    assert pol.act_dim == 3 and pol.squash == "tanh"
+    assert np.all(np.abs(pol.mean_action(raw.observations[:5])) <= 1)
