@@ -175,3 +175,15 @@ def test_medium_replay_sac_tiny_budget(tmp_path):
     pol = load_policy(tmp_path / "sac.npz")
     assert pol.act_dim == 3 and pol.squash == "tanh"
     assert np.all(np.abs(pol.mean_action(raw.observations[:5])) <= 1)
+
+
+def test_random_for_adroit_tasks(tmp_path):
+    from cabi_core.datasets.registry import PAPER_DATASETS, get_spec
+
+    assert "pen-random" not in PAPER_DATASETS and get_spec("pen-random").url is None
+    res = rebuild("pen-random", steps=250, out=tmp_path)
+    raw = read_d4rl_file(res.path, obs_dim=45, act_dim=24)
+    assert raw.terminals.sum() >= 1  # a random hand drops the pen: D4RL's pen ends there
+    ends = np.nonzero(raw.terminals | raw.timeouts)[0]
+    assert np.all(np.diff(np.concatenate([[-1], ends])) <= 100)  # never longer than pen's horizon
+    assert load_dataset("pen-random", dataset_dir=tmp_path, download=False).source == "rebuilt"

@@ -188,7 +188,7 @@ def locate(
 
 
 def _not_found_message(spec: DatasetSpec, tried: list[str]) -> str:
-    lines = [f"dataset {spec.name} ({spec.d4rl_id or 'toy'}) not found. Tried:"]
+    lines = [f"dataset {spec.name} ({spec.d4rl_id or 'not a D4RL set'}) not found. Tried:"]
     lines += [f"  - {t}" for t in tried]
     lines.append("What you can do:")
     if spec.url:

@@ -53,6 +53,8 @@ def recipe_for(name: str) -> str:
             f"{spec.name} cannot be rebuilt: it is the teleoperated human demos replayed in the "
             f"simulator; get D4RL's {spec.file_name} ({spec.url})"
         )
+    if spec.kind == "random":
+        return "random"
     if spec.domain == "adroit":
         return {"expert": "adroit-expert", "cloned": "cloned"}[spec.kind]
     return {"random": "random", "medium": "policy", "expert": "policy",
@@ -196,9 +198,8 @@ def rebuild_random(spec: DatasetSpec, steps: int, seed: int = 0, progress: bool 
     env = _make_env(spec)
     rng = np.random.default_rng(seed + 1)
     lo, hi = env.action_space.low, env.action_space.high
-    fixed = spec.horizon if spec.domain == "adroit" else None
-    rows = collect_rows(env, lambda o: rng.uniform(lo, hi), steps, seed=seed, episode_steps=fixed,
-                        progress=progress, desc=spec.name)
+    # env ends are obeyed (Adroit: time limit; pen also ends when the pen drops)
+    rows = collect_rows(env, lambda o: rng.uniform(lo, hi), steps, seed=seed, progress=progress, desc=spec.name)
     env.close()
     return rows, {"cabi_recipe": "random", "policy_source": "uniform random actions"}
 

@@ -233,6 +233,17 @@ _SPECS.update({f"{t}-{k}": _make_spec(t, k) for t in ADROIT_TASKS for k in ADROI
 #: The 27 datasets of the paper, in the paper's order (MuJoCo then Adroit).
 PAPER_DATASETS: tuple[str, ...] = tuple(_SPECS)
 
+# Not in D4RL nor the paper: uniform-random sets for the Adroit tasks, so that the random recipe
+# covers all 7 tasks. Reachable by name (get_spec), absent from PAPER_DATASETS / all_specs().
+for _t in ADROIT_TASKS:
+    _SPECS[f"{_t}-random"] = DatasetSpec(
+        name=f"{_t}-random", task=_t, kind="random", domain="adroit", d4rl_id=None, file_name=None,
+        url=None, env_id=ENV_IDS[_t], obs_dim=DIMS[_t][0], act_dim=DIMS[_t][1], horizon=HORIZONS[_t],
+        ref_min=REF_SCORES[_t][0], ref_max=REF_SCORES[_t][1], learner_settings=_table7(_t, "random"),
+        rebuild=f"python -m flows.rebuild --task {_t}-random",
+    )
+EXTRA_DATASETS: tuple[str, ...] = tuple(n for n in _SPECS if n not in PAPER_DATASETS)
+
 RISKWORLD_NAME = "riskworld-random"
 _TOY_CACHE: dict[str, DatasetSpec] = {}
 
@@ -281,7 +292,7 @@ def _riskworld_spec() -> DatasetSpec:
 
 
 def valid_names() -> list[str]:
-    return [*PAPER_DATASETS, RISKWORLD_NAME]
+    return [*PAPER_DATASETS, RISKWORLD_NAME, *EXTRA_DATASETS]
 
 
 def canonical_name(name: str) -> str:
