@@ -254,3 +254,13 @@ def test_real_door_human(shared_dir):
     assert info["rows"] == 6729 and info["timeouts"] == 25
     assert info["episodes_split_at_terminals_only"] == 25
     assert info["return_split_at_terminals_only"]["mean"] == pytest.approx(795.7, abs=0.05)
+
+
+def test_riskworld_random_is_generated():
+    pytest.importorskip("cabi_core.datasets.riskworld")
+    ds = load_dataset("riskworld-random", seed=0)
+    assert ds.source == "generated" and ds.path is None
+    assert len(ds.transitions) == 10_000 and ds.spec.obs_dim == ds.transitions.obs_dim
+    assert np.isclose(ds.episode_returns.sum(), ds.transitions.rewards.sum(), atol=1e-3)
+    info = describe(ds)
+    assert info["source"] == "generated" and info["transitions"] == 10_000

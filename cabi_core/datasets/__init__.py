@@ -101,6 +101,7 @@ def _load_generated(spec: DatasetSpec, seed: int) -> LoadedDataset:
         episode_lengths=np.bincount(inverse),
         metadata={"cabi_recipe": "riskworld-random", "seed": seed},
         found_by="generated",
+        terminal_split_returns=returns,
     )
 
 
