@@ -41,12 +41,47 @@ def test_column_and_float_flags(tmp_path, column_flags, float_flags):
     assert tr.rewards.shape == (10,)
 
 
-def test_no_timeouts_key(tmp_path):
+def test_no_timeouts_key_uses_d4rl_step_counter(tmp_path):
+    """Without 'timeouts' D4RL counts steps against the env limit (1000 for hopper)."""
     arrays = mujoco_v0_arrays()
     del arrays["timeouts"]
     path = write_h5(tmp_path / "f.hdf5", arrays)
     ds = load_dataset("hopper-random", file=path)
-    assert len(ds.transitions) == 11 and ds.raw_timeouts == 0
+    assert len(ds.transitions) == 11  # episodes far shorter than 1000: only the last row drops
+
+
+def _d4rl_loop_counter(terminals, max_steps):
+    """Literal transcription of qlearning_dataset's loop without timeouts: kept row indices."""
+    kept, episode_step = [], 0
+    for i in range(len(terminals) - 1):
+        final_timestep = episode_step == max_steps - 1
+        if final_timestep:
+            episode_step = 0
+            continue
+        if bool(terminals[i]) or final_timestep:
+            episode_step = 0
+        kept.append(i)
+        episode_step += 1
+    return kept
+
+
+def test_step_counter_fallback_matches_d4rl_loop(tmp_path):
+    from cabi_core.datasets.d4rl import implied_timeouts
+
+    rng = np.random.default_rng(1)
+    n = 60
+    arrays = {
+        "observations": rng.standard_normal((n, 11)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+        "rewards": rng.standard_normal(n).astype(np.float32),
+        "terminals": rng.random(n) < 0.08,
+    }
+    path = write_h5(tmp_path / "f.hdf5", arrays)
+    raw = read_d4rl_file(path)
+    assert not raw.has_timeouts
+    tr = qlearning_transitions(raw, max_episode_steps=7)
+    np.testing.assert_array_equal(tr.extras["row"], _d4rl_loop_counter(arrays["terminals"], 7))
+    assert implied_timeouts(np.zeros(20, bool), 5).nonzero()[0].tolist() == [4, 9, 14]
 
 
 def test_adroit_human_layout_mid_demo_timeouts(tmp_path):

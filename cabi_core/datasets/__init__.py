@@ -131,6 +131,12 @@ def load_file(spec: DatasetSpec, path: str | os.PathLike, *, kind: str | None = 
             terminal_split_returns=returns,
         )
     raw = read_d4rl_file(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim, load_infos=False)
+    if not raw.has_timeouts:  # D4RL's fallback: a step counter against the env's limit
+        from dataclasses import replace
+
+        from cabi_core.datasets.d4rl import implied_timeouts
+
+        raw = replace(raw, timeouts=implied_timeouts(raw.terminals, spec.horizon))
     tr = qlearning_transitions(raw)
     return LoadedDataset(
         spec=spec,

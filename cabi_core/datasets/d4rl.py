@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -260,8 +260,35 @@ def read_d4rl_file(
     )
 
 
-def qlearning_transitions(raw: RawDataset) -> Transitions:
-    """``d4rl.qlearning_dataset`` on the rows (see the module docstring), plus extras."""
+def implied_timeouts(terminals: np.ndarray, max_episode_steps: int) -> np.ndarray:
+    """D4RL's fallback for files without ``timeouts``: a step counter, transcribed literally.
+
+    ``qlearning_dataset`` then treats row i as a final timestep when its counter equals
+    ``max_episode_steps − 1``; the counter resets there and at terminals (after a terminal it
+    restarts at 1, a quirk of D4RL's loop that is kept for exact equality).
+    """
+    n = len(terminals)
+    out = np.zeros(n, dtype=bool)
+    episode_step = 0
+    for i in range(n - 1):
+        if episode_step == max_episode_steps - 1:
+            out[i] = True
+            episode_step = 0
+            continue
+        if terminals[i]:
+            episode_step = 0
+        episode_step += 1
+    return out
+
+
+def qlearning_transitions(raw: RawDataset, max_episode_steps: int | None = None) -> Transitions:
+    """``d4rl.qlearning_dataset`` on the rows (see the module docstring), plus extras.
+
+    For a file without ``timeouts``, pass the env's ``max_episode_steps`` to reproduce D4RL's
+    step-counter fallback (:func:`implied_timeouts`); without it no row is dropped but the last.
+    """
+    if not raw.has_timeouts and max_episode_steps:
+        raw = replace(raw, timeouts=implied_timeouts(raw.terminals, max_episode_steps), has_timeouts=False)
     n = len(raw)
     idx = np.arange(n - 1)
     keep = ~raw.timeouts[:-1]
