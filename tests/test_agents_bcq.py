@@ -96,3 +96,25 @@ def test_vae_loss_reductions():
         loss, recon = agent.vae_loss(obs, act)
         assert torch.isfinite(loss) and recon > 0
     assert BCQConfig().kl_weight == 0.5
+
+
+def test_bf16_target_close_to_float32():
+    """The opt-in bfloat16 target path: same networks, targets within bf16 rounding of fp32."""
+    agent = make_learner("bcq", 4, 2, {"vae_hidden": (128, 128), "actor_hidden": (64, 64),
+                                       "critic_hidden": (64, 64), "bf16_target": True}, seed=0)
+    obs = torch.randn(512, 4)
+    z = torch.randn(512, 4).clamp(-0.5, 0.5)
+    with torch.no_grad():
+        a32 = agent.actor_target(obs, agent.vae.decode(obs, z))
+        a16 = agent.actor_target(obs, agent.vae.decode(obs, z, bf16=True), bf16=True)
+        q32, q16 = agent.critic1_target(obs, a32), agent.critic1_target(obs, a16, bf16=True)
+    assert a16.dtype == q16.dtype == torch.float32
+    assert float((a32 - a16).abs().max()) < 0.02
+    assert float((q32 - q16).abs().max()) < 0.02 * float(q32.abs().max()) + 1e-3
+    data = bandit(256, -1, 1, best=0.0)
+    from cabi_core.agents import Batch
+
+    metrics = agent.update(Batch.from_transitions(Transitions(
+        np.c_[data.observations, data.observations], np.c_[data.actions, data.actions], data.rewards,
+        np.c_[data.observations, data.observations], data.terminals)))
+    assert all(torch.isfinite(v) for v in metrics.values())

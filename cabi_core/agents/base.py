@@ -83,6 +83,18 @@ def mlp(
     return nn.Sequential(*layers)
 
 
+def mlp_forward(net: nn.Sequential, x: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+    """``net(x)``; with ``bf16`` the hidden layers run under CPU bfloat16 autocast (AMX) and the
+    output layer in float32 on the up-cast activations. Meant for no-grad target computations."""
+    if not bf16:
+        return net(x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        h = x
+        for layer in net[:-1]:
+            h = layer(h)
+    return net[-1](h.float())
+
+
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging: θ_target ← (1 − τ) θ_target + τ θ."""

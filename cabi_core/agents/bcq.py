@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
+from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, mlp_forward, soft_update
 
 
 class BCQConfig(LearnerConfig):
@@ -48,6 +48,10 @@ class BCQConfig(LearnerConfig):
     # "sum": summed over action/latent dimensions, averaged over the batch (CABI code).
     vae_loss_reduction: Literal["mean", "sum"] = "mean"
     latent_clip: float = 0.5
+    # Speed: run the hidden layers of the no-grad target computation (VAE decoder, target
+    # perturbation and target critics over B·n candidate next actions, ~60% of an update's time)
+    # in bfloat16; output layers, the φ-perturbation and everything with gradients stay float32.
+    bf16_target: bool = False
 
 
 PRESETS: dict[str, BCQConfig] = {
@@ -82,10 +86,10 @@ class VAE(nn.Module):
         z = mean + std * torch.randn_like(std)
         return self.decode(obs, z), mean, std
 
-    def decode(self, obs: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+    def decode(self, obs: torch.Tensor, z: torch.Tensor | None = None, bf16: bool = False) -> torch.Tensor:
         if z is None:
             z = torch.randn(obs.shape[0], self.latent_dim).clamp(-self.latent_clip, self.latent_clip)
-        return self.max_action * torch.tanh(self.decoder(torch.cat([obs, z], dim=-1)))
+        return self.max_action * torch.tanh(mlp_forward(self.decoder, torch.cat([obs, z], dim=-1), bf16))
 
 
 class Perturbation(nn.Module):
@@ -98,8 +102,8 @@ class Perturbation(nn.Module):
         self.max_action = max_action
         self.phi = phi
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        delta = self.phi * self.max_action * torch.tanh(self.net(torch.cat([obs, act], dim=-1)))
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        delta = self.phi * self.max_action * torch.tanh(mlp_forward(self.net, torch.cat([obs, act], dim=-1), bf16))
         return (act + delta).clamp(-self.max_action, self.max_action)
 
 
@@ -108,8 +112,8 @@ class Critic(nn.Module):
         super().__init__()
         self.net = mlp(obs_dim + act_dim, 1, hidden)
 
-    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, act], dim=-1)).squeeze(-1)
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        return mlp_forward(self.net, torch.cat([obs, act], dim=-1), bf16).squeeze(-1)
 
 
 class BCQ(Learner):
@@ -157,9 +161,10 @@ class BCQ(Learner):
         with torch.no_grad():
             n, bsz = c.n_target_samples, len(b)
             next_obs = b.next_observations.repeat_interleave(n, dim=0)  # (B·n, obs), row i → state i // n
-            next_act = self.actor_target(next_obs, self.vae.decode(next_obs))
-            tq1 = self.critic1_target(next_obs, next_act)
-            tq2 = self.critic2_target(next_obs, next_act)
+            lp = c.bf16_target
+            next_act = self.actor_target(next_obs, self.vae.decode(next_obs, bf16=lp), bf16=lp)
+            tq1 = self.critic1_target(next_obs, next_act, bf16=lp)
+            tq2 = self.critic2_target(next_obs, next_act, bf16=lp)
             tq = c.lmbda * torch.min(tq1, tq2) + (1.0 - c.lmbda) * torch.max(tq1, tq2)
             tq = tq.view(bsz, n).max(dim=1).values
             target_q = b.rewards + c.discount * (1.0 - b.terminals) * tq
