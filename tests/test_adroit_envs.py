@@ -121,3 +121,23 @@ def test_door_human_replay_all_25(shared_dir):
     assert res.replay_returns.mean() == pytest.approx(res.file_returns.mean(), rel=0.02)
     # per demo: one-step replays within 1% (a float32 state can flip a bonus threshold once)
     np.testing.assert_allclose(res.onestep_returns, res.file_returns, rtol=0.011)
+
+
+@pytest.mark.parametrize("task,policy", [("pen", "pen-dapg.npz"), ("hammer", "hammer-dapg.npz")])
+def test_replay_of_rebuilt_files_with_full_state(tmp_path, shared_dir, task, policy):
+    """Rebuilt Adroit files record the whole env state, so every task replays exactly."""
+    from cabi_core.datasets.d4rl import read_d4rl_file
+    from cabi_core.datasets.rebuild import rebuild
+
+    pol = shared_dir / "policies" / policy
+    if not pol.is_file():
+        pytest.skip(f"{policy} missing")
+    res = rebuild(f"{task}-expert", policy=pol, steps=get_horizon(task), out=tmp_path)
+    r = replay_demos(read_d4rl_file(res.path), task)
+    np.testing.assert_allclose(r.onestep_returns, r.file_returns, rtol=1e-4)
+
+
+def get_horizon(task):
+    from cabi_core.datasets.registry import get_spec
+
+    return get_spec(f"{task}-expert").horizon

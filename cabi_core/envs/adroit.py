@@ -201,11 +201,22 @@ def _set_door_body_from_obs(u, qpos, qvel, obs) -> None:
     u.set_state(qpos, qvel)
 
 
-def set_recorded_state(task: str, env, qpos, qvel, obs=None) -> None:
-    """Put the simulator in a recorded state (qpos, qvel; door also needs the recorded obs)."""
+def set_recorded_state(task: str, env, qpos, qvel, obs=None, extra: dict | None = None) -> None:
+    """Put the simulator in a recorded state.
+
+    ``extra`` holds the rest of the env's ``get_env_state()`` dict (e.g. door_body_pos,
+    desired_orien, board_pos, target_pos), as rebuilt files record under ``infos/``; with it any
+    task can be restored. Without it, door's frame is inferred from the recorded obs (D4RL's
+    human files store only qpos/qvel) and the other tasks cannot be restored.
+    """
     u = env.unwrapped
     qpos = np.asarray(qpos, dtype=np.float64)
     qvel = np.asarray(qvel, dtype=np.float64)
+    if extra:
+        state = {k: np.asarray(v, dtype=np.float64) for k, v in extra.items()}
+        state.update(qpos=qpos, qvel=qvel)
+        u.set_env_state(state)
+        return
     if task == "door":
         if obs is None:
             raise ValueError("door needs the recorded observation to place the door frame")
@@ -246,10 +257,14 @@ def replay_demos(raw, task: str, *, max_demos: int | None = None) -> ReplayResul
     if max_demos is not None:
         starts, ends = starts[:max_demos], ends[:max_demos]
     qpos, qvel = raw.infos["qpos"], raw.infos["qvel"]
+    space = getattr(base.unwrapped, "_state_space", None)  # what set_env_state accepts
+    wanted = set(space.spaces if space is not None else base.unwrapped.get_env_state()) - {"qpos", "qvel"}
+    extra_keys = sorted(wanted) if wanted <= set(raw.infos) else []
+    extra_at = lambda t: {k: raw.infos[k][t] for k in extra_keys}  # noqa: E731
     file_ret, rep_ret, one_ret, lengths = [], [], [], []
     max_err = 0.0
     for s, e in zip(starts, ends):
-        set_recorded_state(task, base, qpos[s], qvel[s], raw.observations[s])
+        set_recorded_state(task, base, qpos[s], qvel[s], raw.observations[s], extra_at(s))
         total = 0.0
         for t in range(s, e + 1):
             base.step(raw.actions[t])
@@ -257,7 +272,7 @@ def replay_demos(raw, task: str, *, max_demos: int | None = None) -> ReplayResul
         rep_ret.append(total)
         one = 0.0
         for t in range(s, e + 1):
-            set_recorded_state(task, base, qpos[t], qvel[t], raw.observations[t])
+            set_recorded_state(task, base, qpos[t], qvel[t], raw.observations[t], extra_at(t))
             base.step(raw.actions[t])
             r = d4rl_reward(task, base)
             max_err = max(max_err, abs(r - float(raw.rewards[t])))
