@@ -120,3 +120,10 @@ def test_riskworld_entry():
     assert s.ref_max > s.ref_min
     assert normalized_score("riskworld", s.ref_max) == pytest.approx(100.0)
     assert "riskworld-random" not in PAPER_DATASETS
+
+
+def test_specs_are_hashable_and_frozen():
+    s = get_spec("hopper-medium")
+    assert {s: 1}[get_spec("hopper-medium-v0")] == 1
+    with pytest.raises(Exception):
+        s.name = "x"

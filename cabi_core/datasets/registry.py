@@ -147,7 +147,7 @@ class DatasetSpec:
     horizon: int  # episode step limit
     ref_min: float
     ref_max: float
-    learner_settings: Mapping[str, LearnerSettings] = field(default_factory=dict)
+    learner_settings: Mapping[str, LearnerSettings] = field(default_factory=dict, hash=False)
     minari_id: str | None = None  # e.g. 'D4RL/door/human-v2' (not byte-identical to v0)
     rebuild: str = ""  # how it can be rebuilt offline ('' when it cannot)
 
