@@ -23,6 +23,12 @@ def main(argv: list[str] | None = None) -> int:
     info.add_argument("--no-download", action="store_true", help="never try D4RL's URL")
     info.add_argument("--indent", type=int, default=1)
     sub.add_parser("list", help="list the registry as JSON lines")
+    rep = sub.add_parser("replay", help="replay an Adroit file's actions from its recorded states")
+    rep.add_argument("name", help="e.g. door-human")
+    rwhere = rep.add_mutually_exclusive_group()
+    rwhere.add_argument("--dataset-dir")
+    rwhere.add_argument("--file")
+    rep.add_argument("--max-demos", type=int)
     args = parser.parse_args(argv)
 
     from cabi_core.datasets import DatasetError, describe, load_dataset
@@ -36,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
                 "ref_min": s.ref_min, "ref_max": s.ref_max, "rebuild": s.rebuild,
             }))
         return 0
+    if args.cmd == "replay":
+        return _replay(args)
     try:
         ds = load_dataset(
             args.name,
@@ -47,6 +55,33 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(describe(ds), indent=args.indent or None))
+    return 0
+
+
+def _replay(args) -> int:
+    from cabi_core.datasets import DatasetError, get_spec
+    from cabi_core.datasets.d4rl import read_d4rl_file
+    from cabi_core.datasets.locate import locate
+    from cabi_core.envs.adroit import replay_demos
+
+    try:
+        spec = get_spec(args.name)
+        if spec.domain != "adroit":
+            raise ValueError(f"replay is for Adroit datasets, not {spec.name}")
+        hit = locate(spec, file=args.file, dataset_dir=args.dataset_dir, download=False)
+        res = replay_demos(read_d4rl_file(hit.path), spec.task, max_demos=args.max_demos)
+    except (DatasetError, ValueError, NotImplementedError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({
+        "id": spec.d4rl_id, "path": str(hit.path), "demos": len(res.file_returns),
+        "file_returns": [round(float(x), 2) for x in res.file_returns],
+        "open_loop_returns": [round(float(x), 2) for x in res.replay_returns],
+        "one_step_returns": [round(float(x), 2) for x in res.onestep_returns],
+        "mean_file": float(res.file_returns.mean()), "mean_open_loop": float(res.replay_returns.mean()),
+        "mean_one_step": float(res.onestep_returns.mean()),
+        "one_step_max_abs_reward_error": res.onestep_max_abs_error,
+    }, indent=1))
     return 0
 
 
