@@ -1,0 +1,136 @@
+"""Ensemble training throughput at the paper's size, with an accuracy guard.
+
+    python benchmarks/ensemble_throughput.py [--threads 2] [--steps 400] [--repeats 3]
+
+Compares four ways to run one training step of a 7 x (4 x 400) Swish ensemble on a batch of 256
+per member, hopper-sized (11 + 3 inputs, 11 + 1 outputs):
+
+- loop / fp32:    each member's matmuls one after another (addmm per member)
+- batched / fp32: all members in one batched matmul per layer (what ``fit_dynamics`` uses)
+- loop / bf16 and batched / bf16: the same under bf16 autocast (AMX where the CPU has it)
+
+It prints the median samples/s of each (samples = members x batch), the ratio against
+loop / fp32, and the hold-out MSE after the same number of steps from the same initial weights
+on the same batches, so a speed-up is never bought with accuracy. The data come from a fixed
+random nonlinear teacher system of hopper's size (no dataset download needed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import time
+from contextlib import nullcontext
+
+import numpy as np
+import torch
+
+from cabi_core.dynamics import DynamicsConfig, GaussianEnsemble, gaussian_nll
+
+OBS, ACT = 11, 3
+
+
+def teacher_data(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inputs [s, a] and targets [s' - s, r] from a fixed random tanh network plus noise."""
+    g = torch.Generator().manual_seed(seed)
+    w1 = torch.randn(OBS + ACT, 64, generator=g) / (OBS + ACT) ** 0.5
+    w2 = torch.randn(64, OBS + 1, generator=g) / 8.0
+    x = torch.randn(n, OBS + ACT, generator=g)
+    y = 0.3 * torch.tanh(torch.tanh(x @ w1) @ w2 * 3.0) + 0.01 * torch.randn(n, OBS + 1, generator=g)
+    return x, y
+
+
+def forward(net: GaussianEnsemble, x: torch.Tensor, layout: str):
+    if layout == "batched":
+        return net(x)
+    outs = [net.forward_member(x[m], m) for m in range(x.shape[0])]
+    return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
+
+
+def make_step(net: GaussianEnsemble, layout: str, precision: str):
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+
+    def step(x: torch.Tensor, y: torch.Tensor) -> float:
+        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
+        with ctx:
+            mean, logstd = forward(net, x, layout)
+        loss = gaussian_nll(mean.float(), logstd.float(), y).sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return float(loss)
+
+    return step
+
+
+def batches(x: torch.Tensor, y: torch.Tensor, members: int, batch: int, steps: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        idx = torch.randint(len(x), (members, batch), generator=g)
+        yield x[idx], y[idx]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=400, help="training steps for the accuracy guard")
+    parser.add_argument("--timed-steps", type=int, default=40)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = DynamicsConfig()
+    e, b = cfg.ensemble_size, cfg.batch_size
+    x, y = teacher_data(50_000)
+    x_hold, y_hold = teacher_data(1000, seed=1)
+    torch.manual_seed(0)
+    init = GaussianEnsemble(OBS + ACT, OBS + 1, cfg)
+    bf16_ok = torch.backends.mkldnn.is_available() and _cpu_has("amx_bf16", "avx512_bf16")
+    variants = [("loop", "fp32"), ("batched", "fp32"), ("loop", "bf16"), ("batched", "bf16")]
+    results = {}
+    for layout, precision in variants:
+        net = copy.deepcopy(init)
+        step = make_step(net, layout, precision)
+        for bx, by in batches(x, y, e, b, 5, seed=9):  # warm-up
+            step(bx, by)
+        rates = []
+        for r in range(args.repeats):
+            data = list(batches(x, y, e, b, args.timed_steps, seed=10 + r))
+            t0 = time.perf_counter()
+            for bx, by in data:
+                step(bx, by)
+            rates.append(args.timed_steps * e * b / (time.perf_counter() - t0))
+        # Accuracy guard: same initial weights, same batches, fixed number of steps.
+        net = copy.deepcopy(init)
+        step = make_step(net, layout, precision)
+        for bx, by in batches(x, y, e, b, args.steps, seed=123):
+            step(bx, by)
+        with torch.no_grad():
+            mean, _ = net(x_hold.expand(e, -1, -1))
+            mse = float(((mean - y_hold) ** 2).mean())
+        results[f"{layout}/{precision}"] = {"samples_per_s": statistics.median(rates), "holdout_mse": mse,
+                                            "rates": rates}
+    base = results["loop/fp32"]
+    print(f"ensemble {e} x ({cfg.hidden_layers} x {cfg.hidden_units}) Swish, batch {b}/member, "
+          f"inputs {OBS + ACT}, threads {args.threads}, torch {torch.__version__}, bf16 hardware: {bf16_ok}")
+    print(f"{'variant':<16}{'samples/s':>12}{'steps/s':>9}{'x loop/fp32':>13}"
+          f"{'hold-out MSE @' + str(args.steps):>20}{'vs fp32':>9}")
+    for name, r in results.items():
+        fp32_ref = results[name.split("/")[0] + "/fp32"]["holdout_mse"]
+        print(f"{name:<16}{r['samples_per_s']:>12.0f}{r['samples_per_s'] / (e * b):>9.1f}"
+              f"{r['samples_per_s'] / base['samples_per_s']:>13.2f}{r['holdout_mse']:>20.5f}"
+              f"{(r['holdout_mse'] / fp32_ref - 1) * 100:>+8.1f}%")
+    print(json.dumps({"threads": args.threads, "results": results}))
+
+
+def _cpu_has(*flags: str) -> bool:
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return False
+    return any(f in text for f in flags)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,61 @@
+"""The RiskWorld study flow end to end (quick preset) on a throw-away Prefect server."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cabi_core import store
+from flows.riskworld import main, quick_preset, riskworld_flow
+from tasks.riskworld import TABLE_COLUMNS
+
+
+@pytest.fixture(scope="module")
+def study_out(tmp_path_factory, prefect_harness):
+    out = tmp_path_factory.mktemp("riskworld")
+    result = riskworld_flow(quick_preset(out=out, seed=3))
+    return out, result
+
+
+def test_writes_table_with_every_method(study_out):
+    out, result = study_out
+    table = pd.read_csv(out / "riskworld.csv")
+    assert list(table.columns) == TABLE_COLUMNS
+    assert list(table["method"]) == ["forward", "reverse", "bomi", "cabi", "ev20"]
+    assert (table["samples"] == 2000).all() and (table["seed"] == 3).all()
+    for col in ["danger_share", "outside_share", "gen_danger_share", "gen_outside_share"]:
+        assert table[col].between(0, 1).all()
+    assert (table["true_state_error"] > 0).all() and (table["true_reward_error"] >= 0).all()
+    assert result["table"][3]["method"] == "cabi"
+
+
+def test_writes_a_real_png(study_out):
+    out, _ = study_out
+    png = out / "riskworld.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+
+    image = matplotlib.image.imread(png)
+    assert image.shape[1] > 4 * image.shape[0]  # five panels side by side
+    assert image[..., :3].std() > 0.05  # not blank
+
+
+def test_every_artefact_committed_with_provenance(study_out):
+    out, _ = study_out
+    root = store.open_root(out / "artefacts.zarr", mode="r")
+    names = ["dataset", "dynamics/forward", "dynamics/backward", "cvae/forward", "cvae/backward",
+             *(f"imagined/{m}" for m in ["forward", "reverse", "bomi", "cabi", "ev20"])]
+    for name in names:
+        assert store.is_complete(root, name), name
+        prov = root[name].attrs.get("provenance")
+        assert prov and prov["torch"] and prov["cabi_version"]
+    cabi = store.read_transitions(root["imagined/cabi"])
+    assert len(cabi) == 2000 and (cabi.terminals == 0).all()
+    assert set(np.unique(cabi.extras["direction"])) == {0, 1}
+    assert root["imagined/cabi"].attrs["config"]["keep_percent"] == 20.0
+    assert len(root["dynamics/forward"].attrs["model"]["elites"]) == 3
+
+
+def test_cli_rejects_bad_settings(tmp_path, capsys):
+    assert main(["--out", str(tmp_path / "x"), "--epochs", "0"]) == 2
+    assert "invalid settings" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
