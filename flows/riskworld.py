@@ -102,12 +102,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", choices=["paper", "quick"], default="paper")
     parser.add_argument("--epochs", type=int, help="override the dynamics epochs")
+    parser.add_argument("--threads", type=int, help="torch threads (default: min(2, cores))")
     parser.add_argument("--boundary", choices=["clip", "stay"], help="RiskWorld edge rule")
     parser.add_argument("--reward-on", choices=["next", "current"], help="RiskWorld reward rule")
     args = parser.parse_args(argv)
     try:
         env = RiskWorldConfig(**{k: v for k, v in {"boundary": args.boundary, "reward_on": args.reward_on}.items() if v})
-        study = (quick_preset if args.preset == "quick" else RiskWorldStudy)(out=args.out, seed=args.seed, env=env)
+        extra = {"threads": args.threads} if args.threads else {}
+        study = (quick_preset if args.preset == "quick" else RiskWorldStudy)(
+            out=args.out, seed=args.seed, env=env, **extra
+        )
         if args.epochs is not None:
             study = study.model_copy(update={"dynamics": study.dynamics.model_copy(update={"epochs": args.epochs})})
             study = RiskWorldStudy.model_validate(study.model_dump())
