@@ -154,7 +154,11 @@ def rebuild_medium_replay(
     progress: bool = False,
     policy_out: str | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Train SAC on ``spec``'s env; return its replay buffer as D4RL rows and metadata."""
+    """Train SAC on ``spec``'s env; return its replay buffer as D4RL rows and metadata.
+
+    The first ``start_steps`` actions are uniform random; gradient updates (``update_every``
+    per ``update_every`` env steps) begin once ``batch_size`` rows exist.
+    """
     from tqdm.auto import tqdm
 
     from cabi_core.datasets.rebuild import _sim_state
