@@ -67,6 +67,14 @@ def _logger():
 
 
 def _ref(path: Path, key: str, cached: bool, **extra) -> dict[str, Any]:
+    if cached and not extra:  # report what the committed file says about itself
+        from cabi_core.datasets.d4rl import read_d4rl_file
+
+        md = read_d4rl_file(path, load_infos=False).metadata
+        mean = md.get("mean_episode_return")
+        extra = {"rows": md.get("rows"), "mean_return": mean}
+        if isinstance(mean, (int, float)):
+            extra["normalized"] = float(get_spec(str(md.get("dataset"))).normalized_score(mean))
     return {"path": str(path), "key": key, "cached": cached, **extra}
 
 

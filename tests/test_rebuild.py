@@ -138,7 +138,8 @@ def test_collect_stage_is_cached(tmp_path):
     a = collect_stage.fn("hopper-random", str(out), steps=200, seed=0)
     assert not a["cached"] and committed_key(out) == a["key"]
     b = collect_stage.fn("hopper-random", str(out), steps=200, seed=0)
-    assert b["cached"] and b["key"] == a["key"]
+    assert b["cached"] and b["key"] == a["key"] and b["rows"] == 200
+    assert b["mean_return"] == pytest.approx(a["mean_return"])
     c = collect_stage.fn("hopper-random", str(out), steps=200, seed=1)
     assert not c["cached"] and c["key"] != a["key"]
 
