@@ -68,9 +68,9 @@ def _logger():
 
 def _ref(path: Path, key: str, cached: bool, **extra) -> dict[str, Any]:
     if cached and not extra:  # report what the committed file says about itself
-        from cabi_core.datasets.d4rl import read_d4rl_file
+        from cabi_core.datasets.d4rl import read_metadata
 
-        md = read_d4rl_file(path, load_infos=False).metadata
+        md = read_metadata(path)
         mean = md.get("mean_episode_return")
         extra = {"rows": md.get("rows"), "mean_return": mean}
         if isinstance(mean, (int, float)):

@@ -140,6 +140,24 @@ def _decode(value: Any) -> Any:
     return value
 
 
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """Only the ``metadata/*`` entries (and file attrs) of a D4RL-layout file."""
+    import h5py
+
+    path = str(path)
+    try:
+        with h5py.File(path, "r") as h5:
+            out = {k: _decode(v) for k, v in h5.attrs.items()}
+            grp = h5.get("metadata")
+            if grp is not None:
+                keys: list[str] = []
+                grp.visititems(lambda n, o: keys.append(n) if isinstance(o, h5py.Dataset) else None)
+                out.update({k: _decode(grp[k][()]) for k in keys})
+            return out
+    except OSError as exc:
+        raise DatasetFormatError(path, f"cannot read the HDF5 file: {exc}") from exc
+
+
 def read_d4rl_file(
     path: str | os.PathLike,
     *,
