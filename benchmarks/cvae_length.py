@@ -60,22 +60,21 @@ def main() -> None:
                 print(f"{s:>8}{recon:>12.5f}{loss:>10.5f}{recon / best_recon:>14.2f}")
             # Where would early stopping with the default patience have stopped?
             default = CVAEConfig()
-            stop = _early_stop_step(report.eval_steps, report.holdout_loss, default.eval_every, default.patience)
-            print(f"default early stopping (eval every {default.eval_every}, patience {default.patience}) "
-                  f"stops at step {stop}")
+            stop = _early_stop_step(report.eval_steps, report.holdout_loss, default)
+            print(f"default early stopping (eval every {default.eval_every}, patience {default.patience}, "
+                  f"min improvement {default.min_rel_improvement:.1%}) stops at step {stop}")
 
 
-def _early_stop_step(steps: list[int], losses: list[float], every: int, patience: int) -> int:
+def _early_stop_step(steps: list[int], losses: list[float], cfg: CVAEConfig) -> int:
+    """Replays ``fit_rollout_policy``'s stopping rule on a recorded curve."""
     best, stale = np.inf, 0
     for s, loss in zip(steps, losses):
-        if s % every:
+        if s % cfg.eval_every:
             continue
-        if loss < best:
-            best, stale = loss, 0
-        else:
-            stale += 1
-            if stale >= patience:
-                return s
+        stale = 0 if loss < best * (1 - cfg.min_rel_improvement) else stale + 1
+        best = min(best, loss)
+        if stale >= cfg.patience:
+            return s
     return steps[-1]
 
 

@@ -60,7 +60,7 @@ def make_step(net: GaussianEnsemble, layout: str, precision: str):
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        return float(loss)
+        return float(loss.detach())
 
     return step
 

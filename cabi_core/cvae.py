@@ -7,7 +7,7 @@ inference" in the authors' code), which keeps sampled actions near the data's mo
 Training length: the authors' code trains for only 200 gradient steps, which we measured to be
 far from converged (``benchmarks/cvae_length.py``). We train up to ``max_steps``, evaluate the
 held-out loss every ``eval_every`` steps, keep the best snapshot, and stop early after
-``patience`` evaluations without improvement.
+``patience`` evaluations without a relative improvement of ``min_rel_improvement``.
 """
 
 from __future__ import annotations
@@ -42,6 +42,9 @@ class CVAEConfig(BaseModel):
     max_steps: int = Field(20_000, ge=1, description="upper bound on gradient steps")
     eval_every: int = Field(500, ge=1)
     patience: int | None = Field(6, ge=1, description="evaluations without improvement before stopping")
+    min_rel_improvement: float = Field(
+        0.005, ge=0, description="a held-out loss must beat the best by this fraction to reset patience"
+    )
     holdout_fraction: float = Field(0.1, gt=0, lt=1)
     holdout_max: int = Field(5000, ge=1)
     latent_clip: float = Field(0.5, gt=0, description="|z| bound at sampling")
@@ -183,13 +186,12 @@ def fit_rollout_policy(
             recons.append(h_recon)
             if progress is not None:
                 progress(step, h_loss)
+            stale = 0 if h_loss < best_loss * (1 - config.min_rel_improvement) else stale + 1
             if h_loss < best_loss:
-                best_loss, best_step, stale = h_loss, step, 0
+                best_loss, best_step = h_loss, step
                 best_state = copy.deepcopy(net.state_dict())
-            else:
-                stale += 1
-                if config.patience is not None and stale >= config.patience:
-                    break
+            if config.patience is not None and stale >= config.patience:
+                break
     net.load_state_dict(best_state)
     report = CVAEFitReport(step, best_step, evals, losses, recons, best_loss, time.perf_counter() - start)
     return RolloutPolicy(direction, config, net.eval()), report
