@@ -87,7 +87,11 @@ def main() -> None:
     torch.manual_seed(0)
     init = GaussianEnsemble(OBS + ACT, OBS + 1, cfg)
     bf16_ok = torch.backends.mkldnn.is_available() and _cpu_has("amx_bf16", "avx512_bf16")
-    variants = [("loop", "fp32"), ("batched", "fp32"), ("loop", "bf16"), ("batched", "bf16")]
+    variants = [("loop", "fp32"), ("batched", "fp32")]
+    if bf16_ok:
+        variants += [("loop", "bf16"), ("batched", "bf16")]
+    else:
+        print("this CPU reports no AMX/AVX-512 bf16: the bf16 variants are skipped")
     results = {}
     for layout, precision in variants:
         net = copy.deepcopy(init)
