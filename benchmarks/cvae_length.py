@@ -40,14 +40,19 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--door", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared/data/d4rl/door-v0_demos_clipped.hdf5")
+    parser.add_argument("--sets", default="riskworld-random,door-human", help="comma-separated")
+    parser.add_argument("--directions", default="forward,backward", help="comma-separated")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    sets = {"riskworld-random": (collect_random_dataset(10_000, seed=0), 0.5)}
-    if args.door.exists():
+    wanted = args.sets.split(",")
+    sets = {}
+    if "riskworld-random" in wanted:
+        sets["riskworld-random"] = (collect_random_dataset(10_000, seed=0), 0.5)
+    if "door-human" in wanted and args.door.exists():
         sets["door-human"] = (door_transitions(args.door), 1.0)
     ladder = [s for s in LADDER if s <= args.max_steps]
     for name, (data, max_action) in sets.items():
-        for direction in ("forward", "backward"):
+        for direction in args.directions.split(","):
             cfg = CVAEConfig(max_steps=args.max_steps, eval_every=100, patience=None)
             _, report = fit_rollout_policy(data, direction, max_action, cfg, seed=0)
             by_step = dict(zip(report.eval_steps, zip(report.holdout_recon, report.holdout_loss)))
