@@ -34,9 +34,10 @@ OBS, ACT = 11, 3
 
 def teacher_data(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Inputs [s, a] and targets [s' - s, r] from a fixed random tanh network plus noise."""
+    teacher = torch.Generator().manual_seed(2022)  # the same system whatever the sample seed
+    w1 = torch.randn(OBS + ACT, 64, generator=teacher) / (OBS + ACT) ** 0.5
+    w2 = torch.randn(64, OBS + 1, generator=teacher) / 8.0
     g = torch.Generator().manual_seed(seed)
-    w1 = torch.randn(OBS + ACT, 64, generator=g) / (OBS + ACT) ** 0.5
-    w2 = torch.randn(64, OBS + 1, generator=g) / 8.0
     x = torch.randn(n, OBS + ACT, generator=g)
     y = 0.3 * torch.tanh(torch.tanh(x @ w1) @ w2 * 3.0) + 0.01 * torch.randn(n, OBS + 1, generator=g)
     return x, y
