@@ -20,30 +20,40 @@ from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
 from cabi_core.progress import progress_bar
 
 
+def _open_stage(store_path: str, data_group: str, name: str):
+    """(root, the input transitions, the stage's freshly wiped group)."""
+    root = store.open_root(store_path)
+    data = store.read_transitions(root[data_group])
+    return root, data, store.begin_group(root, name)
+
+
+def _commit_model(group, model, report, seed: int, data_group: str, started: float) -> None:
+    """Weights one array per tensor, then the commit with the rebuild metadata and the report."""
+    arrays, meta = model.to_arrays()
+    store.write_arrays(group, arrays)
+    store.commit_group(group, {"model": meta, "report": report.to_dict(), "seed": seed,
+                               "data_group": data_group, "started_at": started,
+                               "provenance": store.provenance()})
+
+
 @task(name="fit-dynamics", cache_policy=NONE, persist_result=False)
 def fit_dynamics_task(
     store_path: str, data_group: str, direction: str, config: DynamicsConfig, seed: int
 ) -> str:
-    root = store.open_root(store_path)
-    data = store.read_transitions(root[data_group])
     name = f"dynamics/{direction}"
-    group = store.begin_group(root, name)
+    _, data, group = _open_stage(store_path, data_group, name)
     started = time.time()
     with progress_bar(config.epochs, f"dynamics {direction}", unit="epoch") as bar:
         model, report = fit_dynamics(
             data, direction, config, seed,
             progress=lambda e, loss, mse: bar.update_to(e + 1, loss=f"{loss:.3f}", holdout_mse=f"{mse:.4f}"),
         )
-    arrays, meta = model.to_arrays()
-    store.write_arrays(group, arrays)
+    _commit_model(group, model, report, seed, data_group, started)
     get_run_logger().info(
         "%s ensemble: elites %s, elite hold-out MSE %.5f, %.0f samples/s",
         direction, model.elites, np.mean([model.holdout_mse[i] for i in model.elites]),
         report.samples_per_second,
     )
-    store.commit_group(group, {"model": meta, "report": report.to_dict(), "seed": seed,
-                               "data_group": data_group, "started_at": started,
-                               "provenance": store.provenance()})
     return name
 
 
@@ -51,25 +61,19 @@ def fit_dynamics_task(
 def fit_cvae_task(
     store_path: str, data_group: str, direction: str, max_action: list[float], config: CVAEConfig, seed: int
 ) -> str:
-    root = store.open_root(store_path)
-    data = store.read_transitions(root[data_group])
     name = f"cvae/{direction}"
-    group = store.begin_group(root, name)
+    _, data, group = _open_stage(store_path, data_group, name)
     started = time.time()
     with progress_bar(config.max_steps, f"cvae {direction}", unit="step") as bar:
         policy, report = fit_rollout_policy(
             data, direction, np.asarray(max_action, np.float32), config, seed,
             progress=lambda step, loss: bar.update_to(step, holdout_loss=f"{loss:.4f}"),
         )
-    arrays, meta = policy.to_arrays()
-    store.write_arrays(group, arrays)
+    _commit_model(group, policy, report, seed, data_group, started)
     get_run_logger().info(
         "%s CVAE: best held-out loss %.5f at step %d of %d",
         direction, report.best_holdout_loss, report.best_step, report.steps_run,
     )
-    store.commit_group(group, {"model": meta, "report": report.to_dict(), "seed": seed,
-                               "data_group": data_group, "started_at": started,
-                               "provenance": store.provenance()})
     return name
 
 
@@ -91,11 +95,9 @@ def load_models(root, config: ImaginationConfig) -> ImaginationModels:
 def imagine_task(
     store_path: str, data_group: str, label: str, config: ImaginationConfig, seed: int
 ) -> str:
-    root = store.open_root(store_path)
-    data = store.read_transitions(root[data_group])
-    models = load_models(root, config)
     name = f"imagined/{label}"
-    group = store.begin_group(root, name)
+    root, data, group = _open_stage(store_path, data_group, name)
+    models = load_models(root, config)
     started = time.time()
     with progress_bar(config.effective_rounds(), f"imagine {label}", unit="round") as bar:
         buffer = imagine(data, models, config, seed, progress=lambda r, total: bar.update_to(r))
