@@ -24,7 +24,6 @@ import statistics
 import time
 from contextlib import nullcontext
 
-import numpy as np
 import torch
 
 from cabi_core.dynamics import DynamicsConfig, GaussianEnsemble, gaussian_nll

@@ -14,7 +14,6 @@ member only on its own samples, so no member computes outputs that are thrown aw
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from contextlib import nullcontext
@@ -420,8 +419,3 @@ def _member_mse(net: GaussianEnsemble, x: torch.Tensor, y: torch.Tensor) -> list
     e = net.head.weight.shape[0]
     mean, _ = net(x.unsqueeze(0).expand(e, -1, -1))
     return ((mean - y) ** 2).mean(dim=(1, 2)).tolist()
-
-
-def clone_model(model: DynamicsModel) -> DynamicsModel:
-    """A deep copy (tests plant errors into copies)."""
-    return copy.deepcopy(model)

@@ -16,7 +16,6 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -113,8 +112,8 @@ def main(argv: list[str] | None = None) -> int:
             out=args.out, seed=args.seed, env=env, **extra
         )
         if args.epochs is not None:
-            study = study.model_copy(update={"dynamics": study.dynamics.model_copy(update={"epochs": args.epochs})})
-            study = RiskWorldStudy.model_validate(study.model_dump())
+            dynamics = DynamicsConfig(**{**study.dynamics.model_dump(), "epochs": args.epochs})
+            study = study.model_copy(update={"dynamics": dynamics})
     except ValidationError as err:
         print(f"error: invalid settings: {err}", file=sys.stderr)
         return 2

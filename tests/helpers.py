@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 
 from cabi_core.transitions import Transitions
@@ -26,3 +27,19 @@ def linear_step(s: np.ndarray, a: np.ndarray):
     nxt = s @ A.T + a @ B.T
     r = s @ W + 0.5 * (a**2).sum(-1)
     return nxt.astype(np.float32), r.astype(np.float32), np.zeros(len(s), bool)
+
+
+class Bandit(gym.Env):
+    """One step: s ~ U[−1, 1]², reward −(a − 0.5 s₀)², then terminated."""
+
+    observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.s = self.np_random.uniform(-1, 1, 2).astype(np.float32)
+        return self.s, {}
+
+    def step(self, action):
+        r = -float((np.asarray(action)[0] - 0.5 * self.s[0]) ** 2)
+        return self.s, r, True, False, {}

@@ -1,5 +1,7 @@
 """The probabilistic ensemble: fits a known system, keeps honest snapshots, picks true elites."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -78,7 +80,7 @@ def test_snapshots_and_elites_are_the_true_holdout_best(fitted):
 def test_planted_bad_members_are_not_elites(fitted):
     data, model, _ = fitted
     _, hold = split_holdout(data, SMALL, seed=3)
-    spoiled = DynamicsModel(**{**model.__dict__, "network": _copy(model.network)})
+    spoiled = DynamicsModel(**{**model.__dict__, "network": copy.deepcopy(model.network)})
     bad = model.elites[:2]
     with torch.no_grad():
         for m in bad:
@@ -124,9 +126,3 @@ def test_config_validation():
         DynamicsConfig(ensemble_size=3, num_elites=5)
     with pytest.raises(ValueError, match="at least 2"):
         fit_dynamics(linear_gaussian(1), "forward", SMALL)
-
-
-def _copy(net):
-    import copy
-
-    return copy.deepcopy(net)

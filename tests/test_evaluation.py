@@ -8,24 +8,10 @@ import pytest
 import torch
 
 from cabi_core.evaluation import episode_seeds, evaluate
+from tests.helpers import Bandit
 
 torch.set_num_threads(1)
 
-
-class Bandit(gym.Env):
-    """One step: s ~ U[−1, 1]², reward −(a − 0.5 s₀)², then terminated."""
-
-    observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
-    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.s = self.np_random.uniform(-1, 1, 2).astype(np.float32)
-        return self.s, {}
-
-    def step(self, action):
-        r = -float((np.asarray(action)[0] - 0.5 * self.s[0]) ** 2)
-        return self.s, r, True, False, {}
 
 
 class Walk(gym.Env):

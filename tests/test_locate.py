@@ -4,7 +4,6 @@ import dataclasses
 import hashlib
 import http.server
 import json
-import os
 import socket
 import threading
 import time

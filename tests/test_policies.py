@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cabi_core.datasets.registry import get_spec
-from cabi_core.policies import MLPPolicy, PolicyFormatError, load_policy, save_policy
+from cabi_core.policies import PolicyFormatError, load_policy, save_policy
 
 
 def _write(path, meta, arrays):

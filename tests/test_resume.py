@@ -13,17 +13,14 @@ import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from cabi_core.agents import make_learner
 from cabi_core.checkpoint import load_checkpoint, save_checkpoint
-from cabi_core.evaluation import evaluate
-from cabi_core.mixing import MixedSampler
-from cabi_core.training import TrainConfig, train, train_offline
+from cabi_core.training import TrainConfig, train_offline
 from cabi_core.transitions import Transitions
+from tests.helpers import Bandit
 
 torch.set_num_threads(1)
 
@@ -33,21 +30,6 @@ TINY = {
     "iql": {"hidden_dim": 16, "actor_dropout": 0.1, "max_steps": 60, "reward_scaling": "return_range"},
 }
 
-
-class Bandit(gym.Env):
-    """One step: s ~ U[−1, 1]², reward −(a − 0.5 s₀)², then terminated."""
-
-    observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
-    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.s = self.np_random.uniform(-1, 1, 2).astype(np.float32)
-        return self.s, {}
-
-    def step(self, action):
-        r = -float((np.asarray(action)[0] - 0.5 * self.s[0]) ** 2)
-        return self.s, r, True, False, {}
 
 
 def data(n: int, seed: int) -> Transitions:
@@ -151,7 +133,8 @@ def test_atomic_write_keeps_previous_checkpoint(tmp_path, monkeypatch):
 
 def test_sigkill_and_restart(tmp_path):
     """A real subprocess killed with SIGKILL at a random moment after its first checkpoint."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    repo = str(Path(__file__).resolve().parents[1])  # the worker imports tests.helpers
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": repo}
     worker = [sys.executable, __file__]
     full = tmp_path / "full"
     subprocess.run([*worker, str(tmp_path / "full.pt"), str(full)], check=True, env=env, timeout=120)
