@@ -1,7 +1,10 @@
 """Updates per second of each base learner (batch 256, sampling from an η-mixed buffer included),
-on 1 thread, on 2 threads, and as two single-thread processes side by side.
+on 1 thread, on 2 threads, and as two single-thread processes side by side (the plain layouts);
+then, for learners with a stacked implementation, S seeds trained as one batched computation in
+one process on 2 threads, fp32 and bf16, as total seed-updates/s and the ratio against the best
+plain layout (issue 6's target: >= 3x).
 
-    .venv/bin/python benchmarks/learner_throughput.py [--seconds 4] [--learners td3_bc bcq iql]
+    .venv/bin/python benchmarks/learner_throughput.py [--seconds 4] [--learners td3_bc bcq iql] [--stack 5]
 
 Every measurement runs in a fresh subprocess (clean thread settings); the side-by-side pair starts
 measuring at the same wall-clock instant. Shapes default to hopper (obs 11, act 3); presets are
@@ -19,7 +22,7 @@ import time
 
 
 def worker(learner: str, threads: int, seconds: float, start_at: float, obs_dim: int, act_dim: int,
-           batch: int, preset: str | None) -> None:
+           batch: int, preset: str | None, stack: int = 0, precision: str = "fp32") -> None:
     import numpy as np
     import torch
 
@@ -35,26 +38,40 @@ def worker(learner: str, threads: int, seconds: float, start_at: float, obs_dim:
                            rng.standard_normal(n), rng.standard_normal((n, obs_dim)),
                            (rng.random(n) < 0.01).astype(np.float32))
 
-    real = buf(100_000)
-    agent = make_learner(learner, obs_dim, act_dim, preset, seed=0)
-    agent.prepare(real, episode_returns=np.array([0.0, 1000.0]))
-    sampler = MixedSampler(real, buf(50_000), eta=0.7, batch_size=batch, seed=0)
+    real, imagined = buf(100_000), buf(50_000)
+    seeds = range(max(stack, 1))
+    agents = [make_learner(learner, obs_dim, act_dim, preset, seed=s) for s in seeds]
+    for agent in agents:
+        agent.prepare(real, episode_returns=np.array([0.0, 1000.0]))
+    samplers = [MixedSampler(real, imagined, eta=0.7, batch_size=batch, seed=s) for s in seeds]
+    if stack:
+        from cabi_core.seed_training import STACKED
+
+        stacked = STACKED[learner](agents, [torch.Generator().manual_seed(s) for s in seeds], precision=precision)
+
+        def step() -> None:
+            stacked.update([s.sample() for s in samplers])
+    else:
+        def step() -> None:
+            agents[0].update(samplers[0].sample())
     for _ in range(3):  # warm-up
-        agent.update(sampler.sample())
+        step()
     while time.time() < start_at:
         time.sleep(0.005)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        agent.update(sampler.sample())
+        step()
         n += 1
     dt = time.perf_counter() - t0
     print(json.dumps({"learner": learner, "threads": threads, "updates": n, "seconds": dt,
-                      "updates_per_s": n / dt}))
+                      "updates_per_s": n * max(stack, 1) / dt}))
 
 
-def launch(args, learner: str, threads: int, start_at: float) -> subprocess.Popen:
+def launch(args, learner: str, threads: int, start_at: float, stack: int = 0,
+           precision: str = "fp32") -> subprocess.Popen:
     cmd = [sys.executable, __file__, "--worker", learner, str(threads), str(args.seconds), str(start_at),
-           "--obs-dim", str(args.obs_dim), "--act-dim", str(args.act_dim), "--batch", str(args.batch)]
+           "--obs-dim", str(args.obs_dim), "--act-dim", str(args.act_dim), "--batch", str(args.batch),
+           "--as-stack", str(stack), "--precision", precision]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
 
@@ -79,12 +96,18 @@ def main() -> None:
     ap.add_argument("--startup", type=float, default=8.0, help="seconds allowed for import + warm-up")
     ap.add_argument("--worker", nargs=4, metavar=("LEARNER", "THREADS", "SECONDS", "START_AT"))
     ap.add_argument("--preset")
+    ap.add_argument("--stack", type=int, default=5, help="seeds per stacked run (0: skip the stacked rows)")
+    ap.add_argument("--as-stack", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         name, threads, seconds, start_at = args.worker
         worker(name, int(threads), float(seconds), float(start_at), args.obs_dim, args.act_dim,
-               args.batch, args.preset)
+               args.batch, args.preset, args.as_stack, args.precision)
         return
+    from cabi_core.hardware import detect
+
+    print(f"hardware: {detect().summary()}")
 
     print(f"batch {args.batch}, obs {args.obs_dim}, act {args.act_dim}, eta 0.7, {args.seconds:g}s each; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
@@ -102,6 +125,26 @@ def main() -> None:
         each = " / ".join(f"{r:.1f}" for r in pair)
         print(f"{learner:8s} {row['threads_1']:10.1f} {row['threads_2']:10.1f} {each:>24s}; {sum(pair):7.1f}",
               flush=True)
+    from cabi_core.seed_training import stackable
+
+    best_plain = {r["learner"]: max(r["threads_1"], r["threads_2"], r["side_by_side_total"]) for r in results}
+    stacked_rows = [name for name in args.learners if stackable(name)] if args.stack else []
+    if stacked_rows:
+        print(f"\n{args.stack} seeds stacked per process: total seed-updates/s (x the best plain layout)")
+    for learner in stacked_rows:
+        row = {"learner": learner, "seeds": args.stack}
+        for precision in ("fp32", "bf16"):
+            rate = collect([launch(args, learner, 2, time.time() + args.startup, args.stack, precision)])[0]
+            start = time.time() + args.startup
+            pair = sum(collect([launch(args, learner, 1, start, args.stack, precision),
+                                launch(args, learner, 1, start, args.stack, precision)]))
+            row[precision], row[f"{precision}_pair"] = rate, pair
+            row[f"{precision}_ratio"], row[f"{precision}_pair_ratio"] = rate / best_plain[learner], pair / best_plain[learner]
+        next(r for r in results if r["learner"] == learner)["stacked"] = row
+        for precision in ("fp32", "bf16"):
+            print(f"{learner:8s} {precision}: one process x 2 threads {row[precision]:7.1f} "
+                  f"({row[precision + '_ratio']:.2f}x); two processes x 1 thread {row[precision + '_pair']:7.1f} "
+                  f"({row[precision + '_pair_ratio']:.2f}x)", flush=True)
     print(json.dumps({"updates_per_s": results}))
 
 

@@ -61,6 +61,20 @@ def global_rng_state() -> dict[str, Any]:
     }
 
 
+def seeded_rng_state(seed: int, torch_state: torch.Tensor) -> dict[str, Any]:
+    """What :func:`global_rng_state` holds right after ``training.seed_everything(seed)``, with
+    ``torch_state`` for torch's part, computed without touching the process's RNGs. A stacked
+    seed (which draws from its own generator) writes this, so its checkpoint is the one a
+    single-seed run would have written."""
+    version, internal, gauss = random.Random(seed).getstate()
+    legacy = np.random.RandomState(seed % 2**32).get_state()
+    return {
+        "torch": torch_state.clone(),
+        "python": [version, list(internal), gauss],
+        "numpy_legacy": [legacy[0], torch.from_numpy(legacy[1].astype(np.int64)), *legacy[2:]],
+    }
+
+
 def set_global_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     version, internal, gauss = state["python"]

@@ -167,6 +167,35 @@ def train(
     return TrainResult(step, True, evals, resumed_from, config.last_evals)
 
 
+def build_run(
+    base: str,
+    real: Transitions,
+    imagined: Transitions | None,
+    train_config: TrainConfig,
+    learner_config: str | Mapping[str, Any] | LearnerConfig | None = None,
+    episode_returns: np.ndarray | None = None,
+) -> tuple[Learner, MixedSampler]:
+    """A run's learner (initialised from its seed, preprocessing fitted on the real data) and
+    its η-mixed sampler: the one recipe both the single and the stacked-seed layout start from."""
+    from cabi_core.agents import resolve_config
+
+    cfg = resolve_config(base, learner_config)
+    if "max_steps" in type(cfg).model_fields:
+        cfg = cfg.model_copy(update={"max_steps": train_config.steps})
+    c = train_config
+    learner = make_learner(base, real.obs_dim, real.act_dim, cfg, seed=derive_seed(c.seed, 2))
+    learner.prepare(real, episode_returns)
+    sampler = MixedSampler(real, imagined, eta=c.eta, batch_size=c.batch_size, seed=derive_seed(c.seed, 3))
+    return learner, sampler
+
+
+def make_evaluator(env_factory: EnvFactory, episodes: int, normalizer: Normalizer | None) -> Evaluator:
+    def evaluator(policy, eval_seed: int) -> EvaluationResult:
+        return evaluate(policy, env_factory, episodes=episodes, seed=eval_seed, normalizer=normalizer)
+
+    return evaluator
+
+
 def train_offline(
     base: str,
     real: Transitions,
@@ -185,20 +214,9 @@ def train_offline(
 ) -> tuple[Learner, TrainResult]:
     """Build the learner (IQL's cosine schedule set to the run's length), fit its preprocessing
     on the real data, and train it on the η mix with seeded evaluations."""
-    from cabi_core.agents import resolve_config
-
-    cfg = resolve_config(base, learner_config)
-    if "max_steps" in type(cfg).model_fields:
-        cfg = cfg.model_copy(update={"max_steps": train_config.steps})
-    c = train_config
-    learner = make_learner(base, real.obs_dim, real.act_dim, cfg, seed=derive_seed(c.seed, 2))
-    learner.prepare(real, episode_returns)
-    sampler = MixedSampler(real, imagined, eta=c.eta, batch_size=c.batch_size, seed=derive_seed(c.seed, 3))
-
-    def evaluator(policy, eval_seed: int) -> EvaluationResult:
-        return evaluate(policy, env_factory, episodes=c.eval_episodes, seed=eval_seed, normalizer=normalizer)
-
-    result = train(learner, sampler, evaluator, c, checkpoint_path=checkpoint_path,
+    learner, sampler = build_run(base, real, imagined, train_config, learner_config, episode_returns)
+    evaluator = make_evaluator(env_factory, train_config.eval_episodes, normalizer)
+    result = train(learner, sampler, evaluator, train_config, checkpoint_path=checkpoint_path,
                    stop_after=stop_after, progress=progress, run_info=run_info, on_eval=on_eval)
     return learner, result
 

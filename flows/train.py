@@ -3,6 +3,13 @@
     python -m flows.train --task hopper-expert --base td3_bc --seed 0
     python -m flows.train --task door-human --base bcq --steps 200000 --seed 1
     python -m flows.train --task hopper-medium --base iql --imagined runs/x.zarr/imagination --eta 0.7 --seed 0
+    python -m flows.train --task hopper-expert --base td3_bc --seed 0 1 2 3 4 --threads 2   # seeds stacked
+
+Several seeds of a learner with a stacked implementation (TD3_BC) train together as one batched
+computation (``cabi_core/seed_training.py``); each seed still gets its own directory, checkpoint
+and results, exactly where its single-seed run would put them (``--layout single`` runs the seeds
+one after another instead). ``--precision auto`` (default) stays fp32 until the bf16 learner guard
+has passed; ``--precision bf16`` forces it where the CPU has bf16 units.
 
 η defaults to 1 (the plain learner) without --imagined and to the dataset's Table 7 value with
 it. Results go to ``<out>/<dataset>/<base>-<preset>-eta<η>-<steps>[-im<hash>]/seed<S>/``: results.json
@@ -19,7 +26,8 @@ from typing import Any
 
 from prefect import flow
 
-from tasks.train import train_agent_task
+from cabi_core.seed_training import stackable
+from tasks.train import train_agent_task, train_seeds_task
 
 BASES = ("td3_bc", "bcq", "iql")
 
@@ -28,7 +36,7 @@ BASES = ("td3_bc", "bcq", "iql")
 def train_flow(
     task: str,
     base: str,
-    seed: int,
+    seed: int | list[int],
     steps: int = 1_000_000,
     eta: float | None = None,
     imagined: str | None = None,
@@ -41,7 +49,28 @@ def train_flow(
     dataset_dir: str | None = None,
     dataset_file: str | None = None,
     progress: bool = True,
-) -> dict[str, Any]:
+    layout: str = "auto",
+    precision: str = "auto",
+) -> dict[str, Any] | list[dict[str, Any]]:
+    seeds = [seed] if isinstance(seed, int) else list(seed)
+    if layout not in ("auto", "single", "stacked"):
+        raise ValueError(f"layout must be auto, single or stacked, not {layout!r}")
+    if layout == "stacked" and not stackable(base):
+        raise ValueError(f"{base} has no stacked implementation yet; use --layout single")
+    if len(seeds) > 1 and layout != "single" and stackable(base):
+        return train_seeds_task(
+            task, base, seeds=seeds, steps=steps, eta=eta, imagined=imagined, preset=preset,
+            learner_overrides=learner_overrides, precision=precision, eval_every=eval_every,
+            eval_episodes=eval_episodes, last_evals=last_evals, out=out, dataset_dir=dataset_dir,
+            dataset_file=dataset_file, progress=progress,
+        )
+    results = [_single(task, base, s, steps, eta, imagined, preset, learner_overrides, eval_every, eval_episodes,
+                       last_evals, out, dataset_dir, dataset_file, progress) for s in seeds]
+    return results[0] if isinstance(seed, int) else results
+
+
+def _single(task, base, seed, steps, eta, imagined, preset, learner_overrides, eval_every, eval_episodes,
+            last_evals, out, dataset_dir, dataset_file, progress) -> dict[str, Any]:
     return train_agent_task(
         task, base, seed=seed, steps=steps, eta=eta, imagined=imagined, preset=preset,
         learner_overrides=learner_overrides, eval_every=eval_every, eval_episodes=eval_episodes,
@@ -66,7 +95,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert or door-human")
     p.add_argument("--base", required=True, choices=BASES)
-    p.add_argument("--seed", type=int, required=True)
+    p.add_argument("--seed", type=int, nargs="+", required=True, help="one seed, or several to train together")
+    p.add_argument("--layout", choices=("auto", "single", "stacked"), default="auto",
+                   help="several seeds: stacked in one computation (auto, where the learner has it) or one by one")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="stacked seeds' arithmetic (auto: fp32 until the bf16 guard passes)")
     p.add_argument("--steps", type=int, default=1_000_000)
     p.add_argument("--eta", type=float, help="real fraction of each batch (default: 1, or Table 7 with --imagined)")
     p.add_argument("--imagined", help="Zarr group of imagined transitions")
@@ -87,10 +120,10 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(a.threads)
     result = train_flow(
-        task=a.task, base=a.base, seed=a.seed, steps=a.steps, eta=a.eta, imagined=a.imagined,
+        task=a.task, base=a.base, seed=a.seed[0] if len(a.seed) == 1 else a.seed, steps=a.steps, eta=a.eta, imagined=a.imagined,
         preset=a.preset, learner_overrides=overrides or None, eval_every=a.eval_every,
         eval_episodes=a.eval_episodes, last_evals=a.last_evals, out=a.out, dataset_dir=a.dataset_dir,
-        dataset_file=a.dataset_file, progress=not a.no_progress,
+        dataset_file=a.dataset_file, progress=not a.no_progress, layout=a.layout, precision=a.precision,
     )
     print(json.dumps(result, indent=2, default=str))
     return 0

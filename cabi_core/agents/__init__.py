@@ -59,7 +59,10 @@ def resolve_config(
         base = config
     else:
         raise TypeError(f"config for {name} must be a preset name, dict or {config_cls.__name__}")
-    return base.model_copy(update=overrides) if overrides else base
+    if not overrides:
+        return base
+    # validated (model_copy(update=) would skip validation and keep e.g. lists for tuple fields)
+    return type(base).model_validate({**base.model_dump(), **overrides})
 
 
 def make_learner(

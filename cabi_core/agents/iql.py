@@ -25,17 +25,22 @@ than the expert to height and angles (per std of each feature), fell during the 
 decayed (rebuilt hopper-expert, seed 0, 100k steps: 32.8 at 10k, 1.7 at 60k, 21.7 at 100k); with
 normalised states the same run reached 93.6 at 80k and 114.3 at 100k. ``normalize_states=False``
 restores the official behaviour. The Adroit preset keeps raw states (official; not re-measured).
+
+:class:`IQLSeeds` is the same update for S seeds at once (``stacked.py``), reading and writing
+:class:`IQL`'s state format per seed; actor dropout (the Adroit preset) is not stacked yet.
 """
 
 from __future__ import annotations
 
 import copy
-from typing import ClassVar, Literal
+from typing import ClassVar, Literal, Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
 from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
+from cabi_core.agents.stacked import StackedMLP, from_members, member_adam_state, stack_adam_states, to_member
 
 EXP_ADV_MAX = 100.0
 
@@ -180,3 +185,140 @@ class IQL(Learner):
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs).mean
 
+
+
+class IQLSeeds:
+    """S IQL seeds trained together; see :class:`cabi_core.agents.td3_bc.TD3BCSeeds` for the
+    contract (same config and update count, per-seed state in the single learner's format).
+    IQL draws no random numbers in its update, so the generators only travel with the seeds."""
+
+    name: ClassVar[str] = "iql"
+
+    def __init__(self, learners: Sequence[IQL], generators: Sequence[torch.Generator],
+                 precision: str = "fp32") -> None:
+        first = learners[0]
+        if any(l.config != first.config or l.total_updates != first.total_updates for l in learners):
+            raise ValueError("seeds trained together need the same config and the same update count")
+        c = self.config = first.config
+        if c.actor_dropout > 0:
+            raise ValueError("stacked IQL has no actor dropout yet (the adroit preset); train those seeds singly")
+        self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
+        self.total_updates, self.generators = first.total_updates, list(generators)
+
+        def stack(attr: str) -> StackedMLP:
+            return StackedMLP.from_mlps([getattr(l, attr).net for l in learners])
+
+        self.actor, self.value = stack("actor"), stack("value")
+        self.log_std = nn.Parameter(from_members([l.actor.log_std.detach() for l in learners],
+                                                 torch.empty(len(learners), 1, 1)))  # (S, 1, act)
+        self.critic1, self.critic2 = stack("critic1"), stack("critic2")
+        self.critic1_target, self.critic2_target = stack("critic1_target"), stack("critic2_target")
+        # the single actor's parameter order: its own log_std first, then the network's
+        self.actor_opt = torch.optim.Adam([self.log_std, *self.actor.parameters()], lr=c.actor_lr)
+        self.value_opt = torch.optim.Adam(self.value.parameters(), lr=c.value_lr)
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()],
+                                           lr=c.critic_lr)
+        t_max = c.max_steps if c.actor_lr_schedule == "cosine" else 10**12
+        self.actor_sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, T_max=max(1, t_max))
+        for name in ("actor_opt", "value_opt", "critic_opt"):
+            stack_adam_states(getattr(self, name), [getattr(l, name).state_dict() for l in learners])
+        self.actor_sched.load_state_dict(first.actor_sched.state_dict())
+        self.obs_mean = torch.stack([l.obs_mean for l in learners])[:, None]
+        self.obs_std = torch.stack([l.obs_std for l in learners])[:, None]
+        self.reward_scale = torch.tensor([l.reward_scale for l in learners])[:, None]
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.generators)
+
+    def _net(self, net: StackedMLP, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            out = net(x)
+        return out.float()
+
+    def _q(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self._net(net, torch.cat([obs, act], dim=-1)).squeeze(-1)
+
+    def _policy(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        mean = torch.tanh(self._net(self.actor, obs))
+        std = self.log_std.clamp(self.config.log_std_min, self.config.log_std_max).exp()
+        return torch.distributions.Normal(mean, std.expand_as(mean))
+
+    def _stack(self, batches: Sequence[Batch]) -> Batch:
+        obs = torch.stack([b.observations for b in batches])
+        next_obs = torch.stack([b.next_observations for b in batches])
+        if self.config.normalize_states:
+            obs, next_obs = (obs - self.obs_mean) / self.obs_std, (next_obs - self.obs_mean) / self.obs_std
+        rewards = torch.stack([b.rewards for b in batches]) * self.reward_scale
+        return Batch(obs, torch.stack([b.actions for b in batches]), rewards, next_obs,
+                     torch.stack([b.terminals for b in batches]))
+
+    def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
+        """One IQL step for every seed (value → actor → critics); per-seed metrics of shape (S,)."""
+        c = self.config
+        if len(batches) != self.n_seeds:
+            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
+        b = self._stack(batches)
+        self.total_updates += 1
+        with torch.no_grad():
+            target_q = torch.min(self._q(self.critic1_target, b.observations, b.actions),
+                                 self._q(self.critic2_target, b.observations, b.actions))
+
+        v = self._net(self.value, b.observations).squeeze(-1)
+        diff = target_q - v
+        value_loss = (torch.where(diff > 0, c.expectile, 1.0 - c.expectile) * diff.pow(2)).mean(1)
+        self.value_opt.zero_grad(set_to_none=True)
+        value_loss.sum().backward()
+        self.value_opt.step()
+
+        with torch.no_grad():
+            adv = target_q - self._net(self.value, b.observations).squeeze(-1)
+            weights = torch.exp(adv * c.beta).clamp(max=EXP_ADV_MAX)
+        log_prob = self._policy(b.observations).log_prob(b.actions).sum(-1)
+        actor_loss = -(weights * log_prob).mean(1)
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.sum().backward()
+        self.actor_opt.step()
+        self.actor_sched.step()
+
+        with torch.no_grad():
+            next_v = self._net(self.value, b.next_observations).squeeze(-1)
+            td_target = b.rewards + c.discount * (1.0 - b.terminals) * next_v
+        q1 = self._q(self.critic1, b.observations, b.actions)
+        q2 = self._q(self.critic2, b.observations, b.actions)
+        critic_loss = ((q1 - td_target).pow(2) + (q2 - td_target).pow(2)).mean(1)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.sum().backward()
+        self.critic_opt.step()
+        soft_update(self.critic1_target, self.critic1, c.tau)
+        soft_update(self.critic2_target, self.critic2, c.tau)
+        return {"value_loss": value_loss.detach(), "actor_loss": actor_loss.detach(),
+                "critic_loss": critic_loss.detach(), "adv_mean": adv.mean(1), "q1": q1.detach().mean(1)}
+
+    @torch.no_grad()
+    def act(self, i: int, observations: np.ndarray) -> np.ndarray:
+        return self.member(i).act(observations)
+
+    def member_state(self, i: int) -> dict:
+        """Seed i's complete state in :meth:`IQL.state_dict`'s format."""
+        actor = {**self.actor.member_state(i, prefix="net."), "log_std": to_member(self.log_std.detach(), i)}
+        modules = {"actor": actor, **{name: getattr(self, name).member_state(i, prefix="net.")
+                                      for name in ("value", "critic1", "critic2", "critic1_target", "critic2_target")}}
+        return {
+            "name": self.name,
+            "config": self.config.model_dump(mode="json"),
+            "total_updates": self.total_updates,
+            "obs_mean": self.obs_mean[i, 0].clone(),
+            "obs_std": self.obs_std[i, 0].clone(),
+            "reward_scale": float(self.reward_scale[i, 0]),
+            "modules": modules,
+            "optimizers": {"actor_opt": member_adam_state(self.actor_opt, i),
+                           "value_opt": member_adam_state(self.value_opt, i),
+                           "critic_opt": member_adam_state(self.critic_opt, i),
+                           "actor_sched": self.actor_sched.state_dict()},
+        }
+
+    def member(self, i: int) -> IQL:
+        learner = IQL(self.obs_dim, self.act_dim, self.config)
+        learner.load_state_dict(self.member_state(i))
+        return learner

@@ -9,18 +9,25 @@ term covers the whole mixed batch, imagined rows included. Presets:
 
 - ``paper``     — the TD3+BC paper: 2 hidden layers × 256 (default).
 - ``cabi_code`` — the authors' CABI release: 3 hidden layers × 256.
+
+:class:`TD3BCSeeds` is the same update for S seeds at once (one batched matmul per layer, see
+``stacked.py``): each seed keeps its own networks, optimiser state, noise generator and sampler,
+and reads and writes :class:`TD3BC`'s own state format, so the unit of checkpointing stays one
+seed. In fp32 it computes what S separate :class:`TD3BC` runs compute, up to float rounding.
 """
 
 from __future__ import annotations
 
 import copy
-from typing import ClassVar
+from typing import ClassVar, Literal, Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
+from cabi_core.agents.stacked import StackedMLP, member_adam_state, stack_adam_states
 
 
 class TD3BCConfig(LearnerConfig):
@@ -121,3 +128,143 @@ class TD3BC(Learner):
 
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs)
+
+
+Precision = Literal["fp32", "bf16"]
+
+
+class TD3BCSeeds:
+    """S TD3_BC seeds trained together. Build it from S :class:`TD3BC` learners (fresh or loaded
+    from checkpoints, all at the same update count) and one torch Generator per seed, which
+    replaces the global RNG the single learner draws its target-policy noise from.
+
+    ``precision="bf16"`` runs the networks under CPU bfloat16 autocast (losses, optimiser and
+    weights stay float32): faster where the CPU has bf16 units, and a different result, so it is
+    a setting for the caller to choose after checking its guard.
+    """
+
+    name: ClassVar[str] = "td3_bc"
+
+    def __init__(self, learners: Sequence[TD3BC], generators: Sequence[torch.Generator],
+                 precision: Precision = "fp32") -> None:
+        first = learners[0]
+        if len(generators) != len(learners):
+            raise ValueError("one noise generator per seed is needed")
+        if any(l.config != first.config or l.total_updates != first.total_updates for l in learners):
+            raise ValueError("seeds trained together need the same config and the same update count")
+        c = self.config = first.config
+        self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
+        self.total_updates = first.total_updates
+        self.generators = list(generators)
+
+        def stack(attr: str) -> StackedMLP:
+            return StackedMLP.from_mlps([getattr(l, attr).net for l in learners])
+
+        self.actor, self.actor_target = stack("actor"), stack("actor_target")
+        self.critic1, self.critic2 = stack("critic1"), stack("critic2")
+        self.critic1_target, self.critic2_target = stack("critic1_target"), stack("critic2_target")
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()],
+                                           lr=c.critic_lr)
+        stack_adam_states(self.actor_opt, [l.actor_opt.state_dict() for l in learners])
+        stack_adam_states(self.critic_opt, [l.critic_opt.state_dict() for l in learners])
+        self.obs_mean = torch.stack([l.obs_mean for l in learners])[:, None]  # (S, 1, obs)
+        self.obs_std = torch.stack([l.obs_std for l in learners])[:, None]
+        self.reward_scale = torch.tensor([l.reward_scale for l in learners])[:, None]  # (S, 1)
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.generators)
+
+    def _pi(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            out = net(obs)
+        return self.config.max_action * torch.tanh(out.float())
+
+    def _q(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            out = net(torch.cat([obs, act], dim=-1))
+        return out.float().squeeze(-1)
+
+    def _stack(self, batches: Sequence[Batch]) -> Batch:
+        """Seed s's batch is batches[s]; states normalised with that seed's statistics."""
+        if len(batches) != self.n_seeds:
+            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
+        obs = torch.stack([b.observations for b in batches])
+        next_obs = torch.stack([b.next_observations for b in batches])
+        if self.config.normalize_states:
+            obs, next_obs = (obs - self.obs_mean) / self.obs_std, (next_obs - self.obs_mean) / self.obs_std
+        rewards = torch.stack([b.rewards for b in batches]) * self.reward_scale
+        return Batch(obs, torch.stack([b.actions for b in batches]), rewards, next_obs, torch.stack([b.terminals for b in batches]))
+
+    def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
+        """One TD3_BC step for every seed; metrics are per-seed tensors of shape (S,).
+
+        Every loss is a per-seed mean over the batch, summed over seeds, so each seed's gradient is
+        exactly its own loss's gradient (the seeds share no parameters).
+        """
+        c = self.config
+        b = self._stack(batches)
+        self.total_updates += 1
+
+        with torch.no_grad():
+            shape = b.actions.shape[1:]
+            noise = torch.stack([torch.randn(shape, generator=g) for g in self.generators])
+            noise = (noise * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
+            next_act = (self._pi(self.actor_target, b.next_observations) + noise).clamp(-c.max_action, c.max_action)
+            target_q = torch.min(self._q(self.critic1_target, b.next_observations, next_act),
+                                 self._q(self.critic2_target, b.next_observations, next_act))
+            target_q = b.rewards + c.discount * (1.0 - b.terminals) * target_q
+        q1 = self._q(self.critic1, b.observations, b.actions)
+        q2 = self._q(self.critic2, b.observations, b.actions)
+        critic_loss = (q1 - target_q).pow(2).mean(1) + (q2 - target_q).pow(2).mean(1)  # (S,)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.sum().backward()
+        self.critic_opt.step()
+        metrics = {"critic_loss": critic_loss.detach(), "q1": q1.detach().mean(1)}
+
+        if self.total_updates % c.policy_freq == 0:
+            pi = self._pi(self.actor, b.observations)
+            q = self._q(self.critic1, b.observations, pi)
+            lmbda = c.alpha / q.abs().mean(1).detach()  # (S,)
+            bc_loss = (pi - b.actions).pow(2).mean((1, 2))
+            actor_loss = -lmbda * q.mean(1) + bc_loss
+            actor_params = list(self.actor.parameters())
+            # gradients for the actor only: the critic's weight gradients would be thrown away
+            grads = torch.autograd.grad(actor_loss.sum(), actor_params)
+            for p, g in zip(actor_params, grads):
+                p.grad = g
+            self.actor_opt.step()
+            for target, source in ((self.critic1_target, self.critic1), (self.critic2_target, self.critic2),
+                                   (self.actor_target, self.actor)):
+                soft_update(target, source, c.tau)
+            metrics.update(actor_loss=actor_loss.detach(), bc_loss=bc_loss.detach())
+        return metrics
+
+    @torch.no_grad()
+    def act(self, i: int, observations: np.ndarray) -> np.ndarray:
+        """Seed i's evaluation policy on raw environment observations (as :meth:`TD3BC.act`)."""
+        return self.member(i).act(observations)
+
+    def member_state(self, i: int) -> dict:
+        """Seed i's complete state in :meth:`TD3BC.state_dict`'s format."""
+        c = self.config
+        return {
+            "name": self.name,
+            "config": c.model_dump(mode="json"),
+            "total_updates": self.total_updates,
+            "obs_mean": self.obs_mean[i, 0].clone(),
+            "obs_std": self.obs_std[i, 0].clone(),
+            "reward_scale": float(self.reward_scale[i, 0]),
+            "modules": {name: getattr(self, name).member_state(i, prefix="net.")
+                        for name in ("actor", "actor_target", "critic1", "critic2", "critic1_target",
+                                     "critic2_target")},
+            "optimizers": {"actor_opt": member_adam_state(self.actor_opt, i),
+                           "critic_opt": member_adam_state(self.critic_opt, i)},
+        }
+
+    def member(self, i: int) -> TD3BC:
+        """Seed i as a stand-alone :class:`TD3BC` (a copy: updating it does not touch the stack)."""
+        learner = TD3BC(self.obs_dim, self.act_dim, self.config)
+        learner.load_state_dict(self.member_state(i))
+        return learner

@@ -1,0 +1,115 @@
+"""Several seeds' networks as one batched computation, in the single learner's own format.
+
+A :class:`StackedMLP` holds S independent copies of one ``base.mlp`` (same widths, each seed its
+own weights) and evaluates them with one batched matmul per layer: x (S, B, in) → (S, B, out).
+Weights are stored (S, in, out) so that ``baddbmm`` needs no transpose (measured ~1.4× faster
+than (S, out, in) on these CPUs).
+
+Nothing here owns a format of its own: :meth:`StackedMLP.from_mlps` stacks ordinary
+``nn.Sequential`` networks and :meth:`StackedMLP.member_state` gives seed i's back as the
+``nn.Sequential`` state dict, and :func:`member_adam_state` / :func:`stack_adam_states` do the
+same for Adam. So a seed trained in a stack checkpoints exactly as a single-seed learner does,
+and either layout can continue the other's checkpoint. The parameter order of a stack is the
+order of the single network's ``parameters()`` (w0, b0, w1, b1, …), which is what lets optimiser
+states be sliced by index. Adam is element-wise, so one Adam over the stacked tensors is S
+independent Adams.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import torch
+from torch import nn
+
+
+class StackedMLP(nn.Module):
+    """S copies of a Linear → ReLU → … → Linear network; dropout is not supported here."""
+
+    def __init__(self, weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor], keys: Sequence[str]) -> None:
+        super().__init__()
+        self.keys = list(keys)  # the Linear layers' names inside the nn.Sequential ("0", "2", …)
+        self.params = nn.ParameterList()
+        for w, b in zip(weights, biases):
+            self.params.append(nn.Parameter(w.detach().clone().contiguous()))  # (S, in, out)
+            self.params.append(nn.Parameter(b.detach().clone().contiguous()))  # (S, 1, out)
+
+    @classmethod
+    def from_mlps(cls, mlps: Sequence[nn.Sequential]) -> "StackedMLP":
+        for m in mlps:
+            bad = [type(layer).__name__ for layer in m if not isinstance(layer, (nn.Linear, nn.ReLU))]
+            if bad:
+                raise ValueError(f"a StackedMLP holds Linear/ReLU networks only, found {sorted(set(bad))}")
+        keys = [name for name, layer in mlps[0].named_children() if isinstance(layer, nn.Linear)]
+        layers = [[getattr(m, k) for k in keys] for m in mlps]
+        weights = [torch.stack([seed[j].weight.detach().t() for seed in layers]) for j in range(len(keys))]
+        biases = [torch.stack([seed[j].bias.detach()[None] for seed in layers]) for j in range(len(keys))]
+        return cls(weights, biases, keys)
+
+    @property
+    def n_seeds(self) -> int:
+        return self.params[0].shape[0]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n = len(self.keys)
+        for j in range(n):
+            x = torch.baddbmm(self.params[2 * j + 1], x, self.params[2 * j])
+            if j < n - 1:
+                x = torch.relu(x)
+        return x
+
+    def member_state(self, i: int, prefix: str = "") -> dict[str, torch.Tensor]:
+        """Seed i's weights as the state dict of the original ``nn.Sequential`` (under ``prefix``)."""
+        out = {}
+        for j, k in enumerate(self.keys):
+            out[f"{prefix}{k}.weight"] = self.params[2 * j][i].t().contiguous().clone()
+            out[f"{prefix}{k}.bias"] = self.params[2 * j + 1][i, 0].clone()
+        return out
+
+
+def to_member(stacked: torch.Tensor, i: int) -> torch.Tensor:
+    """Seed i's slice of a stacked tensor in the single network's layout (see :class:`StackedMLP`)."""
+    if stacked.ndim == 3 and stacked.shape[1] == 1:  # bias (S, 1, out) → (out,)
+        return stacked[i, 0].clone()
+    if stacked.ndim == 3:  # weight (S, in, out) → (out, in)
+        return stacked[i].t().contiguous().clone()
+    return stacked[i].clone()  # (S, d) → (d,): plain per-seed vectors
+
+
+def from_members(tensors: Sequence[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+    """Stack single-layout tensors into the layout of ``like`` (the inverse of :func:`to_member`)."""
+    if like.ndim == 3 and like.shape[1] == 1:
+        return torch.stack([t[None] for t in tensors])
+    if like.ndim == 3:
+        return torch.stack([t.t() for t in tensors]).contiguous()
+    return torch.stack(list(tensors))
+
+
+def member_adam_state(opt: torch.optim.Optimizer, i: int) -> dict[str, Any]:
+    """Seed i's share of an Adam over stacked parameters, as the single learner's Adam state dict."""
+    full = opt.state_dict()
+    state = {
+        idx: {k: (to_member(v, i) if k != "step" else v.clone()) for k, v in s.items()}
+        for idx, s in full["state"].items()
+    }
+    return {"state": state, "param_groups": full["param_groups"]}
+
+
+def stack_adam_states(opt: torch.optim.Optimizer, states: Sequence[dict[str, Any]]) -> None:
+    """Load S single-learner Adam states into ``opt`` (an Adam over the stacked parameters)."""
+    params = [p for g in opt.param_groups for p in g["params"]]
+    first = states[0]
+    if any(s["param_groups"] != first["param_groups"] for s in states):
+        raise ValueError("the seeds' optimiser settings differ; they cannot share one stacked optimiser")
+    steps = {int(s["state"][idx]["step"]) for s in states for idx in s["state"]}
+    if len(steps) > 1:
+        raise ValueError(f"the seeds' optimisers are at different steps {sorted(steps)}")
+    merged: dict[int, dict[str, torch.Tensor]] = {}
+    for idx in first["state"]:
+        like = params[int(idx)]
+        merged[int(idx)] = {
+            k: (first["state"][idx][k].clone() if k == "step"
+                else from_members([s["state"][idx][k] for s in states], like))
+            for k in first["state"][idx]
+        }
+    opt.load_state_dict({"state": merged, "param_groups": first["param_groups"]})

@@ -1,0 +1,152 @@
+"""Seeds trained together as one stacked computation (``cabi_core/seed_training.py``).
+
+What must hold: in fp32 a stacked seed computes what the same seed's single run computes (up to
+float rounding, from the same initial weights, batches and noise); each seed's checkpoint is the
+single run's own format, so either layout continues it; a stacked run stopped and resumed ends
+bitwise equal to an uninterrupted one, also when the kill fell between two seeds' checkpoint
+writes; and bad combinations are refused before any work.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cabi_core.agents import make_learner
+from cabi_core.agents.base import Batch
+from cabi_core.agents.td3_bc import TD3BCSeeds
+from cabi_core.checkpoint import load_checkpoint
+from cabi_core.seed_training import train_offline_seeds
+from cabi_core.training import TrainConfig, train_offline
+from tests.helpers import Bandit
+from tests.test_resume import IMAGINED, REAL, weights
+
+torch.set_num_threads(1)
+
+SMALL = {"hidden_dim": 32}
+CFG = TrainConfig(steps=60, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3, last_evals=2)
+SEEDS = [3, 4, 5]
+
+
+def stacked(tmp_path, steps=60, stop_after=None, seeds=SEEDS, precision="fp32"):
+    paths = [tmp_path / f"seed{s}.pt" for s in seeds]
+    stack, results = train_offline_seeds(
+        "td3_bc", REAL, seeds, env_factory=Bandit, train_config=CFG.model_copy(update={"steps": steps}),
+        learner_config=SMALL, imagined=IMAGINED, normalizer=lambda r: 100 * (r + 1),
+        checkpoint_paths=paths, precision=precision, stop_after=stop_after, progress=False)
+    return stack, results, paths
+
+
+def single(seed, ckpt=None, steps=60):
+    return train_offline("td3_bc", REAL, env_factory=Bandit, train_config=CFG.model_copy(update={"steps": steps, "seed": seed}),
+                         learner_config=SMALL, imagined=IMAGINED, normalizer=lambda r: 100 * (r + 1),
+                         checkpoint_path=ckpt, progress=False)
+
+
+def max_gap(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    assert a.keys() == b.keys()
+    return max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+
+
+def test_stacked_update_matches_separate_learners():
+    rng = np.random.default_rng(0)
+    learners = [make_learner("td3_bc", 2, 1, SMALL, seed=s) for s in range(3)]
+    for learner in learners:
+        learner.prepare(REAL)
+    stack = TD3BCSeeds(learners, [torch.Generator().manual_seed(10 + s) for s in range(3)])
+    idx = [[rng.integers(0, len(REAL), 64) for _ in range(3)] for _ in range(25)]
+    for step in idx:
+        stack.update([Batch.from_transitions(REAL.take(i)) for i in step])
+    for s, learner in enumerate(learners):
+        torch.manual_seed(10 + s)  # the single learner draws its noise from the global RNG
+        for step in idx:
+            learner.update(Batch.from_transitions(REAL.take(step[s])))
+        assert max_gap(weights(stack.member(s)), weights(learner)) < 1e-5
+        assert stack.member(s).total_updates == learner.total_updates == 25
+    # and the seeds really differ from each other (each its own init, batches and noise)
+    assert max_gap(weights(stack.member(0)), weights(stack.member(1))) > 0.05
+
+
+def test_stacked_seeds_match_single_runs_and_checkpoint_in_their_format(tmp_path):
+    stack, results, paths = stacked(tmp_path)
+    for i, seed in enumerate(SEEDS):
+        alone, alone_res = single(seed)
+        assert max_gap(weights(stack.member(i)), weights(alone)) < 1e-4
+        assert [e["step"] for e in results[i].evals] == [e["step"] for e in alone_res.evals] == [20, 40, 60]
+        assert np.allclose([e["score"] for e in results[i].evals], [e["score"] for e in alone_res.evals], atol=1e-3)
+        state = load_checkpoint(paths[i])
+        assert state["step"] == 60 and state["learner"]["name"] == "td3_bc"
+        assert state["run"]["train"]["seed"] == seed
+
+
+def test_single_run_continues_a_stacked_seed(tmp_path):
+    _, _, paths = stacked(tmp_path, stop_after=20)
+    assert load_checkpoint(paths[1])["step"] == 20
+    continued, res = single(SEEDS[1], ckpt=paths[1])
+    assert res.resumed_from == 20 and res.completed
+    alone, _ = single(SEEDS[1])
+    assert max_gap(weights(continued), weights(alone)) < 1e-4
+
+
+def test_stop_and_resume_is_bitwise_identical(tmp_path):
+    full, full_res, _ = stacked(tmp_path / "full")
+    part, part_res, _ = stacked(tmp_path / "part", stop_after=20)
+    assert not part_res[0].completed and part_res[0].steps == 20
+    resumed, res, _ = stacked(tmp_path / "part")
+    assert res[0].resumed_from == 20
+    for i in range(len(SEEDS)):
+        assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0
+        assert res[i].evals == full_res[i].evals
+
+
+def test_kill_between_seed_writes_resumes_from_the_common_step(tmp_path):
+    """Seed 0 has step 40 written, the others still 20: all restart from 20 and end equal."""
+    full, full_res, _ = stacked(tmp_path / "full")
+    _, _, paths = stacked(tmp_path / "part", stop_after=40)
+    for p in paths[1:]:  # undo the later seeds' step-40 write, as a kill before them would
+        p.with_name(p.name + ".prev").replace(p)
+    assert load_checkpoint(paths[0])["step"] == 40 and load_checkpoint(paths[1])["step"] == 20
+    resumed, res, _ = stacked(tmp_path / "part")
+    assert res[0].resumed_from == 20
+    for i in range(len(SEEDS)):
+        assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0
+
+
+def test_bf16_is_a_different_but_sane_computation(tmp_path):
+    stack, results, _ = stacked(tmp_path, precision="bf16")
+    ref, _, _ = stacked(tmp_path / "fp32")
+    gap = max_gap(weights(stack.member(0)), weights(ref.member(0)))
+    assert 0.0 < gap < 0.5
+    assert all(np.isfinite(e["score"]) for r in results for e in r.evals)
+
+
+def test_refuses_what_cannot_be_stacked(tmp_path):
+    with pytest.raises(ValueError, match="must differ"):
+        stacked(tmp_path, seeds=[1, 1])
+    with pytest.raises(ValueError, match="no stacked implementation"):
+        train_offline_seeds("bcq", REAL, [0, 1], env_factory=Bandit, train_config=CFG,
+                            learner_config={"vae_hidden": (8, 8)}, imagined=IMAGINED)
+    learners = [make_learner("td3_bc", 2, 1, SMALL, seed=0), make_learner("td3_bc", 2, 1, {"hidden_dim": 16}, seed=1)]
+    with pytest.raises(ValueError, match="same config"):
+        TD3BCSeeds(learners, [torch.Generator(), torch.Generator()])
+
+
+def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
+    cfg = {"hidden_dim": 16, "max_steps": 40, "reward_scaling": "return_range"}
+    common = dict(env_factory=Bandit, learner_config=cfg, imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
+                  normalizer=lambda r: 100 * (r + 1), progress=False)
+    tc = CFG.model_copy(update={"steps": 40})
+    paths = [tmp_path / f"iql{s}.pt" for s in SEEDS]
+    full, full_res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, **common)
+    for i, seed in enumerate(SEEDS):
+        alone, alone_res = train_offline("iql", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)
+        assert max_gap(weights(full.member(i)), weights(alone)) < 1e-4
+        assert alone.actor_opt.param_groups[0]["lr"] == pytest.approx(full.actor_opt.param_groups[0]["lr"])
+    train_offline_seeds("iql", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, stop_after=20, **common)
+    resumed, res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, **common)
+    assert res[0].resumed_from == 20
+    for i in range(len(SEEDS)):
+        assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0
+    with pytest.raises(ValueError, match="dropout"):
+        train_offline_seeds("iql", REAL, [0, 1], train_config=tc, **{**common, "learner_config": "adroit"})
