@@ -1,6 +1,7 @@
 """Ensemble training throughput at the paper's size, with an accuracy guard.
 
     python benchmarks/ensemble_throughput.py [--threads 2] [--steps 400] [--repeats 3]
+    python benchmarks/ensemble_throughput.py --guard-data hopper-medium.hdf5 [--guard-epochs 20]
 
 Compares four ways to run one training step of a 7 x (4 x 400) Swish ensemble on a batch of 256
 per member, hopper-sized (11 + 3 inputs, 11 + 1 outputs):
@@ -13,6 +14,11 @@ It prints the median samples/s of each (samples = members x batch), the ratio ag
 loop / fp32, and the hold-out MSE after the same number of steps from the same initial weights
 on the same batches, so a speed-up is never bought with accuracy. The data come from a fixed
 random nonlinear teacher system of hopper's size (no dataset download needed).
+
+``--guard-data FILE`` adds the guard on real data: the real ``fit_dynamics`` at the paper's size on
+that D4RL-layout file (e.g. a rebuilt hopper-medium), forward direction, for ``--guard-epochs``
+epochs in fp32 and in bf16 from the same seed, and the elites' mean best hold-out MSE of each
+(issue 6: bf16 within 2 % of fp32).
 """
 
 from __future__ import annotations
@@ -78,7 +84,13 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="training steps for the accuracy guard")
     parser.add_argument("--timed-steps", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--guard-data", help="D4RL-layout HDF5 file for the real-data accuracy guard")
+    parser.add_argument("--guard-epochs", type=int, default=20)
     args = parser.parse_args()
+    if args.guard_data:
+        torch.set_num_threads(args.threads)
+        real_data_guard(args.guard_data, args.guard_epochs)
+        return
     torch.set_num_threads(args.threads)
     cfg = DynamicsConfig()
     e, b = cfg.ensemble_size, cfg.batch_size
@@ -126,6 +138,27 @@ def main() -> None:
               f"{r['samples_per_s'] / base['samples_per_s']:>13.2f}{r['holdout_mse']:>20.5f}"
               f"{(r['holdout_mse'] / fp32_ref - 1) * 100:>+8.1f}%")
     print(json.dumps({"threads": args.threads, "results": results}))
+
+
+def real_data_guard(path: str, epochs: int) -> None:
+    from cabi_core.datasets.d4rl import qlearning_transitions, read_d4rl_file
+    from cabi_core.dynamics import fit_dynamics
+
+    data = qlearning_transitions(read_d4rl_file(path))
+    out = {}
+    for precision in ("fp32", "bf16"):
+        cfg = DynamicsConfig(epochs=epochs, precision=precision)
+        _, report = fit_dynamics(data, "forward", cfg, seed=0)
+        elite_mse = sum(report.best_holdout_mse[m] for m in report.elites) / len(report.elites)
+        out[precision] = {"elite_holdout_mse": elite_mse, "seconds": report.seconds,
+                          "samples_per_s": report.samples_per_second}
+        print(f"{precision}: {len(data):,} rows, {epochs} epochs, elites' hold-out MSE {elite_mse:.5f}, "
+              f"{report.seconds:.0f} s ({report.samples_per_second:,.0f} samples/s)", flush=True)
+    gap = out["bf16"]["elite_holdout_mse"] / out["fp32"]["elite_holdout_mse"] - 1
+    speed = out["bf16"]["samples_per_s"] / out["fp32"]["samples_per_s"]
+    print(f"bf16 vs fp32: hold-out MSE {gap * 100:+.2f} % (guard: within 2 %: {'pass' if abs(gap) <= 0.02 else 'FAIL'}), "
+          f"speed {speed:.2f}x")
+    print(json.dumps({"guard_data": path, "epochs": epochs, "results": out, "mse_gap": gap, "speedup": speed}))
 
 
 def _cpu_has(*flags: str) -> bool:

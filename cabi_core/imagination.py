@@ -87,6 +87,14 @@ class ImaginationConfig(BaseModel):
             self.method, ("forward", "backward")
         )
 
+    @property
+    def model_directions(self) -> tuple[str, ...]:
+        """Directions a cell fits a dynamics ensemble and a CVAE for: the rollout directions,
+        and both for CABI's double check."""
+        if self.method == "cabi":
+            return ("forward", "backward")
+        return self.directions
+
     def kept_per_step(self) -> int:
         return int(round(self.rollout_batch * self.keep_percent / 100.0))
 

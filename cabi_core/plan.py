@@ -78,6 +78,11 @@ def cell_store(root: str, task: str, seed: int) -> str:
     return join(root, safe_name(task), f"seed{int(seed)}.zarr")
 
 
+def cell_id(cell: Any) -> str:
+    """A cell's name in its store's ``results/`` (a digest of its resolved config)."""
+    return digest(cell.model_dump(mode="json"), length=12)
+
+
 def stage_ref(stage: str, store: str, config: Any, inputs: dict[str, str] | None = None) -> StageRef:
     """The reference of ``stage`` (e.g. 'dynamics-forward') with ``config`` and input tokens."""
     family = stage.split("-")[0]

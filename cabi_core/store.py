@@ -150,6 +150,7 @@ def provenance(**extra: Any) -> dict[str, Any]:
     import torch
 
     import cabi_core
+    from cabi_core.hardware import detect
 
     info = {
         "cabi_version": cabi_core.__version__,
@@ -160,6 +161,7 @@ def provenance(**extra: Any) -> dict[str, Any]:
         "zarr": zarr.__version__,
         "host": socket.gethostname(),
         "torch_threads": torch.get_num_threads(),
+        "hardware": detect().to_dict(),  # which fast paths this CPU allows (cabi_core.hardware)
     }
     info.update(extra)
     return _jsonable(info)

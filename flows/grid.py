@@ -173,8 +173,7 @@ def _dispatch(cell: CellConfig, root: str, params: GridParams) -> dict[str, Any]
     from prefect.deployments import run_deployment
 
     from cabi_core import store
-    from cabi_core.plan import cell_store
-    from flows.single import cell_id
+    from cabi_core.plan import cell_id, cell_store
 
     run = run_deployment(name=params.cell_deployment, timeout=None, as_subflow=True,
                          parameters={"cell": cell.model_dump(mode="json"), "root": root,
@@ -262,6 +261,31 @@ def _data_uri(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode()
 
 
+def print_plan(params: GridParams) -> int:
+    """The ``--plan`` dry run: no server, no stage; rates cached under the root."""
+    from cabi_core.estimate import hours, plan
+    from cabi_core.report import cell_results
+    from flows.single import default_root
+
+    root = params.root or default_root()
+    done = set(cell_results(root)["cell_id"]) if Path(root).is_dir() else set()
+    slots = params.parallelism or (os.cpu_count() or 1)
+    result = plan(params.cells(), parallelism=slots, dataset_dir=params.dataset_dir,
+                  cache=Path(root) / "estimates" / "rates.json", done=done)
+    frame = pd.DataFrame([{"cell": e.label, "rows": e.rows, **{k: v / 60 for k, v in e.stages.items()},
+                           "total_h": e.seconds / 3600, "status": "done" if e.done else "to run"}
+                          for e in result["cells"]])
+    with pd.option_context("display.width", 200, "display.max_columns", 30, "display.max_rows", 500):
+        print("minutes per stage (upper bounds: early stopping and short episodes only shorten them)")
+        print(frame.round(2).to_string(index=False))
+    print(f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done; "
+          f"{hours(result['cpu_seconds'])} of cell time; {slots} cells at a time → about "
+          f"{hours(result['wall_seconds'])} wall on {result['hardware']['cpu']}")
+    print(json.dumps({"cells": len(result["cells"]), "cpu_seconds": result["cpu_seconds"],
+                      "wall_seconds": result["wall_seconds"], "parallelism": slots}))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.grid", description=__doc__.split("\n\n")[0])
     p.add_argument("--datasets", nargs="+", default=["paper"])
@@ -275,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset-dir")
     p.add_argument("--parallelism", type=int)
     p.add_argument("--mode", choices=["inline", "dispatch"], default="inline")
+    p.add_argument("--plan", action="store_true",
+                   help="dry run: print each cell's estimated time and the grid's, from rates measured here")
     a = p.parse_args(argv)
     try:
         params = GridParams(datasets=a.datasets, seeds=a.seeds, base=a.base, methods=a.methods,
@@ -286,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    if a.plan:
+        return print_plan(params)
     out = grid_flow(**params.model_dump())
     print(json.dumps({"cells": out["cells"], "root": out["root"], "table": out["table"]}))
     return 0

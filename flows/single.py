@@ -28,7 +28,7 @@ from pydantic import ValidationError
 from cabi_core import store
 from cabi_core.lease import stage_lease
 from cabi_core.config import METHODS_HELP, CellConfig, CellRequest
-from cabi_core.plan import StageRef, cell_store, data_store, digest, stage_ref
+from cabi_core.plan import StageRef, cell_id, cell_store, data_store, stage_ref
 from tasks.cell import (dataset_fingerprint, evaluate_task, fit_cvae_task, fit_dynamics_task,
                         imagine_task, import_dataset_task, select_elites_task, train_agent_task)
 from tasks.reporting import artifact_key
@@ -64,12 +64,7 @@ def _cell_run_name() -> str:
 
 
 def _directions(cfg: CellConfig) -> list[str]:
-    if cfg.imagination is None:
-        return []
-    dirs = set(cfg.imagination.directions)
-    if cfg.imagination.method == "cabi":
-        dirs |= {"forward", "backward"}
-    return [d for d in ("forward", "backward") if d in dirs]
+    return list(cfg.imagination.model_directions) if cfg.imagination is not None else []
 
 
 def _max_action(task: str) -> list[float]:
@@ -145,10 +140,6 @@ def run_committed(stage_task, ref: StageRef, *args: Any) -> Committed:
     if token is None:
         raise RuntimeError(f"stage {ref.stage} finished but {ref.store}/{ref.group} is not committed")
     return Committed(ref, token)
-
-
-def cell_id(cfg: CellConfig) -> str:
-    return digest(cfg.model_dump(mode="json"), length=12)
 
 
 def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -> dict[str, Any]:

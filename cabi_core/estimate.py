@@ -1,0 +1,249 @@
+"""How long a cell and a grid will take here: stage budgets × rates measured on this machine.
+
+A cell's cost is fixed by its config and its dataset's size, so it can be priced before anything
+runs. Each stage's budget is counted in the unit its code loops over — ensemble steps
+(epochs × ⌈train rows / batch⌉), CVAE steps (the ``max_steps`` bound), imagination rounds (the
+rounds the FIFO keeps), learner updates, and environment steps for the evaluations (every
+episode at full length) — and priced with rates measured by running the real code briefly
+(:func:`calibrate`: one ensemble epoch on synthetic rows of the task's shape, 30 CVAE steps, one
+rollout step per direction at the configured rollout batch, 30 learner updates, 300 env steps
+with the learner's policy). Early stopping and early episode ends only make a stage shorter, so the
+estimate is an upper bound on work at the measured speed.
+
+Rates are measured per (shape, stage config, threads, CPU) and cached in a JSON file, so a second
+plan of the same grid is instant. Dataset sizes come from the file when it can be found, else
+from D4RL's published sizes (``APPROX_ROWS``, from ``d4rl-notes.md``; human sets approximate).
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import torch
+
+from cabi_core.config import CellConfig
+from cabi_core.hardware import detect
+from cabi_core.plan import cell_id, digest
+
+# Transitions after D4RL's qlearning_dataset step (d4rl-notes.md §3, §5); human sets: demo rows.
+APPROX_ROWS: dict[str, int] = {
+    "halfcheetah-medium-replay": 100_899, "hopper-medium-replay": 200_918,
+    "walker2d-medium-replay": 100_929, "hopper-medium-expert": 1_199_953,
+    "halfcheetah-medium-expert": 2_000_000, "walker2d-medium-expert": 2_000_000,
+    "pen-human": 5_000, "door-human": 6_703, "hammer-human": 11_000, "relocate-human": 10_000,
+    "pen-cloned": 500_000, "pen-expert": 500_000,
+}
+DEFAULT_ROWS = 1_000_000
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Measured speeds of one cell configuration's stages (per second, one process)."""
+
+    ensemble_steps: float
+    cvae_steps: float
+    imagination_step_s: float  # seconds per rollout step of one direction (rollout_batch start states)
+    learner_updates: float
+    env_steps: float  # environment steps with the learner's policy acting
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+@dataclass
+class CellEstimate:
+    label: str
+    rows: int
+    rows_source: str
+    stages: dict[str, float]  # stage → seconds
+    done: bool = False
+
+    @property
+    def seconds(self) -> float:
+        return 0.0 if self.done else sum(self.stages.values())
+
+
+def dataset_rows(task: str, dataset_dir: str | None = None) -> tuple[int, str]:
+    """(transitions, where the number comes from) without loading the data."""
+    from cabi_core.datasets.registry import get_spec
+
+    spec = get_spec(task)
+    if spec.domain == "toy":
+        return 10_000, "generated"
+    if dataset_dir:
+        try:
+            import h5py
+
+            from cabi_core.datasets.locate import locate
+
+            path = locate(spec, dataset_dir=dataset_dir, download=False, progress=False).path
+            with h5py.File(path, "r") as f:
+                if "rewards" in f:
+                    return int(f["rewards"].shape[0]), f"file {path}"
+        except Exception:  # noqa: BLE001 - any failure falls back to the published size
+            pass
+    return APPROX_ROWS.get(spec.name, DEFAULT_ROWS), "D4RL size"
+
+
+def stage_seconds(cfg: CellConfig, rows: int, rates: Rates) -> dict[str, float]:
+    """Each stage's budget divided by its measured rate."""
+    from cabi_core.datasets.registry import get_spec
+    from cabi_core.dynamics import holdout_size
+
+    spec = get_spec(cfg.task)
+    out: dict[str, float] = {}
+    if cfg.imagination is not None:
+        im = cfg.imagination
+        steps = cfg.dynamics.epochs * math.ceil((rows - holdout_size(rows, cfg.dynamics)) / cfg.dynamics.batch_size)
+        for d in im.model_directions:
+            out[f"fit-dynamics-{d}"] = steps / rates.ensemble_steps
+            out[f"fit-cvae-{d}"] = cfg.cvae.max_steps / rates.cvae_steps
+        steps_per_round = sum({"forward": im.forward_horizon, "backward": im.backward_horizon}[d]
+                              for d in im.directions)
+        out["imagine"] = im.effective_rounds() * steps_per_round * rates.imagination_step_s
+    t = cfg.train
+    evals = math.ceil(t.steps / t.eval_every)
+    out["train-agent"] = t.steps / rates.learner_updates + evals * t.eval_episodes * spec.horizon / rates.env_steps
+    out["evaluate"] = t.final_eval_episodes * spec.horizon / rates.env_steps
+    return out
+
+
+def _synthetic(obs_dim: int, act_dim: int, n: int, seed: int = 0):
+    from cabi_core.transitions import Transitions
+
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((n, obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, (n, act_dim)).astype(np.float32)
+    nxt = (obs + 0.1 * rng.standard_normal((n, obs_dim))).astype(np.float32)
+    return Transitions(obs, act, rng.standard_normal(n).astype(np.float32), nxt, np.zeros(n, np.float32))
+
+
+def calibrate(cfg: CellConfig) -> Rates:
+    """Run each stage's real code for a moment on synthetic rows of the task's shape."""
+    from cabi_core.agents import make_learner, resolve_config
+    from cabi_core.cvae import fit_rollout_policy
+    from cabi_core.datasets.registry import get_spec
+    from cabi_core.dynamics import fit_dynamics
+    from cabi_core.envs import make_env
+    from cabi_core.imagination import ImaginationModels, imagine
+    from cabi_core.mixing import MixedSampler
+
+    spec = get_spec(cfg.task)
+    o, a = spec.obs_dim, spec.act_dim
+    dyn = cfg.dynamics.model_copy(update={"epochs": 1, "early_stop_patience": None})
+    data = _synthetic(o, a, 30 * dyn.batch_size + 200)
+    ens_rate = cvae_rate = step_s = float("nan")
+    if cfg.imagination is not None:
+        fwd, report = fit_dynamics(data, "forward", dyn, seed=0)
+        ens_rate = report.samples_per_second / (dyn.ensemble_size * dyn.batch_size)
+        bwd, _ = fit_dynamics(data, "backward", dyn, seed=1)
+        cv = cfg.cvae.model_copy(update={"max_steps": 30, "eval_every": 30, "patience": None})
+        t0 = time.perf_counter()
+        pf, _ = fit_rollout_policy(data, "forward", 1.0, cv, seed=0)
+        cvae_rate = 30 / (time.perf_counter() - t0)
+        pb, _ = fit_rollout_policy(data, "backward", 1.0, cv, seed=1)
+        im = _one_step(cfg.imagination)
+        t0 = time.perf_counter()
+        imagine(data, ImaginationModels(fwd, bwd, pf, pb), im, seed=0)
+        step_s = (time.perf_counter() - t0) / len(im.directions)
+    lcfg = resolve_config(cfg.base, cfg.train.learner_preset, **cfg.train.learner_overrides)
+    learner = make_learner(cfg.base, o, a, lcfg, seed=0)
+    learner.prepare(data, episode_returns=np.array([0.0, 1.0]))
+    sampler = MixedSampler(data, data, eta=cfg.train.eta, batch_size=cfg.train.batch_size, seed=0)
+    learner.update(sampler.sample())
+    t0 = time.perf_counter()
+    for _ in range(30):
+        learner.update(sampler.sample())
+    upd_rate = 30 / (time.perf_counter() - t0)
+    env = make_env(spec.name, seed=0)
+    obs, _ = env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(300):
+        obs, _, term, trunc, _ = env.step(learner.act(obs))
+        if term or trunc:
+            obs, _ = env.reset()
+    env_rate = 300 / (time.perf_counter() - t0)
+    env.close()
+    return Rates(ens_rate, cvae_rate, step_s, upd_rate, env_rate)
+
+
+def _one_step(im):
+    """One round of one step per direction: what a rollout step costs, whatever the horizons."""
+    return im.model_copy(update={"rounds": 1, "capacity": 10**9, "forward_horizon": 1, "backward_horizon": 1})
+
+
+def rates_key(cfg: CellConfig) -> str:
+    """Cells with equal keys run at equal speed: shape, stage configs, threads and CPU."""
+    from cabi_core.datasets.registry import get_spec
+
+    spec = get_spec(cfg.task)
+    hw = detect()
+    parts = {"obs": spec.obs_dim, "act": spec.act_dim, "env": spec.env_id or spec.name, "base": cfg.base,
+             "dynamics": cfg.dynamics, "cvae": cfg.cvae, "train": cfg.train.model_dump(exclude={"steps"}),
+             "imagination": _one_step(cfg.imagination) if cfg.imagination else None,
+             "threads": torch.get_num_threads(), "cpu": hw.cpu, "bf16": hw.bf16}
+    return digest(parts)
+
+
+def measured_rates(cells: Iterable[CellConfig], cache: str | Path | None = None, log=print) -> dict[str, Rates]:
+    """Rates per :func:`rates_key`, measured once and kept in ``cache`` (a JSON file)."""
+    path = Path(cache) if cache else None
+    known: dict[str, dict] = json.loads(path.read_text()) if path and path.exists() else {}
+    out: dict[str, Rates] = {}
+    for cfg in cells:
+        key = rates_key(cfg)
+        if key in out:
+            continue
+        if key not in known:
+            log(f"measuring stage rates for {cfg.task} ({cfg.base}, {cfg.preset}) …")
+            known[key] = calibrate(cfg).to_dict()
+            if path:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(json.dumps(known, indent=1))
+        out[key] = Rates(**known[key])
+    return out
+
+
+def makespan(durations: list[float], slots: int) -> float:
+    """Wall time of independent jobs on ``slots`` workers, longest first to the freest worker."""
+    if not durations:
+        return 0.0
+    free = [0.0] * max(1, min(slots, len(durations)))
+    for d in sorted(durations, reverse=True):
+        heapq.heappush(free, heapq.heappop(free) + d)
+    return max(free)
+
+
+def plan(cells: list[CellConfig], *, parallelism: int, dataset_dir: str | None = None,
+         cache: str | Path | None = None, done: set[str] | None = None, log=print) -> dict[str, Any]:
+    """Per-cell stage estimates and the grid's wall time on ``parallelism`` cells at a time."""
+    rates = measured_rates(cells, cache, log)
+    rows_of: dict[str, tuple[int, str]] = {}
+    estimates = []
+    for cfg in cells:
+        if cfg.task not in rows_of:
+            rows_of[cfg.task] = dataset_rows(cfg.task, dataset_dir)
+        rows, source = rows_of[cfg.task]
+        stages = stage_seconds(cfg, rows, rates[rates_key(cfg)])
+        estimates.append(CellEstimate(cfg.label, rows, source, stages, done=cell_id(cfg) in (done or set())))
+    remaining = [e.seconds for e in estimates if not e.done]
+    return {"cells": estimates, "rates": {k: r.to_dict() for k, r in rates.items()},
+            "parallelism": parallelism, "cpu_seconds": sum(remaining),
+            "wall_seconds": makespan(remaining, parallelism), "hardware": detect().to_dict()}
+
+
+def hours(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.1f} min"
+    if seconds < 3 * 86400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} d"

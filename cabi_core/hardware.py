@@ -1,0 +1,97 @@
+"""What this CPU can do, and which numeric path a run takes on it.
+
+Precision settings are ``"fp32"``, ``"bf16"`` or ``"auto"``. ``auto`` takes bf16 only where the
+CPU has bf16 matrix units *and* the stage's accuracy guard has passed for that path (the caller
+says so with ``guard_passed``); everything else stays fp32, so a faster path that changes results
+is never on by default before its guard. Forcing ``"bf16"`` on a CPU without bf16 instructions
+is refused: torch would emulate it, slower than fp32.
+
+Measured on these machines (torch 2.13 CPU, one thread, S = 5 stacked 256 x 256 x 256 matmuls):
+AMD EPYC with AVX-512 BF16 and no AMX: fp32 ~95 GFLOP/s, bf16 ~200 GFLOP/s (2x); an Intel CPU
+with AMX-BF16 measured 700–1000 GFLOP/s in bf16 (``../shared/docs/design.md``). The gain from
+bf16 therefore depends on the machine; :func:`detect` is recorded in each artefact's provenance.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from typing import Literal
+
+import torch
+
+Precision = Literal["fp32", "bf16"]
+PrecisionSetting = Literal["fp32", "bf16", "auto"]
+
+
+@dataclass(frozen=True)
+class Hardware:
+    cpu: str
+    cores: int  # CPUs this process may run on
+    torch_threads: int
+    avx512_bf16: bool
+    amx_bf16: bool
+    torch_capability: str
+
+    @property
+    def bf16(self) -> bool:
+        """bf16 matmuls in hardware (AVX-512 BF16 dot products or AMX tiles)."""
+        return self.avx512_bf16 or self.amx_bf16
+
+    def summary(self) -> str:
+        units = "AMX-BF16" if self.amx_bf16 else "AVX512-BF16" if self.avx512_bf16 else "no bf16 units"
+        return (f"{self.cpu}, {self.cores} cores, torch threads {self.torch_threads}, {units}, "
+                f"torch CPU capability {self.torch_capability}")
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "bf16": self.bf16}
+
+
+def _cpu_flags_and_model() -> tuple[set[str], str]:
+    flags: set[str] = set()
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "flags" and not flags:
+                    flags = set(value.split())
+                elif key == "model name":
+                    model = value.strip()
+    except OSError:
+        pass
+    return flags, model
+
+
+@lru_cache(maxsize=1)
+def _static() -> tuple[str, bool, bool, str]:
+    flags, model = _cpu_flags_and_model()
+    capability = torch.backends.cpu.get_cpu_capability()
+    return model, "avx512_bf16" in flags, "amx_bf16" in flags, capability
+
+
+def detect() -> Hardware:
+    model, avx512_bf16, amx, capability = _static()
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return Hardware(model, cores, torch.get_num_threads(), avx512_bf16, amx, capability)
+
+
+def choose_precision(setting: PrecisionSetting, *, guard_passed: bool, hardware: Hardware | None = None) -> Precision:
+    """The precision a stage runs in, from its setting; see the module docstring for the rule."""
+    hw = hardware or detect()
+    if setting == "fp32":
+        return "fp32"
+    if setting == "bf16":
+        if not hw.bf16:
+            raise ValueError(f"precision bf16 was asked for, but this CPU has no bf16 units ({hw.summary()}); "
+                             "use fp32 or auto")
+        return "bf16"
+    if setting == "auto":
+        return "bf16" if hw.bf16 and guard_passed else "fp32"
+    raise ValueError(f"precision must be fp32, bf16 or auto, not {setting!r}")

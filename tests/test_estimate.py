@@ -1,0 +1,79 @@
+"""The ``--plan`` estimator: budgets in each stage's own units, priced with rates measured by
+running the real stage code briefly, and the grid's wall time on k cells at a time."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from cabi_core.config import CellRequest
+from cabi_core.plan import cell_id
+from cabi_core.estimate import Rates, dataset_rows, makespan, measured_rates, plan, stage_seconds
+
+DOOR = Path(__file__).resolve().parents[2] / "shared" / "data" / "d4rl"
+
+
+def test_stage_budgets_follow_the_config():
+    cfg = CellRequest(task="hopper-medium", seed=0).resolve()
+    rates = Rates(ensemble_steps=10.0, cvae_steps=100.0, imagination_step_s=5.0, learner_updates=200.0,
+                  env_steps=5000.0)
+    s = stage_seconds(cfg, 1_000_000, rates)
+    steps_per_epoch = math.ceil((1_000_000 - 1000) / 256)  # hold-out: min(20 % + 1, 1000)
+    assert s["fit-dynamics-forward"] == pytest.approx(100 * steps_per_epoch / 10.0)
+    assert s["fit-dynamics-backward"] == s["fit-dynamics-forward"]
+    assert s["fit-cvae-backward"] == pytest.approx(cfg.cvae.max_steps / 100.0)
+    # the FIFO keeps 2M samples; each round yields 2 directions x H x 12 000 kept rows
+    rounds = cfg.imagination.effective_rounds()
+    assert rounds < cfg.imagination.rounds
+    assert s["imagine"] == pytest.approx(rounds * (3 + 3) * 5.0)  # horizons 3 + 3 (Table 7, hopper-medium)
+    evals = 1_000_000 // 5000
+    assert s["train-agent"] == pytest.approx(1_000_000 / 200.0 + evals * 10 * 1000 / 5000.0)
+    plain = stage_seconds(CellRequest(task="hopper-medium", method="none").resolve(), 1_000_000, rates)
+    assert set(plain) == {"train-agent", "evaluate"}
+
+
+def test_makespan_packs_longest_first():
+    assert makespan([], 2) == 0.0
+    assert makespan([4, 3, 3, 2], 2) == 6.0
+    assert makespan([5, 1, 1], 4) == 5.0
+    assert makespan([1.0] * 10, 1) == 10.0
+
+
+def test_dataset_rows_from_the_file_or_the_published_size():
+    rows, source = dataset_rows("door-human", str(DOOR))
+    assert rows == 6729 and source.startswith("file")
+    assert dataset_rows("hopper-medium-replay") == (200_918, "D4RL size")
+    assert dataset_rows("riskworld-random")[1] == "generated"
+
+
+def test_plan_measures_rates_once_and_caches_them(tmp_path):
+    cells = [CellRequest(task="riskworld-random", seed=s, preset="quick").resolve() for s in (0, 1)]
+    cache = tmp_path / "rates.json"
+    lines: list[str] = []
+    first = plan(cells, parallelism=2, cache=cache, log=lines.append)
+    assert len(lines) == 1 and "measuring" in lines[0]  # the two seeds share one measurement
+    stored = json.loads(cache.read_text())
+    assert len(stored) == 1
+    rate = next(iter(stored.values()))
+    assert all(v > 0 for v in rate.values())
+    again = plan(cells, parallelism=1, cache=cache, log=lines.append)
+    assert len(lines) == 1  # cached: nothing measured
+    assert again["wall_seconds"] == pytest.approx(2 * first["wall_seconds"])
+    done = plan(cells, parallelism=2, cache=cache, done={cell_id(cells[0])}, log=lines.append)
+    assert done["cpu_seconds"] == pytest.approx(first["cpu_seconds"] / 2)
+    assert measured_rates(cells, cache).keys() == first["rates"].keys()
+
+
+def test_grid_plan_cli_runs_without_a_server(tmp_path, capsys):
+    from flows.grid import main
+
+    assert main(["--plan", "--datasets", "riskworld-random", "--seeds", "0", "--preset", "quick",
+                 "--root", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "riskworld-random/td3_bc/cabi/seed0" in out and "to run" in out
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["cells"] == 1 and summary["wall_seconds"] > 0
+    assert (tmp_path / "estimates" / "rates.json").exists()
