@@ -56,8 +56,10 @@ class DynamicsConfig(BaseModel):
     normalize_inputs: bool = Field(
         False, description="standardise inputs with training statistics (the authors' code does not)"
     )
-    precision: Literal["fp32", "bf16"] = Field(
-        "fp32", description="bf16 autocast for training matmuls (a speed setting, off by default)"
+    precision: Literal["fp32", "bf16", "auto"] = Field(
+        "auto",
+        description="training matmuls: bf16 autocast, fp32, or auto (bf16 for ensembles at least "
+        "BF16_MIN_WIDTH wide where the CPU has bf16 units; its accuracy guard passed, see training_precision)",
     )
 
     @model_validator(mode="after")
@@ -272,6 +274,22 @@ def make_training_pairs(data: Transitions, direction: Direction) -> tuple[torch.
     return torch.cat([anchor, act], -1), torch.cat([other - anchor, rew], -1)
 
 
+# bf16 training of the ensemble passed its guard, hold-out MSE within 2 % of fp32 at the paper's size
+# (benchmarks/ensemble_throughput.py): +0.3 % on the teacher system after 400 steps, -0.7 % on a
+# rebuilt hopper-medium (20k rows, 20 epochs, forward). Narrow ensembles gain nothing from bf16
+# (their matmuls are too small), so auto keeps them in fp32.
+BF16_GUARD_PASSED = True
+BF16_MIN_WIDTH = 256
+
+
+def training_precision(config: DynamicsConfig) -> str:
+    """The precision ``fit_dynamics`` trains in on this CPU (recorded in its report)."""
+    from cabi_core.hardware import choose_precision
+
+    guard = BF16_GUARD_PASSED and config.hidden_units >= BF16_MIN_WIDTH
+    return choose_precision(config.precision, guard_passed=guard)
+
+
 @dataclass
 class FitReport:
     """What happened during fitting: per-epoch curves, the snapshots kept, the speed."""
@@ -286,6 +304,7 @@ class FitReport:
     holdout_samples: int
     seconds: float
     samples_per_second: float
+    precision: str = "fp32"  # what training ran in (config.precision resolved on this CPU)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -321,6 +340,7 @@ def fit_dynamics(
         net.input_mean.copy_(x_train.mean(0))
         net.input_std.copy_(x_train.std(0).clamp_min(1e-6))
     optimiser = _make_optimiser(net, config)
+    precision = training_precision(config)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=config.lr_decay)
     e, n = config.ensemble_size, len(x_train)
     best = [math.inf] * e
@@ -334,7 +354,7 @@ def fit_dynamics(
     for epoch in range(config.epochs):
         loss_sum, steps = 0.0, 0
         for idx in _epoch_batches(n, e, config, gen):
-            loss = _train_step(net, optimiser, x_train[idx], y_train[idx], config)
+            loss = _train_step(net, optimiser, x_train[idx], y_train[idx], config, precision)
             loss_sum, steps, samples = loss_sum + loss, steps + 1, samples + idx.numel()
         scheduler.step()
         mse = _member_mse(net, x_hold, y_hold)
@@ -368,6 +388,7 @@ def fit_dynamics(
         holdout_samples=n_hold,
         seconds=seconds,
         samples_per_second=samples / max(seconds, 1e-9),
+        precision=precision,
     )
     return model, report
 
@@ -399,10 +420,9 @@ def _train_step(
     x: torch.Tensor,
     y: torch.Tensor,
     config: DynamicsConfig,
+    precision: str = "fp32",
 ) -> float:
-    autocast = (
-        torch.autocast("cpu", dtype=torch.bfloat16) if config.precision == "bf16" else nullcontext()
-    )
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
     with autocast:
         mean, logstd = net(x)
     nll = gaussian_nll(mean.float(), logstd.float(), y).sum()

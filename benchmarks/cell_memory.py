@@ -1,0 +1,77 @@
+"""Peak memory of one CABI cell at 2M transitions (issue 6: <= 4 GiB).
+
+    .venv/bin/python benchmarks/cell_memory.py [--rows 2000000] [--task halfcheetah-medium-expert]
+
+Writes a synthetic D4RL-layout file of ``--rows`` transitions with the task's shapes (halfcheetah:
+17-d states, 6-d actions; random values: memory does not depend on them), then runs the whole cell,
+``python -m flows.single``, on it in a subprocess with everything that sets memory at the paper's
+size — the 2M real rows, 60 000 start states per direction per round, the 2M FIFO model buffer
+filled, batch 256 — and the compute budgets that do not (epochs, CVAE and learner steps, hidden
+widths) shrunk so the run takes minutes. Prints the largest resident set of the cell's processes
+(``getrusage(RUSAGE_CHILDREN)``: the flow process or the Prefect server it starts, whichever is
+larger) and the ratio to 4 GiB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHRUNK = ["dynamics.epochs=1", "dynamics.hidden_units=64", "cvae.max_steps=200", "cvae.hidden_units=64",
+          "train.steps=2000", "train.eval_every=1000", "train.eval_episodes=1", "train.final_eval_episodes=1"]
+
+
+def synthetic_file(path: Path, rows: int, obs_dim: int, act_dim: int, horizon: int) -> None:
+    from cabi_core.datasets.d4rl import write_d4rl_file
+
+    rng = np.random.default_rng(0)
+    timeouts = np.zeros(rows, bool)
+    timeouts[horizon - 1::horizon] = True
+    write_d4rl_file(path, {
+        "observations": rng.standard_normal((rows, obs_dim), dtype=np.float32),
+        "actions": rng.uniform(-1, 1, (rows, act_dim)).astype(np.float32),
+        "rewards": rng.standard_normal(rows, dtype=np.float32),
+        "terminals": np.zeros(rows, bool),
+        "timeouts": timeouts,
+    }, compression=None)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rows", type=int, default=2_000_000)
+    ap.add_argument("--task", default="halfcheetah-medium-expert")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    from cabi_core.datasets.registry import get_spec
+
+    spec = get_spec(args.task)
+    with tempfile.TemporaryDirectory(prefix="cabi-mem-") as tmp:
+        data = Path(tmp) / f"{spec.name}.hdf5"
+        synthetic_file(data, args.rows, spec.obs_dim, spec.act_dim, spec.horizon)
+        cmd = [sys.executable, "-m", "flows.single", "--task", spec.name, "--dataset-file", str(data),
+               "--root", str(Path(tmp) / "root"), "--threads", str(args.threads)]
+        for item in SHRUNK:
+            cmd += ["--set", item]
+        t0 = time.monotonic()
+        out = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+        wall = time.monotonic() - t0
+        if out.returncode != 0:
+            raise SystemExit(f"the cell failed ({out.returncode}):\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
+        result = json.loads(out.stdout.strip().splitlines()[-1])
+    peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20  # KiB → GiB
+    print(f"{spec.name}: {args.rows:,} real rows, paper rollout amounts and 2M FIFO; shrunk budgets {SHRUNK}")
+    print(f"peak resident set {peak_gib:.2f} GiB ({peak_gib / 4:.2f} of the 4 GiB target), cell wall {wall:.0f} s")
+    print(json.dumps({"rows": args.rows, "peak_gib": peak_gib, "wall_seconds": wall, "score": result.get("score")}))
+
+
+if __name__ == "__main__":
+    main()
