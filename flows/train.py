@@ -27,7 +27,7 @@ from typing import Any
 from prefect import flow
 
 from cabi_core.seed_training import stackable
-from tasks.train import train_agent_task, train_seeds_task
+from tasks.train import TrainRequest, train_agent_task, train_seeds_task
 
 BASES = ("td3_bc", "bcq", "iql")
 
@@ -52,31 +52,19 @@ def train_flow(
     layout: str = "auto",
     precision: str = "auto",
 ) -> dict[str, Any] | list[dict[str, Any]]:
+    request = TrainRequest(task=task, base=base, steps=steps, eta=eta, imagined=imagined, preset=preset,
+                           learner_overrides=learner_overrides or {}, eval_every=eval_every,
+                           eval_episodes=eval_episodes, last_evals=last_evals, out=out,
+                           dataset_dir=dataset_dir, dataset_file=dataset_file)
     seeds = [seed] if isinstance(seed, int) else list(seed)
     if layout not in ("auto", "single", "stacked"):
         raise ValueError(f"layout must be auto, single or stacked, not {layout!r}")
     if layout == "stacked" and not stackable(base):
         raise ValueError(f"{base} has no stacked implementation yet; use --layout single")
     if len(seeds) > 1 and layout != "single" and stackable(base):
-        return train_seeds_task(
-            task, base, seeds=seeds, steps=steps, eta=eta, imagined=imagined, preset=preset,
-            learner_overrides=learner_overrides, precision=precision, eval_every=eval_every,
-            eval_episodes=eval_episodes, last_evals=last_evals, out=out, dataset_dir=dataset_dir,
-            dataset_file=dataset_file, progress=progress,
-        )
-    results = [_single(task, base, s, steps, eta, imagined, preset, learner_overrides, eval_every, eval_episodes,
-                       last_evals, out, dataset_dir, dataset_file, progress) for s in seeds]
+        return train_seeds_task(request, seeds, precision=precision, progress=progress)
+    results = [train_agent_task(request, s, progress=progress) for s in seeds]
     return results[0] if isinstance(seed, int) else results
-
-
-def _single(task, base, seed, steps, eta, imagined, preset, learner_overrides, eval_every, eval_episodes,
-            last_evals, out, dataset_dir, dataset_file, progress) -> dict[str, Any]:
-    return train_agent_task(
-        task, base, seed=seed, steps=steps, eta=eta, imagined=imagined, preset=preset,
-        learner_overrides=learner_overrides, eval_every=eval_every, eval_episodes=eval_episodes,
-        last_evals=last_evals, out=out, dataset_dir=dataset_dir, dataset_file=dataset_file,
-        progress=progress,
-    )
 
 
 def parse_settings(items: list[str]) -> dict[str, Any]:

@@ -185,12 +185,12 @@ def test_train_task_on_toy_dataset_writes_results_and_resumes(tmp_path):
 
     from tasks.train import train_agent_task
 
-    kw = dict(seed=0, steps=40, eval_every=20, eval_episodes=1, out=str(tmp_path), progress=False,
-              learner_overrides={"hidden_dim": 16})
-    first = train_agent_task.fn("riskworld-random", "td3_bc", **kw)
+    kw = dict(task="riskworld-random", base="td3_bc", steps=40, eval_every=20, eval_episodes=1,
+              out=str(tmp_path), learner_overrides={"hidden_dim": 16})
+    first = train_agent_task.fn(kw, 0, progress=False)
     assert first["resumed_from"] is None and first["evals"] == 2 and first["eta"] == 1.0
     saved = json.loads((Path(first["out"]) / "results.json").read_text())
     assert saved["final_score"] == first["final_score"] and len(saved["evals"]) == 2
     assert (Path(first["out"]) / "curve.csv").read_text().count("\n") == 3
-    again = train_agent_task.fn("riskworld-random", "td3_bc", **kw)
+    again = train_agent_task.fn(kw, 0, progress=False)
     assert again["resumed_from"] == 40 and again["final_score"] == first["final_score"]
