@@ -27,6 +27,10 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/ensemble_throughput.py
+	$(BIN)/python benchmarks/learner_throughput.py --stack 4
+	$(BIN)/python benchmarks/imagination_throughput.py
+	$(BIN)/python benchmarks/cell_memory.py
+	$(BIN)/python benchmarks/scale_out.py
 
 up: $(STAMP)
 	$(BIN)/python -m deployments.stack up
