@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
-from cabi_core.agents.stacked import StackedMLP, from_members, member_adam_state, stack_adam_states, to_member
+from cabi_core.agents.stacked import StackedMLP, stack_batches, from_members, member_adam_state, stack_adam_states, to_member
 
 EXP_ADV_MAX = 100.0
 
@@ -245,19 +245,13 @@ class IQLSeeds:
         return torch.distributions.Normal(mean, std.expand_as(mean))
 
     def _stack(self, batches: Sequence[Batch]) -> Batch:
-        obs = torch.stack([b.observations for b in batches])
-        next_obs = torch.stack([b.next_observations for b in batches])
-        if self.config.normalize_states:
-            obs, next_obs = (obs - self.obs_mean) / self.obs_std, (next_obs - self.obs_mean) / self.obs_std
-        rewards = torch.stack([b.rewards for b in batches]) * self.reward_scale
-        return Batch(obs, torch.stack([b.actions for b in batches]), rewards, next_obs,
-                     torch.stack([b.terminals for b in batches]))
+        if len(batches) != self.n_seeds:
+            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
+        return stack_batches(batches, self.obs_mean, self.obs_std, self.reward_scale, self.config.normalize_states)
 
     def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
         """One IQL step for every seed (value → actor → critics); per-seed metrics of shape (S,)."""
         c = self.config
-        if len(batches) != self.n_seeds:
-            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
         b = self._stack(batches)
         self.total_updates += 1
         with torch.no_grad():

@@ -22,6 +22,8 @@ from typing import Any, Sequence
 import torch
 from torch import nn
 
+from cabi_core.agents.base import Batch
+
 
 class StackedMLP(nn.Module):
     """S copies of a Linear → ReLU → … → Linear network; dropout is not supported here."""
@@ -113,3 +115,16 @@ def stack_adam_states(opt: torch.optim.Optimizer, states: Sequence[dict[str, Any
             for k in first["state"][idx]
         }
     opt.load_state_dict({"state": merged, "param_groups": first["param_groups"]})
+
+
+def stack_batches(batches: Sequence[Batch], obs_mean: torch.Tensor, obs_std: torch.Tensor,
+                  reward_scale: torch.Tensor, normalize: bool) -> Batch:
+    """Seed s's raw batch is ``batches[s]``; the (S, B, ·) batch as the networks see it, with each
+    seed's own state statistics (S, 1, obs) and reward scale (S, 1), as ``Learner.preprocess``."""
+    obs = torch.stack([b.observations for b in batches])
+    next_obs = torch.stack([b.next_observations for b in batches])
+    if normalize:
+        obs, next_obs = (obs - obs_mean) / obs_std, (next_obs - obs_mean) / obs_std
+    rewards = torch.stack([b.rewards for b in batches]) * reward_scale
+    return Batch(obs, torch.stack([b.actions for b in batches]), rewards, next_obs,
+                 torch.stack([b.terminals for b in batches]))

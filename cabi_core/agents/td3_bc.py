@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
-from cabi_core.agents.stacked import StackedMLP, member_adam_state, stack_adam_states
+from cabi_core.agents.stacked import StackedMLP, stack_batches, member_adam_state, stack_adam_states
 
 
 class TD3BCConfig(LearnerConfig):
@@ -187,15 +187,9 @@ class TD3BCSeeds:
         return out.float().squeeze(-1)
 
     def _stack(self, batches: Sequence[Batch]) -> Batch:
-        """Seed s's batch is batches[s]; states normalised with that seed's statistics."""
         if len(batches) != self.n_seeds:
             raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
-        obs = torch.stack([b.observations for b in batches])
-        next_obs = torch.stack([b.next_observations for b in batches])
-        if self.config.normalize_states:
-            obs, next_obs = (obs - self.obs_mean) / self.obs_std, (next_obs - self.obs_mean) / self.obs_std
-        rewards = torch.stack([b.rewards for b in batches]) * self.reward_scale
-        return Batch(obs, torch.stack([b.actions for b in batches]), rewards, next_obs, torch.stack([b.terminals for b in batches]))
+        return stack_batches(batches, self.obs_mean, self.obs_std, self.reward_scale, self.config.normalize_states)
 
     def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
         """One TD3_BC step for every seed; metrics are per-seed tensors of shape (S,).
