@@ -25,10 +25,11 @@ from tqdm.auto import tqdm
 from cabi_core.agents import Learner
 from cabi_core.agents.iql import IQLSeeds
 from cabi_core.agents.td3_bc import TD3BCSeeds
-from cabi_core.checkpoint import load_checkpoint, save_checkpoint, seeded_rng_state
+from cabi_core.checkpoint import save_checkpoint, seeded_rng_state
 from cabi_core.faults import fault_point
 from cabi_core.mixing import MixedSampler
-from cabi_core.training import CHECKPOINT_FORMAT, Evaluator, TrainConfig, TrainResult, derive_seed
+from cabi_core.training import (CHECKPOINT_FORMAT, Evaluator, TrainConfig, TrainResult, derive_seed,
+                                 load_run_checkpoint, run_id)
 
 # learner name → its stacked implementation
 STACKED: dict[str, Callable[..., Any]] = {"td3_bc": TD3BCSeeds, "iql": IQLSeeds}
@@ -38,10 +39,6 @@ def stackable(name: str) -> bool:
     return name in STACKED
 
 
-def _run_id(config: TrainConfig, info: Mapping[str, Any] | None) -> dict[str, Any]:
-    return {"train": config.model_dump(mode="json"), "info": dict(info or {})}
-
-
 def _prev(path: Path) -> Path:
     return path.with_name(path.name + ".prev")
 
@@ -49,15 +46,11 @@ def _prev(path: Path) -> Path:
 def _load_common(paths: Sequence[Path], run_ids: Sequence[dict]) -> list[dict] | None:
     """Each seed's checkpoint at the newest step all seeds have (current or previous generation)."""
     per_seed: list[dict[int, dict]] = []
-    for path, run_id in zip(paths, run_ids):
+    for path, run in zip(paths, run_ids):
         found = {}
         for candidate in (path, _prev(path)):
             if candidate.exists():
-                state = load_checkpoint(candidate)
-                if state.get("format") != CHECKPOINT_FORMAT:
-                    raise ValueError(f"{candidate}: unknown checkpoint format {state.get('format')!r}")
-                if state["run"] != run_id:
-                    raise ValueError(f"{candidate} belongs to another run:\n  {state['run']}\n  vs {run_id}")
+                state = load_run_checkpoint(candidate, run)
                 found[int(state["step"])] = state
         per_seed.append(found)
     if not any(per_seed):
@@ -112,7 +105,7 @@ def train_seeds(
 
     paths = [Path(p) for p in checkpoint_paths] if checkpoint_paths is not None else None
     infos = list(run_infos) if run_infos is not None else [{}] * n
-    run_ids = [_run_id(c, info) for c, info in zip(configs, infos)]
+    run_ids = [run_id(c, info) for c, info in zip(configs, infos)]
     generators = [torch.Generator().manual_seed(derive_seed(c.seed, 0)) for c in configs]
     step, evals, resumed_from = 0, [[] for _ in range(n)], None
     states = _load_common(paths, run_ids) if paths is not None else None

@@ -83,6 +83,22 @@ def derive_seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, dtype=np.uint32)[0])
 
 
+def run_id(config: TrainConfig, run_info: Mapping[str, Any] | None) -> dict[str, Any]:
+    """What a checkpoint must match to be continued: the training config and the run's info.
+    Both layouts (single, stacked seeds) write and check this same id."""
+    return {"train": config.model_dump(mode="json"), "info": dict(run_info or {})}
+
+
+def load_run_checkpoint(path: Path, run: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint of this run, refused if its format is unknown or it belongs to another run."""
+    state = load_checkpoint(path)
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: unknown checkpoint format {state.get('format')!r}")
+    if state["run"] != run:
+        raise ValueError(f"{path} belongs to another run:\n  {state['run']}\n  vs {run}")
+    return state
+
+
 def seed_everything(seed: int) -> None:
     import random
 
@@ -113,14 +129,10 @@ def train(
     if (config.batch_size, config.eta) != (sampler.batch_size, sampler.eta):
         raise ValueError("sampler batch size / eta differ from the training config")
     ckpt = Path(checkpoint_path) if checkpoint_path is not None else None
-    run_id = {"train": config.model_dump(mode="json"), "info": dict(run_info or {})}
+    run = run_id(config, run_info)
     step, evals, resumed_from = 0, [], None
     if ckpt is not None and ckpt.exists():
-        state = load_checkpoint(ckpt)
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{ckpt}: unknown checkpoint format {state.get('format')!r}")
-        if state["run"] != run_id:
-            raise ValueError(f"{ckpt} belongs to another run:\n  {state['run']}\n  vs {run_id}")
+        state = load_run_checkpoint(ckpt, run)
         learner.load_state_dict(state["learner"])
         sampler.load_state_dict(state["sampler"])
         set_global_rng_state(state["rng"])
@@ -149,7 +161,7 @@ def train(
                     save_checkpoint(
                         {
                             "format": CHECKPOINT_FORMAT,
-                            "run": run_id,
+                            "run": run,
                             "step": step,
                             "learner": learner.state_dict(),
                             "sampler": sampler.state_dict(),
