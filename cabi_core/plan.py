@@ -1,9 +1,11 @@
 """Where each stage of a cell lives in the store and what key says it is done.
 
 A stage's group is ``<stage>/<slot>`` in its store, where the *slot* hashes the stage name, its
-version string and its resolved config: cells that differ only downstream (a k sweep over one
-dataset and seed) share the upstream groups. The stage's *key* hashes the slot with the commit
-tokens of its inputs; a group counts as done only when it is committed with that key. Each commit
+version string, its resolved config and the groups of its inputs: cells that differ only
+downstream (a k sweep over one dataset and seed) share the upstream groups, and cells that differ
+upstream never share a downstream group (two k values train two agents in two groups, even though
+their train settings are equal). The stage's *key* hashes the slot with the commit tokens of its
+inputs; a group counts as done only when it is committed with that key. Each commit
 writes a fresh token, so a recomputed upstream changes every downstream key and reruns exactly
 the stages after it, and nothing else.
 
@@ -17,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-from typing import Any
+from typing import Any, Mapping, NamedTuple
 
 from pydantic import BaseModel, ConfigDict
 
@@ -83,12 +85,25 @@ def cell_id(cell: Any) -> str:
     return digest(cell.model_dump(mode="json"), length=12)
 
 
-def stage_ref(stage: str, store: str, config: Any, inputs: dict[str, str] | None = None) -> StageRef:
-    """The reference of ``stage`` (e.g. 'dynamics-forward') with ``config`` and input tokens."""
+class Committed(NamedTuple):
+    """A finished stage: its ref and the token it was committed with."""
+
+    ref: StageRef
+    token: str
+
+
+def stage_ref(stage: str, store: str, config: Any, inputs: Mapping[str, Committed] | None = None) -> StageRef:
+    """The reference of ``stage`` (e.g. 'dynamics-forward') with ``config``, fed by ``inputs``.
+
+    The input *groups* go into the slot (where the stage lives), their *tokens* into the key
+    (whether what is there is current): a recomputed input reruns the stage in the same group.
+    """
     family = stage.split("-")[0]
     if family not in STAGE_VERSIONS:
         raise ValueError(f"unknown stage {stage!r}")
-    slot = digest({"stage": stage, "version": STAGE_VERSIONS[family], "config": config})
     inputs = dict(sorted((inputs or {}).items()))
-    key = digest({"slot": slot, "inputs": inputs}, length=24)
-    return StageRef(stage=stage, store=store, group=f"{stage}/{slot}", key=key, inputs=inputs)
+    sources = {name: c.ref.group for name, c in inputs.items()}  # not the store path: roots move
+    slot = digest({"stage": stage, "version": STAGE_VERSIONS[family], "config": config, "sources": sources})
+    tokens = {name: c.token for name, c in inputs.items()}
+    key = digest({"slot": slot, "inputs": tokens}, length=24)
+    return StageRef(stage=stage, store=store, group=f"{stage}/{slot}", key=key, inputs=tokens)

@@ -26,7 +26,7 @@ from cabi_core.dynamics import DynamicsConfig
 from cabi_core.envs.riskworld import MAX_ACTION, RiskWorldConfig
 from cabi_core.imagination import ImaginationConfig, parse_method
 from tasks.riskworld import collect_dataset_task, report_task
-from cabi_core.plan import stage_ref
+from cabi_core.plan import Committed, stage_ref
 from tasks.cell import fit_cvae_task, fit_dynamics_task, imagine_task, select_elites_task
 
 METHODS = ("forward", "reverse", "bomi", "cabi", "ev20")
@@ -81,7 +81,7 @@ def quick_preset(**overrides) -> RiskWorldStudy:
 @flow(name="riskworld", log_prints=True)
 def riskworld_flow(study: RiskWorldStudy) -> dict:
     """The study's stages are the cell stages (cached in ``artefacts.zarr``): a rerun reuses them."""
-    from flows.single import Committed, run_committed
+    from flows.single import run_committed
 
     torch.set_num_threads(study.threads)
     study.out.mkdir(parents=True, exist_ok=True)
@@ -94,20 +94,20 @@ def riskworld_flow(study: RiskWorldStudy) -> dict:
     for i, d in enumerate(("forward", "backward")):
         dyn_seed, cvae_seed = seed + 100 * i, seed + 100 * i + 1
         dyn = run_committed(fit_dynamics_task, stage_ref(f"dynamics-{d}", store_path, {"config": study.dynamics,
-                                                                              "seed": dyn_seed}, {"data": data.token}),
+                                                                              "seed": dyn_seed}, {"data": data}),
                    data.ref, d, study.dynamics.model_dump(), dyn_seed)
         elites = run_committed(select_elites_task, stage_ref(f"elites-{d}", store_path, {"seed": dyn_seed},
-                                                    {"data": data.token, "dynamics": dyn.token}),
+                                                    {"data": data, "dynamics": dyn}),
                       data.ref, dyn.ref, dyn_seed)
         cvae = run_committed(fit_cvae_task, stage_ref(f"cvae-{d}", store_path, {"config": study.cvae, "seed": cvae_seed},
-                                             {"data": data.token}),
+                                             {"data": data}),
                     data.ref, d, [MAX_ACTION, MAX_ACTION], study.cvae.model_dump(), cvae_seed)
         models.update({f"dynamics-{d}": dyn, f"elites-{d}": elites, f"cvae-{d}": cvae})
     groups = {"dataset": data.ref}
     for label in study.methods:
         config = study.imagination(label)
         groups[label] = run_committed(imagine_task, stage_ref("imagine", store_path, {"config": config, "seed": seed},
-                                                     {"data": data.token, **{k: v.token for k, v in models.items()}}),
+                                                     {"data": data, **models}),
                              data.ref, {k: v.ref for k, v in models.items()}, config.model_dump(mode="json"),
                              seed).ref
     result = report_task(groups, str(study.out), seed, study.env)

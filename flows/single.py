@@ -18,7 +18,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 from prefect import flow
 from prefect.artifacts import create_table_artifact
@@ -28,7 +28,7 @@ from pydantic import ValidationError
 from cabi_core import store
 from cabi_core.lease import stage_lease
 from cabi_core.config import METHODS_HELP, CellConfig, CellRequest
-from cabi_core.plan import StageRef, cell_id, cell_store, data_store, stage_ref
+from cabi_core.plan import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from tasks.cell import (dataset_fingerprint, evaluate_task, fit_cvae_task, fit_dynamics_task,
                         imagine_task, import_dataset_task, select_elites_task, train_agent_task)
 from tasks.reporting import artifact_key
@@ -94,41 +94,34 @@ def cell_flow(cell: CellConfig, root: str, dataset_dir: str | None = None,
             dyn_seed, cvae_seed = seed * 1000 + 10 * i, seed * 1000 + 10 * i + 1
             dyn = run_committed(fit_dynamics_task,
                        stage_ref(f"dynamics-{d}", cell_path, {"config": cfg.dynamics, "seed": dyn_seed},
-                                 {"data": data.token}),
+                                 {"data": data}),
                        data.ref, d, cfg.dynamics.model_dump(), dyn_seed)
             elites = run_committed(select_elites_task,
                           stage_ref(f"elites-{d}", cell_path, {"seed": dyn_seed},
-                                    {"data": data.token, "dynamics": dyn.token}),
+                                    {"data": data, "dynamics": dyn}),
                           data.ref, dyn.ref, dyn_seed)
             cvae = run_committed(fit_cvae_task,
                         stage_ref(f"cvae-{d}", cell_path, {"config": cfg.cvae, "seed": cvae_seed},
-                                  {"data": data.token}),
+                                  {"data": data}),
                         data.ref, d, max_action, cfg.cvae.model_dump(), cvae_seed)
             models.update({f"dynamics-{d}": dyn, f"elites-{d}": elites, f"cvae-{d}": cvae})
         imagined = run_committed(imagine_task,
                         stage_ref("imagine", cell_path, {"config": cfg.imagination, "seed": seed},
-                                  {"data": data.token, **{k: v.token for k, v in models.items()}}),
+                                  {"data": data, **models}),
                         data.ref, {k: v.ref for k, v in models.items()},
                         cfg.imagination.model_dump(mode="json"), seed)
-    train_inputs = {"data": data.token, **({"imagined": imagined.token} if imagined else {})}
+    train_inputs = {"data": data, **({"imagined": imagined} if imagined else {})}
     trained = run_committed(train_agent_task,
                    stage_ref("train", cell_path, {"base": cfg.base, "train": cfg.train, "seed": seed,
                                                   "task": cfg.task}, train_inputs),
                    data.ref, imagined.ref if imagined else None, cfg.model_dump(mode="json"))
     scored = run_committed(evaluate_task,
                   stage_ref("evaluate", cell_path, {"episodes": cfg.train.final_eval_episodes, "seed": seed},
-                            {"train": trained.token}),
+                            {"train": trained}),
                   trained.ref, cfg.model_dump(mode="json"))
     summary = _record_cell(cfg, scored.ref, imagined.ref.group if imagined else None)
     _score_artifact(cfg, summary)
     return summary
-
-
-class Committed(NamedTuple):
-    """A finished stage: its ref and the token it was committed with."""
-
-    ref: StageRef
-    token: str
 
 
 def run_committed(stage_task, ref: StageRef, *args: Any) -> Committed:

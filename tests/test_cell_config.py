@@ -7,7 +7,7 @@ from pydantic import ValidationError
 
 from cabi_core.config import CellRequest
 from cabi_core.datasets.registry import get_spec
-from cabi_core.plan import cell_store, data_store, digest, safe_name, stage_ref
+from cabi_core.plan import Committed, StageRef, cell_store, data_store, digest, safe_name, stage_ref
 
 
 def test_paper_defaults_follow_the_domain_and_table_7():
@@ -69,18 +69,35 @@ def test_bad_cell_requests_are_refused_with_a_message(kwargs, needle):
     assert needle in str(err.value)
 
 
+def _done(group: str, token: str) -> Committed:
+    return Committed(StageRef(stage=group.split("/")[0], store="/r/x/data.zarr", group=group, key="k"), token)
+
+
 def test_stage_slots_and_keys():
     store = cell_store("/r", "hopper-medium", 0)
-    a = stage_ref("dynamics-forward", store, {"epochs": 5}, {"data": "t1"})
-    assert a == stage_ref("dynamics-forward", store, {"epochs": 5}, {"data": "t1"})
-    recomputed_input = stage_ref("dynamics-forward", store, {"epochs": 5}, {"data": "t2"})
+    data = _done("dataset/d1", "t1")
+    a = stage_ref("dynamics-forward", store, {"epochs": 5}, {"data": data})
+    assert a == stage_ref("dynamics-forward", store, {"epochs": 5}, {"data": data})
+    recomputed_input = stage_ref("dynamics-forward", store, {"epochs": 5}, {"data": _done("dataset/d1", "t2")})
     assert recomputed_input.group == a.group and recomputed_input.key != a.key  # same slot, new key
-    other_config = stage_ref("dynamics-forward", store, {"epochs": 6}, {"data": "t1"})
+    other_config = stage_ref("dynamics-forward", store, {"epochs": 6}, {"data": data})
     assert other_config.group != a.group
-    assert stage_ref("dynamics-backward", store, {"epochs": 5}, {"data": "t1"}).group != a.group
+    assert stage_ref("dynamics-backward", store, {"epochs": 5}, {"data": data}).group != a.group
     assert digest({"a": 1, "b": 2}) == digest({"b": 2, "a": 1})
     with pytest.raises(ValueError):
         stage_ref("unknown-stage", store, {})
+
+
+def test_equal_settings_fed_by_different_groups_get_different_slots():
+    """Two k values (or methods) of one dataset and seed train two agents with equal train settings:
+    each must own its group, or one cell's train stage wipes the other's (the CI failure of stop 3)."""
+    store = cell_store("/r", "hopper-medium", 0)
+    train = {"base": "td3_bc", "seed": 0}
+    k10 = stage_ref("train", store, train, {"data": _done("dataset/d1", "t"), "imagined": _done("imagine/a", "t")})
+    k20 = stage_ref("train", store, train, {"data": _done("dataset/d1", "t"), "imagined": _done("imagine/b", "t")})
+    assert k10.group != k20.group
+    moved = Committed(StageRef(stage="dataset", store="/elsewhere/x/data.zarr", group="dataset/d1", key="k"), "t")
+    assert stage_ref("train", store, train, {"data": moved, "imagined": _done("imagine/a", "t")}).group == k10.group
 
 
 @pytest.mark.parametrize("name", ["../etc", "a/b", "..", "", "Hopper", "x\x00y", "/abs"])

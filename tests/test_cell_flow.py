@@ -13,7 +13,7 @@ import pytest
 
 from cabi_core import store
 from cabi_core.config import CellRequest
-from cabi_core.plan import stage_ref
+from cabi_core.plan import Committed, StageRef, stage_ref
 
 TINY = {"dynamics": {"epochs": 3}, "cvae": {"max_steps": 200}, "train": {"steps": 300, "eval_every": 150}}
 STAGES = 10  # dataset, 2 x (dynamics, elites, cvae), imagine, train, evaluate
@@ -114,8 +114,9 @@ def test_a_stage_task_reuses_a_committed_group_without_a_prefect_record(cell_roo
     data_root = store.open_root(str(Path(summary["store"]).parent / "data.zarr"), mode="r")
     (data_slot,) = list(data_root["dataset"].group_keys())
     data_attrs = data_root[f"dataset/{data_slot}"].attrs
-    ref = stage_ref("dynamics-forward", summary["store"], {"config": cfg.dynamics, "seed": 0},
-                    {"data": data_attrs["token"]})
+    data = Committed(StageRef(stage="dataset", store=str(Path(summary["store"]).parent / "data.zarr"),
+                              group=f"dataset/{data_slot}", key=data_attrs["key"]), data_attrs["token"])
+    ref = stage_ref("dynamics-forward", summary["store"], {"config": cfg.dynamics, "seed": 0}, {"data": data})
     assert ref.key == group.attrs["key"]
     out = fit_dynamics_task.fn(ref, None, "forward", cfg.dynamics.model_dump(), 0)  # data is never read
     assert out["token"] == group.attrs["token"]
@@ -172,6 +173,11 @@ def test_grid_inline_publishes_scores_and_figures(cell_root):
     row = out["table"][0]
     assert row["dataset"] == "riskworld-random" and "td3_bc/bomi" in row and "td3_bc/cabi" in row
     assert (cell_root / "figures" / "riskworld.png").stat().st_size > 1000
+    # each method's agent in its own group, both still committed after the two ran side by side
+    cells = store.open_root(str(cell_root / "riskworld-random" / "seed0.zarr"), mode="r")
+    trains = {cells[s["evaluate_group"]].attrs["inputs"]["train"] for s in out["scores"]}
+    assert len(trains) == 2
+    assert {g.attrs["token"] for _, g in cells["train"].groups()} >= trains
     assert (cell_root / "figures" / "learning_curves.png").stat().st_size > 1000
     with get_client(sync_client=True) as client:
         keys = {a.key for a in client.read_latest_artifacts()}
