@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -85,9 +86,13 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
             if out.returncode != 0:
                 raise RuntimeError(out.stdout + out.stderr)
             grid_id = _flow_run_id(out.stdout)
-            last_kill = time.monotonic()
+            last_kill = last_report = time.monotonic()
             while True:
                 time.sleep(5)
+                if time.monotonic() - last_report > 60:  # a soak stopped early still leaves its figures
+                    last_report = time.monotonic()
+                    print(f"soak: {last_report - started:.0f} s, grid attempt {attempts}, {kills} kills, "
+                          f"{_cells_in_store(root)} cells in the store", file=sys.stderr, flush=True)
                 try:
                     final = _client_states(api_url).get(grid_id, [None, None])[1]
                 except RuntimeError:  # the server busy for a moment: ask again at the next poll
@@ -109,10 +114,12 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
         stack.down(state)
     expected = len(args.datasets_expanded) * len(args.seeds)
     done = _cells_in_store(root)
+    cell_runs = Counter(n for n, _ in states.values() if n and not n.startswith("grid-"))
     return {"cells_expected": expected, "cells_completed": done, "cells_not_completed": expected - done,
             "grid_attempts": attempts, "grid_final_state": final, "worker_kills_survived": kills,
             "flow_runs_crashed": sum(1 for _, s in states.values() if s == "Crashed"),
-            "flow_runs_total": len(states), "wall_seconds": round(time.monotonic() - started, 1),
+            "flow_runs_total": len(states), "flow_runs_failed": sum(1 for _, s in states.values() if s == "Failed"),
+            "cell_runs_beyond_the_first": sum(n - 1 for n in cell_runs.values()), "wall_seconds": round(time.monotonic() - started, 1),
             "root": str(root)}
 
 

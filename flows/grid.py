@@ -24,8 +24,11 @@ import itertools
 import json
 import os
 import sys
-from pathlib import Path
+import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from collections.abc import Callable
 from typing import Any, Literal
 
 import pandas as pd
@@ -35,6 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from cabi_core import report
 from cabi_core.config import Base, CellConfig, CellRequest, Preset
+from flows.transient import is_transient_error, is_transient_state, with_retries
 from tasks.reporting import run_logger
 
 DATASET_GROUPS = {"paper", "mujoco", "adroit"}
@@ -73,6 +77,8 @@ class GridParams(BaseModel):
     parallelism: int | None = Field(None, ge=1, description="cells at a time (inline default: cores)")
     mode: Literal["inline", "dispatch"] = "inline"
     cell_deployment: str = "cabi-cell/cell"
+    cell_retries: int = Field(2, ge=0, description="new runs for a cell whose run Crashed or was failed by the API")
+    poll_seconds: float = Field(10.0, gt=0, le=600, description="dispatch: how often the cells' runs are read")
 
     @field_validator("seeds")
     @classmethod
@@ -122,6 +128,8 @@ def grid_flow(
     parallelism: int | None = None,
     mode: Literal["inline", "dispatch"] = "inline",
     cell_deployment: str = "cabi-cell/cell",
+    cell_retries: int = 2,
+    poll_seconds: float = 10.0,
 ) -> dict[str, Any]:
     """The grid. Each argument is a top-level flow parameter (so ``prefect deployment run
     cabi/smoke --param seeds='[0, 1]'`` changes only the seeds); together they are validated as
@@ -129,7 +137,7 @@ def grid_flow(
     params = GridParams(datasets=datasets, seeds=seeds, base=base, methods=methods, preset=preset, k=k,
                         eta=eta, horizon=horizon, overrides=overrides or {}, root=root,
                         dataset_dir=dataset_dir, parallelism=parallelism, mode=mode,
-                        cell_deployment=cell_deployment)
+                        cell_deployment=cell_deployment, cell_retries=cell_retries, poll_seconds=poll_seconds)
     return run_grid(params)
 
 
@@ -142,44 +150,131 @@ def run_grid(params: GridParams) -> dict[str, Any]:
     parallelism = params.parallelism or (len(cells) if params.mode == "dispatch" else (os.cpu_count() or 1))
     log.info("%d cells (%s mode, %d at a time) under %s", len(cells), params.mode, parallelism, root)
     progress = create_progress_artifact(0.0, key="grid-progress", description=f"{len(cells)} cells")
-    run_one = _dispatch if params.mode == "dispatch" else _inline
-    summaries, failures = [], []
-    with ThreadPoolExecutor(max_workers=min(parallelism, len(cells))) as pool:
-        futures = {pool.submit(contextvars.copy_context().run, run_one, cell, root, params): cell for cell in cells}
-        for done, future in enumerate(as_completed(futures), start=1):
-            cell = futures[future]
+    outcome = Outcome()
+
+    def finished() -> None:
+        update_progress_artifact(progress, 100.0 * (len(outcome.summaries) + len(outcome.failures)) / len(cells))
+
+    if params.mode == "dispatch":
+        _dispatch_all(cells, root, params, outcome, finished)
+    else:
+        _inline_all(cells, root, params, min(parallelism, len(cells)), outcome, finished)
+    table = publish_scores(outcome.summaries, outcome.failures)
+    publish_figures(root, outcome.summaries)
+    if outcome.retried:
+        log.info("%d cell runs were retried after an orchestration fault", outcome.retried)
+    if outcome.failures:
+        raise RuntimeError(f"{len(outcome.failures)} of {len(cells)} cells failed: "
+                           + "; ".join(f"{f['cell']}: {f['error']}" for f in outcome.failures[:5]))
+    return {"cells": len(cells), "root": root, "scores": outcome.summaries, "table": table,
+            "retried": outcome.retried}
+
+
+@dataclass
+class Outcome:
+    """What the grid collected: each cell's summary or failure, and how many cell runs were retried."""
+
+    summaries: list[dict[str, Any]] = field(default_factory=list)
+    failures: list[dict[str, Any]] = field(default_factory=list)
+    retried: int = 0
+
+    def failed(self, cell: CellConfig, error: str) -> None:
+        self.failures.append({"cell": cell.label, "error": error})
+        run_logger().error("cell %s failed: %s", cell.label, error)
+
+
+def _inline_all(cells: list[CellConfig], root: str, params: GridParams, parallelism: int, outcome: Outcome,
+                finished: Callable[[], None]) -> None:
+    """The cells as subflows of this run, ``parallelism`` at a time in threads."""
+    with ThreadPoolExecutor(max_workers=parallelism) as pool:
+        futures = {pool.submit(contextvars.copy_context().run, _inline, cell, root, params, outcome): cell
+                   for cell in cells}
+        for future in as_completed(futures):
             try:
-                summaries.append(future.result())
+                outcome.summaries.append(future.result())
             except Exception as err:  # one failed cell must not lose the others' results
-                failures.append({"cell": cell.label, "error": f"{type(err).__name__}: {err}"})
-                log.error("cell %s failed: %s", cell.label, err)
-            update_progress_artifact(progress, 100.0 * done / len(cells))
-    table = publish_scores(summaries, failures)
-    publish_figures(root, summaries)
-    if failures:
-        raise RuntimeError(f"{len(failures)} of {len(cells)} cells failed: "
-                           + "; ".join(f"{f['cell']}: {f['error']}" for f in failures[:5]))
-    return {"cells": len(cells), "root": root, "scores": summaries, "table": table}
+                outcome.failed(futures[future], f"{type(err).__name__}: {err}")
+            finished()
 
 
-def _inline(cell: CellConfig, root: str, params: GridParams) -> dict[str, Any]:
+def _inline(cell: CellConfig, root: str, params: GridParams, outcome: Outcome) -> dict[str, Any]:
     from flows.single import cell_flow
 
-    return cell_flow(cell=cell, root=root, dataset_dir=params.dataset_dir)
+    for attempt in range(params.cell_retries + 1):
+        try:
+            return cell_flow(cell=cell, root=root, dataset_dir=params.dataset_dir)
+        except Exception as err:
+            if attempt == params.cell_retries or not is_transient_error(err):
+                raise
+            outcome.retried += 1
+            run_logger().warning("cell %s: %s (an orchestration fault); running it again", cell.label, err)
+    raise AssertionError("unreachable")
 
 
-def _dispatch(cell: CellConfig, root: str, params: GridParams) -> dict[str, Any]:
-    """One deployment run per cell; its summary is read back from the store, not from Prefect."""
+def _dispatch_all(cells: list[CellConfig], root: str, params: GridParams, outcome: Outcome,
+                  finished: Callable[[], None]) -> None:
+    """One deployment run per cell, all created up front (or ``parallelism`` at a time) so every
+    worker on the pool can take one; then one API read per ``poll_seconds`` for all of them (not one poller per cell, which
+    is what overloaded a SQLite server in the soak). A run that Crashed or was failed by the API
+    is created again, up to ``cell_retries`` times; its cached stages make that cheap."""
+    from prefect.client.orchestration import get_client
     from prefect.deployments import run_deployment
+    from prefect.runtime import flow_run
 
+    log = run_logger()
+    grid_id = flow_run.get_id() or "local"
+    pending: dict[Any, tuple[CellConfig, int]] = {}
+
+    def submit(cell: CellConfig, attempt: int) -> None:
+        from cabi_core.plan import cell_id
+
+        run = with_retries(lambda: run_deployment(
+            name=params.cell_deployment, timeout=0, as_subflow=True,
+            idempotency_key=f"{grid_id}-{cell_id(cell)}-{attempt}",  # a lost answer cannot create two runs
+            parameters={"cell": cell.model_dump(mode="json"), "root": root, "dataset_dir": params.dataset_dir}),
+            what=f"create the run of {cell.label}", log=log)
+        pending[run.id] = (cell, attempt)
+
+    queue = list(reversed(cells))
+    in_flight = params.parallelism or len(cells)  # None: every cell's run exists from the start
+    with get_client(sync_client=True) as client:
+        while queue or pending:
+            while queue and len(pending) < in_flight:
+                submit(queue.pop(), 0)
+            time.sleep(params.poll_seconds)
+            runs = with_retries(lambda: _read_runs(client, list(pending)), what="read the cells' runs", log=log)
+            for run in runs:
+                if run.state is None or not run.state.is_final() or run.id not in pending:
+                    continue
+                cell, attempt = pending.pop(run.id)
+                if run.state.is_completed():
+                    outcome.summaries.append(_cell_summary(cell, root))
+                elif is_transient_state(run.state) and attempt < params.cell_retries:
+                    outcome.retried += 1
+                    log.warning("cell %s: run %s ended %s (%s); creating it again", cell.label, run.name,
+                                run.state.name, (run.state.message or "")[:200])
+                    submit(cell, attempt + 1)
+                    continue
+                else:
+                    outcome.failed(cell, f"flow run {run.name} ended {run.state.name}: {run.state.message or ''}")
+                finished()
+
+
+def _read_runs(client: Any, ids: list[Any]) -> list[Any]:
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    runs = []
+    for start in range(0, len(ids), 200):  # the API's page limit
+        chunk = ids[start:start + 200]
+        runs += client.read_flow_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=chunk)), limit=200)
+    return runs
+
+
+def _cell_summary(cell: CellConfig, root: str) -> dict[str, Any]:
+    """A dispatched cell's summary, read back from the store (the truth), not from Prefect."""
     from cabi_core import store
     from cabi_core.plan import cell_id, cell_store
 
-    run = run_deployment(name=params.cell_deployment, timeout=None, as_subflow=True,
-                         parameters={"cell": cell.model_dump(mode="json"), "root": root,
-                                     "dataset_dir": params.dataset_dir})
-    if run.state is None or not run.state.is_completed():
-        raise RuntimeError(f"flow run {run.name} ended {run.state.name if run.state else 'without a state'}")
     group = store.open_root(cell_store(root, cell.task, cell.seed), mode="r")[f"results/{cell_id(cell)}"]
     return dict(group.attrs["summary"])
 

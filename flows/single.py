@@ -31,7 +31,8 @@ from cabi_core.config import METHODS_HELP, CellConfig, CellRequest
 from cabi_core.plan import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from tasks.cell import (dataset_fingerprint, evaluate_task, fit_cvae_task, fit_dynamics_task,
                         imagine_task, import_dataset_task, select_elites_task, train_agent_task)
-from tasks.reporting import artifact_key
+from flows.transient import with_retries
+from tasks.reporting import artifact_key, run_logger
 
 
 def default_root() -> str:
@@ -126,8 +127,9 @@ def cell_flow(cell: CellConfig, root: str, dataset_dir: str | None = None,
 
 def run_committed(stage_task, ref: StageRef, *args: Any) -> Committed:
     """Run one stage; the token is read back from the store (the truth), not from Prefect's
-    possibly cached return value."""
-    stage_task(ref, *args)
+    possibly cached return value. A stage whose orchestration call failed (the API busy or
+    gone) is called again: its work is idempotent, see :mod:`flows.transient`."""
+    with_retries(lambda: stage_task(ref, *args), what=f"stage {ref.stage}", log=run_logger())
     root = store.open_root(ref.store, mode="r")
     token = store.committed_token(root, ref.group, ref.key)
     if token is None:

@@ -1,0 +1,144 @@
+"""Orchestration faults are retried one level above Prefect's own request retries: a stage call,
+a cell's run, the dispatcher's reads; real errors are not retried. These are the faults the
+soak found (SQLite's "database is locked" answered as 503 under load)."""
+
+from __future__ import annotations
+
+import uuid
+from types import SimpleNamespace
+
+import httpx
+import pytest
+from prefect.exceptions import PrefectHTTPStatusError
+from prefect.states import Completed, Crashed, Failed, Running
+
+from flows import transient
+from flows.transient import is_transient_error, is_transient_state, with_retries
+
+
+def api_error(status: int, path: str = "/api/task_runs/") -> PrefectHTTPStatusError:
+    request = httpx.Request("POST", f"http://127.0.0.1:4200{path}")
+    response = httpx.Response(status, request=request, json={"exception_message": "Service Unavailable"})
+    try:
+        response.raise_for_status()
+    except httpx.HTTPStatusError as err:
+        return PrefectHTTPStatusError.from_httpx_error(err)
+    raise AssertionError("no error raised")
+
+
+@pytest.fixture
+def waits(monkeypatch):
+    slept: list[float] = []
+    monkeypatch.setattr(transient, "_sleep", slept.append)
+    return slept
+
+
+def test_which_errors_and_states_are_transient():
+    assert is_transient_error(api_error(503)) and is_transient_error(api_error(429))
+    assert is_transient_error(httpx.ConnectError("refused"))
+    assert not is_transient_error(api_error(404)) and not is_transient_error(api_error(422))
+    assert not is_transient_error(FileNotFoundError("hopper-medium.hdf5"))
+    assert is_transient_state(Crashed(message="worker killed"))
+    assert is_transient_state(Failed(message=f"Flow run encountered an exception: {api_error(503)}"))
+    assert not is_transient_state(Failed(message="DatasetNotFoundError: pen-human: no file"))
+    assert not is_transient_state(Completed()) and not is_transient_state(None)
+
+
+def test_a_transient_error_is_retried_with_growing_waits(waits):
+    calls = []
+
+    def flaky():
+        calls.append(1)
+        if len(calls) < 3:
+            raise api_error(503)
+        return "done"
+
+    assert with_retries(flaky, what="stage", first_wait=2.0) == "done"
+    assert len(calls) == 3 and waits == [2.0, 4.0]
+
+
+def test_a_real_error_is_not_retried_and_retries_end(waits):
+    def broken():
+        raise ValueError("k must be in [0, 100]")
+
+    with pytest.raises(ValueError):
+        with_retries(broken, what="stage")
+    assert waits == []
+
+    def always_busy():
+        raise api_error(503)
+
+    with pytest.raises(PrefectHTTPStatusError):
+        with_retries(always_busy, what="stage", attempts=3)
+    assert waits == [5.0, 10.0]
+
+
+def test_a_cell_whose_stage_call_hits_a_busy_api_still_completes(tmp_path, monkeypatch, waits, prefect_harness):
+    """One 503 on creating the evaluate stage's task run: the stage is called again and the cell
+    completes, with each of its stages run once."""
+    from flows import single
+    from tests.test_cell_flow import STAGES, run_cell, task_states, tiny_cell
+
+    real = single.evaluate_task
+    calls = []
+
+    def busy_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise api_error(503)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(single, "evaluate_task", busy_once)
+    summary, run = run_cell(tiny_cell(seed=3), tmp_path)
+    assert len(calls) == 2 and waits == [5.0]
+    states = task_states(run, STAGES)
+    assert sum(states.values()) == STAGES and states[("evaluate", "Completed")] == 1, states
+
+
+class FakeDispatch:
+    """run_deployment and the API's run reads, scripted: each cell's runs end in the given states."""
+
+    def __init__(self, script: dict[str, list]):
+        self.script = script
+        self.created: list[tuple[str, str]] = []  # (cell label, idempotency key)
+        self.runs: dict[uuid.UUID, SimpleNamespace] = {}
+
+    def run_deployment(self, *, parameters, idempotency_key, **_):
+        label = parameters["cell"]["task"]
+        state = self.script[label].pop(0)
+        run = SimpleNamespace(id=uuid.uuid4(), name=f"{label}-{len(self.created)}", state=state)
+        self.created.append((label, idempotency_key))
+        self.runs[run.id] = run
+        return run
+
+    def read_runs(self, client, ids):
+        return [self.runs[i] for i in ids]
+
+
+def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_failure(monkeypatch):
+    import prefect.deployments
+
+    from flows import grid
+    from flows.grid import GridParams, Outcome
+
+    params = GridParams(datasets=["hopper-medium", "door-human", "pen-human"], seeds=[0], preset="quick",
+                        mode="dispatch", poll_seconds=0.01, cell_retries=2)
+    cells = params.cells()
+    labels = {c.task: c.label for c in cells}
+    fake = FakeDispatch({
+        "hopper-medium": [Crashed(message="worker killed"), Completed()],
+        "door-human": [Failed(message=str(api_error(503))), Failed(message=str(api_error(503))),
+                       Failed(message=str(api_error(503)))],
+        "pen-human": [Failed(message="DatasetNotFoundError: pen-human")],
+    })
+    monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
+    monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
+    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: {"task": cell.task, "score": 1.0})
+    outcome = Outcome()
+    grid._dispatch_all(cells, "/unused", params, outcome, lambda: None)
+
+    assert [s["task"] for s in outcome.summaries] == ["hopper-medium"]
+    assert sorted(f["cell"] for f in outcome.failures) == sorted([labels["door-human"], labels["pen-human"]])
+    assert outcome.retried == 1 + 2  # hopper once; door-human until its retries ran out; pen-human never
+    keys = [k for label, k in fake.created if label == "door-human"]
+    assert len(keys) == 3 and len(set(keys)) == 3  # a new idempotency key per attempt
