@@ -175,12 +175,17 @@ def train_offline_seeds(
 ) -> tuple[Any, list[TrainResult]]:
     """:func:`cabi_core.training.train_offline` for several seeds trained together: each seed is
     built exactly as its single-seed run would be (:func:`~cabi_core.training.build_run`).
-    ``real`` is one dataset for all seeds, or a list with one per seed (generated datasets)."""
+    ``real``, ``imagined`` and ``episode_returns`` are each one value for all seeds or a list with
+    one per seed (generated datasets; each grid cell's own imagined buffer)."""
     from cabi_core.training import build_run, make_evaluator
 
     configs = [train_config.model_copy(update={"seed": int(s)}) for s in seeds]
-    reals = list(real) if isinstance(real, (list, tuple)) else [real] * len(configs)
-    runs = [build_run(base, r, imagined, c, learner_config, episode_returns) for r, c in zip(reals, configs)]
+
+    def per_seed(value: Any) -> list[Any]:
+        return list(value) if isinstance(value, (list, tuple)) else [value] * len(configs)
+
+    runs = [build_run(base, r, im, c, learner_config, ret)
+            for r, im, ret, c in zip(per_seed(real), per_seed(imagined), per_seed(episode_returns), configs)]
     return train_seeds([r[0] for r in runs], [r[1] for r in runs],
                        make_evaluator(env_factory, train_config.eval_episodes, normalizer), configs,
                        checkpoint_paths=checkpoint_paths, precision=precision, stop_after=stop_after,

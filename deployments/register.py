@@ -4,7 +4,7 @@
 
 Deployments of flow ``cabi`` (the grid): ``full-grid``, ``smoke``, ``k-sweep``, ``eta-grid``,
 ``ablation``, ``riskworld``; and ``cabi-cell/cell``, the one-cell flow that dispatch mode runs once
-per cell. Each deployment's code is this checkout (``--source``): a worker runs it from that
+per cell (``cabi-seeds/seeds`` once per group of seeds with ``seed_layout=stacked``). Each deployment's code is this checkout (``--source``): a worker runs it from that
 folder, so every machine with a worker needs the checkout at the same path (the compose stack
 mounts it at /app).
 """
@@ -54,6 +54,9 @@ def deployment_specs() -> list[dict[str, Any]]:
                       "parameters": params, "tags": ["cabi", "grid"]})
     specs.append({"entrypoint": "flows/single.py:cell_flow", "name": "cell", "parameters": {},
                   "description": "One cell; the unit that dispatch mode runs on any worker.",
+                  "tags": ["cabi", "cell"]})
+    specs.append({"entrypoint": "flows/single.py:seeds_flow", "name": "seeds", "parameters": {},
+                  "description": "Cells that differ only in their seed, agents trained together (seed_layout=stacked).",
                   "tags": ["cabi", "cell"]})
     return specs
 

@@ -79,6 +79,10 @@ class GridParams(BaseModel):
     cell_deployment: str = "cabi-cell/cell"
     cell_retries: int = Field(2, ge=0, description="new runs for a cell whose run Crashed or was failed by the API")
     poll_seconds: float = Field(10.0, gt=0, le=600, description="dispatch: how often the cells' runs are read")
+    seed_layout: Literal["single", "stacked"] = Field(
+        "single", description="stacked: the seeds of one dataset and method train together (TD3_BC, IQL)")
+    seed_precision: Literal["fp32", "bf16"] = Field("fp32", description="the stacked learners' precision")
+    seeds_deployment: str = "cabi-seeds/seeds"
 
     @field_validator("seeds")
     @classmethod
@@ -103,6 +107,28 @@ class GridParams(BaseModel):
                                   k=k_here, eta=eta, horizon=self.horizon, overrides=self.overrides)
             cells.append(request.resolve())
         return list({c.model_dump_json(): c for c in cells}.values())
+
+    def units(self) -> list[list[CellConfig]]:
+        """What runs as one flow: a cell, or (``seed_layout='stacked'``) the cells that differ
+        only in their seed, when their learner can be stacked. Caching stays per cell either way."""
+        if self.seed_layout == "single":
+            return [[c] for c in self.cells()]
+        groups: dict[str, list[CellConfig]] = {}
+        for cell in self.cells():
+            key = cell.model_copy(update={"seed": 0}).model_dump_json() if can_stack(cell) else cell.model_dump_json()
+            groups.setdefault(key, []).append(cell)
+        return list(groups.values())
+
+
+def can_stack(cell: CellConfig) -> bool:
+    """TD3_BC and IQL without actor dropout train stacked (``cabi_core.seed_training``)."""
+    from cabi_core.datasets.registry import get_spec
+    from cabi_core.seed_training import stackable
+    from tasks.cell import _learner_config
+
+    if not stackable(cell.base):
+        return False
+    return getattr(_learner_config(cell, get_spec(cell.task).domain), "actor_dropout", 0.0) == 0.0
 
 
 def _grid_run_name() -> str:
@@ -130,6 +156,9 @@ def grid_flow(
     cell_deployment: str = "cabi-cell/cell",
     cell_retries: int = 2,
     poll_seconds: float = 10.0,
+    seed_layout: Literal["single", "stacked"] = "single",
+    seed_precision: Literal["fp32", "bf16"] = "fp32",
+    seeds_deployment: str = "cabi-seeds/seeds",
 ) -> dict[str, Any]:
     """The grid. Each argument is a top-level flow parameter (so ``prefect deployment run
     cabi/smoke --param seeds='[0, 1]'`` changes only the seeds); together they are validated as
@@ -137,7 +166,8 @@ def grid_flow(
     params = GridParams(datasets=datasets, seeds=seeds, base=base, methods=methods, preset=preset, k=k,
                         eta=eta, horizon=horizon, overrides=overrides or {}, root=root,
                         dataset_dir=dataset_dir, parallelism=parallelism, mode=mode,
-                        cell_deployment=cell_deployment, cell_retries=cell_retries, poll_seconds=poll_seconds)
+                        cell_deployment=cell_deployment, cell_retries=cell_retries, poll_seconds=poll_seconds,
+                        seed_layout=seed_layout, seed_precision=seed_precision, seeds_deployment=seeds_deployment)
     return run_grid(params)
 
 
@@ -155,10 +185,13 @@ def run_grid(params: GridParams) -> dict[str, Any]:
     def finished() -> None:
         update_progress_artifact(progress, 100.0 * (len(outcome.summaries) + len(outcome.failures)) / len(cells))
 
+    units = params.units()
+    if len(units) < len(cells):
+        log.info("%d cells in %d flows (seeds stacked, %s)", len(cells), len(units), params.seed_precision)
     if params.mode == "dispatch":
-        _dispatch_all(cells, root, params, outcome, finished)
+        _dispatch_all(units, root, params, outcome, finished)
     else:
-        _inline_all(cells, root, params, min(parallelism, len(cells)), outcome, finished)
+        _inline_all(units, root, params, min(parallelism, len(units)), outcome, finished)
     table = publish_scores(outcome.summaries, outcome.failures)
     publish_figures(root, outcome.summaries)
     if outcome.retried:
@@ -178,65 +211,79 @@ class Outcome:
     failures: list[dict[str, Any]] = field(default_factory=list)
     retried: int = 0
 
-    def failed(self, cell: CellConfig, error: str) -> None:
-        self.failures.append({"cell": cell.label, "error": error})
-        run_logger().error("cell %s failed: %s", cell.label, error)
+    def failed(self, unit: list[CellConfig], error: str) -> None:
+        for cell in unit:
+            self.failures.append({"cell": cell.label, "error": error})
+            run_logger().error("cell %s failed: %s", cell.label, error)
 
 
-def _inline_all(cells: list[CellConfig], root: str, params: GridParams, parallelism: int, outcome: Outcome,
-                finished: Callable[[], None]) -> None:
-    """The cells as subflows of this run, ``parallelism`` at a time in threads."""
+def _inline_all(units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int,
+                outcome: Outcome, finished: Callable[[], None]) -> None:
+    """The units as subflows of this run, ``parallelism`` at a time in threads."""
     with ThreadPoolExecutor(max_workers=parallelism) as pool:
-        futures = {pool.submit(contextvars.copy_context().run, _inline, cell, root, params, outcome): cell
-                   for cell in cells}
+        futures = {pool.submit(contextvars.copy_context().run, _inline, unit, root, params, outcome): unit
+                   for unit in units}
         for future in as_completed(futures):
             try:
-                outcome.summaries.append(future.result())
+                outcome.summaries.extend(future.result())
             except Exception as err:  # one failed cell must not lose the others' results
                 outcome.failed(futures[future], f"{type(err).__name__}: {err}")
             finished()
 
 
-def _inline(cell: CellConfig, root: str, params: GridParams, outcome: Outcome) -> dict[str, Any]:
-    from flows.single import cell_flow
+def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outcome) -> list[dict[str, Any]]:
+    from flows.single import cell_flow, seeds_flow
 
     for attempt in range(params.cell_retries + 1):
         try:
-            return cell_flow(cell=cell, root=root, dataset_dir=params.dataset_dir)
+            if len(unit) == 1:
+                return [cell_flow(cell=unit[0], root=root, dataset_dir=params.dataset_dir)]
+            return seeds_flow(cells=unit, root=root, dataset_dir=params.dataset_dir, precision=params.seed_precision)
         except Exception as err:
             if attempt == params.cell_retries or not is_transient_error(err):
                 raise
             outcome.retried += 1
-            run_logger().warning("cell %s: %s (an orchestration fault); running it again", cell.label, err)
+            run_logger().warning("%s: %s (an orchestration fault); running it again", _unit_label(unit), err)
     raise AssertionError("unreachable")
 
 
-def _dispatch_all(cells: list[CellConfig], root: str, params: GridParams, outcome: Outcome,
+def _unit_label(unit: list[CellConfig]) -> str:
+    return unit[0].label if len(unit) == 1 else f"{unit[0].label} (seeds {[c.seed for c in unit]})"
+
+
+def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, outcome: Outcome,
                   finished: Callable[[], None]) -> None:
-    """One deployment run per cell, all created up front (or ``parallelism`` at a time) so every
-    worker on the pool can take one; then one API read per ``poll_seconds`` for all of them (not one poller per cell, which
-    is what overloaded a SQLite server in the soak). A run that Crashed or was failed by the API
-    is created again, up to ``cell_retries`` times; its cached stages make that cheap."""
+    """One deployment run per unit (a cell, or stacked seeds), all created up front (or
+    ``parallelism`` at a time) so every worker on the pool can take one; then one API read per
+    ``poll_seconds`` for all of them (not one poller per cell, which is what overloaded a SQLite
+    server in the soak). A run that Crashed or was failed by the API is created again, up to
+    ``cell_retries`` times; its cached stages make that cheap."""
     from prefect.client.orchestration import get_client
     from prefect.deployments import run_deployment
     from prefect.runtime import flow_run
 
+    from cabi_core.plan import cell_id
+
     log = run_logger()
     grid_id = flow_run.get_id() or "local"
-    pending: dict[Any, tuple[CellConfig, int]] = {}
+    pending: dict[Any, tuple[list[CellConfig], int]] = {}
 
-    def submit(cell: CellConfig, attempt: int) -> None:
-        from cabi_core.plan import cell_id
-
+    def submit(unit: list[CellConfig], attempt: int) -> None:
+        if len(unit) == 1:
+            name, parameters = params.cell_deployment, {"cell": unit[0].model_dump(mode="json")}
+        else:
+            name = params.seeds_deployment
+            parameters = {"cells": [c.model_dump(mode="json") for c in unit], "precision": params.seed_precision}
+        key = "-".join([grid_id, *(cell_id(c) for c in unit), str(attempt)])
         run = with_retries(lambda: run_deployment(
-            name=params.cell_deployment, timeout=0, as_subflow=True,
-            idempotency_key=f"{grid_id}-{cell_id(cell)}-{attempt}",  # a lost answer cannot create two runs
-            parameters={"cell": cell.model_dump(mode="json"), "root": root, "dataset_dir": params.dataset_dir}),
-            what=f"create the run of {cell.label}", log=log)
-        pending[run.id] = (cell, attempt)
+            name=name, timeout=0, as_subflow=True,
+            idempotency_key=key,  # a lost answer cannot create two runs
+            parameters={**parameters, "root": root, "dataset_dir": params.dataset_dir}),
+            what=f"create the run of {_unit_label(unit)}", log=log)
+        pending[run.id] = (unit, attempt)
 
-    queue = list(reversed(cells))
-    in_flight = params.parallelism or len(cells)  # None: every cell's run exists from the start
+    queue = list(reversed(units))
+    in_flight = params.parallelism or len(units)  # None: every unit's run exists from the start
     with get_client(sync_client=True) as client:
         while queue or pending:
             while queue and len(pending) < in_flight:
@@ -246,17 +293,17 @@ def _dispatch_all(cells: list[CellConfig], root: str, params: GridParams, outcom
             for run in runs:
                 if run.state is None or not run.state.is_final() or run.id not in pending:
                     continue
-                cell, attempt = pending.pop(run.id)
+                unit, attempt = pending.pop(run.id)
                 if run.state.is_completed():
-                    outcome.summaries.append(_cell_summary(cell, root))
+                    outcome.summaries.extend(_cell_summary(cell, root) for cell in unit)
                 elif is_transient_state(run.state) and attempt < params.cell_retries:
                     outcome.retried += 1
-                    log.warning("cell %s: run %s ended %s (%s); creating it again", cell.label, run.name,
+                    log.warning("%s: run %s ended %s (%s); creating it again", _unit_label(unit), run.name,
                                 run.state.name, (run.state.message or "")[:200])
-                    submit(cell, attempt + 1)
+                    submit(unit, attempt + 1)
                     continue
                 else:
-                    outcome.failed(cell, f"flow run {run.name} ended {run.state.name}: {run.state.message or ''}")
+                    outcome.failed(unit, f"flow run {run.name} ended {run.state.name}: {run.state.message or ''}")
                 finished()
 
 
@@ -394,13 +441,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset-dir")
     p.add_argument("--parallelism", type=int)
     p.add_argument("--mode", choices=["inline", "dispatch"], default="inline")
+    p.add_argument("--seed-layout", choices=["single", "stacked"], default="single",
+                   help="stacked: the seeds of one dataset and method train together (TD3_BC, IQL)")
+    p.add_argument("--seed-precision", choices=["fp32", "bf16"], default="fp32")
     p.add_argument("--plan", action="store_true",
                    help="dry run: print each cell's estimated time and the grid's, from rates measured here")
     a = p.parse_args(argv)
     try:
         params = GridParams(datasets=a.datasets, seeds=a.seeds, base=a.base, methods=a.methods,
                             preset=a.preset, k=a.k, eta=a.eta, root=a.root, dataset_dir=a.dataset_dir,
-                            parallelism=a.parallelism, mode=a.mode)
+                            parallelism=a.parallelism, mode=a.mode, seed_layout=a.seed_layout,
+                            seed_precision=a.seed_precision)
     except (ValidationError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -18,7 +18,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from prefect import flow
 from prefect.artifacts import create_table_artifact
@@ -83,6 +83,20 @@ def cell_flow(cell: CellConfig, root: str, dataset_dir: str | None = None,
               dataset_file: str | None = None) -> dict[str, Any]:
     """Every stage of one cell; returns the evaluate stage's summary plus the store location."""
     cfg = CellConfig.model_validate(cell)
+    return finish_cell(cfg, prepare_cell(cfg, root, dataset_dir, dataset_file))
+
+
+class Prepared(NamedTuple):
+    """A cell up to its agent: the committed dataset and imagined buffer, and the train stage's ref."""
+
+    data: Committed
+    imagined: Committed | None
+    train: StageRef
+
+
+def prepare_cell(cfg: CellConfig, root: str, dataset_dir: str | None = None,
+                 dataset_file: str | None = None) -> Prepared:
+    """The stages before the agent: dataset, models and imagination (none for a plain learner)."""
     seed, cell_path = cfg.seed, cell_store(root, cfg.task, cfg.seed)
     fingerprint = dataset_fingerprint(cfg.task, seed, dataset_dir, dataset_file)
     data = run_committed(import_dataset_task, stage_ref("dataset", data_store(root, cfg.task), fingerprint),
@@ -112,17 +126,51 @@ def cell_flow(cell: CellConfig, root: str, dataset_dir: str | None = None,
                         data.ref, {k: v.ref for k, v in models.items()},
                         cfg.imagination.model_dump(mode="json"), seed)
     train_inputs = {"data": data, **({"imagined": imagined} if imagined else {})}
-    trained = run_committed(train_agent_task,
-                   stage_ref("train", cell_path, {"base": cfg.base, "train": cfg.train, "seed": seed,
-                                                  "task": cfg.task}, train_inputs),
-                   data.ref, imagined.ref if imagined else None, cfg.model_dump(mode="json"))
+    train = stage_ref("train", cell_path, {"base": cfg.base, "train": cfg.train, "seed": seed, "task": cfg.task},
+                      train_inputs)
+    return Prepared(data, imagined, train)
+
+
+def finish_cell(cfg: CellConfig, prepared: Prepared) -> dict[str, Any]:
+    """The agent (reused when a stacked-seed stage has trained it), the evaluation and the record."""
+    data, imagined = prepared.data, prepared.imagined
+    trained = run_committed(train_agent_task, prepared.train, data.ref, imagined.ref if imagined else None,
+                            cfg.model_dump(mode="json"))
     scored = run_committed(evaluate_task,
-                  stage_ref("evaluate", cell_path, {"episodes": cfg.train.final_eval_episodes, "seed": seed},
-                            {"train": trained}),
+                  stage_ref("evaluate", prepared.train.store,
+                            {"episodes": cfg.train.final_eval_episodes, "seed": cfg.seed}, {"train": trained}),
                   trained.ref, cfg.model_dump(mode="json"))
     summary = _record_cell(cfg, scored.ref, imagined.ref.group if imagined else None)
     _score_artifact(cfg, summary)
     return summary
+
+
+def _seeds_run_name() -> str:
+    cells = [c.model_dump() if hasattr(c, "model_dump") else dict(c) for c in flow_run.parameters.get("cells", [])]
+    first = cells[0] if cells else {}
+    seeds = ",".join(str(c.get("seed")) for c in cells)
+    return f"{first.get('task')}-seeds{seeds}-{first.get('base')}-{first.get('method')}"
+
+
+@flow(name="cabi-seeds", flow_run_name=_seeds_run_name, log_prints=True)
+def seeds_flow(cells: list[CellConfig], root: str, dataset_dir: str | None = None,
+               precision: str = "fp32") -> list[dict[str, Any]]:
+    """Cells that differ only in their seed, their agents trained together (one stacked
+    computation, ``cabi_core.seed_training``). Each cell keeps its own stages and groups, so the
+    unit of caching is still the cell: a cell run alone afterwards finds everything Cached, and a
+    cell trained alone before is left as it is."""
+    from tasks.cell import train_agents_task
+
+    cfgs = [CellConfig.model_validate(c) for c in cells]
+    if len({c.model_copy(update={"seed": 0}).model_dump_json() for c in cfgs}) != 1:
+        raise ValueError("seeds_flow takes cells that differ only in their seed")
+    prepared = [prepare_cell(c, root, dataset_dir) for c in cfgs]
+    with_retries(lambda: train_agents_task(
+        [p.train for p in prepared], [p.data.ref for p in prepared],
+        [p.imagined.ref if p.imagined else None for p in prepared],
+        [c.model_dump(mode="json") for c in cfgs], precision), what="stage train-agents-stacked",
+        log=run_logger())
+    return [finish_cell(c, p) for c, p in zip(cfgs, prepared)]
 
 
 def run_committed(stage_task, ref: StageRef, *args: Any) -> Committed:

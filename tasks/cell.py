@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import zarr
 from prefect import task
+from prefect.cache_policies import NONE
 
 from cabi_core import store
 from cabi_core.lease import stage_lease
@@ -50,12 +51,16 @@ def _compute_stage(ref: StageRef, root: zarr.Group, compute: Callable[[zarr.Grou
         return _summary(ref, root[ref.group].attrs, token)
     group = store.begin_group(root, ref.group)
     started = time.time()
-    attrs = compute(group)
+    return _commit_computed(ref, group, compute(group), started)
+
+
+def _commit_computed(ref: StageRef, group: zarr.Group, attrs: dict[str, Any], started: float) -> dict[str, Any]:
+    """Commit a computed group with the stage's bookkeeping (inputs, timings, provenance)."""
     attrs.update(stage=ref.stage, inputs=ref.inputs, started_at=started, ended_at=time.time(),
                  seconds=time.time() - started,
                  provenance=store.provenance(torch_threads=torch.get_num_threads()))
     token = store.commit_stage(group, ref.key, attrs)
-    return _summary(ref, root[ref.group].attrs, token)
+    return _summary(ref, group.attrs, token)
 
 
 def _summary(ref: StageRef, attrs: Any, token: str) -> dict[str, Any]:
@@ -251,49 +256,122 @@ def _learner_bytes(learner: Any) -> np.ndarray:
 @task(name="train-agent", **STAGE_TASK)
 def train_agent_task(ref: StageRef, data: StageRef, imagined: StageRef | None, cell: dict) -> dict:
     """The η-mixed learner run; resumes from its checkpoint after a kill (exactly, per seed)."""
-    from cabi_core.config import CellConfig
-    from cabi_core.envs import make_env
-    from cabi_core.datasets.registry import get_spec
-    from cabi_core.training import TrainConfig, train_offline
+    from cabi_core.training import train_offline
 
-    cfg = CellConfig.model_validate(cell)
-    t = cfg.train
+    run = _AgentRun(StageRef.model_validate(ref), data, imagined, cell)
 
     def compute(group: zarr.Group) -> dict[str, Any]:
-        real_group = committed_group(data)
-        real = store.read_transitions(real_group)
-        im = store.read_transitions(committed_group(imagined)) if imagined is not None else None
-        spec = get_spec(cfg.task)
-        ckpt = checkpoint_path(StageRef.model_validate(ref))
-        train_cfg = TrainConfig(steps=t.steps, batch_size=t.batch_size, eta=t.eta, eval_every=t.eval_every,
-                                eval_episodes=t.eval_episodes, last_evals=t.last_evals, seed=cfg.seed)
-        learner_cfg = _learner_config(cfg, spec.domain)
-        with stage_progress(t.steps, f"{cfg.base} {cfg.task}", unit="step") as bar:
+        with stage_progress(run.cfg.train.steps, f"{run.cfg.base} {run.cfg.task}", unit="step") as bar:
             learner, result = train_offline(
-                cfg.base, real, env_factory=lambda: make_env(spec.name), train_config=train_cfg,
-                learner_config=learner_cfg, imagined=im,
-                episode_returns=np.asarray(real_group["episodes/returns"][...]),
-                normalizer=spec.normalized_score, checkpoint_path=ckpt, progress=False,
-                run_info={"key": StageRef.model_validate(ref).key},
-                on_eval=lambda rec: bar.update_to(rec["step"], score=f"{rec['score']:.1f}"),
+                run.cfg.base, run.real, env_factory=run.env_factory, train_config=run.train_config,
+                learner_config=run.learner_config, imagined=run.imagined, episode_returns=run.returns,
+                normalizer=run.spec.normalized_score, checkpoint_path=run.checkpoint, progress=False,
+                run_info=run.info, on_eval=lambda rec: bar.update_to(rec["step"], score=f"{rec['score']:.1f}"),
             )
+        return run.write(group, learner, result)
+
+    out = run_stage(ref, compute)
+    run.checkpoint.unlink(missing_ok=True)  # the group holds the final state
+    return out
+
+
+@task(name="train-agents-stacked", cache_policy=NONE, persist_result=False)
+def train_agents_task(refs: list[StageRef], datas: list[StageRef], imagined: list[StageRef | None],
+                      cells: list[dict], precision: str = "fp32") -> list[dict]:
+    """The train stages of several cells that differ only in their seed, computed as one stacked
+    computation (``cabi_core.seed_training``); each cell's group is committed exactly as its own
+    ``train-agent`` stage would commit it (plus the layout), so the cells' own stages then find
+    it done. Holds every cell's lease while it trains; cells already committed are left alone."""
+    from contextlib import ExitStack
+
+    runs = [_AgentRun(StageRef.model_validate(r), d, im, c) for r, d, im, c in zip(refs, datas, imagined, cells)]
+    leases = ExitStack()
+    with leases:
+        for run in sorted(runs, key=lambda r: (r.ref.store, r.ref.group)):  # one order: no deadlock
+            leases.enter_context(stage_lease(run.ref.store, run.ref.group))
+        todo = [r for r in runs if store.committed_token(store.open_root(r.ref.store), r.ref.group, r.ref.key,
+                                                          verify=True) is None]
+        if len(todo) >= 2:
+            return _train_stacked(todo, precision)
+    # nothing or one seed left: the cell's own stage does it (after the leases are let go)
+    return [train_agent_task.fn(r.ref, r.data_ref, r.imagined_ref, r.cell) for r in todo]
+
+
+def _train_stacked(todo: list[_AgentRun], precision: str) -> list[dict]:
+    from cabi_core.hardware import choose_precision, detect
+    from cabi_core.seed_training import train_offline_seeds
+
+    precision = choose_precision(precision, guard_passed=False)  # bf16 only when asked for, and possible
+    first = todo[0]
+    groups = [store.begin_group(store.open_root(r.ref.store), r.ref.group) for r in todo]
+    started = time.time()
+    run_logger().info("training seeds %s of %s together (%s)", [r.cfg.seed for r in todo], first.cfg.label,
+                      precision)
+    stack, results = train_offline_seeds(
+        first.cfg.base, [r.real for r in todo], [r.cfg.seed for r in todo], env_factory=first.env_factory,
+        train_config=first.train_config, learner_config=first.learner_config,
+        imagined=[r.imagined for r in todo], episode_returns=[r.returns for r in todo],
+        normalizer=first.spec.normalized_score, checkpoint_paths=[r.checkpoint for r in todo],
+        precision=precision, progress=False, run_infos=[r.info for r in todo])
+    layout = {"layout": "stacked", "seeds_together": [r.cfg.seed for r in todo], "precision": precision,
+              "hardware": detect().to_dict()}
+    out = []
+    for i, (run, group, result) in enumerate(zip(todo, groups, results)):
+        out.append(_commit_computed(run.ref, group, run.write(group, stack.member(i), result, layout), started))
+        run.checkpoint.unlink(missing_ok=True)
+    return out
+
+
+class _AgentRun:
+    """What one cell's agent training needs, read once: the real and imagined data, the learner
+    config, the checkpoint path; and how its group is written (the same for both layouts)."""
+
+    def __init__(self, ref: StageRef, data: StageRef | dict, imagined: StageRef | dict | None, cell: dict) -> None:
+        from cabi_core.config import CellConfig
+        from cabi_core.datasets.registry import get_spec
+        from cabi_core.envs import make_env
+        from cabi_core.training import TrainConfig
+
+        self.ref, self.data_ref, self.imagined_ref, self.cell = ref, data, imagined, cell
+        self.cfg = cfg = CellConfig.model_validate(cell)
+        self.spec = get_spec(cfg.task)
+        self.env_factory = lambda: make_env(self.spec.name)
+        t = cfg.train
+        self.train_config = TrainConfig(steps=t.steps, batch_size=t.batch_size, eta=t.eta, eval_every=t.eval_every,
+                                        eval_episodes=t.eval_episodes, last_evals=t.last_evals, seed=cfg.seed)
+        self.learner_config = _learner_config(cfg, self.spec.domain)
+        self.checkpoint = checkpoint_path(ref)
+        self.info = {"key": ref.key}
+        self._data = None
+
+    def _load(self) -> tuple[Any, Any, np.ndarray]:
+        if self._data is None:  # read when the stage computes, not when it is reused
+            real_group = committed_group(self.data_ref)
+            im = store.read_transitions(committed_group(self.imagined_ref)) if self.imagined_ref else None
+            self._data = (store.read_transitions(real_group), im,
+                          np.asarray(real_group["episodes/returns"][...]))
+        return self._data
+
+    real = property(lambda self: self._load()[0])
+    imagined = property(lambda self: self._load()[1])
+    returns = property(lambda self: self._load()[2])
+
+    def write(self, group: zarr.Group, learner: Any, result: Any, layout: dict | None = None) -> dict[str, Any]:
+        t = self.cfg.train
         store.write_arrays(group, {
             "learner_state": _learner_bytes(learner),
             "eval_step": np.asarray([e["step"] for e in result.evals], np.int64),
             "eval_score": np.asarray([e["score"] for e in result.evals], np.float64),
             "eval_mean_return": np.asarray([e["mean_return"] for e in result.evals], np.float64),
         })
-        run_logger().info("%s: final score %.1f, mean of last %d %.1f%s", cfg.label, result.final_score,
+        run_logger().info("%s: final score %.1f, mean of last %d %.1f%s", self.cfg.label, result.final_score,
                           min(t.last_evals, len(result.evals)), result.last_mean_score,
                           f" (resumed at step {result.resumed_from})" if result.resumed_from else "")
-        return {"learner": cfg.base, "learner_config": learner.config.model_dump(mode="json"),
-                "train": train_cfg.model_dump(), "evals": result.evals, "resumed_from": result.resumed_from,
+        return {"learner": self.cfg.base, "learner_config": learner.config.model_dump(mode="json"),
+                "train": self.train_config.model_dump(), "evals": result.evals, "resumed_from": result.resumed_from,
+                "layout": layout or {"layout": "single"},
                 "summary": {"final_score": result.final_score, "last_mean_score": result.last_mean_score,
                             "resumed_from": result.resumed_from}}
-
-    out = run_stage(ref, compute)
-    checkpoint_path(StageRef.model_validate(ref)).unlink(missing_ok=True)  # the group holds the final state
-    return out
 
 
 def _learner_config(cfg: Any, domain: str) -> Any:

@@ -76,7 +76,7 @@ def test_smoke_deployment_through_server_and_worker(local_stack, tmp_path):
     api_url = record["api_url"]
     assert api_url.startswith("http://127.0.0.1:")
     deployments = cli(state, api_url, "deployment", "ls").stdout
-    for name in ("full-grid", "smoke", "k-sweep", "eta-grid", "ablation", "riskworld", "cell"):
+    for name in ("full-grid", "smoke", "k-sweep", "eta-grid", "ablation", "riskworld", "cell", "seeds"):
         assert name in deployments
     root = tmp_path / "root"
     params = ["--param", 'datasets=["riskworld-random"]', "--param", f"root={root}",
