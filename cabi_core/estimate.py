@@ -52,6 +52,8 @@ class Rates:
     imagination_step_s: float  # seconds per rollout step of one direction (rollout_batch start states)
     learner_updates: float
     env_steps: float  # environment steps with the learner's policy acting
+    stacked_seed_updates: float | None = None  # seed-updates/s with ``stack`` seeds trained together
+    stack: int = 1
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -92,8 +94,9 @@ def dataset_rows(task: str, dataset_dir: str | None = None) -> tuple[int, str]:
     return APPROX_ROWS.get(spec.name, DEFAULT_ROWS), "D4RL size"
 
 
-def stage_seconds(cfg: CellConfig, rows: int, rates: Rates) -> dict[str, float]:
-    """Each stage's budget divided by its measured rate."""
+def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = False) -> dict[str, float]:
+    """Each stage's budget divided by its measured rate; ``stacked``: this cell's share of a
+    stacked-seed training (its updates at the stack's seed-updates/s)."""
     from cabi_core.datasets.registry import get_spec
     from cabi_core.dynamics import holdout_size
 
@@ -110,7 +113,8 @@ def stage_seconds(cfg: CellConfig, rows: int, rates: Rates) -> dict[str, float]:
         out["imagine"] = im.effective_rounds() * steps_per_round * rates.imagination_step_s
     t = cfg.train
     evals = math.ceil(t.steps / t.eval_every)
-    out["train-agent"] = t.steps / rates.learner_updates + evals * t.eval_episodes * spec.horizon / rates.env_steps
+    updates = rates.stacked_seed_updates if stacked and rates.stacked_seed_updates else rates.learner_updates
+    out["train-agent"] = t.steps / updates + evals * t.eval_episodes * spec.horizon / rates.env_steps
     out["evaluate"] = t.final_eval_episodes * spec.horizon / rates.env_steps
     return out
 
@@ -125,8 +129,9 @@ def _synthetic(obs_dim: int, act_dim: int, n: int, seed: int = 0):
     return Transitions(obs, act, rng.standard_normal(n).astype(np.float32), nxt, np.zeros(n, np.float32))
 
 
-def calibrate(cfg: CellConfig) -> Rates:
-    """Run each stage's real code for a moment on synthetic rows of the task's shape."""
+def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates:
+    """Run each stage's real code for a moment on synthetic rows of the task's shape (and, for
+    ``stack`` > 1, ``stack`` seeds' learners trained together in ``precision``)."""
     from cabi_core.agents import make_learner, resolve_config
     from cabi_core.cvae import fit_rollout_policy
     from cabi_core.datasets.registry import get_spec
@@ -162,6 +167,7 @@ def calibrate(cfg: CellConfig) -> Rates:
     for _ in range(30):
         learner.update(sampler.sample())
     upd_rate = 30 / (time.perf_counter() - t0)
+    stacked = _stacked_rate(cfg, lcfg, data, stack, precision) if stack > 1 else None
     env = make_env(spec.name, seed=0)
     obs, _ = env.reset(seed=0)
     t0 = time.perf_counter()
@@ -171,7 +177,27 @@ def calibrate(cfg: CellConfig) -> Rates:
             obs, _ = env.reset()
     env_rate = 300 / (time.perf_counter() - t0)
     env.close()
-    return Rates(ens_rate, cvae_rate, step_s, upd_rate, env_rate)
+    return Rates(ens_rate, cvae_rate, step_s, upd_rate, env_rate, stacked, stack)
+
+
+def _stacked_rate(cfg: CellConfig, lcfg: Any, data: Any, stack: int, precision: str) -> float:
+    """Seed-updates/s of ``stack`` seeds trained as one computation (``cabi_core.seed_training``)."""
+    from cabi_core.agents import make_learner
+    from cabi_core.mixing import MixedSampler
+    from cabi_core.seed_training import STACKED
+
+    learners = [make_learner(cfg.base, data.obs_dim, data.act_dim, lcfg, seed=i) for i in range(stack)]
+    for learner in learners:
+        learner.prepare(data, episode_returns=np.array([0.0, 1.0]))
+    samplers = [MixedSampler(data, data, eta=cfg.train.eta, batch_size=cfg.train.batch_size, seed=i)
+                for i in range(stack)]
+    gens = [torch.Generator().manual_seed(i) for i in range(stack)]
+    stacked = STACKED[cfg.base](learners, gens, precision=precision)
+    stacked.update([s.sample() for s in samplers])
+    t0 = time.perf_counter()
+    for _ in range(20):
+        stacked.update([s.sample() for s in samplers])
+    return 20 * stack / (time.perf_counter() - t0)
 
 
 def _one_step(im):
@@ -179,8 +205,8 @@ def _one_step(im):
     return im.model_copy(update={"rounds": 1, "capacity": 10**9, "forward_horizon": 1, "backward_horizon": 1})
 
 
-def rates_key(cfg: CellConfig) -> str:
-    """Cells with equal keys run at equal speed: shape, stage configs, threads and CPU."""
+def rates_key(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> str:
+    """Cells with equal keys run at equal speed: shape, stage configs, threads, CPU, seed stack."""
     from cabi_core.datasets.registry import get_spec
 
     spec = get_spec(cfg.task)
@@ -189,21 +215,27 @@ def rates_key(cfg: CellConfig) -> str:
              "dynamics": cfg.dynamics, "cvae": cfg.cvae, "train": cfg.train.model_dump(exclude={"steps"}),
              "imagination": _one_step(cfg.imagination) if cfg.imagination else None,
              "threads": torch.get_num_threads(), "cpu": hw.cpu, "bf16": hw.bf16}
+    if stack > 1:
+        parts.update(stack=stack, stack_precision=precision)
     return digest(parts)
 
 
-def measured_rates(cells: Iterable[CellConfig], cache: str | Path | None = None, log=print) -> dict[str, Rates]:
-    """Rates per :func:`rates_key`, measured once and kept in ``cache`` (a JSON file)."""
+def measured_rates(cells: Iterable[CellConfig | tuple[CellConfig, int]], cache: str | Path | None = None,
+                   log=print, precision: str = "fp32") -> dict[str, Rates]:
+    """Rates per :func:`rates_key`, measured once and kept in ``cache`` (a JSON file). An item
+    ``(cell, S)`` asks for the rates of S such cells' seeds trained together."""
     path = Path(cache) if cache else None
     known: dict[str, dict] = json.loads(path.read_text()) if path and path.exists() else {}
     out: dict[str, Rates] = {}
-    for cfg in cells:
-        key = rates_key(cfg)
+    for item in cells:
+        cfg, stack = item if isinstance(item, tuple) else (item, 1)
+        key = rates_key(cfg, stack, precision)
         if key in out:
             continue
         if key not in known:
-            log(f"measuring stage rates for {cfg.task} ({cfg.base}, {cfg.preset}) …")
-            known[key] = calibrate(cfg).to_dict()
+            extra = f", {stack} seeds stacked in {precision}" if stack > 1 else ""
+            log(f"measuring stage rates for {cfg.task} ({cfg.base}, {cfg.preset}{extra}) …")
+            known[key] = calibrate(cfg, stack, precision).to_dict()
             if path:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_text(json.dumps(known, indent=1))
@@ -222,21 +254,31 @@ def makespan(durations: list[float], slots: int) -> float:
 
 
 def plan(cells: list[CellConfig], *, parallelism: int, dataset_dir: str | None = None,
-         cache: str | Path | None = None, done: set[str] | None = None, log=print) -> dict[str, Any]:
-    """Per-cell stage estimates and the grid's wall time on ``parallelism`` cells at a time."""
-    rates = measured_rates(cells, cache, log)
+         cache: str | Path | None = None, done: set[str] | None = None, log=print,
+         units: list[list[CellConfig]] | None = None, precision: str = "fp32") -> dict[str, Any]:
+    """Per-cell stage estimates and the grid's wall time on ``parallelism`` units at a time.
+    ``units`` (default: one per cell) are what runs as one flow: a unit of S > 1 cells trains its
+    seeds together, so it is priced with the stacked rate and scheduled as one job."""
+    units = units or [[c] for c in cells]
+    rates = measured_rates([(u[0], len(u)) if len(u) > 1 else u[0] for u in units], cache, log, precision)
     rows_of: dict[str, tuple[int, str]] = {}
-    estimates = []
-    for cfg in cells:
-        if cfg.task not in rows_of:
-            rows_of[cfg.task] = dataset_rows(cfg.task, dataset_dir)
-        rows, source = rows_of[cfg.task]
-        stages = stage_seconds(cfg, rows, rates[rates_key(cfg)])
-        estimates.append(CellEstimate(cfg.label, rows, source, stages, done=cell_id(cfg) in (done or set())))
-    remaining = [e.seconds for e in estimates if not e.done]
+    estimates, durations = [], []
+    for unit in units:
+        key = rates_key(unit[0], len(unit), precision)
+        unit_seconds = 0.0
+        for cfg in unit:
+            if cfg.task not in rows_of:
+                rows_of[cfg.task] = dataset_rows(cfg.task, dataset_dir)
+            rows, source = rows_of[cfg.task]
+            stages = stage_seconds(cfg, rows, rates[key], stacked=len(unit) > 1)
+            estimate = CellEstimate(cfg.label, rows, source, stages, done=cell_id(cfg) in (done or set()))
+            estimates.append(estimate)
+            unit_seconds += estimate.seconds
+        if unit_seconds:
+            durations.append(unit_seconds)
     return {"cells": estimates, "rates": {k: r.to_dict() for k, r in rates.items()},
-            "parallelism": parallelism, "cpu_seconds": sum(remaining),
-            "wall_seconds": makespan(remaining, parallelism), "hardware": detect().to_dict()}
+            "parallelism": parallelism, "cpu_seconds": sum(durations),
+            "wall_seconds": makespan(durations, parallelism), "hardware": detect().to_dict()}
 
 
 def hours(seconds: float) -> str:

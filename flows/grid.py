@@ -413,7 +413,8 @@ def print_plan(params: GridParams) -> int:
     done = set(cell_results(root)["cell_id"]) if Path(root).is_dir() else set()
     slots = params.parallelism or (os.cpu_count() or 1)
     result = plan(params.cells(), parallelism=slots, dataset_dir=params.dataset_dir,
-                  cache=Path(root) / "estimates" / "rates.json", done=done)
+                  cache=Path(root) / "estimates" / "rates.json", done=done, units=params.units(),
+                  precision=params.seed_precision)
     frame = pd.DataFrame([{"cell": e.label, "rows": e.rows, **{k: v / 60 for k, v in e.stages.items()},
                            "total_h": e.seconds / 3600, "status": "done" if e.done else "to run"}
                           for e in result["cells"]])

@@ -58,7 +58,7 @@ def test_plan_measures_rates_once_and_caches_them(tmp_path):
     stored = json.loads(cache.read_text())
     assert len(stored) == 1
     rate = next(iter(stored.values()))
-    assert all(v > 0 for v in rate.values())
+    assert all(v > 0 for v in rate.values() if v is not None)
     again = plan(cells, parallelism=1, cache=cache, log=lines.append)
     assert len(lines) == 1  # cached: nothing measured
     assert again["wall_seconds"] == pytest.approx(2 * first["wall_seconds"])
@@ -77,3 +77,21 @@ def test_grid_plan_cli_runs_without_a_server(tmp_path, capsys):
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["cells"] == 1 and summary["wall_seconds"] > 0
     assert (tmp_path / "estimates" / "rates.json").exists()
+
+
+def test_a_stacked_unit_is_priced_with_the_stacked_rate_and_scheduled_as_one_job(tmp_path):
+    from flows.grid import GridParams
+
+    params = GridParams(datasets=["riskworld-random"], seeds=[0, 1, 2], preset="quick", seed_layout="stacked")
+    units = params.units()
+    assert [len(u) for u in units] == [3]
+    out = plan(params.cells(), parallelism=3, cache=tmp_path / "rates.json", units=units, log=lambda _: None)
+    (rate,) = out["rates"].values()
+    assert rate["stack"] == 3 and rate["stacked_seed_updates"] > 0
+    from cabi_core.datasets.registry import get_spec
+
+    t, horizon = params.cells()[0].train, get_spec("riskworld-random").horizon
+    evals = math.ceil(t.steps / t.eval_every) * t.eval_episodes * horizon / rate["env_steps"]
+    for estimate in out["cells"]:
+        assert estimate.stages["train-agent"] == pytest.approx(t.steps / rate["stacked_seed_updates"] + evals)
+    assert out["wall_seconds"] == pytest.approx(out["cpu_seconds"])  # one job, even with 3 slots
