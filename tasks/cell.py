@@ -271,8 +271,14 @@ def train_agent_task(ref: StageRef, data: StageRef, imagined: StageRef | None, c
         return run.write(group, learner, result)
 
     out = run_stage(ref, compute)
-    run.checkpoint.unlink(missing_ok=True)  # the group holds the final state
+    drop_checkpoint(run.checkpoint)  # the group holds the final state
     return out
+
+
+def drop_checkpoint(path: Path) -> None:
+    """Remove a finished stage's checkpoint and the older generation a stacked run keeps."""
+    path.unlink(missing_ok=True)
+    path.with_name(path.name + ".prev").unlink(missing_ok=True)
 
 
 @task(name="train-agents-stacked", cache_policy=NONE, persist_result=False)
@@ -318,7 +324,7 @@ def _train_stacked(todo: list[_AgentRun], precision: str) -> list[dict]:
     out = []
     for i, (run, group, result) in enumerate(zip(todo, groups, results)):
         out.append(_commit_computed(run.ref, group, run.write(group, stack.member(i), result, layout), started))
-        run.checkpoint.unlink(missing_ok=True)
+        drop_checkpoint(run.checkpoint)
     return out
 
 

@@ -51,7 +51,7 @@ def test_stacked_seeds_commit_each_cells_own_groups_and_equal_single_training(tm
         assert layout["layout"] == "stacked" and layout["seeds_together"] == [0, 1]
 
     # a cell run alone afterwards finds every stage done: caching is per cell
-    again, run = run_cell(tiny_cell(seed=1), stacked_root)
+    _, run = run_cell(tiny_cell(seed=1), stacked_root)
     assert sum(task_states(run, STAGES).values()) == STAGES
     assert {s for (_, s) in task_states(run, STAGES)} == {"Cached"}
 
@@ -63,8 +63,8 @@ def test_stacked_seeds_commit_each_cells_own_groups_and_equal_single_training(tm
     assert a.keys() == b.keys()
     worst = max(float((a[k] - b[k]).abs().max()) for k in a)
     assert worst < 1e-3, worst
-    assert not (stacked_root / "riskworld-random" / "checkpoints").exists() or not any(
-        (stacked_root / "riskworld-random" / "checkpoints").rglob("*.pt"))
+    leftovers = [p for p in (stacked_root / "riskworld-random").rglob("*") if "checkpoints" in p.parts and p.is_file()]
+    assert leftovers == []  # both checkpoint generations are removed once the groups are committed
 
 
 def test_seeds_flow_refuses_cells_that_differ_in_more_than_the_seed(tmp_path, prefect_harness):
