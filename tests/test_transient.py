@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import httpx
 import pytest
 from prefect.exceptions import PrefectHTTPStatusError
-from prefect.states import Completed, Crashed, Failed, Running
+from prefect.states import Completed, Crashed, Failed
 
 from flows import transient
 from flows.transient import is_transient_error, is_transient_state, with_retries
