@@ -267,24 +267,35 @@ def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, 
     log = run_logger()
     grid_id = flow_run.get_id() or "local"
     pending: dict[Any, tuple[list[CellConfig], int]] = {}
+    adopted = 0
 
     def submit(unit: list[CellConfig], attempt: int) -> None:
+        nonlocal adopted
         if len(unit) == 1:
             name, parameters = params.cell_deployment, {"cell": unit[0].model_dump(mode="json")}
         else:
             name = params.seeds_deployment
             parameters = {"cells": [c.model_dump(mode="json") for c in unit], "precision": params.seed_precision}
+        parameters.update(root=root, dataset_dir=params.dataset_dir)
+        waiting = in_flight_runs.pop(_parameters_key(parameters), None) if attempt == 0 else None
+        if waiting is not None:  # an earlier grid's run of this unit is still queued or running
+            pending[waiting.id] = (unit, attempt)
+            adopted += 1
+            return
         key = "-".join([grid_id, *(cell_id(c) for c in unit), str(attempt)])
         run = with_retries(lambda: run_deployment(
             name=name, timeout=0, as_subflow=True,
             idempotency_key=key,  # a lost answer cannot create two runs
-            parameters={**parameters, "root": root, "dataset_dir": params.dataset_dir}),
+            parameters=parameters),
             what=f"create the run of {_unit_label(unit)}", log=log)
         pending[run.id] = (unit, attempt)
 
     queue = list(reversed(units))
     in_flight = params.parallelism or len(units)  # None: every unit's run exists from the start
     with get_client(sync_client=True) as client:
+        in_flight_runs = with_retries(
+            lambda: _unfinished_runs(client, [params.cell_deployment, params.seeds_deployment]),
+            what="read the runs still queued", log=log)
         while queue or pending:
             while queue and len(pending) < in_flight:
                 submit(queue.pop(), 0)
@@ -305,6 +316,41 @@ def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, 
                 else:
                     outcome.failed(unit, f"flow run {run.name} ended {run.state.name}: {run.state.message or ''}")
                 finished()
+    if adopted:
+        log.info("%d units were waited on in runs an earlier grid had left queued or running", adopted)
+
+
+def _parameters_key(parameters: dict[str, Any]) -> str:
+    return json.dumps(parameters, sort_keys=True, default=str)
+
+
+def _unfinished_runs(client: Any, deployments: list[str]) -> dict[str, Any]:
+    """Runs of the cell deployments that are still scheduled, pending or running, by their
+    parameters: a re-triggered grid (after its own run crashed) waits on these instead of
+    creating a second run of the same cell beside each of them."""
+    from prefect.client.schemas.filters import (FlowRunFilter, FlowRunFilterDeploymentId, FlowRunFilterState,
+                                                FlowRunFilterStateType)
+    from prefect.client.schemas.objects import StateType
+    from prefect.exceptions import ObjectNotFound
+
+    ids = []
+    for name in deployments:
+        try:
+            ids.append(client.read_deployment_by_name(name).id)
+        except ObjectNotFound:  # e.g. the seeds deployment on a server registered before it existed
+            continue
+    if not ids:
+        return {}
+    flt = FlowRunFilter(deployment_id=FlowRunFilterDeploymentId(any_=ids), state=FlowRunFilterState(
+        type=FlowRunFilterStateType(any_=[StateType.SCHEDULED, StateType.PENDING, StateType.RUNNING])))
+    runs, offset = [], 0
+    while True:
+        page = client.read_flow_runs(flow_run_filter=flt, limit=200, offset=offset)  # the API's page limit
+        runs += page
+        offset += len(page)
+        if len(page) < 200:
+            break
+    return {_parameters_key(r.parameters): r for r in runs}
 
 
 def _read_runs(client: Any, ids: list[Any]) -> list[Any]:

@@ -95,6 +95,17 @@ def test_a_cell_whose_stage_call_hits_a_busy_api_still_completes(tmp_path, monke
     assert sum(states.values()) == STAGES and states[("evaluate", "Completed")] == 1, states
 
 
+@pytest.fixture
+def no_server(monkeypatch):
+    """The dispatcher's client, for tests whose API reads are all scripted."""
+    import contextlib
+
+    import prefect.client.orchestration
+
+    monkeypatch.setattr(prefect.client.orchestration, "get_client",
+                        lambda **_: contextlib.nullcontext(SimpleNamespace()))
+
+
 class FakeDispatch:
     """run_deployment and the API's run reads, scripted: each cell's runs end in the given states."""
 
@@ -115,7 +126,7 @@ class FakeDispatch:
         return [self.runs[i] for i in ids]
 
 
-def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_failure(monkeypatch):
+def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_failure(monkeypatch, no_server):
     import prefect.deployments
 
     from flows import grid
@@ -133,12 +144,39 @@ def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_fail
     })
     monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
     monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
+    monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: {})
     monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: {"task": cell.task, "score": 1.0})
     outcome = Outcome()
-    grid._dispatch_all(cells, "/unused", params, outcome, lambda: None)
+    grid._dispatch_all([[c] for c in cells], "/unused", params, outcome, lambda: None)
 
     assert [s["task"] for s in outcome.summaries] == ["hopper-medium"]
     assert sorted(f["cell"] for f in outcome.failures) == sorted([labels["door-human"], labels["pen-human"]])
     assert outcome.retried == 1 + 2  # hopper once; door-human until its retries ran out; pen-human never
     keys = [k for label, k in fake.created if label == "door-human"]
     assert len(keys) == 3 and len(set(keys)) == 3  # a new idempotency key per attempt
+
+
+def test_a_retriggered_grid_waits_on_the_runs_an_earlier_grid_left_queued(monkeypatch, no_server):
+    """The earlier grid crashed after creating its cells' runs; they are still queued. The new
+    grid adopts the run of the cell whose parameters match instead of creating a second one."""
+    import prefect.deployments
+
+    from flows import grid
+    from flows.grid import GridParams, Outcome
+
+    params = GridParams(datasets=["hopper-medium", "door-human"], seeds=[0], preset="quick", mode="dispatch",
+                        poll_seconds=0.01)
+    cells = params.cells()
+    fake = FakeDispatch({"door-human": [Completed()]})
+    queued = SimpleNamespace(id=uuid.uuid4(), name="left-by-an-earlier-grid", state=Completed())
+    fake.runs[queued.id] = queued
+    hopper = next(c for c in cells if c.task == "hopper-medium")
+    left = {grid._parameters_key({"cell": hopper.model_dump(mode="json"), "root": "/r", "dataset_dir": None}): queued}
+    monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
+    monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
+    monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: dict(left))
+    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: {"task": cell.task})
+    outcome = Outcome()
+    grid._dispatch_all([[c] for c in cells], "/r", params, outcome, lambda: None)
+    assert [label for label, _ in fake.created] == ["door-human"]  # hopper's queued run was adopted
+    assert sorted(s["task"] for s in outcome.summaries) == ["door-human", "hopper-medium"]
