@@ -5,10 +5,11 @@
 
 Starts a private stack (server on a free 127.0.0.1 port, one worker), triggers the grid, and every
 ``--chaos`` seconds (``--kills`` times in all) SIGKILLs the worker with its flow-run processes,
-the grid run's own process included, and starts a new one. Each
-time the grid run ends other than Completed (crashed by a kill, or failed because a cell's run
-crashed) it is triggered again, up to ``--attempts`` times; cells whose dataset is missing fail
-with the data layer's error and are not retried. Prints one JSON report: cells completed and
+the grid run's own process included, and starts a new one. The grid itself creates a new run
+for a cell whose run Crashed (``cell_retries``); when the grid run itself crashed, or failed
+while still making progress, it is triggered again, up to ``--attempts`` times, and waits on the
+cell runs the crashed one left queued. Cells whose dataset is missing fail with the data
+layer's error and are not retried. Prints one JSON report: cells completed and
 failed (from the store), grid attempts, worker kills survived, flow runs Crashed, wall time.
 Not part of the test run: it takes as long as the grid takes.
 """
@@ -79,9 +80,11 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
               "--param", f"preset={args.preset}", "--param", f"root={root}", "--param", "mode=dispatch"]
     if args.dataset_dir:
         params += ["--param", f"dataset_dir={args.dataset_dir}"]
+    interrupted = False
     try:
         while attempts < args.attempts:
             attempts += 1
+            done_before = _cells_in_store(root)
             out = _prefect(state, api_url, "deployment", "run", "cabi/full-grid", *params)
             if out.returncode != 0:
                 raise RuntimeError(out.stdout + out.stderr)
@@ -105,10 +108,13 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
                     time.sleep(2)
                     stack.restart(state, "worker-0")
                     last_kill = time.monotonic()
-            states = _client_states(api_url)
-            crashed_cells = any(s == "Crashed" for n, s in states.values() if n and not n.startswith("grid-"))
-            if final == "Completed" or (final == "Failed" and not crashed_cells and attempts > 1):
+            # Completed: done. Failed: the grid retried its cells' crashes itself, so what failed is
+            # real (missing data) unless this attempt still made progress. Crashed: the grid's own
+            # process was killed; trigger it again.
+            if final == "Completed" or (final != "Crashed" and _cells_in_store(root) == done_before):
                 break
+    except KeyboardInterrupt:  # stopped by hand: still report what was reached
+        interrupted = True
     finally:
         states = _client_states(api_url)
         stack.down(state)
@@ -120,7 +126,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
             "flow_runs_crashed": sum(1 for _, s in states.values() if s == "Crashed"),
             "flow_runs_total": len(states), "flow_runs_failed": sum(1 for _, s in states.values() if s == "Failed"),
             "cell_runs_beyond_the_first": sum(n - 1 for n in cell_runs.values()), "wall_seconds": round(time.monotonic() - started, 1),
-            "root": str(root)}
+            "interrupted": interrupted, "root": str(root)}
 
 
 def main(argv: list[str] | None = None) -> int:
