@@ -103,7 +103,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
                 if final in TERMINAL:
                     break
                 if args.chaos and kills < args.kills and time.monotonic() - last_kill > args.chaos:
-                    os.killpg(stack.read_stack(state)["pids"]["worker-0"], signal.SIGKILL)
+                    stack.kill_tree(stack.read_stack(state)["pids"]["worker-0"], signal.SIGKILL)
                     kills += 1
                     time.sleep(2)
                     stack.restart(state, "worker-0")

@@ -158,22 +158,59 @@ def _write_stack(state: Path, record: dict[str, Any]) -> None:
     tmp.replace(state / "stack.json")
 
 
-def stop_pid(pid: int, timeout: float = 20.0) -> None:
-    """SIGTERM the process group of ``pid``, then SIGKILL whatever is left after ``timeout``."""
-    for sig, wait in ((signal.SIGTERM, timeout), (signal.SIGKILL, 5.0)):
+def descendants(pid: int) -> list[int]:
+    """Every live process below ``pid`` (Linux /proc). A Prefect worker starts each flow run in
+    a session of its own, so signalling the worker's process group does not reach them."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
-            os.killpg(pid, sig)
-        except ProcessLookupError:
-            return
-        except PermissionError:
-            os.kill(pid, sig)
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended while we looked
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = [], list(children.get(pid, []))
+    while todo:
+        child = todo.pop()
+        out.append(child)
+        todo += children.get(child, [])
+    return out
+
+
+def kill_tree(pid: int, sig: int = signal.SIGKILL) -> list[int]:
+    """Signal ``pid``'s process group and every process below it, the worker's flow runs
+    included; returns the pids signalled."""
+    below = descendants(pid)
+    for target in [pid, *below]:
+        try:
+            os.killpg(target, sig)
+        except (ProcessLookupError, PermissionError):
+            try:
+                os.kill(target, sig)
+            except (ProcessLookupError, PermissionError):
+                pass
+    return [pid, *below]
+
+
+def stop_pid(pid: int, timeout: float = 20.0) -> None:
+    """SIGTERM ``pid`` and everything it started, then SIGKILL whatever is left after ``timeout``."""
+    tree = [pid, *descendants(pid)]
+    for sig, wait in ((signal.SIGTERM, timeout), (signal.SIGKILL, 5.0)):
+        for target in tree:
+            try:
+                os.killpg(target, sig)
+            except (ProcessLookupError, PermissionError):
+                try:
+                    os.kill(target, sig)
+                except (ProcessLookupError, PermissionError):
+                    pass
         deadline = time.monotonic() + wait
         while time.monotonic() < deadline:
-            try:
-                os.waitpid(pid, os.WNOHANG)
-            except ChildProcessError:
-                pass
-            if not pid_alive(pid):
+            for target in tree:
+                try:
+                    os.waitpid(target, os.WNOHANG)
+                except ChildProcessError:
+                    pass
+            if not any(pid_alive(t) for t in tree):
                 return
             time.sleep(0.2)
 

@@ -71,7 +71,7 @@ def test_worker_killed_mid_grid_then_zombies_crash_and_the_grid_resumes(fresh_st
     trigger(state, api_url, params(root, "[0, 1]"), watch=False)
     checkpoints = root / "riskworld-random" / "checkpoints"
     wait_for(lambda: any(checkpoints.rglob("*.pt")), 400, what="a training checkpoint")
-    os.killpg(stack.read_stack(state)["pids"]["worker-0"], signal.SIGKILL)
+    stack.kill_tree(stack.read_stack(state)["pids"]["worker-0"], signal.SIGKILL)  # its flow runs too
 
     def crashed():
         states = run_states(api_url)
