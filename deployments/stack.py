@@ -179,8 +179,14 @@ def descendants(pid: int) -> list[int]:
 def kill_tree(pid: int, sig: int = signal.SIGKILL) -> list[int]:
     """Signal ``pid``'s process group and every process below it, the worker's flow runs
     included; returns the pids signalled."""
-    below = descendants(pid)
-    for target in [pid, *below]:
+    tree = [pid, *descendants(pid)]
+    _signal_all(tree, sig)
+    return tree
+
+
+def _signal_all(pids: list[int], sig: int) -> None:
+    """Each pid's process group (or the process alone, if it leads none); gone ones are skipped."""
+    for target in pids:
         try:
             os.killpg(target, sig)
         except (ProcessLookupError, PermissionError):
@@ -188,21 +194,13 @@ def kill_tree(pid: int, sig: int = signal.SIGKILL) -> list[int]:
                 os.kill(target, sig)
             except (ProcessLookupError, PermissionError):
                 pass
-    return [pid, *below]
 
 
 def stop_pid(pid: int, timeout: float = 20.0) -> None:
     """SIGTERM ``pid`` and everything it started, then SIGKILL whatever is left after ``timeout``."""
     tree = [pid, *descendants(pid)]
     for sig, wait in ((signal.SIGTERM, timeout), (signal.SIGKILL, 5.0)):
-        for target in tree:
-            try:
-                os.killpg(target, sig)
-            except (ProcessLookupError, PermissionError):
-                try:
-                    os.kill(target, sig)
-                except (ProcessLookupError, PermissionError):
-                    pass
+        _signal_all(tree, sig)
         deadline = time.monotonic() + wait
         while time.monotonic() < deadline:
             for target in tree:
