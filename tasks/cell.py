@@ -290,7 +290,8 @@ def train_agents_task(refs: list[StageRef], datas: list[StageRef], imagined: lis
     it done. Holds every cell's lease while it trains; cells already committed are left alone."""
     from contextlib import ExitStack
 
-    runs = [_AgentRun(StageRef.model_validate(r), d, im, c) for r, d, im, c in zip(refs, datas, imagined, cells)]
+    reals: dict = {}
+    runs = [_AgentRun(StageRef.model_validate(r), d, im, c, reals) for r, d, im, c in zip(refs, datas, imagined, cells)]
     leases = ExitStack()
     with leases:
         for run in sorted(runs, key=lambda r: (r.ref.store, r.ref.group)):  # one order: no deadlock
@@ -332,7 +333,8 @@ class _AgentRun:
     """What one cell's agent training needs, read once: the real and imagined data, the learner
     config, the checkpoint path; and how its group is written (the same for both layouts)."""
 
-    def __init__(self, ref: StageRef, data: StageRef | dict, imagined: StageRef | dict | None, cell: dict) -> None:
+    def __init__(self, ref: StageRef, data: StageRef | dict, imagined: StageRef | dict | None, cell: dict,
+                 reals: dict | None = None) -> None:
         from cabi_core.config import CellConfig
         from cabi_core.datasets.registry import get_spec
         from cabi_core.envs import make_env
@@ -349,13 +351,18 @@ class _AgentRun:
         self.checkpoint = checkpoint_path(ref)
         self.info = {"key": ref.key}
         self._data = None
+        self._reals = {} if reals is None else reals  # (store, group) → (real transitions, episode returns)
 
     def _load(self) -> tuple[Any, Any, np.ndarray]:
         if self._data is None:  # read when the stage computes, not when it is reused
-            real_group = committed_group(self.data_ref)
+            ref = StageRef.model_validate(self.data_ref)
+            if (ref.store, ref.group) not in self._reals:  # seeds of one dataset share one copy
+                real_group = committed_group(ref)
+                self._reals[(ref.store, ref.group)] = (store.read_transitions(real_group),
+                                                       np.asarray(real_group["episodes/returns"][...]))
+            real, returns = self._reals[(ref.store, ref.group)]
             im = store.read_transitions(committed_group(self.imagined_ref)) if self.imagined_ref else None
-            self._data = (store.read_transitions(real_group), im,
-                          np.asarray(real_group["episodes/returns"][...]))
+            self._data = (real, im, returns)
         return self._data
 
     real = property(lambda self: self._load()[0])
