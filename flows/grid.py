@@ -79,6 +79,8 @@ class GridParams(BaseModel):
     cell_deployment: str = "cabi-cell/cell"
     cell_retries: int = Field(2, ge=0, description="new runs for a cell whose run Crashed or was failed by the API")
     poll_seconds: float = Field(10.0, gt=0, le=600, description="dispatch: how often the cells' runs are read")
+    stuck_seconds: float = Field(600.0, gt=0, description="dispatch: a run Pending this long (its worker died "
+                                 "while submitting it) is given up and created again")
     seed_layout: Literal["single", "stacked"] = Field(
         "single", description="stacked: the seeds of one dataset and method train together (TD3_BC, IQL)")
     seed_precision: Literal["fp32", "bf16"] = Field("fp32", description="the stacked learners' precision")
@@ -156,6 +158,7 @@ def grid_flow(
     cell_deployment: str = "cabi-cell/cell",
     cell_retries: int = 2,
     poll_seconds: float = 10.0,
+    stuck_seconds: float = 600.0,
     seed_layout: Literal["single", "stacked"] = "single",
     seed_precision: Literal["fp32", "bf16"] = "fp32",
     seeds_deployment: str = "cabi-seeds/seeds",
@@ -167,7 +170,7 @@ def grid_flow(
                         eta=eta, horizon=horizon, overrides=overrides or {}, root=root,
                         dataset_dir=dataset_dir, parallelism=parallelism, mode=mode,
                         cell_deployment=cell_deployment, cell_retries=cell_retries, poll_seconds=poll_seconds,
-                        seed_layout=seed_layout, seed_precision=seed_precision, seeds_deployment=seeds_deployment)
+                        stuck_seconds=stuck_seconds, seed_layout=seed_layout, seed_precision=seed_precision, seeds_deployment=seeds_deployment)
     return run_grid(params)
 
 
@@ -302,6 +305,8 @@ def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, 
             time.sleep(params.poll_seconds)
             runs = with_retries(lambda: _read_runs(client, list(pending)), what="read the cells' runs", log=log)
             for run in runs:
+                if run.id in pending and _stuck_pending(run, params.stuck_seconds):
+                    run.state = _give_up(client, run, params.stuck_seconds, log)
                 if run.state is None or not run.state.is_final() or run.id not in pending:
                     continue
                 unit, attempt = pending.pop(run.id)
@@ -318,6 +323,31 @@ def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, 
                 finished()
     if adopted:
         log.info("%d units were waited on in runs an earlier grid had left queued or running", adopted)
+
+
+def _stuck_pending(run: Any, stuck_seconds: float) -> bool:
+    """Pending (a worker took the run) for ``stuck_seconds`` without starting: that worker died
+    while submitting it, and no heartbeat will ever mark it Crashed."""
+    from datetime import datetime, timezone
+
+    state = run.state
+    if state is None or state.type.value != "PENDING" or state.timestamp is None:
+        return False
+    return (datetime.now(timezone.utc) - state.timestamp).total_seconds() > stuck_seconds
+
+
+def _give_up(client: Any, run: Any, stuck_seconds: float, log: Any) -> Any:
+    """Mark a stuck run Crashed (so the dashboard says so, and a late start is refused) and
+    return that state; the dispatcher then creates the unit's run again."""
+    from prefect.states import Crashed
+
+    state = Crashed(message=f"Pending for more than {stuck_seconds:.0f} s: its worker died while submitting it")
+    log.warning("run %s: %s", run.name, state.message)
+    try:
+        client.set_flow_run_state(run.id, state=state, force=True)
+    except Exception as err:  # the API busy: the run stays Pending there, the grid goes on anyway
+        log.warning("run %s could not be marked Crashed: %s", run.name, err)
+    return state
 
 
 def _parameters_key(parameters: dict[str, Any]) -> str:

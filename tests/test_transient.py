@@ -180,3 +180,36 @@ def test_a_retriggered_grid_waits_on_the_runs_an_earlier_grid_left_queued(monkey
     grid._dispatch_all([[c] for c in cells], "/r", params, outcome, lambda: None)
     assert [label for label, _ in fake.created] == ["door-human"]  # hopper's queued run was adopted
     assert sorted(s["task"] for s in outcome.summaries) == ["door-human", "hopper-medium"]
+
+
+def test_a_run_stuck_pending_after_its_worker_died_is_given_up_and_created_again(monkeypatch):
+    """A worker killed while submitting a run leaves it Pending for good (no heartbeat ever
+    starts, so nothing marks it Crashed); the dispatcher marks it Crashed and creates it again."""
+    import contextlib
+    from datetime import datetime, timedelta, timezone
+
+    import prefect.client.orchestration
+    import prefect.deployments
+    from prefect.states import Pending
+
+    from flows import grid
+    from flows.grid import GridParams, Outcome
+
+    stuck = Pending(message="Submitting")
+    stuck.timestamp = datetime.now(timezone.utc) - timedelta(hours=1)
+    fresh = Pending()
+    marked = []
+    client = SimpleNamespace(set_flow_run_state=lambda run_id, state, force: marked.append((run_id, state.name)))
+    monkeypatch.setattr(prefect.client.orchestration, "get_client", lambda **_: contextlib.nullcontext(client))
+    params = GridParams(datasets=["hopper-medium"], seeds=[0], preset="quick", mode="dispatch", poll_seconds=0.01)
+    fake = FakeDispatch({"hopper-medium": [stuck, Completed()]})
+    monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
+    monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
+    monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: {})
+    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: {"task": cell.task})
+    outcome = Outcome()
+    grid._dispatch_all([[c] for c in params.cells()], "/r", params, outcome, lambda: None)
+    assert len(fake.created) == 2 and outcome.retried == 1
+    assert [name for _, name in marked] == ["Crashed"]
+    assert [s["task"] for s in outcome.summaries] == ["hopper-medium"]
+    assert not grid._stuck_pending(SimpleNamespace(state=fresh), 600)  # a run just taken is not stuck
