@@ -38,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from cabi_core import report
 from cabi_core.config import Base, CellConfig, CellRequest, Preset
-from flows.transient import is_transient_error, is_transient_state, with_retries
+from flows.transient import is_transient_state, with_retries
 from tasks.reporting import run_logger
 
 DATASET_GROUPS = {"paper", "mujoco", "adroit"}
@@ -237,17 +237,16 @@ def _inline_all(units: list[list[CellConfig]], root: str, params: GridParams, pa
 def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outcome) -> list[dict[str, Any]]:
     from flows.single import cell_flow, seeds_flow
 
-    for attempt in range(params.cell_retries + 1):
-        try:
-            if len(unit) == 1:
-                return [cell_flow(cell=unit[0], root=root, dataset_dir=params.dataset_dir)]
-            return seeds_flow(cells=unit, root=root, dataset_dir=params.dataset_dir, precision=params.seed_precision)
-        except Exception as err:
-            if attempt == params.cell_retries or not is_transient_error(err):
-                raise
-            outcome.retried += 1
-            run_logger().warning("%s: %s (an orchestration fault); running it again", _unit_label(unit), err)
-    raise AssertionError("unreachable")
+    def run() -> list[dict[str, Any]]:
+        if len(unit) == 1:
+            return [cell_flow(cell=unit[0], root=root, dataset_dir=params.dataset_dir)]
+        return seeds_flow(cells=unit, root=root, dataset_dir=params.dataset_dir, precision=params.seed_precision)
+
+    def count() -> None:
+        outcome.retried += 1
+
+    return with_retries(run, what=_unit_label(unit), attempts=params.cell_retries + 1, log=run_logger(),
+                        on_retry=count)
 
 
 def _unit_label(unit: list[CellConfig]) -> str:
@@ -331,7 +330,7 @@ def _stuck_pending(run: Any, stuck_seconds: float) -> bool:
     from datetime import datetime, timezone
 
     state = run.state
-    if state is None or state.type.value != "PENDING" or state.timestamp is None:
+    if state is None or not state.is_pending() or state.timestamp is None:
         return False
     return (datetime.now(timezone.utc) - state.timestamp).total_seconds() > stuck_seconds
 

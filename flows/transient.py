@@ -46,8 +46,10 @@ _sleep = time.sleep  # tests replace it
 
 
 def with_retries(call: Callable[[], T], *, what: str, attempts: int = 5, first_wait: float = 5.0,
-                 log: logging.Logger | logging.LoggerAdapter | None = None) -> T:
-    """``call()``, again after a transient error, waiting ``first_wait`` × 2ⁱ (5 tries: 2.5 min)."""
+                 log: logging.Logger | logging.LoggerAdapter | None = None,
+                 on_retry: Callable[[], None] | None = None) -> T:
+    """``call()``, again after a transient error, waiting ``first_wait`` × 2ⁱ (5 tries: 2.5 min);
+    ``on_retry`` is told of each new try (the grid counts them)."""
     for attempt in range(attempts):
         try:
             return call()
@@ -58,5 +60,7 @@ def with_retries(call: Callable[[], T], *, what: str, attempts: int = 5, first_w
             if log is not None:
                 log.warning("%s: %s: %s; trying again in %.0f s (%d of %d)", what, type(err).__name__,
                             str(err).split(" - ")[0], wait, attempt + 2, attempts)
+            if on_retry is not None:
+                on_retry()
             _sleep(wait)
     raise AssertionError("unreachable")
