@@ -3,14 +3,16 @@ implementation) and stacked (fp32, bf16), on real data, and whether their scores
 
     .venv/bin/python benchmarks/seed_layout_guard.py --task hopper-medium \
         --dataset-file /work/data/soak/hopper-medium.hdf5 [--base td3_bc] [--seeds 0 1 2 3 4] \
-        [--steps 20000] [--eval-every 5000] [--eval-episodes 5] [--precision fp32 bf16] [--threads 1]
+        [--steps 20000] [--eval-every 5000] [--eval-episodes 5] [--precision fp32 bf16] [--threads 1] \
+        [--jobs 1]
 
 Each layout trains every seed from scratch with the same TrainConfig. Reported per layout: each
 seed's final score and mean of the last evaluations, their mean ± std, wall time, and a
 two-sided permutation test of the difference in mean final score against the plain layout
 (all C(2n, n) splits of the pooled scores, so it is exact; no distributional assumption). The
 guard passes when p > 0.05 for both the final and the last-mean scores. Wall times are from one
-run each on a possibly shared machine: the throughput figures belong to learner_throughput.py.
+run each on a possibly shared machine (and, with ``--jobs 2``, beside another layout): the
+throughput figures belong to learner_throughput.py.
 Prints a table and one JSON line.
 """
 
@@ -37,12 +39,41 @@ def permutation_p(a: list[float], b: list[float]) -> float:
     return hits / total
 
 
+def _train_layout(a: argparse.Namespace, layout: str) -> dict:
+    """One layout's seeds ("single" or "stacked-<precision>"): final and last-mean scores, wall time.
+    Runs in its own process when ``--jobs`` > 1, so it sets its own thread count."""
+    import torch
+
+    torch.set_num_threads(a.threads)
+    from cabi_core.datasets import load_dataset
+    from cabi_core.envs import make_env
+    from cabi_core.seed_training import train_offline_seeds
+    from cabi_core.training import TrainConfig, train_offline
+    from tasks.train import default_preset
+
+    data = load_dataset(a.task, file=a.dataset_file, dataset_dir=a.dataset_dir, progress=False)
+    spec = data.spec
+    config = TrainConfig(steps=a.steps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
+                         last_evals=a.last_evals, seed=a.seeds[0])
+    common = dict(env_factory=lambda: make_env(spec.name), learner_config=default_preset(a.base, spec.domain),
+                  episode_returns=data.episode_returns, normalizer=spec.normalized_score, progress=False)
+    started = time.perf_counter()
+    if layout == "single":
+        results = [train_offline(a.base, data.transitions, train_config=config.model_copy(update={"seed": s}),
+                                 **common)[1] for s in a.seeds]
+    else:
+        _, results = train_offline_seeds(a.base, data.transitions, a.seeds, train_config=config,
+                                         precision=layout.removeprefix("stacked-"), **common)
+    return {"seconds": time.perf_counter() - started, "rows": len(data.transitions), "task": spec.name,
+            "final": [r.final_score for r in results], "last_mean": [r.last_mean_score for r in results]}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True)
     p.add_argument("--dataset-file")
     p.add_argument("--dataset-dir")
-    p.add_argument("--base", default="td3_bc", choices=["td3_bc", "iql"])
+    p.add_argument("--base", default="td3_bc", choices=["td3_bc", "iql", "bcq"])
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     p.add_argument("--steps", type=int, default=20_000)
     p.add_argument("--eval-every", type=int, default=5_000)
@@ -50,47 +81,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--last-evals", type=int, default=3)
     p.add_argument("--precision", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--jobs", type=int, default=1, help="layouts trained at once, each in its own process")
     a = p.parse_args(argv)
 
-    import torch
+    from concurrent.futures import ProcessPoolExecutor
+    import multiprocessing
 
-    torch.set_num_threads(a.threads)
-    from cabi_core.datasets import load_dataset
-    from cabi_core.envs import make_env
     from cabi_core.hardware import detect
-    from cabi_core.seed_training import train_offline_seeds
-    from cabi_core.training import TrainConfig, train_offline
-    from tasks.train import default_preset
 
-    data = load_dataset(a.task, file=a.dataset_file, dataset_dir=a.dataset_dir, progress=False)
-    spec = data.spec
-    preset = default_preset(a.base, spec.domain)
-    config = TrainConfig(steps=a.steps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
-                         last_evals=a.last_evals, seed=a.seeds[0])
-    common = dict(env_factory=lambda: make_env(spec.name), learner_config=preset,
-                  episode_returns=data.episode_returns, normalizer=spec.normalized_score, progress=False)
-    layouts: dict[str, dict] = {}
+    names = ["single", *(f"stacked-{precision}" for precision in a.precision)]
+    if a.jobs > 1:
+        with ProcessPoolExecutor(a.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {name: pool.submit(_train_layout, a, name) for name in names}
+            layouts = {name: f.result() for name, f in futures.items()}
+    else:
+        layouts = {name: _train_layout(a, name) for name in names}
+    first = layouts["single"]
 
-    started = time.perf_counter()
-    results = [train_offline(a.base, data.transitions, train_config=config.model_copy(update={"seed": s}),
-                             **common)[1] for s in a.seeds]
-    layouts["single"] = {"seconds": time.perf_counter() - started, "results": results}
-    for precision in a.precision:
-        started = time.perf_counter()
-        _, results = train_offline_seeds(a.base, data.transitions, a.seeds, train_config=config,
-                                         precision=precision, **common)
-        layouts[f"stacked-{precision}"] = {"seconds": time.perf_counter() - started, "results": results}
-
-    base_final = [r.final_score for r in layouts["single"]["results"]]
-    base_last = [r.last_mean_score for r in layouts["single"]["results"]]
-    print(f"{a.base} on {spec.name} ({len(data.transitions)} rows), seeds {a.seeds}, {a.steps} steps, "
-          f"{a.threads} thread(s), {detect().summary()}")
+    base_final, base_last = first["final"], first["last_mean"]
+    print(f"{a.base} on {first['task']} ({first['rows']} rows), seeds {a.seeds}, {a.steps} steps, "
+          f"{a.threads} thread(s) x {a.jobs} job(s), {detect().summary()}")
     print(f"{'layout':<14} {'final (per seed)':<44} {'mean ± std':>14} {'last-mean':>14} {'p final':>8} "
           f"{'p last':>7} {'wall s':>7}")
-    report = {"task": spec.name, "base": a.base, "seeds": a.seeds, "steps": a.steps, "layouts": {}}
+    report = {"task": first["task"], "base": a.base, "seeds": a.seeds, "steps": a.steps, "layouts": {}}
     for name, layout in layouts.items():
-        final = [r.final_score for r in layout["results"]]
-        last = [r.last_mean_score for r in layout["results"]]
+        final, last = layout["final"], layout["last_mean"]
         p_final = 1.0 if name == "single" else permutation_p(final, base_final)
         p_last = 1.0 if name == "single" else permutation_p(last, base_last)
         print(f"{name:<14} {' '.join(f'{x:6.1f}' for x in final):<44} "

@@ -23,6 +23,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cabi_core.agents import Learner
+from cabi_core.agents.bcq import BCQSeeds
 from cabi_core.agents.iql import IQLSeeds
 from cabi_core.agents.td3_bc import TD3BCSeeds
 from cabi_core.checkpoint import save_checkpoint, seeded_rng_state
@@ -32,11 +33,23 @@ from cabi_core.training import (CHECKPOINT_FORMAT, Evaluator, TrainConfig, Train
                                  load_run_checkpoint, run_id)
 
 # learner name → its stacked implementation
-STACKED: dict[str, Callable[..., Any]] = {"td3_bc": TD3BCSeeds, "iql": IQLSeeds}
+STACKED: dict[str, Callable[..., Any]] = {"td3_bc": TD3BCSeeds, "iql": IQLSeeds, "bcq": BCQSeeds}
+
+
+# Learners whose stacked update beats their plain layout in fp32 too. BCQ's matmuls are already
+# large (B·n candidate rows through 750-wide layers), and its fp32 stack measured 0.76-0.84x the
+# plain layout (benchmarks/learner_throughput.py --learners bcq --obs-dim 39 --act-dim 28): only
+# its bf16 stack is faster (1.7-1.9x).
+FASTER_STACKED_IN_FP32 = frozenset({"td3_bc", "iql"})
 
 
 def stackable(name: str) -> bool:
     return name in STACKED
+
+
+def worth_stacking(name: str, precision: str) -> bool:
+    """Whether training this learner's seeds stacked in ``precision`` is faster than alone."""
+    return stackable(name) and (precision == "bf16" or name in FASTER_STACKED_IN_FP32)
 
 
 def _prev(path: Path) -> Path:

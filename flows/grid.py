@@ -117,18 +117,21 @@ class GridParams(BaseModel):
             return [[c] for c in self.cells()]
         groups: dict[str, list[CellConfig]] = {}
         for cell in self.cells():
-            key = cell.model_copy(update={"seed": 0}).model_dump_json() if can_stack(cell) else cell.model_dump_json()
+            stack = can_stack(cell, self.seed_precision)
+            key = cell.model_copy(update={"seed": 0}).model_dump_json() if stack else cell.model_dump_json()
             groups.setdefault(key, []).append(cell)
         return list(groups.values())
 
 
-def can_stack(cell: CellConfig) -> bool:
-    """TD3_BC and IQL without actor dropout train stacked (``cabi_core.seed_training``)."""
+def can_stack(cell: CellConfig, precision: str = "fp32") -> bool:
+    """Whether this cell's seeds gain from training stacked (``cabi_core.seed_training``): TD3_BC
+    and IQL without actor dropout in either precision, BCQ in bf16 only (its fp32 stack is slower
+    than training alone)."""
     from cabi_core.datasets.registry import get_spec
-    from cabi_core.seed_training import stackable
+    from cabi_core.seed_training import worth_stacking
     from tasks.cell import _learner_config
 
-    if not stackable(cell.base):
+    if not worth_stacking(cell.base, precision):
         return False
     return getattr(_learner_config(cell, get_spec(cell.task).domain), "actor_dropout", 0.0) == 0.0
 

@@ -26,7 +26,7 @@ from typing import Any
 
 from prefect import flow
 
-from cabi_core.seed_training import stackable
+from cabi_core.seed_training import stackable, worth_stacking
 from tasks.train import TrainRequest, train_agent_task, train_seeds_task
 
 BASES = ("td3_bc", "bcq", "iql")
@@ -62,7 +62,11 @@ def train_flow(
     if layout == "stacked" and not stackable(base):
         raise ValueError(f"{base} has no stacked implementation yet; use --layout single")
     if len(seeds) > 1 and layout != "single" and stackable(base):
-        return train_seeds_task(request, seeds, precision=precision, progress=progress)
+        from cabi_core.hardware import choose_precision
+
+        # auto stacks only where it is faster: BCQ's fp32 stack is slower than its seeds alone
+        if layout == "stacked" or worth_stacking(base, choose_precision(precision, guard_passed=False)):
+            return train_seeds_task(request, seeds, precision=precision, progress=progress)
     results = [train_agent_task(request, s, progress=progress) for s in seeds]
     return results[0] if isinstance(seed, int) else results
 
@@ -85,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--base", required=True, choices=BASES)
     p.add_argument("--seed", type=int, nargs="+", required=True, help="one seed, or several to train together")
     p.add_argument("--layout", choices=("auto", "single", "stacked"), default="auto",
-                   help="several seeds: stacked in one computation (auto, where the learner has it) or one by one")
+                   help="several seeds: stacked in one computation (auto: where that is faster) or one by one")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="stacked seeds' arithmetic (auto: fp32 until the bf16 guard passes)")
     p.add_argument("--steps", type=int, default=1_000_000)

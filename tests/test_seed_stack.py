@@ -15,9 +15,10 @@ import torch
 
 from cabi_core.agents import make_learner
 from cabi_core.agents.base import Batch
+from cabi_core.agents.bcq import BCQSeeds
 from cabi_core.agents.td3_bc import TD3BCSeeds
 from cabi_core.checkpoint import load_checkpoint
-from cabi_core.seed_training import train_offline_seeds
+from cabi_core.seed_training import train_offline_seeds, train_seeds
 from cabi_core.training import TrainConfig, train_offline
 from tests.helpers import Bandit
 from tests.test_resume import IMAGINED, REAL, weights
@@ -121,12 +122,15 @@ def test_bf16_is_a_different_but_sane_computation(tmp_path):
     assert all(np.isfinite(e["score"]) for r in results for e in r.evals)
 
 
+class _Unstackable:
+    name = "not-a-learner"
+
+
 def test_refuses_what_cannot_be_stacked(tmp_path):
     with pytest.raises(ValueError, match="must differ"):
         stacked(tmp_path, seeds=[1, 1])
     with pytest.raises(ValueError, match="no stacked implementation"):
-        train_offline_seeds("bcq", REAL, [0, 1], env_factory=Bandit, train_config=CFG,
-                            learner_config={"vae_hidden": (8, 8)}, imagined=IMAGINED)
+        train_seeds([_Unstackable()], [None], None, [CFG])
     learners = [make_learner("td3_bc", 2, 1, SMALL, seed=0), make_learner("td3_bc", 2, 1, {"hidden_dim": 16}, seed=1)]
     with pytest.raises(ValueError, match="same config"):
         TD3BCSeeds(learners, [torch.Generator(), torch.Generator()])
@@ -162,3 +166,62 @@ def test_stacked_task_writes_each_seed_where_its_single_run_looks(tmp_path):
     alone = train_agent_task.fn(request, 1, progress=False)
     assert alone["out"] == together[1]["out"] and alone["resumed_from"] == 40
     assert alone["final_score"] == together[1]["final_score"]
+
+
+BCQ_SMALL = {"vae_hidden": (24, 24), "actor_hidden": (16, 16), "critic_hidden": (16, 16), "n_target_samples": 4}
+
+
+@pytest.mark.parametrize("extra", [{}, {"bf16_target": True, "vae_loss_reduction": "sum"}])
+def test_stacked_bcq_matches_separate_learners_and_resumes_exactly(tmp_path, extra):
+    """BCQ draws three noises per update; with each seed's generator in place of the global RNG
+    the stack computes each seed's single run (also with the single learner's bf16 target path)."""
+    common = dict(env_factory=Bandit, learner_config={**BCQ_SMALL, **extra}, imagined=IMAGINED,
+                  normalizer=lambda r: 100 * (r + 1), progress=False)
+    tc = CFG.model_copy(update={"steps": 40})
+    full, full_res = train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, **common)
+    for i, seed in enumerate(SEEDS):
+        alone, alone_res = train_offline("bcq", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)
+        assert max_gap(weights(full.member(i)), weights(alone)) < 1e-5
+        assert np.allclose([e["score"] for e in full_res[i].evals], [e["score"] for e in alone_res.evals], atol=1e-3)
+        assert full.member(i).state_dict()["optimizers"].keys() == alone.state_dict()["optimizers"].keys()
+    assert max_gap(weights(full.member(0)), weights(full.member(1))) > 0.05
+    paths = [tmp_path / f"bcq{s}.pt" for s in SEEDS]
+    train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, stop_after=20, **common)
+    continued, res = train_offline("bcq", REAL, train_config=tc.model_copy(update={"seed": SEEDS[2]}),
+                                   checkpoint_path=paths[2], **common)  # one seed goes on alone
+    assert res.resumed_from == 20 and max_gap(weights(continued), weights(full.member(2))) < 1e-5
+    resumed, res = train_offline_seeds("bcq", REAL, SEEDS[:2], train_config=tc, checkpoint_paths=paths[:2], **common)
+    assert res[0].resumed_from == 20
+    for i in range(2):
+        assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0
+
+
+def test_stacked_bcq_in_bf16_is_close_but_not_equal():
+    learners = [make_learner("bcq", 2, 1, BCQ_SMALL, seed=s) for s in range(2)]
+    twins = [make_learner("bcq", 2, 1, BCQ_SMALL, seed=s) for s in range(2)]
+    for learner in learners + twins:
+        learner.prepare(REAL)
+    fp32 = BCQSeeds(learners, [torch.Generator().manual_seed(s) for s in range(2)])
+    bf16 = BCQSeeds(twins, [torch.Generator().manual_seed(s) for s in range(2)], precision="bf16")
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        idx = [rng.integers(0, len(REAL), 64) for _ in range(2)]
+        batches = [Batch.from_transitions(REAL.take(i)) for i in idx]
+        m32, m16 = fp32.update(batches), bf16.update(batches)
+    gap = max_gap(weights(fp32.member(0)), weights(bf16.member(0)))
+    assert 0.0 < gap < 0.1
+    assert torch.allclose(m32["critic_loss"], m16["critic_loss"], rtol=0.2, atol=1e-3)
+
+
+def test_auto_layout_stacks_bcq_only_where_that_is_faster(tmp_path, prefect_harness):
+    """flows.train's auto layout: BCQ's fp32 stack is slower than its seeds alone, so it trains
+    them one by one; asked for explicitly, the stack runs (and lands where single runs look)."""
+    from flows.train import train_flow
+
+    common = dict(task="riskworld-random", base="bcq", seed=[0, 1], steps=20, eval_every=10, eval_episodes=1,
+                  last_evals=1, learner_overrides=BCQ_SMALL, progress=False)
+    alone = train_flow(**common, out=str(tmp_path / "auto"), precision="fp32")
+    assert [r.get("layout") for r in alone] == [None, None]
+    together = train_flow(**common, out=str(tmp_path / "stacked"), layout="stacked", precision="fp32")
+    assert [r.get("layout") for r in together] == ["stacked", "stacked"]
+    assert [r["final_score"] for r in together] == pytest.approx([r["final_score"] for r in alone], abs=1e-3)

@@ -11,6 +11,9 @@ Three parts, updated in this order on every batch:
 3. A perturbation model ξ(s, a) = clip(a + φ · max_a · tanh(f(s, a)), ±max_a) trained to
    maximise Q_1(s, ξ(s, D(s, z))).  φ bounds how far the policy may move from the VAE's samples.
 
+:class:`BCQSeeds` is the same update for S seeds at once (``stacked.py``), reading and writing
+:class:`BCQ`'s state format per seed.
+
 Acting: decode ``n_eval_candidates`` actions per state, perturb them, take the one with the
 largest Q_1. Presets:
 
@@ -23,13 +26,15 @@ largest Q_1. Presets:
 from __future__ import annotations
 
 import copy
-from typing import ClassVar, Literal
+from typing import ClassVar, Literal, Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, mlp_forward, soft_update
+from cabi_core.agents.stacked import StackedMLP, member_adam_state, stack_adam_states, stack_batches
 
 
 class BCQConfig(LearnerConfig):
@@ -205,3 +210,162 @@ class BCQ(Learner):
         q = self.critic1(obs.repeat_interleave(n, dim=0), cand.reshape(-1, self.act_dim)).view(-1, n)
         best = q.argmax(dim=1)
         return cand[torch.arange(obs.shape[0]), best]
+
+
+class BCQSeeds:
+    """S BCQ seeds trained together; the contract is :class:`cabi_core.agents.td3_bc.TD3BCSeeds`'s
+    (same config and update count, per-seed state in the single learner's format). Each seed's
+    Generator replaces the global RNG that the single learner draws its three noises from, in the
+    single update's order: the VAE's reparameterisation (B, L), the target's latent samples
+    (B·n, L), the perturbation step's latent samples (B, L).
+
+    ``precision="bf16"`` runs every network under bfloat16 autocast (a setting with a guard, as
+    for TD3_BC); in fp32 the config's ``bf16_target`` is honoured exactly as the single learner
+    does it (hidden layers of the no-grad target computation only).
+    """
+
+    name: ClassVar[str] = "bcq"
+
+    def __init__(self, learners: Sequence[BCQ], generators: Sequence[torch.Generator],
+                 precision: str = "fp32") -> None:
+        first = learners[0]
+        if len(generators) != len(learners):
+            raise ValueError("one noise generator per seed is needed")
+        if any(l.config != first.config or l.total_updates != first.total_updates for l in learners):
+            raise ValueError("seeds trained together need the same config and the same update count")
+        c = self.config = first.config
+        self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
+        self.total_updates, self.generators = first.total_updates, list(generators)
+        self.latent_dim = first.vae.latent_dim
+
+        def stack(get) -> StackedMLP:
+            return StackedMLP.from_mlps([get(l) for l in learners])
+
+        self.encoder, self.decoder = stack(lambda l: l.vae.encoder), stack(lambda l: l.vae.decoder)
+        self.actor, self.actor_target = stack(lambda l: l.actor.net), stack(lambda l: l.actor_target.net)
+        self.critic1, self.critic2 = stack(lambda l: l.critic1.net), stack(lambda l: l.critic2.net)
+        self.critic1_target = stack(lambda l: l.critic1_target.net)
+        self.critic2_target = stack(lambda l: l.critic2_target.net)
+        # the single learner's parameter orders: vae = encoder then decoder; critics 1 then 2
+        self.vae_opt = torch.optim.Adam([*self.encoder.parameters(), *self.decoder.parameters()], lr=c.vae_lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()],
+                                           lr=c.critic_lr)
+        for name in ("vae_opt", "actor_opt", "critic_opt"):
+            stack_adam_states(getattr(self, name), [getattr(l, name).state_dict() for l in learners])
+        self.obs_mean = torch.stack([l.obs_mean for l in learners])[:, None]
+        self.obs_std = torch.stack([l.obs_std for l in learners])[:, None]
+        self.reward_scale = torch.tensor([l.reward_scale for l in learners])[:, None]
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.generators)
+
+    def _net(self, net: StackedMLP, x: torch.Tensor, target: bool = False) -> torch.Tensor:
+        if self.precision == "bf16":
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return net(x).float()
+        return net(x, bf16_hidden=target and self.config.bf16_target)
+
+    def _noise(self, rows: int, clip: bool) -> torch.Tensor:
+        z = torch.stack([torch.randn((rows, self.latent_dim), generator=g) for g in self.generators])
+        return z.clamp(-self.config.latent_clip, self.config.latent_clip) if clip else z
+
+    def _decode(self, obs: torch.Tensor, target: bool = False) -> torch.Tensor:
+        z = self._noise(obs.shape[1], clip=True)
+        return self.config.max_action * torch.tanh(self._net(self.decoder, torch.cat([obs, z], -1), target))
+
+    def _perturb(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
+        c = self.config
+        delta = c.phi * c.max_action * torch.tanh(self._net(net, torch.cat([obs, act], -1), target))
+        return (act + delta).clamp(-c.max_action, c.max_action)
+
+    def _q(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
+        return self._net(net, torch.cat([obs, act], -1), target).squeeze(-1)
+
+    def _vae_loss(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self._net(self.encoder, torch.cat([obs, act], -1)).chunk(2, dim=-1)
+        std = log_std.clamp(-4.0, 15.0).exp()
+        z = mean + std * self._noise(obs.shape[1], clip=False)
+        recon = self.config.max_action * torch.tanh(self._net(self.decoder, torch.cat([obs, z], -1)))
+        kl = -0.5 * (1 + torch.log(std.pow(2)) - mean.pow(2) - std.pow(2))
+        sq = (recon - act).pow(2)
+        if self.config.vae_loss_reduction == "sum":
+            recon_loss, kl_loss = sq.sum(-1).mean(1), kl.sum(-1).mean(1)
+        else:
+            recon_loss, kl_loss = sq.mean((1, 2)), kl.mean((1, 2))
+        return recon_loss + self.config.kl_weight * kl_loss, recon_loss  # (S,) each
+
+    def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
+        """One BCQ step for every seed (VAE → critics → perturbation → targets); per-seed metrics (S,).
+        Each loss is a per-seed mean summed over seeds, so each seed gets exactly its own gradient."""
+        c = self.config
+        if len(batches) != self.n_seeds:
+            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
+        b = stack_batches(batches, self.obs_mean, self.obs_std, self.reward_scale, c.normalize_states)
+        self.total_updates += 1
+
+        vae_loss, recon_loss = self._vae_loss(b.observations, b.actions)
+        self.vae_opt.zero_grad(set_to_none=True)
+        vae_loss.sum().backward()
+        self.vae_opt.step()
+
+        with torch.no_grad():
+            s, bsz, n = self.n_seeds, b.observations.shape[1], c.n_target_samples
+            next_obs = b.next_observations.repeat_interleave(n, dim=1)  # (S, B·n, obs)
+            next_act = self._perturb(self.actor_target, next_obs, self._decode(next_obs, target=True), target=True)
+            tq1 = self._q(self.critic1_target, next_obs, next_act, target=True)
+            tq2 = self._q(self.critic2_target, next_obs, next_act, target=True)
+            tq = c.lmbda * torch.min(tq1, tq2) + (1.0 - c.lmbda) * torch.max(tq1, tq2)
+            tq = tq.view(s, bsz, n).max(dim=2).values
+            target_q = b.rewards + c.discount * (1.0 - b.terminals) * tq
+        q1 = self._q(self.critic1, b.observations, b.actions)
+        q2 = self._q(self.critic2, b.observations, b.actions)
+        critic_loss = (q1 - target_q).pow(2).mean(1) + (q2 - target_q).pow(2).mean(1)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.sum().backward()
+        self.critic_opt.step()
+
+        with torch.no_grad():
+            sampled = self._decode(b.observations)
+        actor_loss = -self._q(self.critic1, b.observations, self._perturb(self.actor, b.observations, sampled)).mean(1)
+        actor_params = list(self.actor.parameters())
+        # gradients for the perturbation model only: the critic's would be thrown away
+        for p, g in zip(actor_params, torch.autograd.grad(actor_loss.sum(), actor_params)):
+            p.grad = g
+        self.actor_opt.step()
+
+        for target, source in ((self.critic1_target, self.critic1), (self.critic2_target, self.critic2),
+                               (self.actor_target, self.actor)):
+            soft_update(target, source, c.tau)
+        return {"vae_loss": vae_loss.detach(), "recon_loss": recon_loss.detach(),
+                "critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                "q1": q1.detach().mean(1)}
+
+    @torch.no_grad()
+    def act(self, i: int, observations: np.ndarray) -> np.ndarray:
+        return self.member(i).act(observations)
+
+    def member_state(self, i: int) -> dict:
+        """Seed i's complete state in :meth:`BCQ.state_dict`'s format."""
+        vae = {**self.encoder.member_state(i, prefix="encoder."), **self.decoder.member_state(i, prefix="decoder.")}
+        modules = {"vae": vae, **{name: getattr(self, name).member_state(i, prefix="net.")
+                                  for name in ("actor", "actor_target", "critic1", "critic2",
+                                               "critic1_target", "critic2_target")}}
+        return {
+            "name": self.name,
+            "config": self.config.model_dump(mode="json"),
+            "total_updates": self.total_updates,
+            "obs_mean": self.obs_mean[i, 0].clone(),
+            "obs_std": self.obs_std[i, 0].clone(),
+            "reward_scale": float(self.reward_scale[i, 0]),
+            "modules": modules,
+            "optimizers": {name: member_adam_state(getattr(self, name), i)
+                           for name in ("vae_opt", "actor_opt", "critic_opt")},
+        }
+
+    def member(self, i: int) -> BCQ:
+        """Seed i as a stand-alone :class:`BCQ` (a copy: updating it does not touch the stack)."""
+        learner = BCQ(self.obs_dim, self.act_dim, self.config)
+        learner.load_state_dict(self.member_state(i))
+        return learner

@@ -52,11 +52,21 @@ class StackedMLP(nn.Module):
     def n_seeds(self) -> int:
         return self.params[0].shape[0]
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, bf16_hidden: bool = False) -> torch.Tensor:
+        """(S, B, in) → (S, B, out). ``bf16_hidden``: the hidden layers under bfloat16 autocast and
+        the output layer in float32 on the up-cast activations, as ``base.mlp_forward(bf16=True)``."""
         n = len(self.keys)
-        for j in range(n):
+        if bf16_hidden:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                x = self._layers(x, range(n - 1))
+            return self._layers(x.float(), [n - 1])
+        return self._layers(x, range(n))
+
+    def _layers(self, x: torch.Tensor, indices: Sequence[int]) -> torch.Tensor:
+        last = len(self.keys) - 1
+        for j in indices:
             x = torch.baddbmm(self.params[2 * j + 1], x, self.params[2 * j])
-            if j < n - 1:
+            if j < last:
                 x = torch.relu(x)
         return x
 
