@@ -28,8 +28,11 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/ensemble_throughput.py
 	$(BIN)/python benchmarks/learner_throughput.py --stack 4
+	$(BIN)/python benchmarks/learner_throughput.py --stack 4 --learners bcq --obs-dim 39 --act-dim 28
 	$(BIN)/python benchmarks/imagination_throughput.py
 	$(BIN)/python benchmarks/cell_memory.py
+	$(BIN)/python benchmarks/cell_memory.py --stacked 5 --task door-cloned --rows 1000000
+	$(BIN)/python benchmarks/flop_floor.py --task hopper-medium
 	$(BIN)/python benchmarks/scale_out.py
 
 up: $(STAMP)

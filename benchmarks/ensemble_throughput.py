@@ -3,12 +3,14 @@
     python benchmarks/ensemble_throughput.py [--threads 2] [--steps 400] [--repeats 3]
     python benchmarks/ensemble_throughput.py --guard-data hopper-medium.hdf5 [--guard-epochs 20]
 
-Compares four ways to run one training step of a 7 x (4 x 400) Swish ensemble on a batch of 256
-per member, hopper-sized (11 + 3 inputs, 11 + 1 outputs):
+Compares ways to run one training step of a 7 x (4 x 400) Swish ensemble on a batch of 256 per
+member, hopper-sized (11 + 3 inputs, 11 + 1 outputs), each with ``fit_dynamics``'s own optimiser
+(Adam, weight decay on the weights) and loss:
 
 - loop / fp32:    each member's matmuls one after another (addmm per member)
 - batched / fp32: all members in one batched matmul per layer (what ``fit_dynamics`` uses)
 - loop / bf16 and batched / bf16: the same under bf16 autocast (AMX where the CPU has it)
+- batched / fp32+fused and batched / bf16+fused: with Adam's fused kernel (``fused_adam``)
 
 It prints the median samples/s of each (samples = members x batch), the ratio against
 loop / fp32, and the hold-out MSE after the same number of steps from the same initial weights
@@ -32,7 +34,7 @@ from contextlib import nullcontext
 
 import torch
 
-from cabi_core.dynamics import DynamicsConfig, GaussianEnsemble, gaussian_nll
+from cabi_core.dynamics import DynamicsConfig, GaussianEnsemble, _make_optimiser, _train_step, gaussian_nll
 
 OBS, ACT = 11, 3
 
@@ -55,18 +57,25 @@ def forward(net: GaussianEnsemble, x: torch.Tensor, layout: str):
     return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
 
 
-def make_step(net: GaussianEnsemble, layout: str, precision: str):
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+def make_step(net: GaussianEnsemble, layout: str, precision: str, fused: bool = False):
+    """One training step as ``fit_dynamics`` takes it: its optimiser (Adam with weight decay on the
+    weights), loss (Gaussian NLL + the log-std bound penalty) and, for the batched layout, its
+    own ``_train_step``; the loop layout runs the same loss member by member."""
+    cfg = DynamicsConfig(fused_adam=fused)
+    opt = _make_optimiser(net, cfg)
+    if layout == "batched":
+        return lambda x, y: _train_step(net, opt, x, y, cfg, precision)
 
     def step(x: torch.Tensor, y: torch.Tensor) -> float:
         ctx = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
         with ctx:
             mean, logstd = forward(net, x, layout)
-        loss = gaussian_nll(mean.float(), logstd.float(), y).sum()
+        nll = gaussian_nll(mean.float(), logstd.float(), y).sum()
+        loss = nll + cfg.logstd_bound_penalty * (net.max_logstd.mean() - net.min_logstd.mean())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        return float(loss.detach())
+        return float(nll.detach())
 
     return step
 
@@ -99,15 +108,16 @@ def main() -> None:
     torch.manual_seed(0)
     init = GaussianEnsemble(OBS + ACT, OBS + 1, cfg)
     bf16_ok = torch.backends.mkldnn.is_available() and _cpu_has("amx_bf16", "avx512_bf16")
-    variants = [("loop", "fp32"), ("batched", "fp32")]
+    variants = [("loop", "fp32", False), ("batched", "fp32", False), ("batched", "fp32", True)]
     if bf16_ok:
-        variants += [("loop", "bf16"), ("batched", "bf16")]
+        variants += [("loop", "bf16", False), ("batched", "bf16", False), ("batched", "bf16", True)]
     else:
         print("this CPU reports no AMX/AVX-512 bf16: the bf16 variants are skipped")
     results = {}
-    for layout, precision in variants:
+    for layout, precision, fused in variants:
+        name = f"{layout}/{precision}" + ("+fused" if fused else "")
         net = copy.deepcopy(init)
-        step = make_step(net, layout, precision)
+        step = make_step(net, layout, precision, fused)
         for bx, by in batches(x, y, e, b, 5, seed=9):  # warm-up
             step(bx, by)
         rates = []
@@ -119,24 +129,24 @@ def main() -> None:
             rates.append(args.timed_steps * e * b / (time.perf_counter() - t0))
         # Accuracy guard: same initial weights, same batches, fixed number of steps.
         net = copy.deepcopy(init)
-        step = make_step(net, layout, precision)
+        step = make_step(net, layout, precision, fused)
         for bx, by in batches(x, y, e, b, args.steps, seed=123):
             step(bx, by)
         with torch.no_grad():
             mean, _ = net(x_hold.expand(e, -1, -1))
             mse = float(((mean - y_hold) ** 2).mean())
-        results[f"{layout}/{precision}"] = {"samples_per_s": statistics.median(rates), "holdout_mse": mse,
+        results[name] = {"samples_per_s": statistics.median(rates), "holdout_mse": mse,
                                             "rates": rates}
-    base = results["loop/fp32"]
+    base, plain = results["loop/fp32"], results["batched/fp32"]
     print(f"ensemble {e} x ({cfg.hidden_layers} x {cfg.hidden_units}) Swish, batch {b}/member, "
           f"inputs {OBS + ACT}, threads {args.threads}, torch {torch.__version__}, bf16 hardware: {bf16_ok}")
-    print(f"{'variant':<16}{'samples/s':>12}{'steps/s':>9}{'x loop/fp32':>13}"
+    print(f"{'variant':<22}{'samples/s':>12}{'steps/s':>9}{'x loop/fp32':>13}{'x batched/fp32':>16}"
           f"{'hold-out MSE @' + str(args.steps):>20}{'vs fp32':>9}")
     for name, r in results.items():
         fp32_ref = results[name.split("/")[0] + "/fp32"]["holdout_mse"]
-        print(f"{name:<16}{r['samples_per_s']:>12.0f}{r['samples_per_s'] / (e * b):>9.1f}"
-              f"{r['samples_per_s'] / base['samples_per_s']:>13.2f}{r['holdout_mse']:>20.5f}"
-              f"{(r['holdout_mse'] / fp32_ref - 1) * 100:>+8.1f}%")
+        print(f"{name:<22}{r['samples_per_s']:>12.0f}{r['samples_per_s'] / (e * b):>9.1f}"
+              f"{r['samples_per_s'] / base['samples_per_s']:>13.2f}{r['samples_per_s'] / plain['samples_per_s']:>16.2f}"
+              f"{r['holdout_mse']:>20.5f}{(r['holdout_mse'] / fp32_ref - 1) * 100:>+8.1f}%")
     print(json.dumps({"threads": args.threads, "results": results}))
 
 
@@ -146,19 +156,23 @@ def real_data_guard(path: str, epochs: int) -> None:
 
     data = qlearning_transitions(read_d4rl_file(path))
     out = {}
-    for precision in ("fp32", "bf16"):
-        cfg = DynamicsConfig(epochs=epochs, precision=precision)
+    # the plain baseline (fp32, Adam one tensor at a time), then the fast paths
+    for name, precision, fused in (("fp32", "fp32", False), ("bf16", "bf16", False), ("bf16+fused", "bf16", True)):
+        cfg = DynamicsConfig(epochs=epochs, precision=precision, fused_adam=fused)
         _, report = fit_dynamics(data, "forward", cfg, seed=0)
         elite_mse = sum(report.best_holdout_mse[m] for m in report.elites) / len(report.elites)
-        out[precision] = {"elite_holdout_mse": elite_mse, "seconds": report.seconds,
-                          "samples_per_s": report.samples_per_second}
-        print(f"{precision}: {len(data):,} rows, {epochs} epochs, elites' hold-out MSE {elite_mse:.5f}, "
+        out[name] = {"elite_holdout_mse": elite_mse, "seconds": report.seconds,
+                     "samples_per_s": report.samples_per_second}
+        print(f"{name}: {len(data):,} rows, {epochs} epochs, elites' hold-out MSE {elite_mse:.5f}, "
               f"{report.seconds:.0f} s ({report.samples_per_second:,.0f} samples/s)", flush=True)
-    gap = out["bf16"]["elite_holdout_mse"] / out["fp32"]["elite_holdout_mse"] - 1
-    speed = out["bf16"]["samples_per_s"] / out["fp32"]["samples_per_s"]
-    print(f"bf16 vs fp32: hold-out MSE {gap * 100:+.2f} % (guard: within 2 %: {'pass' if abs(gap) <= 0.02 else 'FAIL'}), "
-          f"speed {speed:.2f}x")
-    print(json.dumps({"guard_data": path, "epochs": epochs, "results": out, "mse_gap": gap, "speedup": speed}))
+    summary = {}
+    for name in ("bf16", "bf16+fused"):
+        gap = out[name]["elite_holdout_mse"] / out["fp32"]["elite_holdout_mse"] - 1
+        speed = out[name]["samples_per_s"] / out["fp32"]["samples_per_s"]
+        summary[name] = {"mse_gap": gap, "speedup": speed}
+        print(f"{name} vs fp32: hold-out MSE {gap * 100:+.2f} % "
+              f"(guard: within 2 %: {'pass' if abs(gap) <= 0.02 else 'FAIL'}), speed {speed:.2f}x")
+    print(json.dumps({"guard_data": path, "epochs": epochs, "results": out, "vs_fp32": summary}))
 
 
 def _cpu_has(*flags: str) -> bool:

@@ -56,6 +56,12 @@ class DynamicsConfig(BaseModel):
     normalize_inputs: bool = Field(
         False, description="standardise inputs with training statistics (the authors' code does not)"
     )
+    fused_adam: bool = Field(
+        True,
+        description="Adam as one fused kernel over each parameter (the same update up to float "
+        "rounding; ~1.4x a training step at the paper's size, the optimiser being memory-bound); "
+        "its accuracy guard passed, see the note at training_precision",
+    )
     precision: Literal["fp32", "bf16", "auto"] = Field(
         "auto",
         description="training matmuls: bf16 autocast, fp32, or auto (bf16 for ensembles at least "
@@ -276,7 +282,9 @@ def make_training_pairs(data: Transitions, direction: Direction) -> tuple[torch.
 
 # bf16 training of the ensemble passed its guard, hold-out MSE within 2 % of fp32 at the paper's size
 # (benchmarks/ensemble_throughput.py): +0.3 % on the teacher system after 400 steps, -0.7 % on a
-# rebuilt hopper-medium (20k rows, 20 epochs, forward). Narrow ensembles gain nothing from bf16
+# rebuilt hopper-medium (20k rows, 20 epochs, forward); with the fused Adam as well (fused_adam):
+# +0.1 % / +0.3 % (teacher, 1 / 2 threads) and +0.9 % (hopper-medium), at 2.06x the plain fp32 fit's
+# samples/s there (1.45x for bf16 alone). Narrow ensembles gain nothing from bf16
 # (their matmuls are too small), so auto keeps them in fp32.
 BF16_GUARD_PASSED = True
 BF16_MIN_WIDTH = 256
@@ -401,6 +409,7 @@ def _make_optimiser(net: GaussianEnsemble, config: DynamicsConfig) -> torch.opti
             {"params": [p for p in net.parameters() if id(p) not in decayed], "weight_decay": 0.0},
         ],
         lr=config.lr,
+        fused=config.fused_adam,
     )
 
 

@@ -126,3 +126,17 @@ def test_config_validation():
         DynamicsConfig(ensemble_size=3, num_elites=5)
     with pytest.raises(ValueError, match="at least 2"):
         fit_dynamics(linear_gaussian(1), "forward", SMALL)
+
+
+def test_fused_adam_is_the_plain_update_up_to_rounding():
+    """The fused optimiser (the default, for speed) fits what the one-tensor-at-a-time Adam fits:
+    same data, seed and config, weights and hold-out errors equal to float rounding."""
+    data = linear_gaussian(1500, noise=0.05, seed=1)
+    cfg = SMALL.model_copy(update={"epochs": 3, "precision": "fp32"})
+    plain, plain_report = fit_dynamics(data, "forward", cfg.model_copy(update={"fused_adam": False}), seed=0)
+    fused, fused_report = fit_dynamics(data, "forward", cfg, seed=0)
+    assert cfg.fused_adam
+    for a, b in zip(plain.network.state_dict().values(), fused.network.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(plain_report.best_holdout_mse, fused_report.best_holdout_mse, rtol=1e-3)
+    assert plain_report.elites == fused_report.elites

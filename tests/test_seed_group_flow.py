@@ -31,11 +31,13 @@ def test_units_group_seeds_only_where_the_learner_stacks():
                          seed_layout="stacked")
     units = stacked.units()
     by_task = {u[0].task: [c.seed for c in u] for u in units if len(u) > 1}
-    assert by_task == {"hopper-medium": [0, 1, 2]}  # door-human's BCQ trains alone
+    assert by_task == {"hopper-medium": [0, 1, 2]}  # door-human's BCQ trains alone in fp32 (slower stacked)
     assert sum(len(u) for u in units) == len(stacked.cells()) == 6
+    in_bf16 = stacked.model_copy(update={"seed_precision": "bf16"}).units()
+    assert sorted((u[0].task, len(u)) for u in in_bf16) == [("door-human", 3), ("hopper-medium", 3)]
     assert all(len(u) == 1 for u in GridParams(datasets=["hopper-medium"], seeds=[0, 1]).units())
     iql_adroit = GridParams(datasets=["door-human"], seeds=[0], base="iql").cells()[0]
-    assert not can_stack(iql_adroit)  # actor dropout is not stacked
+    assert not can_stack(iql_adroit) and not can_stack(iql_adroit, "bf16")  # actor dropout is not stacked
 
 
 def test_stacked_seeds_commit_each_cells_own_groups_and_equal_single_training(tmp_path, prefect_harness):
@@ -62,7 +64,9 @@ def test_stacked_seeds_commit_each_cells_own_groups_and_equal_single_training(tm
     a, b = weights(train_group(stacked_root, 1)), weights(single)
     assert a.keys() == b.keys()
     worst = max(float((a[k] - b[k]).abs().max()) for k in a)
-    assert worst < 1e-3, worst
+    # rounding (bmm vs mm) grows over training; another seed's agent is a different thing altogether
+    other = weights(train_group(stacked_root, 0))
+    assert worst < 1e-2 < max(float((other[k] - b[k]).abs().max()) for k in a), worst
     leftovers = [p for p in (stacked_root / "riskworld-random").rglob("*") if "checkpoints" in p.parts and p.is_file()]
     assert leftovers == []  # both checkpoint generations are removed once the groups are committed
 
