@@ -28,13 +28,12 @@ from __future__ import annotations
 import copy
 from typing import ClassVar, Literal, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, mlp_forward, soft_update
-from cabi_core.agents.stacked import StackedMLP, member_adam_state, stack_adam_states, stack_batches
+from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
 
 
 class BCQConfig(LearnerConfig):
@@ -212,31 +211,22 @@ class BCQ(Learner):
         return cand[torch.arange(obs.shape[0]), best]
 
 
-class BCQSeeds:
-    """S BCQ seeds trained together; the contract is :class:`cabi_core.agents.td3_bc.TD3BCSeeds`'s
-    (same config and update count, per-seed state in the single learner's format). Each seed's
-    Generator replaces the global RNG that the single learner draws its three noises from, in the
-    single update's order: the VAE's reparameterisation (B, L), the target's latent samples
-    (B·n, L), the perturbation step's latent samples (B, L).
-
-    ``precision="bf16"`` runs every network under bfloat16 autocast (a setting with a guard, as
-    for TD3_BC); in fp32 the config's ``bf16_target`` is honoured exactly as the single learner
-    does it (hidden layers of the no-grad target computation only).
+class BCQSeeds(SeedStack):
+    """S BCQ seeds trained together (the contract is :class:`SeedStack`'s). Each seed's Generator
+    supplies the three noises the single learner draws from the global RNG, in the single update's
+    order: the VAE's reparameterisation (B, L), the target's latent samples (B·n, L), the
+    perturbation step's latent samples (B, L). In fp32 the config's ``bf16_target`` is honoured
+    exactly as the single learner does it (hidden layers of the no-grad target computation only).
     """
 
     name: ClassVar[str] = "bcq"
+    single: ClassVar[type] = BCQ
 
     def __init__(self, learners: Sequence[BCQ], generators: Sequence[torch.Generator],
                  precision: str = "fp32") -> None:
-        first = learners[0]
-        if len(generators) != len(learners):
-            raise ValueError("one noise generator per seed is needed")
-        if any(l.config != first.config or l.total_updates != first.total_updates for l in learners):
-            raise ValueError("seeds trained together need the same config and the same update count")
-        c = self.config = first.config
-        self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
-        self.total_updates, self.generators = first.total_updates, list(generators)
-        self.latent_dim = first.vae.latent_dim
+        self._adopt(learners, generators, precision)
+        c = self.config
+        self.latent_dim = learners[0].vae.latent_dim
 
         def stack(get) -> StackedMLP:
             return StackedMLP.from_mlps([get(l) for l in learners])
@@ -253,13 +243,6 @@ class BCQSeeds:
                                            lr=c.critic_lr)
         for name in ("vae_opt", "actor_opt", "critic_opt"):
             stack_adam_states(getattr(self, name), [getattr(l, name).state_dict() for l in learners])
-        self.obs_mean = torch.stack([l.obs_mean for l in learners])[:, None]
-        self.obs_std = torch.stack([l.obs_std for l in learners])[:, None]
-        self.reward_scale = torch.tensor([l.reward_scale for l in learners])[:, None]
-
-    @property
-    def n_seeds(self) -> int:
-        return len(self.generators)
 
     def _net(self, net: StackedMLP, x: torch.Tensor, target: bool = False) -> torch.Tensor:
         if self.precision == "bf16":
@@ -300,9 +283,7 @@ class BCQSeeds:
         """One BCQ step for every seed (VAE → critics → perturbation → targets); per-seed metrics (S,).
         Each loss is a per-seed mean summed over seeds, so each seed gets exactly its own gradient."""
         c = self.config
-        if len(batches) != self.n_seeds:
-            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
-        b = stack_batches(batches, self.obs_mean, self.obs_std, self.reward_scale, c.normalize_states)
+        b = self._stack(batches)
         self.total_updates += 1
 
         vae_loss, recon_loss = self._vae_loss(b.observations, b.actions)
@@ -342,30 +323,11 @@ class BCQSeeds:
                 "critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
                 "q1": q1.detach().mean(1)}
 
-    @torch.no_grad()
-    def act(self, i: int, observations: np.ndarray) -> np.ndarray:
-        return self.member(i).act(observations)
-
-    def member_state(self, i: int) -> dict:
-        """Seed i's complete state in :meth:`BCQ.state_dict`'s format."""
+    def _member_modules(self, i: int) -> dict:
         vae = {**self.encoder.member_state(i, prefix="encoder."), **self.decoder.member_state(i, prefix="decoder.")}
-        modules = {"vae": vae, **{name: getattr(self, name).member_state(i, prefix="net.")
-                                  for name in ("actor", "actor_target", "critic1", "critic2",
-                                               "critic1_target", "critic2_target")}}
-        return {
-            "name": self.name,
-            "config": self.config.model_dump(mode="json"),
-            "total_updates": self.total_updates,
-            "obs_mean": self.obs_mean[i, 0].clone(),
-            "obs_std": self.obs_std[i, 0].clone(),
-            "reward_scale": float(self.reward_scale[i, 0]),
-            "modules": modules,
-            "optimizers": {name: member_adam_state(getattr(self, name), i)
-                           for name in ("vae_opt", "actor_opt", "critic_opt")},
-        }
+        return {"vae": vae, **{name: getattr(self, name).member_state(i, prefix="net.")
+                               for name in ("actor", "actor_target", "critic1", "critic2",
+                                            "critic1_target", "critic2_target")}}
 
-    def member(self, i: int) -> BCQ:
-        """Seed i as a stand-alone :class:`BCQ` (a copy: updating it does not touch the stack)."""
-        learner = BCQ(self.obs_dim, self.act_dim, self.config)
-        learner.load_state_dict(self.member_state(i))
-        return learner
+    def _member_optimizers(self, i: int) -> dict:
+        return {name: member_adam_state(getattr(self, name), i) for name in ("vae_opt", "actor_opt", "critic_opt")}

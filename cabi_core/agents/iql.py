@@ -35,12 +35,11 @@ from __future__ import annotations
 import copy
 from typing import ClassVar, Literal, Sequence
 
-import numpy as np
 import torch
 from torch import nn
 
 from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
-from cabi_core.agents.stacked import StackedMLP, stack_batches, from_members, member_adam_state, stack_adam_states, to_member
+from cabi_core.agents.stacked import SeedStack, StackedMLP, from_members, member_adam_state, stack_adam_states, to_member
 
 EXP_ADV_MAX = 100.0
 
@@ -187,23 +186,19 @@ class IQL(Learner):
 
 
 
-class IQLSeeds:
-    """S IQL seeds trained together; see :class:`cabi_core.agents.td3_bc.TD3BCSeeds` for the
-    contract (same config and update count, per-seed state in the single learner's format).
-    IQL draws no random numbers in its update, so the generators only travel with the seeds."""
+class IQLSeeds(SeedStack):
+    """S IQL seeds trained together (the contract is :class:`SeedStack`'s). IQL draws no random
+    numbers in its update, so the generators only travel with the seeds."""
 
     name: ClassVar[str] = "iql"
+    single: ClassVar[type] = IQL
 
     def __init__(self, learners: Sequence[IQL], generators: Sequence[torch.Generator],
                  precision: str = "fp32") -> None:
-        first = learners[0]
-        if any(l.config != first.config or l.total_updates != first.total_updates for l in learners):
-            raise ValueError("seeds trained together need the same config and the same update count")
-        c = self.config = first.config
+        self._adopt(learners, generators, precision)
+        c = self.config
         if c.actor_dropout > 0:
             raise ValueError("stacked IQL has no actor dropout yet (the adroit preset); train those seeds singly")
-        self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
-        self.total_updates, self.generators = first.total_updates, list(generators)
 
         def stack(attr: str) -> StackedMLP:
             return StackedMLP.from_mlps([getattr(l, attr).net for l in learners])
@@ -222,14 +217,7 @@ class IQLSeeds:
         self.actor_sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, T_max=max(1, t_max))
         for name in ("actor_opt", "value_opt", "critic_opt"):
             stack_adam_states(getattr(self, name), [getattr(l, name).state_dict() for l in learners])
-        self.actor_sched.load_state_dict(first.actor_sched.state_dict())
-        self.obs_mean = torch.stack([l.obs_mean for l in learners])[:, None]
-        self.obs_std = torch.stack([l.obs_std for l in learners])[:, None]
-        self.reward_scale = torch.tensor([l.reward_scale for l in learners])[:, None]
-
-    @property
-    def n_seeds(self) -> int:
-        return len(self.generators)
+        self.actor_sched.load_state_dict(learners[0].actor_sched.state_dict())
 
     def _net(self, net: StackedMLP, x: torch.Tensor) -> torch.Tensor:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
@@ -243,11 +231,6 @@ class IQLSeeds:
         mean = torch.tanh(self._net(self.actor, obs))
         std = self.log_std.clamp(self.config.log_std_min, self.config.log_std_max).exp()
         return torch.distributions.Normal(mean, std.expand_as(mean))
-
-    def _stack(self, batches: Sequence[Batch]) -> Batch:
-        if len(batches) != self.n_seeds:
-            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
-        return stack_batches(batches, self.obs_mean, self.obs_std, self.reward_scale, self.config.normalize_states)
 
     def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
         """One IQL step for every seed (value → actor → critics); per-seed metrics of shape (S,)."""
@@ -289,30 +272,11 @@ class IQLSeeds:
         return {"value_loss": value_loss.detach(), "actor_loss": actor_loss.detach(),
                 "critic_loss": critic_loss.detach(), "adv_mean": adv.mean(1), "q1": q1.detach().mean(1)}
 
-    @torch.no_grad()
-    def act(self, i: int, observations: np.ndarray) -> np.ndarray:
-        return self.member(i).act(observations)
-
-    def member_state(self, i: int) -> dict:
-        """Seed i's complete state in :meth:`IQL.state_dict`'s format."""
+    def _member_modules(self, i: int) -> dict:
         actor = {**self.actor.member_state(i, prefix="net."), "log_std": to_member(self.log_std.detach(), i)}
-        modules = {"actor": actor, **{name: getattr(self, name).member_state(i, prefix="net.")
-                                      for name in ("value", "critic1", "critic2", "critic1_target", "critic2_target")}}
-        return {
-            "name": self.name,
-            "config": self.config.model_dump(mode="json"),
-            "total_updates": self.total_updates,
-            "obs_mean": self.obs_mean[i, 0].clone(),
-            "obs_std": self.obs_std[i, 0].clone(),
-            "reward_scale": float(self.reward_scale[i, 0]),
-            "modules": modules,
-            "optimizers": {"actor_opt": member_adam_state(self.actor_opt, i),
-                           "value_opt": member_adam_state(self.value_opt, i),
-                           "critic_opt": member_adam_state(self.critic_opt, i),
-                           "actor_sched": self.actor_sched.state_dict()},
-        }
+        return {"actor": actor, **{name: getattr(self, name).member_state(i, prefix="net.")
+                                   for name in ("value", "critic1", "critic2", "critic1_target", "critic2_target")}}
 
-    def member(self, i: int) -> IQL:
-        learner = IQL(self.obs_dim, self.act_dim, self.config)
-        learner.load_state_dict(self.member_state(i))
-        return learner
+    def _member_optimizers(self, i: int) -> dict:
+        return {**{name: member_adam_state(getattr(self, name), i) for name in ("actor_opt", "value_opt", "critic_opt")},
+                "actor_sched": self.actor_sched.state_dict()}

@@ -17,7 +17,7 @@ independent Adams.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, ClassVar, Sequence
 
 import torch
 from torch import nn
@@ -138,3 +138,71 @@ def stack_batches(batches: Sequence[Batch], obs_mean: torch.Tensor, obs_std: tor
     rewards = torch.stack([b.rewards for b in batches]) * reward_scale
     return Batch(obs, torch.stack([b.actions for b in batches]), rewards, next_obs,
                  torch.stack([b.terminals for b in batches]))
+
+
+class SeedStack:
+    """What every stacked learner shares; a subclass builds its stacked networks and optimisers
+    after :meth:`_adopt` and names them for :meth:`member_state`.
+
+    The contract: the seeds come as S single learners with one config and one update count (fresh,
+    or loaded from checkpoints) and one torch Generator each, which replaces the global RNG the
+    single learner draws its noise from. Each seed's state is read back in the single learner's own
+    format (:meth:`member_state`), so the unit of checkpointing stays one seed.
+    ``precision="bf16"`` runs the networks under CPU bfloat16 autocast (losses, optimiser and
+    weights stay float32): a different computation, for the caller to choose after its guard.
+    """
+
+    name: ClassVar[str]
+    single: ClassVar[type]  # the single-seed learner whose format the seeds are kept in
+
+    def _adopt(self, learners: Sequence[Any], generators: Sequence[torch.Generator], precision: str) -> None:
+        first = learners[0]
+        if len(generators) != len(learners):
+            raise ValueError("one noise generator per seed is needed")
+        if any(l.config != first.config or l.total_updates != first.total_updates for l in learners):
+            raise ValueError("seeds trained together need the same config and the same update count")
+        self.config = first.config
+        self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
+        self.total_updates, self.generators = first.total_updates, list(generators)
+        self.obs_mean = torch.stack([l.obs_mean for l in learners])[:, None]  # (S, 1, obs)
+        self.obs_std = torch.stack([l.obs_std for l in learners])[:, None]
+        self.reward_scale = torch.tensor([l.reward_scale for l in learners])[:, None]  # (S, 1)
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.generators)
+
+    def _stack(self, batches: Sequence[Batch]) -> Batch:
+        if len(batches) != self.n_seeds:
+            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
+        return stack_batches(batches, self.obs_mean, self.obs_std, self.reward_scale, self.config.normalize_states)
+
+    def _member_modules(self, i: int) -> dict[str, dict[str, torch.Tensor]]:
+        raise NotImplementedError
+
+    def _member_optimizers(self, i: int) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def member_state(self, i: int) -> dict:
+        """Seed i's complete state in the single learner's ``state_dict`` format."""
+        return {
+            "name": self.name,
+            "config": self.config.model_dump(mode="json"),
+            "total_updates": self.total_updates,
+            "obs_mean": self.obs_mean[i, 0].clone(),
+            "obs_std": self.obs_std[i, 0].clone(),
+            "reward_scale": float(self.reward_scale[i, 0]),
+            "modules": self._member_modules(i),
+            "optimizers": self._member_optimizers(i),
+        }
+
+    def member(self, i: int) -> Any:
+        """Seed i as a stand-alone single learner (a copy: updating it does not touch the stack)."""
+        learner = self.single(self.obs_dim, self.act_dim, self.config)
+        learner.load_state_dict(self.member_state(i))
+        return learner
+
+    @torch.no_grad()
+    def act(self, i: int, observations: Any) -> Any:
+        """Seed i's evaluation policy on raw environment observations."""
+        return self.member(i).act(observations)

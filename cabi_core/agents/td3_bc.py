@@ -21,13 +21,12 @@ from __future__ import annotations
 import copy
 from typing import ClassVar, Literal, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
-from cabi_core.agents.stacked import StackedMLP, stack_batches, member_adam_state, stack_adam_states
+from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
 
 
 class TD3BCConfig(LearnerConfig):
@@ -133,29 +132,17 @@ class TD3BC(Learner):
 Precision = Literal["fp32", "bf16"]
 
 
-class TD3BCSeeds:
-    """S TD3_BC seeds trained together. Build it from S :class:`TD3BC` learners (fresh or loaded
-    from checkpoints, all at the same update count) and one torch Generator per seed, which
-    replaces the global RNG the single learner draws its target-policy noise from.
-
-    ``precision="bf16"`` runs the networks under CPU bfloat16 autocast (losses, optimiser and
-    weights stay float32): faster where the CPU has bf16 units, and a different result, so it is
-    a setting for the caller to choose after checking its guard.
-    """
+class TD3BCSeeds(SeedStack):
+    """S TD3_BC seeds trained together (the contract is :class:`SeedStack`'s); each seed's
+    Generator supplies the target-policy noise the single learner draws from the global RNG."""
 
     name: ClassVar[str] = "td3_bc"
+    single: ClassVar[type] = TD3BC
 
     def __init__(self, learners: Sequence[TD3BC], generators: Sequence[torch.Generator],
                  precision: Precision = "fp32") -> None:
-        first = learners[0]
-        if len(generators) != len(learners):
-            raise ValueError("one noise generator per seed is needed")
-        if any(l.config != first.config or l.total_updates != first.total_updates for l in learners):
-            raise ValueError("seeds trained together need the same config and the same update count")
-        c = self.config = first.config
-        self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
-        self.total_updates = first.total_updates
-        self.generators = list(generators)
+        self._adopt(learners, generators, precision)
+        c = self.config
 
         def stack(attr: str) -> StackedMLP:
             return StackedMLP.from_mlps([getattr(l, attr).net for l in learners])
@@ -168,13 +155,6 @@ class TD3BCSeeds:
                                            lr=c.critic_lr)
         stack_adam_states(self.actor_opt, [l.actor_opt.state_dict() for l in learners])
         stack_adam_states(self.critic_opt, [l.critic_opt.state_dict() for l in learners])
-        self.obs_mean = torch.stack([l.obs_mean for l in learners])[:, None]  # (S, 1, obs)
-        self.obs_std = torch.stack([l.obs_std for l in learners])[:, None]
-        self.reward_scale = torch.tensor([l.reward_scale for l in learners])[:, None]  # (S, 1)
-
-    @property
-    def n_seeds(self) -> int:
-        return len(self.generators)
 
     def _pi(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
@@ -185,11 +165,6 @@ class TD3BCSeeds:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             out = net(torch.cat([obs, act], dim=-1))
         return out.float().squeeze(-1)
-
-    def _stack(self, batches: Sequence[Batch]) -> Batch:
-        if len(batches) != self.n_seeds:
-            raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
-        return stack_batches(batches, self.obs_mean, self.obs_std, self.reward_scale, self.config.normalize_states)
 
     def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
         """One TD3_BC step for every seed; metrics are per-seed tensors of shape (S,).
@@ -235,30 +210,9 @@ class TD3BCSeeds:
             metrics.update(actor_loss=actor_loss.detach(), bc_loss=bc_loss.detach())
         return metrics
 
-    @torch.no_grad()
-    def act(self, i: int, observations: np.ndarray) -> np.ndarray:
-        """Seed i's evaluation policy on raw environment observations (as :meth:`TD3BC.act`)."""
-        return self.member(i).act(observations)
+    def _member_modules(self, i: int) -> dict:
+        return {name: getattr(self, name).member_state(i, prefix="net.")
+                for name in ("actor", "actor_target", "critic1", "critic2", "critic1_target", "critic2_target")}
 
-    def member_state(self, i: int) -> dict:
-        """Seed i's complete state in :meth:`TD3BC.state_dict`'s format."""
-        c = self.config
-        return {
-            "name": self.name,
-            "config": c.model_dump(mode="json"),
-            "total_updates": self.total_updates,
-            "obs_mean": self.obs_mean[i, 0].clone(),
-            "obs_std": self.obs_std[i, 0].clone(),
-            "reward_scale": float(self.reward_scale[i, 0]),
-            "modules": {name: getattr(self, name).member_state(i, prefix="net.")
-                        for name in ("actor", "actor_target", "critic1", "critic2", "critic1_target",
-                                     "critic2_target")},
-            "optimizers": {"actor_opt": member_adam_state(self.actor_opt, i),
-                           "critic_opt": member_adam_state(self.critic_opt, i)},
-        }
-
-    def member(self, i: int) -> TD3BC:
-        """Seed i as a stand-alone :class:`TD3BC` (a copy: updating it does not touch the stack)."""
-        learner = TD3BC(self.obs_dim, self.act_dim, self.config)
-        learner.load_state_dict(self.member_state(i))
-        return learner
+    def _member_optimizers(self, i: int) -> dict:
+        return {"actor_opt": member_adam_state(self.actor_opt, i), "critic_opt": member_adam_state(self.critic_opt, i)}
