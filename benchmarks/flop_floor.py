@@ -27,7 +27,6 @@ import argparse
 import json
 import time
 
-import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -55,13 +54,11 @@ def peak_gflops(dtype: torch.dtype, seconds: float = 1.5) -> float:
 
 def stage_flops(cfg, stack: int) -> dict[str, float]:
     """FLOPs per unit of each stage, with the units ``estimate.stage_seconds`` counts in."""
-    from cabi_core.agents import make_learner, resolve_config
     from cabi_core.cvae import fit_rollout_policy
     from cabi_core.datasets.registry import get_spec
     from cabi_core.dynamics import GaussianEnsemble, _make_optimiser, _train_step, fit_dynamics
-    from cabi_core.estimate import _one_step, _synthetic
+    from cabi_core.estimate import _one_step, _synthetic, probe_learners
     from cabi_core.imagination import ImaginationModels, imagine
-    from cabi_core.mixing import MixedSampler
 
     spec = get_spec(cfg.task)
     o, a = spec.obs_dim, spec.act_dim
@@ -79,27 +76,22 @@ def stage_flops(cfg, stack: int) -> dict[str, float]:
         bwd, _ = fit_dynamics(data, "backward", small, seed=1)
         steps = 20
         cv = cfg.cvae.model_copy(update={"max_steps": steps, "eval_every": 10**6, "patience": None})
-        out["cvae_step"] = counted(lambda: fit_rollout_policy(data, "forward", 1.0, cv, seed=0)) / steps
-        pf, _ = fit_rollout_policy(data, "forward", 1.0, cv, seed=0)
-        pb, _ = fit_rollout_policy(data, "backward", 1.0, cv, seed=1)
+        fitted = []
+        out["cvae_step"] = counted(lambda: fitted.append(fit_rollout_policy(data, "forward", 1.0, cv, seed=0))) / steps
+        pf, pb = fitted[0][0], fit_rollout_policy(data, "backward", 1.0, cv, seed=1)[0]
         im = _one_step(cfg.imagination)
         models = ImaginationModels(fwd, bwd, pf, pb)
         out["imagination_step"] = counted(lambda: imagine(data, models, im, seed=0)) / len(im.directions)
-    lcfg = resolve_config(cfg.base, cfg.train.learner_preset, **cfg.train.learner_overrides)
-    learner = make_learner(cfg.base, o, a, lcfg, seed=0)
-    learner.prepare(data, episode_returns=np.array([0.0, 1.0]))
-    sampler = MixedSampler(data, data, eta=cfg.train.eta, batch_size=cfg.train.batch_size, seed=0)
+    (learner,), (sampler,) = probe_learners(cfg, data, 1)
     out["learner_update"] = counted(lambda: [learner.update(sampler.sample()) for _ in range(2)]) / 2
     if stack > 1:
         from cabi_core.seed_training import STACKED, stackable
 
         if stackable(cfg.base):
-            learners = [make_learner(cfg.base, o, a, lcfg, seed=i) for i in range(stack)]
-            for each in learners:
-                each.prepare(data, episode_returns=np.array([0.0, 1.0]))
+            learners, samplers = probe_learners(cfg, data, stack)
             seeds = STACKED[cfg.base](learners, [torch.Generator().manual_seed(i) for i in range(stack)])
             out["stacked_seed_update"] = counted(
-                lambda: [seeds.update([sampler.sample() for _ in range(stack)]) for _ in range(2)]) / (2 * stack)
+                lambda: [seeds.update([s.sample() for s in samplers]) for _ in range(2)]) / (2 * stack)
     return out
 
 

@@ -59,7 +59,7 @@ class DynamicsConfig(BaseModel):
     fused_adam: bool = Field(
         True,
         description="Adam as one fused kernel over each parameter (the same update up to float "
-        "rounding; ~1.4x a training step at the paper's size, the optimiser being memory-bound); "
+        "rounding; 1.2-1.45x a training step at the paper's size, the optimiser being memory-bound); "
         "its accuracy guard passed, see the note at training_precision",
     )
     precision: Literal["fp32", "bf16", "auto"] = Field(

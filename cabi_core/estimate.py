@@ -132,13 +132,11 @@ def _synthetic(obs_dim: int, act_dim: int, n: int, seed: int = 0):
 def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates:
     """Run each stage's real code for a moment on synthetic rows of the task's shape (and, for
     ``stack`` > 1, ``stack`` seeds' learners trained together in ``precision``)."""
-    from cabi_core.agents import make_learner, resolve_config
     from cabi_core.cvae import fit_rollout_policy
     from cabi_core.datasets.registry import get_spec
     from cabi_core.dynamics import fit_dynamics
     from cabi_core.envs import make_env
     from cabi_core.imagination import ImaginationModels, imagine
-    from cabi_core.mixing import MixedSampler
 
     spec = get_spec(cfg.task)
     o, a = spec.obs_dim, spec.act_dim
@@ -158,16 +156,13 @@ def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates
         t0 = time.perf_counter()
         imagine(data, ImaginationModels(fwd, bwd, pf, pb), im, seed=0)
         step_s = (time.perf_counter() - t0) / len(im.directions)
-    lcfg = resolve_config(cfg.base, cfg.train.learner_preset, **cfg.train.learner_overrides)
-    learner = make_learner(cfg.base, o, a, lcfg, seed=0)
-    learner.prepare(data, episode_returns=np.array([0.0, 1.0]))
-    sampler = MixedSampler(data, data, eta=cfg.train.eta, batch_size=cfg.train.batch_size, seed=0)
+    (learner,), (sampler,) = probe_learners(cfg, data, 1)
     learner.update(sampler.sample())
     t0 = time.perf_counter()
     for _ in range(30):
         learner.update(sampler.sample())
     upd_rate = 30 / (time.perf_counter() - t0)
-    stacked = _stacked_rate(cfg, lcfg, data, stack, precision) if stack > 1 else None
+    stacked = _stacked_rate(cfg, data, stack, precision) if stack > 1 else None
     env = make_env(spec.name, seed=0)
     obs, _ = env.reset(seed=0)
     t0 = time.perf_counter()
@@ -180,17 +175,26 @@ def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates
     return Rates(ens_rate, cvae_rate, step_s, upd_rate, env_rate, stacked, stack)
 
 
-def _stacked_rate(cfg: CellConfig, lcfg: Any, data: Any, stack: int, precision: str) -> float:
-    """Seed-updates/s of ``stack`` seeds trained as one computation (``cabi_core.seed_training``)."""
-    from cabi_core.agents import make_learner
+def probe_learners(cfg: CellConfig, data: Any, n: int) -> tuple[list[Any], list[Any]]:
+    """``n`` of the cell's learners (seeds 0..n-1), prepared on ``data``, each with an η-mixed
+    sampler over it: what a rate or work probe of the learner stage runs."""
+    from cabi_core.agents import make_learner, resolve_config
     from cabi_core.mixing import MixedSampler
-    from cabi_core.seed_training import STACKED
 
-    learners = [make_learner(cfg.base, data.obs_dim, data.act_dim, lcfg, seed=i) for i in range(stack)]
+    lcfg = resolve_config(cfg.base, cfg.train.learner_preset, **cfg.train.learner_overrides)
+    learners = [make_learner(cfg.base, data.obs_dim, data.act_dim, lcfg, seed=i) for i in range(n)]
     for learner in learners:
         learner.prepare(data, episode_returns=np.array([0.0, 1.0]))
     samplers = [MixedSampler(data, data, eta=cfg.train.eta, batch_size=cfg.train.batch_size, seed=i)
-                for i in range(stack)]
+                for i in range(n)]
+    return learners, samplers
+
+
+def _stacked_rate(cfg: CellConfig, data: Any, stack: int, precision: str) -> float:
+    """Seed-updates/s of ``stack`` seeds trained as one computation (``cabi_core.seed_training``)."""
+    from cabi_core.seed_training import STACKED
+
+    learners, samplers = probe_learners(cfg, data, stack)
     gens = [torch.Generator().manual_seed(i) for i in range(stack)]
     stacked = STACKED[cfg.base](learners, gens, precision=precision)
     stacked.update([s.sample() for s in samplers])
