@@ -59,7 +59,7 @@ def stacked_train_peak(args: argparse.Namespace, spec) -> None:
     from cabi_core.estimate import _synthetic
     from cabi_core.mixing import MixedSampler
     from cabi_core.seed_training import STACKED
-    from tasks.train import default_preset
+    from cabi_core.agents import default_preset
 
     torch.set_num_threads(args.threads)
     base = args.base or ("bcq" if spec.domain == "adroit" else "td3_bc")

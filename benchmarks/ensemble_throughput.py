@@ -5,7 +5,7 @@
 
 Compares ways to run one training step of a 7 x (4 x 400) Swish ensemble on a batch of 256 per
 member, hopper-sized (11 + 3 inputs, 11 + 1 outputs), each with ``fit_dynamics``'s own optimiser
-(Adam, weight decay on the weights) and loss:
+(Adam with coupled L2) and loss:
 
 - loop / fp32:    each member's matmuls one after another (addmm per member)
 - batched / fp32: all members in one batched matmul per layer (what ``fit_dynamics`` uses)
@@ -34,7 +34,7 @@ from contextlib import nullcontext
 
 import torch
 
-from cabi_core.dynamics import DynamicsConfig, GaussianEnsemble, _make_optimiser, _train_step, gaussian_nll
+from cabi_core.dynamics import DynamicsConfig, GaussianEnsemble, _make_optimiser, _train_step, ensemble_loss
 
 OBS, ACT = 11, 3
 
@@ -58,8 +58,7 @@ def forward(net: GaussianEnsemble, x: torch.Tensor, layout: str):
 
 
 def make_step(net: GaussianEnsemble, layout: str, precision: str, fused: bool = False):
-    """One training step as ``fit_dynamics`` takes it: its optimiser (Adam with weight decay on the
-    weights), loss (Gaussian NLL + the log-std bound penalty) and, for the batched layout, its
+    """One training step as ``fit_dynamics`` takes it: its optimiser (Adam with coupled L2), loss (Gaussian NLL + the log-std bound penalty) and, for the batched layout, its
     own ``_train_step``; the loop layout runs the same loss member by member."""
     cfg = DynamicsConfig(fused_adam=fused)
     opt = _make_optimiser(net, cfg)
@@ -70,12 +69,11 @@ def make_step(net: GaussianEnsemble, layout: str, precision: str, fused: bool = 
         ctx = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
         with ctx:
             mean, logstd = forward(net, x, layout)
-        nll = gaussian_nll(mean.float(), logstd.float(), y).sum()
-        loss = nll + cfg.logstd_bound_penalty * (net.max_logstd.mean() - net.min_logstd.mean())
+        loss, _ = ensemble_loss(net, mean.float(), logstd.float(), y, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        return float(nll.detach())
+        return float(loss.detach())
 
     return step
 

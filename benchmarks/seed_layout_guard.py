@@ -49,7 +49,7 @@ def _train_layout(a: argparse.Namespace, layout: str) -> dict:
     from cabi_core.envs import make_env
     from cabi_core.seed_training import train_offline_seeds
     from cabi_core.training import TrainConfig, train_offline
-    from tasks.train import default_preset
+    from cabi_core.agents import default_preset
 
     data = load_dataset(a.task, file=a.dataset_file, dataset_dir=a.dataset_dir, progress=False)
     spec = data.spec

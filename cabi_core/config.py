@@ -38,7 +38,8 @@ class TrainSettings(BaseModel):
     eval_episodes: int = Field(10, ge=1, description="episodes per evaluation (authors' code: 100)")
     last_evals: int = Field(10, ge=1, description="the result's 'mean of the last evaluations'")
     final_eval_episodes: int = Field(10, ge=1, description="episodes of the evaluate stage")
-    learner_preset: str | None = Field(None, description="None: the learner's default preset")
+    learner_preset: str | None = Field(
+        None, description="None: the learner's default preset (resolve_cell names it, so keys are concrete)")
     learner_overrides: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -70,8 +71,12 @@ class CellConfig(BaseModel):
         return f"{self.task}/{self.base}/{self.method}/seed{self.seed}"
 
 
-def _paper_parts() -> dict[str, Any]:
-    return {"dynamics": DynamicsConfig(), "cvae": CVAEConfig(),
+ADROIT_DYNAMICS_EPOCHS = 80  # the authors' code: 100 epochs, "80 for adroit tasks"
+
+
+def _paper_parts(domain: str) -> dict[str, Any]:
+    epochs = ADROIT_DYNAMICS_EPOCHS if domain == "adroit" else DynamicsConfig().epochs
+    return {"dynamics": DynamicsConfig(epochs=epochs), "cvae": CVAEConfig(),
             "imagination": {}, "train": TrainSettings()}
 
 
@@ -132,9 +137,10 @@ class CellRequest(BaseModel):
 
         spec = get_spec(canonical_name(self.task))
         base = self.base or default_base(spec.domain)
-        parts = _paper_parts() if self.preset == "paper" else _quick_parts(base)
+        parts = _paper_parts(spec.domain) if self.preset == "paper" else _quick_parts(base)
         parts = {name: _dump(value) for name, value in parts.items()}
         parts = _merge(parts, self.overrides)
+        parts["train"] = _learner_choice(parts["train"], base, spec)
         settings = spec.settings(base)
         if self.method == "none":
             parts["imagination"] = None
@@ -158,6 +164,19 @@ class CellRequest(BaseModel):
                 parts["train"]["eta"] = 1.0
         return CellConfig(task=spec.name, seed=self.seed, base=base, method=self.method,
                           preset=self.preset, **parts)
+
+
+def _learner_choice(train: dict[str, Any], base: str, spec: Any) -> dict[str, Any]:
+    """The learner preset named, and its source's settings for this dataset under the user's."""
+    from cabi_core.agents import dataset_overrides, default_preset, resolve_config
+
+    preset = train.get("learner_preset") or default_preset(base, spec.domain)
+    try:
+        resolve_config(base, preset)  # an unknown preset is refused here, before any stage runs
+    except KeyError as err:
+        raise ValueError(err.args[0]) from None
+    overrides = {**dataset_overrides(base, preset, spec.name), **train.get("learner_overrides", {})}
+    return {**train, "learner_preset": preset, "learner_overrides": overrides}
 
 
 def _dump(value: Any) -> Any:

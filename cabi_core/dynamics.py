@@ -40,7 +40,14 @@ class DynamicsConfig(BaseModel):
     hidden_layers: int = Field(4, ge=1)
     hidden_units: int = Field(400, ge=1)
     lr: float = Field(1e-3, gt=0)
-    weight_decay: float = Field(7.5e-5, ge=0, description="L2 on the weights (Adam, coupled)")
+    weight_decay: float = Field(7.5e-5, ge=0, description="Adam's coupled L2 (see loss_form for what it covers)")
+    loss_form: Literal["authors", "summed"] = Field(
+        "authors",
+        description="authors: the Gaussian NLL averaged over members, rows and output dimensions, "
+        "L2 on every parameter (the authors' code); summed: the NLL summed over members and "
+        "dimensions, averaged over rows, L2 on the weight matrices only, so the L2 and log-std "
+        "bound terms weigh E*D times less against the data term",
+    )
     lr_decay: float = Field(0.99, gt=0, le=1, description="lr multiplied by this after every epoch")
     batch_size: int = Field(256, ge=1)
     epochs: int = Field(100, ge=1, description="appendix A and code: 100 (code uses 80 on Adroit)")
@@ -154,11 +161,23 @@ class GaussianEnsemble(nn.Module):
                 params[name][member].copy_(value)
 
 
-def gaussian_nll(mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-member NLL (without the constant): mean over batch of sum over dims. Shape (E,)."""
-    inv_var = torch.exp(-2.0 * logstd)
-    per_dim = 0.5 * (mean - target) ** 2 * inv_var + logstd
-    return per_dim.sum(-1).mean(-1)
+def _nll_terms(mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The Gaussian NLL of each member, row and dimension, without the constant log sqrt(2 pi)."""
+    return 0.5 * (mean - target) ** 2 * torch.exp(-2.0 * logstd) + logstd
+
+
+def ensemble_loss(net: "GaussianEnsemble", mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor,
+                  config: DynamicsConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(loss to minimise, data term) of one training batch of shape (E, B, D).
+
+    The authors' form is a mean over members, rows and dimensions; the summed form adds the
+    members' per-row sums over dimensions. The log-std bound penalty is the same in both, so its
+    weight against the data term, like the L2's, differs by E*D between them.
+    """
+    terms = _nll_terms(mean, logstd, target)
+    nll = terms.mean() if config.loss_form == "authors" else terms.sum(-1).mean(-1).sum()
+    bounds = config.logstd_bound_penalty * (net.max_logstd.mean() - net.min_logstd.mean())
+    return nll + bounds, nll
 
 
 @dataclass
@@ -402,6 +421,9 @@ def fit_dynamics(
 
 
 def _make_optimiser(net: GaussianEnsemble, config: DynamicsConfig) -> torch.optim.Optimizer:
+    if config.loss_form == "authors":
+        return torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay,
+                                fused=config.fused_adam)
     decayed = {id(p) for p in net.weight_parameters()}
     return torch.optim.Adam(
         [
@@ -434,13 +456,11 @@ def _train_step(
     autocast = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
     with autocast:
         mean, logstd = net(x)
-    nll = gaussian_nll(mean.float(), logstd.float(), y).sum()
-    bounds = config.logstd_bound_penalty * (net.max_logstd.mean() - net.min_logstd.mean())
-    loss = nll + bounds
+    loss, _ = ensemble_loss(net, mean.float(), logstd.float(), y, config)
     optimiser.zero_grad(set_to_none=True)
     loss.backward()
     optimiser.step()
-    return float(nll.detach()) / x.shape[0]
+    return float(loss.detach())
 
 
 @torch.no_grad()

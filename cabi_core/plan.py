@@ -26,11 +26,11 @@ from pydantic import BaseModel, ConfigDict
 
 STAGE_VERSIONS: dict[str, str] = {
     "dataset": "1",
-    "dynamics": "1",
+    "dynamics": "2",
     "elites": "1",
     "cvae": "1",
     "imagine": "1",
-    "train": "1",
+    "train": "2",
     "evaluate": "1",
 }
 

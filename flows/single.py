@@ -221,6 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset-dir", help="folder with D4RL files")
     p.add_argument("--dataset-file", help="an explicit dataset file")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--show-settings", action="store_true",
+                   help="print the cell's fully resolved settings as one JSON object and exit (runs nothing)")
     return p
 
 
@@ -251,6 +253,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValidationError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.show_settings:
+        from cabi_core.settings import cell_settings
+
+        print(json.dumps(cell_settings(cfg), indent=2))
+        return 0
     import torch
 
     torch.set_num_threads(args.threads)

@@ -389,7 +389,7 @@ class _AgentRun:
 
 def _learner_config(cfg: Any, domain: str) -> Any:
     from cabi_core.agents import resolve_config
-    from tasks.train import default_preset
+    from cabi_core.agents import default_preset
 
     preset = cfg.train.learner_preset or default_preset(cfg.base, domain)
     return resolve_config(cfg.base, preset, **cfg.train.learner_overrides)

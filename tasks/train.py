@@ -15,6 +15,8 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import NONE
 from pydantic import BaseModel, ConfigDict, Field
 
+from cabi_core.agents import dataset_overrides, default_preset
+
 
 def _logger():
     """The Prefect run logger inside a run; a plain logger when the task is called via ``.fn``."""
@@ -24,14 +26,6 @@ def _logger():
         import logging
 
         return logging.getLogger("cabi.train")
-
-
-def default_preset(base: str, domain: str) -> str:
-    from cabi_core.agents import DEFAULT_PRESET
-
-    if base == "iql":
-        return "adroit" if domain == "adroit" else "mujoco"
-    return DEFAULT_PRESET[base]
 
 
 def run_dir(out: str, name: str, base: str, preset: str, eta: float, imagined: str | None,
@@ -123,7 +117,8 @@ class _RunSetup:
         self.spec = spec = self.data.spec
         self.eta = r.eta if r.eta is not None else (spec.real_ratio(r.base) if r.imagined else 1.0)
         self.preset = r.preset or default_preset(r.base, spec.domain)
-        self.learner_config = resolve_config(r.base, self.preset, **r.learner_overrides)
+        self.learner_config = resolve_config(
+            r.base, self.preset, **{**dataset_overrides(r.base, self.preset, spec.name), **r.learner_overrides})
         self.imagined = load_imagined(r.imagined) if r.imagined else None
         self.env_factory = lambda: make_env(spec.name)
         self.info = {"dataset": spec.name, "source": self.data.source, "path": str(self.data.path),

@@ -6,6 +6,7 @@ Every transition is terminal, so Q(s, a) = r(s, a) = −(a − a*)².
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from cabi_core.agents import BCQConfig, make_learner, resolve_config
@@ -73,7 +74,25 @@ def test_presets():
     assert paper.vae_hidden == code.vae_hidden == (750, 750)
     assert code.actor_hidden == code.critic_hidden == (400, 400)
     assert (paper.lmbda, paper.n_target_samples) == (0.75, 10)
-    assert (paper.n_eval_candidates, code.n_eval_candidates) == (10, 100)
+    # both sources score 100 decoded actions when acting, and 10 in the critic's target
+    assert (paper.n_eval_candidates, code.n_eval_candidates) == (100, 100)
+    assert code.n_target_samples == 10 and (code.actor_lr, code.critic_lr, code.vae_lr) == (3e-4, 3e-4, 1e-3)
+    assert (code.kl_weight, code.vae_loss_reduction) == (1.0, "sum")
+
+
+def test_cabi_cells_default_to_the_authors_bcq():
+    from cabi_core.config import CellRequest
+
+    door = CellRequest(task="door-human").resolve()
+    assert (door.base, door.train.learner_preset, door.train.learner_overrides) == ("bcq", "cabi_code", {})
+    pen = CellRequest(task="pen-human").resolve()
+    assert pen.train.learner_overrides == {"kl_weight": 0.5}  # the authors' config note for pen-human
+    mine = CellRequest(task="pen-human", overrides={"train": {"learner_overrides": {"kl_weight": 0.7}}}).resolve()
+    assert mine.train.learner_overrides == {"kl_weight": 0.7}
+    bcq_paper = CellRequest(task="door-human", overrides={"train": {"learner_preset": "paper"}}).resolve()
+    assert (bcq_paper.train.learner_preset, bcq_paper.train.learner_overrides) == ("paper", {})
+    with pytest.raises(ValueError, match="no preset"):
+        CellRequest(task="door-human", overrides={"train": {"learner_preset": "nope"}}).resolve()
     agent = make_learner("bcq", 5, 3, "paper")
     assert agent.vae.latent_dim == 6  # 2 · |A|
 

@@ -140,3 +140,35 @@ def test_fused_adam_is_the_plain_update_up_to_rounding():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(plain_report.best_holdout_mse, fused_report.best_holdout_mse, rtol=1e-3)
     assert plain_report.elites == fused_report.elites
+
+
+def test_loss_is_the_authors_mean_on_a_hand_computed_case():
+    from cabi_core.dynamics import ensemble_loss
+
+    cfg = DynamicsConfig(ensemble_size=2, num_elites=1, hidden_layers=1, hidden_units=4)
+    net = GaussianEnsemble(3, 2, cfg)  # log-std bounds at their init: max +1, min -5 per dim
+    mean = torch.zeros(2, 1, 2)
+    target = torch.tensor([[[1.0, 2.0]], [[1.0, 2.0]]])
+    logstd = torch.stack([torch.zeros(1, 2), torch.full((1, 2), np.log(2.0))])
+    # member 0: 0.5*1 + 0, 0.5*4 + 0; member 1: 0.5*1/4 + ln 2, 0.5*4/4 + ln 2
+    terms = [0.5, 2.0, 0.125 + np.log(2.0), 0.5 + np.log(2.0)]
+    bound = 0.01 * (1.0 - (-5.0))
+    loss, nll = ensemble_loss(net, mean, logstd, target, cfg)
+    assert float(nll) == pytest.approx(sum(terms) / 4, abs=1e-6)
+    assert float(loss) == pytest.approx(sum(terms) / 4 + bound, abs=1e-6)
+    summed = cfg.model_copy(update={"loss_form": "summed"})
+    loss, nll = ensemble_loss(net, mean, logstd, target, summed)
+    assert float(nll) == pytest.approx(sum(terms), abs=1e-6)  # rows 1: members' dim-sums added
+    assert float(loss) == pytest.approx(sum(terms) + bound, abs=1e-6)
+
+
+def test_authors_form_decays_every_parameter_and_summed_only_weights():
+    from cabi_core.dynamics import _make_optimiser
+
+    cfg = DynamicsConfig(ensemble_size=2, num_elites=1, hidden_layers=1, hidden_units=4)
+    net = GaussianEnsemble(3, 2, cfg)
+    (group,) = _make_optimiser(net, cfg).param_groups
+    assert group["weight_decay"] == 7.5e-5 and len(group["params"]) == len(list(net.parameters()))
+    groups = _make_optimiser(net, cfg.model_copy(update={"loss_form": "summed"})).param_groups
+    decayed = [g for g in groups if g["weight_decay"] > 0]
+    assert len(decayed) == 1 and {id(p) for p in decayed[0]["params"]} == {id(p) for p in net.weight_parameters()}

@@ -89,21 +89,53 @@ def test_table7_horizons_and_ratios():
         get_spec("hopper-medium").settings("cql")
 
 
-def test_eta_provenance_is_honest():
+# Appendix Table 7, typed here from the paper's layout (dataset, H, eta of the first learner,
+# eta of IQL) so that the registry is checked against an independent copy.
+TABLE7_ADROIT = """
+pen-human 1 0.7 0.5 | door-human 3 0.7 0.5 | relocate-human 3 0.9 0.5 | hammer-human 5 0.5 0.7
+pen-cloned 1 0.5 0.5 | door-cloned 3 0.5 0.7 | relocate-cloned 3 0.3 0.5 | hammer-cloned 3 0.5 0.7
+pen-expert 1 0.7 0.9 | door-expert 3 0.7 0.9 | relocate-expert 3 0.9 0.7 | hammer-expert 1 0.9 0.5
+"""
+TABLE7_MUJOCO = """
+halfcheetah-random 3 0.7 0.7 | hopper-random 3 0.1 0.7 | walker2d-random 3 0.1 0.7
+halfcheetah-medium 3 0.7 0.7 | hopper-medium 3 0.9 0.7 | walker2d-medium 3 0.7 0.9
+halfcheetah-medium-replay 3 0.5 0.7 | hopper-medium-replay 3 0.7 0.7 | walker2d-medium-replay 3 0.5 0.9
+halfcheetah-medium-expert 3 0.7 0.9 | hopper-medium-expert 3 0.9 0.9 | walker2d-medium-expert 3 0.7 0.9
+halfcheetah-expert 3 0.7 0.9 | hopper-expert 3 0.9 0.9 | walker2d-expert 3 0.7 0.9
+"""
+
+
+def _table7_rows(text: str, first: str):
+    for cell in text.replace("\n", " | ").split("|"):
+        if cell.strip():
+            name, h, eta_first, eta_iql = cell.split()
+            yield name, int(h), {first: float(eta_first), "iql": float(eta_iql)}
+
+
+def test_table7_eta_and_horizons_for_all_54_pairs():
+    rows = [*_table7_rows(TABLE7_ADROIT, "bcq"), *_table7_rows(TABLE7_MUJOCO, "td3_bc")]
+    assert sorted(name for name, _, _ in rows) == sorted(PAPER_DATASETS)
+    pairs = 0
+    for name, horizon, etas in rows:
+        for learner, eta in etas.items():
+            ls = get_spec(name).settings(learner)
+            assert (ls.forward_horizon, ls.backward_horizon, ls.real_ratio) == (horizon, horizon, eta), (name, learner)
+            assert ls.eta_in_paper and "Table 7" in ls.eta_source
+            pairs += 1
+    assert pairs == 54
+
+
+def test_pairs_outside_table7_say_so():
     from cabi_core.datasets import registry
 
-    # Table 7's etas were not found: every cell is the code default and says where it comes from
-    assert registry.ETA_IS_ASSUMED
-    for s in all_specs(include_toy=True):
-        for learner, eta in registry.ETA_DEFAULTS.items():
-            ls = s.settings(learner)
-            assert ls.real_ratio == eta
-            assert "Table 7" not in ls.eta_source and "paper" not in ls.eta_source
-            if (s.name, learner) not in registry.ETA_SOURCES:
-                assert ls.eta_source.startswith("assumed")
-    ls = get_spec("halfcheetah-medium-v0").settings("td3_bc")
-    assert (ls.real_ratio, ls.forward_horizon) == (0.7, 3) and "README" in ls.eta_source
-    assert get_spec("hopper-medium").settings("iql").eta_source.startswith("assumed")
+    for name in ("hopper-medium", "walker2d-random"):
+        ls = get_spec(name).settings("bcq")
+        assert ls.real_ratio == 0.9 and not ls.eta_in_paper and ls.eta_source.startswith("not in the paper")
+    for name in ("door-human", "pen-expert"):
+        ls = get_spec(name).settings("td3_bc")
+        assert ls.real_ratio == 0.7 and ls.eta_source.startswith("not in the paper")
+    for name in registry.EXTRA_DATASETS:
+        assert not any(get_spec(name).settings(b).eta_in_paper for b in ("td3_bc", "bcq", "iql"))
 
 
 def test_reference_scores():

@@ -34,7 +34,25 @@ PRESETS: dict[str, dict[str, LearnerConfig]] = {
     "iql": iql.PRESETS,
 }
 
-DEFAULT_PRESET = {"td3_bc": "paper", "bcq": "paper", "iql": "mujoco"}
+DEFAULT_PRESET = {"td3_bc": "paper", "bcq": "cabi_code", "iql": "mujoco"}
+
+
+def default_preset(base: str, domain: str) -> str:
+    """The learner preset a CABI cell trains with when none is named.
+
+    BCQ: the authors' CABI release, which produced the paper's CABI+BCQ numbers. IQL: the
+    official config of the domain (Adroit's temperature and dropout differ). TD3_BC: its paper's
+    settings, which the authors' config repeats.
+    """
+    if base == "iql":
+        return "adroit" if domain == "adroit" else "mujoco"
+    return DEFAULT_PRESET[base]
+
+
+def dataset_overrides(base: str, preset: str, task: str) -> dict[str, Any]:
+    """Settings a preset's source changes for one dataset (e.g. the authors' KL weight on pen-human)."""
+    per_task = {"bcq": bcq.DATASET_OVERRIDES}.get(base, {}).get(preset, {})
+    return dict(per_task.get(task, {}))
 
 
 def resolve_config(
@@ -89,6 +107,8 @@ __all__ = [
     "LEARNERS",
     "PRESETS",
     "DEFAULT_PRESET",
+    "dataset_overrides",
+    "default_preset",
     "TD3BC",
     "TD3BCConfig",
     "BCQ",

@@ -17,10 +17,14 @@ Three parts, updated in this order on every batch:
 Acting: decode ``n_eval_candidates`` actions per state, perturb them, take the one with the
 largest Q_1. Presets:
 
-- ``paper``     — the BCQ paper/official code: φ = 0.05, ξ and Q 400-300, lr 1e-3, KL weight 0.5
-                  on element-wise means, 10 candidates at evaluation (default).
-- ``cabi_code`` — the authors' CABI release: φ = 0.001, ξ and Q 400×2, ξ/Q lr 3e-4, KL weight
-                  1.0 on sums over dimensions, 100 candidates at evaluation.
+- ``cabi_code`` — the authors' CABI release (offlinerl/config/algo/bcq_config.py and
+                  offlinerl/algo/modelfree/bcq.py), which produced the paper's CABI+BCQ numbers:
+                  φ = 0.001, ξ and Q 400×2, ξ/Q lr 3e-4, VAE lr 1e-3, KL weight 1.0 (0.5 on
+                  pen-human, as their config notes) on sums over dimensions, 10 candidates in the
+                  target, 100 at evaluation. The default of CABI cells.
+- ``paper``     — the BCQ paper with its official code (sfujim/BCQ): φ = 0.05, ξ and Q 400-300,
+                  lr 1e-3, KL weight 0.5 on element-wise means, 10 candidates in the target and
+                  100 at evaluation (the official ``select_action`` scores 100 decoded actions).
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ class BCQConfig(LearnerConfig):
     phi: float = 0.05
     lmbda: float = 0.75
     n_target_samples: int = 10
-    n_eval_candidates: int = 10
+    n_eval_candidates: int = 100  # both sources score 100 decoded actions when acting
     vae_hidden: tuple[int, ...] = (750, 750)
     actor_hidden: tuple[int, ...] = (400, 300)
     critic_hidden: tuple[int, ...] = (400, 300)
@@ -68,8 +72,12 @@ PRESETS: dict[str, BCQConfig] = {
         critic_lr=3e-4,
         kl_weight=1.0,
         vae_loss_reduction="sum",
-        n_eval_candidates=100,
     ),
+}
+
+# Per-dataset changes a preset's source makes (merged under the user's own overrides).
+DATASET_OVERRIDES: dict[str, dict[str, dict[str, float]]] = {
+    "cabi_code": {"pen-human": {"kl_weight": 0.5}},
 }
 
 

@@ -97,55 +97,64 @@ class LearnerSettings:
     forward_horizon: int
     backward_horizon: int
     real_ratio: float  # eta: fraction of each mini-batch drawn from the real data
-    eta_source: str = "assumed"  # where real_ratio comes from (see ETA_SOURCES)
+    eta_source: str = ""  # where real_ratio comes from: Table 7, or why it is not in the paper
+
+    @property
+    def eta_in_paper(self) -> bool:
+        return self.eta_source == TABLE7_SOURCE
 
 
 # ---- appendix Table 7 ----------------------------------------------------------------------
-# Rollout horizons follow the notes taken from the paper's Table 7 (../shared/docs/cabi-notes.md):
-# 3/3 for most datasets, 1/1 for pen-* and hammer-expert, 5/5 for hammer-human.
-#
-# ASSUMPTION (eta): the per-dataset real-data ratios of Table 7 could not be retrieved here.
-# Searched (session of issue 3, part 2): the authors' repository dmksjfl/CABI at every commit
-# (dffcf73 … 7a6b955: README.md, examples/train_d4rl.py, offlinerl/config/algo/*.py) holds no
-# per-dataset table, only config defaults and one README run command; the stored copies of the
-# paper (ar5iv 2206.07989, deepai, OpenReview 3e3IQMLDSLP) are reachable only as abstract and
-# introduction excerpts, never the appendix; code/issue searches for CABI re-implementations with
-# per-dataset eta / real_ratio / horizon found none. We therefore use the authors' code defaults:
-# td3_bc_config.real_data_ratio = 0.7, bcq_config.real_data_ratio = 0.9 (offlinerl/config/algo/,
-# commit 82d8b03). IQL is not in the authors' code: 0.7 (TD3_BC's value) is an assumption.
-# Override per cell in the experiment config where the true Table 7 value is known.
-ETA_DEFAULTS = {"td3_bc": 0.7, "bcq": 0.9, "iql": 0.7}
-ETA_IS_ASSUMED = True  # True while no cell's eta is taken from the paper's Table 7
-
-_ETA_SOURCE_DEFAULT = {
-    "td3_bc": "assumed: authors' code default (dmksjfl/CABI offlinerl/config/algo/td3_bc_config.py)",
-    "bcq": "assumed: authors' code default (dmksjfl/CABI offlinerl/config/algo/bcq_config.py)",
-    "iql": "assumed: TD3_BC's code default (IQL is not in the authors' code)",
+# The paper's per-dataset settings: one rollout horizon H (forward = backward) and the real-data
+# ratio eta of each base learner the paper ran on that dataset (BCQ and IQL on Adroit, TD3_BC and
+# IQL on MuJoCo), picked per dataset by grid search over {0.1, 0.3, 0.5, 0.7, 0.9}; k = 20 %.
+TABLE7_SOURCE = "paper: appendix Table 7"
+TABLE7: dict[str, tuple[int, dict[str, float]]] = {
+    "pen-human": (1, {"bcq": 0.7, "iql": 0.5}),
+    "door-human": (3, {"bcq": 0.7, "iql": 0.5}),
+    "relocate-human": (3, {"bcq": 0.9, "iql": 0.5}),
+    "hammer-human": (5, {"bcq": 0.5, "iql": 0.7}),
+    "pen-cloned": (1, {"bcq": 0.5, "iql": 0.5}),
+    "door-cloned": (3, {"bcq": 0.5, "iql": 0.7}),
+    "relocate-cloned": (3, {"bcq": 0.3, "iql": 0.5}),
+    "hammer-cloned": (3, {"bcq": 0.5, "iql": 0.7}),
+    "pen-expert": (1, {"bcq": 0.7, "iql": 0.9}),
+    "door-expert": (3, {"bcq": 0.7, "iql": 0.9}),
+    "relocate-expert": (3, {"bcq": 0.9, "iql": 0.7}),
+    "hammer-expert": (1, {"bcq": 0.9, "iql": 0.5}),
+    "halfcheetah-random": (3, {"td3_bc": 0.7, "iql": 0.7}),
+    "hopper-random": (3, {"td3_bc": 0.1, "iql": 0.7}),
+    "walker2d-random": (3, {"td3_bc": 0.1, "iql": 0.7}),
+    "halfcheetah-medium": (3, {"td3_bc": 0.7, "iql": 0.7}),
+    "hopper-medium": (3, {"td3_bc": 0.9, "iql": 0.7}),
+    "walker2d-medium": (3, {"td3_bc": 0.7, "iql": 0.9}),
+    "halfcheetah-medium-replay": (3, {"td3_bc": 0.5, "iql": 0.7}),
+    "hopper-medium-replay": (3, {"td3_bc": 0.7, "iql": 0.7}),
+    "walker2d-medium-replay": (3, {"td3_bc": 0.5, "iql": 0.9}),
+    "halfcheetah-medium-expert": (3, {"td3_bc": 0.7, "iql": 0.9}),
+    "hopper-medium-expert": (3, {"td3_bc": 0.9, "iql": 0.9}),
+    "walker2d-medium-expert": (3, {"td3_bc": 0.7, "iql": 0.9}),
+    "halfcheetah-expert": (3, {"td3_bc": 0.7, "iql": 0.9}),
+    "hopper-expert": (3, {"td3_bc": 0.9, "iql": 0.9}),
+    "walker2d-expert": (3, {"td3_bc": 0.7, "iql": 0.9}),
 }
-# Cells whose eta is documented by the authors for that exact dataset (not Table 7 itself): the
-# one run command in dmksjfl/CABI README.md (commit 7a6b955) trains TD3_BC on
-# d4rl-halfcheetah-medium-v0 with --real-data-ratio 0.7 --horizon 3.
-ETA_SOURCES: dict[tuple[str, str], tuple[float, str]] = {
-    ("halfcheetah-medium", "td3_bc"): (0.7, "authors' README run command (dmksjfl/CABI README.md)"),
+
+# Pairs the paper never ran (BCQ on MuJoCo, TD3_BC on Adroit, every learner on the sets outside
+# the paper) take the authors' code default for that learner; IQL is not in the authors' code.
+ETA_NOT_IN_PAPER: dict[str, tuple[float, str]] = {
+    "td3_bc": (0.7, "not in the paper: the authors' code default (offlinerl/config/algo/td3_bc_config.py)"),
+    "bcq": (0.9, "not in the paper: the authors' code default (offlinerl/config/algo/bcq_config.py)"),
+    "iql": (0.7, "not in the paper: TD3_BC's code default (IQL is not in the authors' code)"),
 }
+DEFAULT_HORIZON = 3  # Table 7's horizon for most sets; used where Table 7 has no row
 
 
-def _table7_horizon(task: str, kind: str) -> int:
-    if task == "pen":
-        return 1
-    if task == "hammer" and kind == "expert":
-        return 1
-    if task == "hammer" and kind == "human":
-        return 5
-    return 3
-
-
-def _table7(task: str, kind: str) -> dict[str, LearnerSettings]:
-    h = _table7_horizon(task, kind)
+def _table7(name: str) -> dict[str, LearnerSettings]:
+    horizon, etas = TABLE7.get(name, (DEFAULT_HORIZON, {}))
     out = {}
-    for learner, eta in ETA_DEFAULTS.items():
-        eta, source = ETA_SOURCES.get((f"{task}-{kind}", learner), (eta, _ETA_SOURCE_DEFAULT[learner]))
-        out[learner] = LearnerSettings(forward_horizon=h, backward_horizon=h, real_ratio=eta, eta_source=source)
+    for learner, (fallback, why) in ETA_NOT_IN_PAPER.items():
+        eta, source = (etas[learner], TABLE7_SOURCE) if learner in etas else (fallback, why)
+        out[learner] = LearnerSettings(horizon, horizon, eta, source)
     return out
 
 
@@ -236,7 +245,7 @@ def _make_spec(task: str, kind: str) -> DatasetSpec:
         horizon=HORIZONS[task],
         ref_min=ref_min,
         ref_max=ref_max,
-        learner_settings=_table7(task, kind),
+        learner_settings=_table7(f"{task}-{kind}"),
         minari_id=f"D4RL/{task}/{kind}-v2" if domain == "adroit" else None,
         rebuild=_rebuild_hint(task, kind),
     )
@@ -258,7 +267,7 @@ for _t in ADROIT_TASKS:
     _SPECS[f"{_t}-random"] = DatasetSpec(
         name=f"{_t}-random", task=_t, kind="random", domain="adroit", d4rl_id=None, file_name=None,
         url=None, env_id=ENV_IDS[_t], obs_dim=DIMS[_t][0], act_dim=DIMS[_t][1], horizon=HORIZONS[_t],
-        ref_min=REF_SCORES[_t][0], ref_max=REF_SCORES[_t][1], learner_settings=_table7(_t, "random"),
+        ref_min=REF_SCORES[_t][0], ref_max=REF_SCORES[_t][1], learner_settings=_table7(f"{_t}-random"),
         rebuild=f"python -m flows.rebuild --task {_t}-random",
     )
 EXTRA_DATASETS: tuple[str, ...] = tuple(n for n in _SPECS if n not in PAPER_DATASETS)
@@ -302,10 +311,7 @@ def _riskworld_spec() -> DatasetSpec:
             horizon=horizon,
             ref_min=float(rw.RISKWORLD_REF_MIN),
             ref_max=float(rw.RISKWORLD_REF_MAX),
-            learner_settings={
-                learner: LearnerSettings(3, 3, eta, _ETA_SOURCE_DEFAULT[learner])
-                for learner, eta in ETA_DEFAULTS.items()
-            },
+            learner_settings=_table7(RISKWORLD_NAME),
             rebuild="generated on the fly (cabi_core.datasets.riskworld.collect_random_dataset)",
         )
     return _TOY_CACHE[RISKWORLD_NAME]

@@ -1,0 +1,266 @@
+"""Every setting of a cell beside the paper's: the resolved settings, and the generated table.
+
+``cell_settings`` is what ``flows.single --show-settings`` prints: a resolved :class:`CellConfig`
+flattened into one JSON-able dict with the learner's full config and where η and the horizons
+come from. ``PAPER_SETTINGS`` lists each hyperparameter the paper (or, where its appendix is
+silent, the authors' code) fixes, with its value and source; ``settings_markdown`` reads our value
+of each from the code itself, so the table in ``docs/settings.md`` cannot disagree with what runs.
+A row whose value differs from the paper's must say why, or the table is not written.
+
+    python -m cabi_core.settings --write docs/settings.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cabi_core.config import CellConfig, CellRequest
+
+_APPENDIX = "paper: appendix"
+_CODE = "authors' code"
+CELL_OF = {"mujoco": ("hopper-medium", "td3_bc"), "bcq": ("door-human", "bcq"),
+           "iql": ("hopper-medium", "iql"), "iql-adroit": ("door-human", "iql"),
+           "adroit": ("door-human", "bcq")}
+
+
+def cell_settings(cfg: CellConfig) -> dict[str, Any]:
+    """The fully resolved settings of one cell (nothing is run, no file is read)."""
+    from cabi_core.agents import resolve_config
+    from cabi_core.datasets.registry import TABLE7, TABLE7_SOURCE, get_spec
+    from cabi_core.dynamics import training_precision
+    from cabi_core.plan import STAGE_VERSIONS
+
+    spec = get_spec(cfg.task)
+    table7 = spec.settings(cfg.base)
+    learner = resolve_config(cfg.base, cfg.train.learner_preset, **cfg.train.learner_overrides)
+    imagination = cfg.imagination
+    if imagination is None or imagination.kept_per_step() == 0:
+        eta_source = "no imagined samples: the real data alone"
+    elif cfg.train.eta == table7.real_ratio:
+        eta_source = table7.eta_source
+    else:
+        eta_source = "set by the user"
+    horizons = (imagination.forward_horizon, imagination.backward_horizon) if imagination else (None, None)
+    if imagination is None:
+        horizon_source = "no imagination"
+    elif horizons == (table7.forward_horizon, table7.backward_horizon):
+        horizon_source = TABLE7_SOURCE if cfg.task in TABLE7 else "not in the paper: Table 7's most common horizon"
+    else:
+        horizon_source = "set by the user"
+    return {
+        "task": cfg.task, "seed": cfg.seed, "base": cfg.base, "method": cfg.method, "preset": cfg.preset,
+        "k": imagination.keep_percent if imagination else None,
+        "real_ratio": cfg.train.eta, "real_ratio_source": eta_source,
+        "forward_horizon": horizons[0], "backward_horizon": horizons[1], "horizon_source": horizon_source,
+        "dynamics": {**cfg.dynamics.model_dump(mode="json"), "precision_here": training_precision(cfg.dynamics)},
+        "cvae": cfg.cvae.model_dump(mode="json"),
+        "imagination": imagination.model_dump(mode="json") if imagination else None,
+        "train": cfg.train.model_dump(mode="json"),
+        "learner": {"preset": cfg.train.learner_preset, **learner.model_dump(mode="json")},
+        "stage_versions": dict(STAGE_VERSIONS),
+    }
+
+
+@dataclass(frozen=True)
+class PaperSetting:
+    """One hyperparameter: where ours is read, the paper's value and its source."""
+
+    path: str  # dotted path into cell_settings(), e.g. "dynamics.hidden_units"
+    paper: Any
+    source: str
+    cell: str = "mujoco"  # which representative cell (CELL_OF) ours is read from
+    why: str = ""  # required where ours differs from the paper's
+
+
+PAPER_SETTINGS: tuple[PaperSetting, ...] = (
+    PaperSetting("dynamics.ensemble_size", 7, _APPENDIX),
+    PaperSetting("dynamics.num_elites", 5, _APPENDIX),
+    PaperSetting("dynamics.hidden_layers", 4, f"{_CODE} (cabi_config.py transition_layers)"),
+    PaperSetting("dynamics.hidden_units", 400, f"{_CODE} (cabi_config.py hidden_layer_size)"),
+    PaperSetting("dynamics.lr", 1e-3, f"{_CODE} (transition_lr)"),
+    PaperSetting("dynamics.weight_decay", 7.5e-5, f"{_CODE} (Adam weight_decay, every parameter)"),
+    PaperSetting("dynamics.loss_form", "authors", f"{_CODE} (NLL mean over members, rows and dims)"),
+    PaperSetting("dynamics.lr_decay", 0.99, f"{_CODE} (ExponentialLR per epoch)"),
+    PaperSetting("dynamics.batch_size", 256, f"{_CODE} (transition_batch_size)"),
+    PaperSetting("dynamics.epochs", 100, f"{_CODE} (forward_train_epoch; appendix: 100 on RiskWorld)"),
+    PaperSetting("dynamics.epochs", 80, f"{_CODE} (cabi_config.py: 80 for adroit tasks)", cell="adroit"),
+    PaperSetting("dynamics.early_stop_patience", None, f"{_CODE} (with_cnt = False)"),
+    PaperSetting("dynamics.holdout_max", 1000, _APPENDIX),
+    PaperSetting("dynamics.holdout_fraction", 0.2, f"{_CODE} (min(20 % + 1, 1000))"),
+    PaperSetting("dynamics.max_logstd_init", 1.0, f"{_CODE} (OfflineRL EnsembleTransition)"),
+    PaperSetting("dynamics.min_logstd_init", -5.0, f"{_CODE} (OfflineRL EnsembleTransition)"),
+    PaperSetting("dynamics.logstd_bound_penalty", 0.01, f"{_CODE} (0.01 · (max − min log-std))"),
+    PaperSetting("dynamics.bootstrap", True, f"{_CODE} (a resample per member per epoch)"),
+    PaperSetting("dynamics.normalize_inputs", False, f"{_CODE} (no input normalisation)"),
+    PaperSetting("dynamics.precision", "fp32", f"{_CODE} (fp32 on a GPU)",
+                 why="speed: auto is bf16 autocast where the CPU has bf16 units and the ensemble is ≥ 256 "
+                     "wide (--show-settings prints dynamics.precision_here); guard: elites' hold-out MSE within 2 % of fp32 "
+                     "(+0.9 % on a rebuilt hopper-medium, 20 epochs)"),
+    PaperSetting("dynamics.fused_adam", False, f"{_CODE} (torch.optim.Adam)",
+                 why="speed: the same Adam update as one fused kernel, equal up to float rounding (tested)"),
+    PaperSetting("cvae.hidden_units", 750, f"{_CODE} (VAE e1/e2/d1/d2)"),
+    PaperSetting("cvae.hidden_layers", 2, f"{_CODE} (VAE)"),
+    PaperSetting("cvae.latent_factor", 2, f"{_CODE} (latent_dim = 2 · action dim)"),
+    PaperSetting("cvae.kl_weight", 0.5, f"{_CODE} (recon + 0.5 · KL)"),
+    PaperSetting("cvae.lr", 1e-3, f"{_CODE} (Adam default lr)"),
+    PaperSetting("cvae.batch_size", 256, f"{_CODE} (transition_batch_size)"),
+    PaperSetting("cvae.max_steps", 200, f"{_CODE} (vae_train_epoch = 200 steps)",
+                 why="measured: held-out reconstruction MSE on door-human 0.0189 at 200 steps, 0.0095 at "
+                     "5k-10k (benchmarks/cvae_length.py); we keep the best held-out snapshot of up to "
+                     "20k steps, stopping after 6 evaluations without a 0.5 % improvement"),
+    PaperSetting("cvae.latent_clip", 0.5, f"{_CODE} (z clipped to ±0.5 when sampling)"),
+    PaperSetting("cvae.log_std_min", -4.0, f"{_CODE} (encoder log-std clamp)"),
+    PaperSetting("cvae.log_std_max", 15.0, f"{_CODE} (encoder log-std clamp)"),
+    PaperSetting("k", 20.0, _APPENDIX),
+    PaperSetting("imagination.rollout_batch", 60_000, f"{_CODE} (data_collection_per_epoch)"),
+    PaperSetting("imagination.rounds", 200, f"{_CODE} (model_epoch)"),
+    PaperSetting("imagination.capacity", 2_000_000, f"{_CODE} (buffer_size, a FIFO)"),
+    PaperSetting("imagination.reward_penalty", 0.0, "paper: the method as the appendix states it"),
+    PaperSetting("train.steps", 1_000_000, _APPENDIX),
+    PaperSetting("train.batch_size", 256, f"{_CODE} (batch_size)"),
+    PaperSetting("train.eval_every", 5000, f"{_CODE} (steps_per_epoch)"),
+    PaperSetting("train.eval_episodes", 100, f"{_CODE} (evaluation episodes)",
+                 why="cost on a CPU: 100 episodes every 5000 steps is 2·10^7 simulator steps per MuJoCo "
+                     "cell; 10 per evaluation and 10 in the final evaluate stage"),
+    PaperSetting("learner.alpha", 2.5, "TD3_BC paper"),
+    PaperSetting("learner.policy_noise", 0.2, f"TD3_BC paper; {_CODE}"),
+    PaperSetting("learner.noise_clip", 0.5, f"TD3_BC paper; {_CODE}"),
+    PaperSetting("learner.policy_freq", 2, "TD3_BC paper"),
+    PaperSetting("learner.actor_lr", 3e-4, f"TD3_BC paper; {_CODE}"),
+    PaperSetting("learner.critic_lr", 3e-4, f"TD3_BC paper; {_CODE}"),
+    PaperSetting("learner.hidden_dim", 256, f"TD3_BC paper; {_CODE} (hidden_layer_size)"),
+    PaperSetting("learner.n_hidden", 2, "TD3_BC paper (the authors' release: 3, preset cabi_code)"),
+    PaperSetting("learner.discount", 0.99, f"TD3_BC paper; {_CODE}"),
+    PaperSetting("learner.tau", 0.005, f"TD3_BC paper; {_CODE}"),
+    PaperSetting("learner.normalize_states", True, f"TD3_BC paper; {_CODE} (normalize = True)"),
+    PaperSetting("learner.phi", 0.001, f"{_CODE} (bcq_config.py)", cell="bcq"),
+    PaperSetting("learner.lmbda", 0.75, f"{_CODE} (bcq_config.py lam)", cell="bcq"),
+    PaperSetting("learner.vae_hidden", [750, 750], f"{_CODE} (vae_features × vae_layers)", cell="bcq"),
+    PaperSetting("learner.actor_hidden", [400, 400], f"{_CODE} (jitter_features × jitter_layers)", cell="bcq"),
+    PaperSetting("learner.critic_hidden", [400, 400], f"{_CODE} (value_features × value_layers)", cell="bcq"),
+    PaperSetting("learner.vae_lr", 1e-3, f"{_CODE} (vae_lr)", cell="bcq"),
+    PaperSetting("learner.actor_lr", 3e-4, f"{_CODE} (jitter_lr)", cell="bcq"),
+    PaperSetting("learner.critic_lr", 3e-4, f"{_CODE} (critic_lr)", cell="bcq"),
+    PaperSetting("learner.kl_weight", 1.0, f"{_CODE} (kl_coef; 0.5 on pen-human)", cell="bcq"),
+    PaperSetting("learner.vae_loss_reduction", "sum", f"{_CODE} (sums over dimensions)", cell="bcq"),
+    PaperSetting("learner.n_target_samples", 10, f"{_CODE} (10 repeats in the target)", cell="bcq"),
+    PaperSetting("learner.n_eval_candidates", 100, f"{_CODE} (100 repeats in get_action)", cell="bcq"),
+    PaperSetting("learner.expectile", 0.7, "IQL paper (official configs)", cell="iql"),
+    PaperSetting("learner.beta", 3.0, "IQL paper, MuJoCo (temperature)", cell="iql"),
+    PaperSetting("learner.beta", 0.5, "IQL paper, Adroit (temperature)", cell="iql-adroit"),
+    PaperSetting("learner.actor_dropout", 0.1, "IQL paper, Adroit", cell="iql-adroit"),
+    PaperSetting("learner.hidden_dim", 256, "IQL paper (official configs)", cell="iql"),
+    PaperSetting("learner.reward_scaling", "return_range", "IQL paper, MuJoCo (1000 / return range)", cell="iql"),
+    PaperSetting("learner.normalize_states", False, "IQL paper (raw states)", cell="iql",
+                 why="measured: on raw states IQL's hopper-expert policy fell and decayed (32.8 → 1.7 → "
+                     "21.7 at 10k/60k/100k steps); normalised states reached 114.3 at 100k "
+                     "(benchmarks/iql_diagnostic.py); normalize_states=False restores the official form"),
+)
+
+# The code-only reward penalty is off: the appendix's method has none. Its row above has the
+# appendix as source, so ours equals it; the authors' 3.0 is a setting (imagination.reward_penalty).
+REWARD_PENALTY_NOTE = ("The authors' code also subtracts 3.0 × ensemble disagreement from every model "
+                       "reward (MOPO-style); the appendix does not describe it, so it is off by default "
+                       "and set with `imagination.reward_penalty`.")
+
+
+def _lookup(settings: dict[str, Any], path: str) -> Any:
+    value: Any = settings
+    for part in path.split("."):
+        value = value[part]
+    return value
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return "×".join(str(v) for v in value)
+    return "—" if value is None else str(value)
+
+
+def _representative(kind: str) -> dict[str, Any]:
+    task, base = CELL_OF[kind]
+    return cell_settings(CellRequest(task=task, base=base).resolve())
+
+
+def settings_rows() -> list[dict[str, str]]:
+    """One row per paper setting, ours read from the resolved default cells."""
+    cells = {kind: _representative(kind) for kind in CELL_OF}
+    rows = []
+    for s in PAPER_SETTINGS:
+        ours = _lookup(cells[s.cell], s.path)
+        same = _fmt(ours) == _fmt(s.paper)
+        if not same and not s.why:
+            raise ValueError(f"{s.path} ({s.cell}): ours {ours!r} differs from the paper's {s.paper!r} "
+                             "and the table gives no reason")
+        task, base = CELL_OF[s.cell]
+        rows.append({"setting": s.path, "cell": f"{task} / {base}", "ours": _fmt(ours), "paper": _fmt(s.paper),
+                     "source": s.source, "ours vs paper": "same" if same else f"differs — {s.why}"})
+    return rows
+
+
+def table7_rows() -> list[dict[str, str]]:
+    """η and the horizon of every (dataset, learner) pair, with where each comes from."""
+    from cabi_core.datasets.registry import PAPER_DATASETS, get_spec
+
+    rows = []
+    for name in PAPER_DATASETS:
+        spec = get_spec(name)
+        for base in ("td3_bc", "bcq", "iql"):
+            cfg = cell_settings(CellRequest(task=name, base=base).resolve())
+            rows.append({"dataset": name, "learner": base, "H": str(cfg["forward_horizon"]),
+                         "η": _fmt(cfg["real_ratio"]), "η source": spec.settings(base).eta_source})
+    return rows
+
+
+def _markdown(rows: list[dict[str, str]]) -> str:
+    head = list(rows[0])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r[h].replace("|", "\\|") for h in head) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def settings_markdown() -> str:
+    """The whole of ``docs/settings.md``."""
+    return "\n".join([
+        "# Settings beside the paper's",
+        "",
+        "Generated from the code by `python -m cabi_core.settings --write docs/settings.md`; a test fails",
+        "when this file is stale. *Ours* is read from the resolved default cell named in each row",
+        "(`python -m flows.single --task T --base B --show-settings` prints every setting of a cell).",
+        "*Paper* is the paper's value, or the authors' code's (github.com/dmksjfl/CABI) where the",
+        "appendix is silent; the base learners' rows cite their own papers.",
+        "",
+        _markdown(settings_rows()),
+        "",
+        REWARD_PENALTY_NOTE,
+        "",
+        "## Horizons and η per dataset and learner (appendix Table 7)",
+        "",
+        "Table 7 lists η for BCQ and IQL on Adroit and for TD3_BC and IQL on MuJoCo; the other pairs",
+        "take the authors' code default of the learner and say so.",
+        "",
+        _markdown(table7_rows()),
+        "",
+    ])
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m cabi_core.settings", description=__doc__.split("\n\n")[0])
+    p.add_argument("--write", metavar="FILE", help="write the table there (default: print it)")
+    a = p.parse_args(argv)
+    text = settings_markdown()
+    if a.write:
+        Path(a.write).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
