@@ -210,13 +210,13 @@ def _rollout(
         actions = policy.sample(anchor, gen)
         elite_pos = torch.randint(model.num_elites, (len(anchor),), generator=gen)
         other, reward = model.sample(anchor, actions, elite_pos, gen)
-        deviation = _deviation(checker, anchor, other, actions, elite_pos, gen)
+        deviation = double_check_deviation(checker, anchor, other, actions, elite_pos, gen)
         need_spread = config.method == "ev" or config.reward_penalty > 0
         variance, disagreement = _spread(model, anchor, actions) if need_spread else (None, None)
         if config.reward_penalty > 0:
             reward = reward - config.reward_penalty * disagreement
         score = {"cabi": deviation, "ev": variance}.get(config.method)
-        rows = _select(score, keep, len(anchor))
+        rows = keep_smallest(score, keep, len(anchor))
         states, next_states = (anchor, other) if forward else (other, anchor)
         nan = torch.full((len(anchor),), float("nan"))
         out.append(
@@ -240,7 +240,7 @@ def _rollout(
     return out
 
 
-def _deviation(
+def double_check_deviation(
     checker: DynamicsModel | None,
     anchor: torch.Tensor,
     other: torch.Tensor,
@@ -266,7 +266,7 @@ def _spread(
     return variance, disagreement
 
 
-def _select(score: torch.Tensor | None, keep: int, n: int) -> torch.Tensor:
+def keep_smallest(score: torch.Tensor | None, keep: int, n: int) -> torch.Tensor:
     """Indices of the ``keep`` smallest scores (all rows when unfiltered), in row order."""
     if score is None or keep >= n:
         return torch.arange(n)

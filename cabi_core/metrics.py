@@ -5,8 +5,11 @@ from __future__ import annotations
 from typing import Callable
 
 import numpy as np
+import torch
 
+from cabi_core.dynamics import DynamicsModel
 from cabi_core.envs import riskworld
+from cabi_core.imagination import double_check_deviation, keep_smallest
 from cabi_core.transitions import Transitions
 
 StepFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
@@ -22,6 +25,35 @@ def true_one_step_errors(buffer: Transitions, step: StepFn) -> tuple[np.ndarray,
     state_err = np.linalg.norm(buffer.next_observations - true_next, axis=-1)
     reward_err = np.abs(buffer.rewards - true_reward)
     return state_err, reward_err
+
+
+def dataset_prediction_errors(data: Transitions, forward_model: DynamicsModel, backward_model: DynamicsModel,
+                              keep_percent: float = 20.0, seed: int = 0) -> dict[str, float]:
+    """Table 8 as the appendix defines it: one-step prediction error against the dataset.
+
+    For each real (s, a, r, s'): the forward model's sample (ŝ', r̂) from (s, a), with
+    ε_fwd = ‖s' − ŝ'‖² + (r − r̂)²; the backward model's (ŝ, r̂) from (s', a), with
+    ε_bwd = ‖s − ŝ‖² + (r − r̂)². Each prediction is a Gaussian sample of one uniformly drawn
+    elite, as the rollouts draw them. ``*_model`` is the mean over every row (the model alone,
+    the paper's "unidirectional" column); ``*_admitted`` over the ``keep_percent`` % of rows
+    the double check admits (the other direction's model reconstructs the anchor with the same
+    elite position, and the rows with the smallest deviation are kept), the paper's CABI column.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    obs, nxt = torch.as_tensor(data.observations), torch.as_tensor(data.next_observations)
+    act, rew = torch.as_tensor(data.actions), torch.as_tensor(data.rewards)
+    keep = int(round(len(data) * keep_percent / 100.0))
+    out: dict[str, float] = {"rows": float(len(data)), "admitted": float(keep)}
+    for label, model, checker, anchor, target in (("fwd", forward_model, backward_model, obs, nxt),
+                                                   ("bwd", backward_model, forward_model, nxt, obs)):
+        elite_pos = torch.randint(model.num_elites, (len(data),), generator=gen)
+        predicted, reward = model.sample(anchor, act, elite_pos, gen)
+        error = ((target - predicted) ** 2).sum(-1) + (rew - reward) ** 2
+        deviation = double_check_deviation(checker, anchor, predicted, act, elite_pos, gen)
+        admitted = keep_smallest(deviation, keep, len(data))
+        out[f"{label}_model"] = float(error.mean())
+        out[f"{label}_admitted"] = float(error[admitted].mean()) if len(admitted) else float("nan")
+    return out
 
 
 def generated_states(buffer: Transitions) -> np.ndarray:

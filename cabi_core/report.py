@@ -169,6 +169,78 @@ def model_error_table(root: str | Path, max_samples: int = 5000, seed: int = 0) 
     return frame.pivot_table(index="task", columns="column", values="error", aggfunc="mean")
 
 
+def data_sources(root: str | Path) -> pd.DataFrame:
+    """Per dataset: where its committed data came from (D4RL file, rebuilt, …) and how many
+    transitions, since a rebuilt set's absolute score is not the paper's."""
+    rows = []
+    for path in sorted(Path(root).glob("*/data.zarr")):
+        group = store.open_root(path, mode="r")
+        for name in sorted(group["dataset"].group_keys()) if "dataset" in group else []:
+            attrs = group["dataset"][name].attrs
+            if attrs.get("complete"):
+                info = attrs["dataset"]
+                rows.append({"task": path.parent.name, "source": info["source"], "transitions": info["transitions"]})
+    frame = pd.DataFrame(rows, columns=["task", "source", "transitions"]).drop_duplicates()
+    return frame.groupby("task").agg(lambda v: ", ".join(str(x) for x in v.unique()))
+
+
+def _committed_by_token(group: Any, family: str) -> dict[str, Any]:
+    if family not in group:
+        return {}
+    members = (group[family][name] for name in group[family].group_keys())
+    return {g.attrs["token"]: g for g in members if g.attrs.get("complete")}
+
+
+def _dynamics_model(fitted: Any, elites: Any):
+    from cabi_core.dynamics import DynamicsModel
+
+    meta = {**dict(fitted.attrs["model"]), "elites": list(elites.attrs["elites"]),
+            "holdout_mse": list(elites.attrs["holdout_mse"])}
+    return DynamicsModel.from_arrays(store.read_arrays(fitted), meta)
+
+
+def prediction_error_table(root: str | Path, max_rows: int = 50_000, keep_percent: float = 20.0,
+                           seed: int = 0) -> pd.DataFrame:
+    """Table 8 as the appendix defines it, per dataset (mean over seeds): the one-step error
+    ‖s' − ŝ'‖² + (r − r̂)² of each fitted ensemble on up to ``max_rows`` real transitions, alone
+    (``*_model``) and on the ``keep_percent`` % the double check admits (``*_admitted``); see
+    :func:`cabi_core.metrics.dataset_prediction_errors`. Every pair of committed ensembles an
+    imagine group used counts once, whatever its method or k."""
+    from cabi_core.metrics import dataset_prediction_errors
+
+    rows, seen = [], set()
+    for path in iter_cell_stores(root):
+        cell = store.open_root(path, mode="r")
+        data = _committed_by_token(store.open_root(path.parent / "data.zarr", mode="r"), "dataset") \
+            if (path.parent / "data.zarr").exists() else {}
+        names = ("dynamics-forward", "dynamics-backward", "elites-forward", "elites-backward")
+        fitted = {n: _committed_by_token(cell, n) for n in names}
+        for imagined in _committed_by_token(cell, "imagine").values():
+            inputs = imagined.attrs.get("inputs", {})
+            if not all(n in inputs for n in names) or inputs.get("data") not in data:
+                continue
+            pair = (str(path), inputs["dynamics-forward"], inputs["dynamics-backward"])
+            groups = {n: fitted[n].get(inputs[n]) for n in names}
+            if pair in seen or any(g is None for g in groups.values()):
+                continue
+            seen.add(pair)
+            transitions = store.read_transitions(data[inputs["data"]])
+            if len(transitions) > max_rows:
+                pick = np.random.default_rng(seed).choice(len(transitions), max_rows, replace=False)
+                transitions = transitions.take(np.sort(pick))
+            errors = dataset_prediction_errors(
+                transitions, _dynamics_model(groups["dynamics-forward"], groups["elites-forward"]),
+                _dynamics_model(groups["dynamics-backward"], groups["elites-backward"]), keep_percent, seed)
+            rows.append({"task": path.parent.name, "seed": int(path.stem.removeprefix("seed")), **errors})
+    columns = ["fwd_model", "bwd_model", "fwd_admitted", "bwd_admitted"]
+    frame = pd.DataFrame(rows, columns=["task", "seed", "rows", "admitted", *columns])
+    if frame.empty:
+        return frame
+    table = frame.groupby("task")[columns].mean()
+    table["seeds"] = frame.groupby("task")["seed"].nunique()
+    return table
+
+
 def disagreement_table(root: str | Path) -> pd.DataFrame:
     """Table 9: ε_i^fwd / ε_i^bwd per horizon step i, per dataset and method (mean over seeds)."""
     stats = imagined_stats(root)

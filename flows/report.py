@@ -4,9 +4,13 @@
 
 Reads only committed groups under ``--root`` and writes to ``--out`` (default ``<root>/report``):
 ``scores.csv``/``scores.md`` (Tables 11–14: mean ± std over seeds per dataset, Total row),
-``k_sweep.csv``/``.md`` (Table 6), ``eta_grid.csv``/``.md``, ``disagreement.csv``/``.md``
-(Table 9: mean double-check deviation per direction and rollout step), ``model_error.csv``/``.md``
-(Table 8: one-step error of the kept samples against the true simulator, MuJoCo and RiskWorld),
+``comparison.csv``/``.md`` (per dataset and learner: X alone against CABI+X, the difference with
+an exact permutation p-value, the paper's numbers and the data's source), ``k_sweep.csv``/``.md``
+(Table 6), ``eta_grid.csv``/``.md``, ``disagreement.csv``/``.md`` (Table 9: mean double-check
+deviation per direction and rollout step), ``prediction_error.csv``/``.md`` (Table 8 as the paper
+defines it: each ensemble's one-step error against the dataset, alone and on the rows the double
+check admits), ``model_error.csv``/``.md`` (our true-simulator analog: one-step error of the kept
+imagined samples against the simulator, MuJoCo and RiskWorld), ``data_sources.csv``,
 ``imagined_stats.csv`` (per buffer, direction and step: samples, disagreement, variance),
 ``cells.csv`` (every cell result) and ``learning_curves.png`` / ``learning_curves.csv``.
 Plain Python: no Prefect server is started.
@@ -21,7 +25,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from cabi_core import report
+from cabi_core import beside_paper, report
 
 
 def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, str]:
@@ -34,8 +38,14 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
     results = report.cell_results(root)
     results.to_csv(out / "cells.csv", index=False)
     written["cells"] = str(out / "cells.csv")
-    tables = {"scores": report.score_table(results), "k_sweep": report.k_sweep_table(results),
-              "eta_grid": report.eta_table(results), "disagreement": report.disagreement_table(root),
+    sources = report.data_sources(root)
+    sources.to_csv(out / "data_sources.csv")
+    tables = {"scores": report.score_table(results),
+              "comparison": beside_paper.method_comparison(results, sources),
+              "k_sweep": beside_paper.k_sweep_beside_paper(report.k_sweep_table(results)),
+              "eta_grid": report.eta_table(results),
+              "disagreement": beside_paper.disagreement_beside_paper(report.disagreement_table(root)),
+              "prediction_error": beside_paper.prediction_error_beside_paper(report.prediction_error_table(root)),
               "model_error": report.model_error_table(root)}
     for name, table in tables.items():
         _write(table, out, name)

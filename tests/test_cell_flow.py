@@ -151,11 +151,17 @@ def test_report_from_the_store(cell_root, tmp_path):
     assert f"{mean:.1f} ± {std:.1f}" in scores
     assert "td3_bc/cabi/50" in scores and "Total" in scores
     disagreement = (tmp_path / "disagreement.md").read_text().splitlines()
-    assert disagreement[0].split(" | ")[2:] == ["b1", "b2", "b3", "f1", "f2", "f3 |"]
+    assert disagreement[0].split(" | ")[2:8] == ["b1", "b2", "b3", "f1", "f2", "f3"]
+    assert "paper f1" in disagreement[0]  # the paper's Table 9 beside ours (blank for RiskWorld)
     assert (tmp_path / "learning_curves.png").stat().st_size > 1000
     errors = __import__("pandas").read_csv(tmp_path / "model_error.csv", index_col=0)
     assert {"cabi/fwd", "cabi/bwd"} <= set(errors.columns)
     assert errors.loc["riskworld-random", "cabi/fwd"] > 0  # against RiskWorld's true dynamics
+    table8 = __import__("pandas").read_csv(tmp_path / "prediction_error.csv", index_col=0)
+    row = table8.loc["riskworld-random"]
+    assert row["seeds"] == 2  # the k = 50 cell reuses seed 0's ensembles: counted once
+    assert 0 < row["fwd_admitted"] <= row["fwd_model"] and 0 < row["bwd_admitted"] <= row["bwd_model"]
+    assert "riskworld-random" in (tmp_path / "data_sources.csv").read_text()
 
 
 def test_grid_inline_publishes_scores_and_figures(cell_root):

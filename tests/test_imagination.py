@@ -157,3 +157,22 @@ def test_bad_settings_are_refused(setup):
         ImaginationConfig(keep_percent=120)
     with pytest.raises(ValueError, match="needs"):
         imagine(data, ImaginationModels(models.forward_model, None, models.forward_policy, None), cfg("cabi"))
+
+
+def test_dataset_prediction_errors_price_planted_errors_and_the_check_removes_them(setup):
+    from cabi_core.metrics import dataset_prediction_errors
+
+    data, models = setup
+    clean = dataset_prediction_errors(data, models.forward_model, models.backward_model, seed=4)
+    spoiled = copy.deepcopy(models.forward_model)
+    bad = spoiled.elites[1:]
+    with torch.no_grad():
+        for m in bad:  # 0.3 off in 3 state dims: +3 * 0.09 squared error on their rows
+            spoiled.network.head.bias[m, 0, :3] += 0.3
+    planted = dataset_prediction_errors(data, spoiled, models.backward_model, seed=4)
+    assert (clean["rows"], clean["admitted"]) == (3000, 600)
+    assert planted["fwd_model"] - clean["fwd_model"] == pytest.approx(2 / 3 * 0.27, abs=0.02)
+    assert planted["fwd_admitted"] < 0.2 * planted["fwd_model"]
+    assert clean["fwd_admitted"] <= clean["fwd_model"] and clean["bwd_admitted"] <= clean["bwd_model"]
+    # the backward predictions are drawn the same way; only their check used the spoiled model
+    assert planted["bwd_model"] == clean["bwd_model"]
