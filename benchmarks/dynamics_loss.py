@@ -24,6 +24,7 @@ import argparse
 import json
 
 import numpy as np
+import pandas as pd
 import torch
 
 from cabi_core.datasets import load_file
@@ -63,22 +64,23 @@ def true_errors(model: DynamicsModel, hold: Transitions, step, seed: int) -> dic
     return out
 
 
-def measure(data: Transitions, direction: str, form: str, epochs: int, step) -> dict[str, float]:
+def measure(data: Transitions, direction: str, form: str, epochs: int, step, seed: int) -> dict[str, float]:
     cfg = DynamicsConfig(epochs=epochs, loss_form=form)
-    model, report = fit_dynamics(data, direction, cfg, seed=0)
-    _, hold = split_holdout(data, cfg, 0)  # the split fit_dynamics held out (same seed)
+    model, report = fit_dynamics(data, direction, cfg, seed=seed)
+    _, hold = split_holdout(data, cfg, seed)  # the split fit_dynamics held out (same seed)
     elites = report.elites
     x = torch.as_tensor(np.concatenate([hold.observations if direction == "forward" else hold.next_observations,
                                         hold.actions], -1))
     with torch.no_grad():
         logstd = torch.stack([model.network.forward_member(x, m)[1] for m in elites])
-    row = {"direction": direction, "loss_form": form,
+    row = {"seed": seed, "direction": direction, "loss_form": form,
            "elite_holdout_mse": float(np.mean([report.best_holdout_mse[m] for m in elites])),
-           "max_logstd": float(model.network.max_logstd.mean()), "min_logstd": float(model.network.min_logstd.mean()),
+           "max_logstd": float(model.network.max_logstd.detach().mean()),
+           "min_logstd": float(model.network.min_logstd.detach().mean()),
            "predicted_logstd": float(logstd.mean()), "seconds": round(report.seconds, 1),
            "precision": report.precision}
     if step is not None:
-        row.update(true_errors(model, hold, step, seed=1))
+        row.update(true_errors(model, hold, step, seed=seed + 1))
     return row
 
 
@@ -88,6 +90,7 @@ def main() -> None:
     p.add_argument("--task", required=True, help="its dataset name, e.g. hopper-medium, door-human")
     p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="fit seeds (split, init, batches)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     spec = get_spec(a.task)
@@ -96,15 +99,14 @@ def main() -> None:
     print(f"{spec.name}: {len(data):,} transitions, 7 x (4 x 400) ensembles, {a.epochs} epochs; {detect().summary()}",
           flush=True)
     rows = []
-    for direction in ("forward", "backward"):
-        for form in FORMS:
-            rows.append(measure(data, direction, form, a.epochs, step))
-            print(json.dumps(rows[-1]), flush=True)
-    keys = [k for k in rows[0] if k not in ("direction", "loss_form", "precision")]
-    print("\n| direction | loss form | " + " | ".join(keys) + " |")
-    print("|---|---|" + "---|" * len(keys))
-    for r in rows:
-        print(f"| {r['direction']} | {r['loss_form']} | " + " | ".join(f"{r[k]:.4g}" for k in keys) + " |")
+    for seed in a.seeds:
+        for direction in ("forward", "backward"):
+            for form in FORMS:
+                rows.append(measure(data, direction, form, a.epochs, step, seed))
+                print(json.dumps(rows[-1]), flush=True)
+    frame = pd.DataFrame(rows).drop(columns=["precision"])
+    table = frame.groupby(["direction", "loss_form"], sort=False).mean(numeric_only=True).drop(columns=["seed"])
+    print(f"\nmeans over seeds {a.seeds}:\n" + table.to_string(float_format=lambda v: f"{v:.4g}"))
     print(json.dumps({"task": spec.name, "rows": len(data), "epochs": a.epochs, "hardware": detect().summary(),
                       "results": rows}))
 

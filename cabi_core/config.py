@@ -7,7 +7,9 @@ real ratio η) and the domain's default learner (BCQ on Adroit, TD3_BC elsewhere
 stage hashes into its key is always concrete: two spellings of the same experiment share results.
 
 Presets: ``paper`` is the paper's budget (7-member 4×400 ensembles for 100 epochs, 2M imagined
-transitions in FIFO, 1M learner updates, evaluation every 5000 steps); ``quick`` is small
+transitions in FIFO, 1M learner updates, evaluation every 5000 steps); ``study`` keeps the
+paper's networks and every method setting but cuts the budgets (``STUDY_BUDGETS``) so that a
+five-seed comparison of a few datasets fits a few hours of a 2-core machine; ``quick`` is small
 networks and budgets for a demo or a test in minutes. Every deviation from the paper is a field.
 """
 
@@ -22,7 +24,8 @@ from cabi_core.dynamics import DynamicsConfig
 from cabi_core.imagination import ImaginationConfig, parse_method
 
 Base = Literal["td3_bc", "bcq", "iql"]
-Preset = Literal["paper", "quick"]
+Preset = Literal["paper", "study", "quick"]
+PRESETS: tuple[str, ...] = ("paper", "study", "quick")
 METHODS_HELP = "cabi | bomi | forward | reverse | ev<K> (e.g. ev20) | none"
 
 
@@ -78,6 +81,26 @@ def _paper_parts(domain: str) -> dict[str, Any]:
     epochs = ADROIT_DYNAMICS_EPOCHS if domain == "adroit" else DynamicsConfig().epochs
     return {"dynamics": DynamicsConfig(epochs=epochs), "cvae": CVAEConfig(),
             "imagination": {}, "train": TrainSettings()}
+
+
+# The study preset's budgets, each a fraction of the paper's (networks and methods unchanged):
+# ensembles see ~3.5k (MuJoCo, 100k rows) or ~1k (door-human, 6.7k rows) steps per member instead
+# of 100 epochs; the CVAEs stop at 2k steps (held-out reconstruction on door-human: 0.0189 at 200
+# steps, 0.0118 at 2k, 0.0095 at the 5k plateau); imagination keeps 10 rounds of 10^4 start
+# states (1.2·10^5 samples at k = 20 instead of 2·10^6); the learners take 2·10^4 updates
+# instead of 10^6, evaluated every 5000 on 5 episodes.
+STUDY_BUDGETS: dict[str, Any] = {
+    "dynamics_epochs": {"mujoco": 10, "adroit": 40, "toy": 10},
+    "cvae": {"max_steps": 2000, "eval_every": 250},
+    "imagination": {"rollout_batch": 10_000, "rounds": 10, "capacity": 200_000},
+    "train": {"steps": 20_000, "eval_every": 5000, "eval_episodes": 5, "last_evals": 3, "final_eval_episodes": 10},
+}
+
+
+def _study_parts(domain: str) -> dict[str, Any]:
+    b = STUDY_BUDGETS
+    return {"dynamics": DynamicsConfig(epochs=b["dynamics_epochs"][domain]), "cvae": CVAEConfig(**b["cvae"]),
+            "imagination": dict(b["imagination"]), "train": TrainSettings(**b["train"])}
 
 
 def _quick_parts(base: str) -> dict[str, Any]:
@@ -137,7 +160,8 @@ class CellRequest(BaseModel):
 
         spec = get_spec(canonical_name(self.task))
         base = self.base or default_base(spec.domain)
-        parts = _paper_parts(spec.domain) if self.preset == "paper" else _quick_parts(base)
+        parts = {"paper": lambda: _paper_parts(spec.domain), "study": lambda: _study_parts(spec.domain),
+                 "quick": lambda: _quick_parts(base)}[self.preset]()
         parts = {name: _dump(value) for name, value in parts.items()}
         parts = _merge(parts, self.overrides)
         parts["train"] = _learner_choice(parts["train"], base, spec)

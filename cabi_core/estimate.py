@@ -79,18 +79,17 @@ def dataset_rows(task: str, dataset_dir: str | None = None) -> tuple[int, str]:
     spec = get_spec(task)
     if spec.domain == "toy":
         return 10_000, "generated"
-    if dataset_dir:
-        try:
-            import h5py
+    try:  # the file a cell would read (a folder, $CABI_DATASET_DIR, a rebuilt copy, …), never a download
+        import h5py
 
-            from cabi_core.datasets.locate import locate
+        from cabi_core.datasets.locate import locate
 
-            path = locate(spec, dataset_dir=dataset_dir, download=False, progress=False).path
-            with h5py.File(path, "r") as f:
-                if "rewards" in f:
-                    return int(f["rewards"].shape[0]), f"file {path}"
-        except Exception:  # noqa: BLE001 - any failure falls back to the published size
-            pass
+        path = locate(spec, dataset_dir=dataset_dir, download=False, progress=False).path
+        with h5py.File(path, "r") as f:
+            if "rewards" in f:
+                return int(f["rewards"].shape[0]), f"file {path}"
+    except Exception:  # noqa: BLE001 - any failure falls back to the published size
+        pass
     return APPROX_ROWS.get(spec.name, DEFAULT_ROWS), "D4RL size"
 
 

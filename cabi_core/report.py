@@ -268,8 +268,32 @@ def learning_curves(root: str | Path) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["task", "seed", "base", "run", "step", "score"])
 
 
-def plot_learning_curves(curves: pd.DataFrame, out: str | Path) -> Path | None:
-    """One panel per dataset: mean score over seeds against steps, one line per learner."""
+def cell_curves(root: str | Path) -> pd.DataFrame:
+    """Every committed cell's evaluations with the cell's settings (task, seed, base, method, k,
+    η): the train group is found through the cell's evaluate group, so curves are never grouped
+    by less than what tells cells apart."""
+    rows = []
+    for path in iter_cell_stores(root):
+        cell = store.open_root(path, mode="r")
+        trains = _committed_by_token(cell, "train")
+        evaluations = {f"evaluate/{name}": g for name, g in
+                       ((n, cell["evaluate"][n]) for n in (cell["evaluate"].group_keys() if "evaluate" in cell else []))}
+        for name in cell["results"].group_keys() if "results" in cell else []:
+            attrs = cell["results"][name].attrs
+            evaluated = evaluations.get(attrs.get("summary", {}).get("evaluate_group", ""))
+            train = trains.get((evaluated.attrs.get("inputs") or {}).get("train")) if evaluated is not None else None
+            if not attrs.get("complete") or train is None:
+                continue
+            s = attrs["summary"]
+            steps, scores = np.asarray(train["eval_step"][...]), np.asarray(train["eval_score"][...])
+            rows += [{"task": s["task"], "seed": s["seed"], "base": s["base"], "method": s["method"], "k": s.get("k"),
+                      "eta": s.get("eta"), "step": int(a), "score": float(b)} for a, b in zip(steps, scores)]
+    return pd.DataFrame(rows, columns=["task", "seed", "base", "method", "k", "eta", "step", "score"])
+
+
+def plot_learning_curves(curves: pd.DataFrame, out: str | Path, by: tuple[str, ...] = ("base",)) -> Path | None:
+    """One panel per dataset: mean ± std of the score over seeds against steps, one line per
+    value of ``by`` (e.g. learner, method and k)."""
     if curves.empty:
         return None
     import matplotlib
@@ -283,9 +307,11 @@ def plot_learning_curves(curves: pd.DataFrame, out: str | Path) -> Path | None:
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         part = curves[curves["task"] == task]
-        for base, line in part.groupby("base"):
+        for key, line in part.groupby(list(by), dropna=False):
+            key = key if isinstance(key, tuple) else (key,)
+            label = "/".join(_fmt(v) if not isinstance(v, float) else f"k={v:g}" for v in key if not pd.isna(v))
             mean = line.groupby("step")["score"].agg(["mean", "std"]).fillna(0.0)
-            ax.plot(mean.index, mean["mean"], label=base)
+            ax.plot(mean.index, mean["mean"], label=f"{label} (n={line['seed'].nunique()})")
             ax.fill_between(mean.index, mean["mean"] - mean["std"], mean["mean"] + mean["std"], alpha=0.2)
         ax.set_title(task)
         ax.set_xlabel("gradient steps")

@@ -2,7 +2,7 @@
 
     python -m deployments.register [--pool cabi] [--source DIR]     # against $PREFECT_API_URL
 
-Deployments of flow ``cabi`` (the grid): ``full-grid``, ``smoke``, ``k-sweep``, ``eta-grid``,
+Deployments of flow ``cabi`` (the grid): ``full-grid``, ``study``, ``smoke``, ``k-sweep``, ``eta-grid``,
 ``ablation``, ``riskworld``; and ``cabi-cell/cell``, the one-cell flow that dispatch mode runs once
 per cell (``cabi-seeds/seeds`` once per group of seeds with ``seed_layout=stacked``). Each deployment's code is this checkout (``--source``): a worker runs it from that
 folder, so every machine with a worker needs the checkout at the same path (the compose stack
@@ -23,11 +23,19 @@ ZOMBIE_AUTOMATION = "cabi-crash-zombie-flow-runs"
 MUJOCO_RANDOM_MEDIUM = [f"{t}-{k}" for t in ("halfcheetah", "hopper", "walker2d") for k in ("random", "medium")]
 MUJOCO_MEDIUM = ["halfcheetah-medium", "hopper-medium", "walker2d-medium"]
 SEEDS = [0, 1, 2, 3, 4]
+# Where the paper reports a clear CABI gain and we have data: door-human is D4RL's own file
+# (IQL, Table 11: 3.3 -> 11.5); the MuJoCo sets are rebuilt (TD3_BC, Table 14: 10.2 -> 15.1,
+# 1.4 -> 6.4, 42.8 -> 45.1).
+STUDY_DATASETS = ["door-human", "halfcheetah-random", "walker2d-random", "halfcheetah-medium"]
 
 #: deployment name → (description, grid parameters); every one validates as GridParams
 GRID_DEPLOYMENTS: dict[str, tuple[str, dict[str, Any]]] = {
     "full-grid": ("All 27 datasets x seeds 0-4 at the paper's settings (Table 7 horizons and eta).",
                   {"datasets": ["paper"], "seeds": SEEDS, "preset": "paper"}),
+    "study": ("CABI against its base learner alone, seeds 0-4, at the study preset: door-human with IQL, "
+              "rebuilt halfcheetah-random, walker2d-random and halfcheetah-medium with TD3_BC.",
+              {"datasets": STUDY_DATASETS, "seeds": SEEDS, "preset": "study", "methods": ["none", "cabi"],
+               "learners": {"door-human": "iql"}, "seed_layout": "stacked", "seed_precision": "bf16"}),
     "smoke": ("Two small datasets at the quick preset: a check that the stack works, in minutes.",
               {"datasets": ["riskworld-random", "door-human"], "seeds": [0], "preset": "quick"}),
     "k-sweep": ("Table 6: k in {0, 10, 20, 50, 100} on the random and medium MuJoCo datasets.",

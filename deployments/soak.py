@@ -28,6 +28,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from cabi_core.config import PRESETS
 from deployments import stack
 
 TERMINAL = {"Completed", "Failed", "Crashed", "Cancelled"}
@@ -135,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deployments.soak", description=__doc__.split("\n\n")[0])
     p.add_argument("--datasets", nargs="+", default=["paper"])
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
-    p.add_argument("--preset", choices=["paper", "quick"], default="quick")
+    p.add_argument("--preset", choices=list(PRESETS), default="quick")
     p.add_argument("--chaos", type=float, default=90.0, help="seconds between worker kills (0: none)")
     p.add_argument("--kills", type=int, default=3, help="worker kills in all")
     p.add_argument("--attempts", type=int, default=6)

@@ -37,7 +37,7 @@ from prefect.artifacts import create_markdown_artifact, create_progress_artifact
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from cabi_core import report
-from cabi_core.config import Base, CellConfig, CellRequest, Preset
+from cabi_core.config import PRESETS, Base, CellConfig, CellRequest, Preset
 from flows.transient import is_transient_state, with_retries
 from tasks.reporting import run_logger
 
@@ -66,6 +66,8 @@ class GridParams(BaseModel):
     datasets: list[str] = Field(["paper"], min_length=1, description="names or groups: paper, mujoco, adroit")
     seeds: list[int] = Field([0, 1, 2, 3, 4], min_length=1)
     base: Base | None = Field(None, description="None: the paper's per-domain learner")
+    learners: dict[str, Base] = Field(default_factory=dict,
+                                      description="per-dataset base learner, over base (e.g. door-human: iql)")
     methods: list[str] = Field(["cabi"], min_length=1)
     preset: Preset = "paper"
     k: list[float] | None = Field(None, description="k values to sweep (None: the method's default)")
@@ -103,9 +105,11 @@ class GridParams(BaseModel):
         ks: list[float | None] = list(self.k) if self.k else [None]
         etas: list[float | None] = list(self.eta) if self.eta else [None]
         cells = []
+        learners = {expand_datasets([name])[0]: base for name, base in self.learners.items()}
         for task, method, k, eta, seed in itertools.product(datasets, self.methods, ks, etas, self.seeds):
             k_here = k if method in ("cabi", "ev") else None
-            request = CellRequest(task=task, seed=seed, base=self.base, method=method, preset=self.preset,
+            request = CellRequest(task=task, seed=seed, base=learners.get(task, self.base), method=method,
+                                  preset=self.preset,
                                   k=k_here, eta=eta, horizon=self.horizon, overrides=self.overrides)
             cells.append(request.resolve())
         return list({c.model_dump_json(): c for c in cells}.values())
@@ -148,6 +152,7 @@ def grid_flow(
     datasets: list[str] = ["paper"],  # noqa: B006 (Prefect parameters; never mutated)
     seeds: list[int] = [0, 1, 2, 3, 4],  # noqa: B006
     base: Base | None = None,
+    learners: dict[str, Base] | None = None,
     methods: list[str] = ["cabi"],  # noqa: B006
     preset: Preset = "paper",
     k: list[float] | None = None,
@@ -169,7 +174,8 @@ def grid_flow(
     """The grid. Each argument is a top-level flow parameter (so ``prefect deployment run
     cabi/smoke --param seeds='[0, 1]'`` changes only the seeds); together they are validated as
     one :class:`GridParams` before any cell starts."""
-    params = GridParams(datasets=datasets, seeds=seeds, base=base, methods=methods, preset=preset, k=k,
+    params = GridParams(datasets=datasets, seeds=seeds, base=base, learners=learners or {}, methods=methods,
+                        preset=preset, k=k,
                         eta=eta, horizon=horizon, overrides=overrides or {}, root=root,
                         dataset_dir=dataset_dir, parallelism=parallelism, mode=mode,
                         cell_deployment=cell_deployment, cell_retries=cell_retries, poll_seconds=poll_seconds,
@@ -507,30 +513,47 @@ def print_plan(params: GridParams) -> int:
     return 0
 
 
+def _learner_pairs(items: list[str]) -> dict[str, str]:
+    pairs = {}
+    for item in items:
+        name, sep, base = item.partition("=")
+        if not sep:
+            raise ValueError(f"--learner {item!r}: expected DATASET=BASE, e.g. door-human=iql")
+        pairs[name] = base
+    return pairs
+
+
 def main(argv: list[str] | None = None) -> int:
+    from deployments.register import GRID_DEPLOYMENTS
+
     p = argparse.ArgumentParser(prog="python -m flows.grid", description=__doc__.split("\n\n")[0])
-    p.add_argument("--datasets", nargs="+", default=["paper"])
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    p.add_argument("--deployment", choices=sorted(GRID_DEPLOYMENTS),
+                   help="start from that deployment's parameters (the flags below change them)")
+    p.add_argument("--datasets", nargs="+", help="names or groups (default: paper)")
+    p.add_argument("--seeds", nargs="+", type=int, help="default: 0 1 2 3 4")
     p.add_argument("--base", choices=["td3_bc", "bcq", "iql"])
-    p.add_argument("--methods", nargs="+", default=["cabi"])
-    p.add_argument("--preset", choices=["paper", "quick"], default="paper")
+    p.add_argument("--learner", action="append", metavar="DATASET=BASE", help="a dataset's own base learner")
+    p.add_argument("--methods", nargs="+", help="default: cabi")
+    p.add_argument("--preset", choices=list(PRESETS), help="default: paper")
     p.add_argument("--k", nargs="+", type=float)
     p.add_argument("--eta", nargs="+", type=float)
+    p.add_argument("--horizon", type=int)
     p.add_argument("--root")
     p.add_argument("--dataset-dir")
     p.add_argument("--parallelism", type=int)
-    p.add_argument("--mode", choices=["inline", "dispatch"], default="inline")
-    p.add_argument("--seed-layout", choices=["single", "stacked"], default="single",
+    p.add_argument("--mode", choices=["inline", "dispatch"])
+    p.add_argument("--seed-layout", choices=["single", "stacked"],
                    help="stacked: the seeds of one dataset and method train together (TD3_BC, IQL)")
-    p.add_argument("--seed-precision", choices=["fp32", "bf16"], default="fp32")
+    p.add_argument("--seed-precision", choices=["fp32", "bf16"])
     p.add_argument("--plan", action="store_true",
                    help="dry run: print each cell's estimated time and the grid's, from rates measured here")
     a = p.parse_args(argv)
     try:
-        params = GridParams(datasets=a.datasets, seeds=a.seeds, base=a.base, methods=a.methods,
-                            preset=a.preset, k=a.k, eta=a.eta, root=a.root, dataset_dir=a.dataset_dir,
-                            parallelism=a.parallelism, mode=a.mode, seed_layout=a.seed_layout,
-                            seed_precision=a.seed_precision)
+        given = {k: v for k, v in vars(a).items() if v is not None and k in GridParams.model_fields}
+        if a.learner:
+            given["learners"] = _learner_pairs(a.learner)
+        start = dict(GRID_DEPLOYMENTS[a.deployment][1]) if a.deployment else {}
+        params = GridParams(**{**start, **given})
     except (ValidationError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

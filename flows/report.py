@@ -1,6 +1,6 @@
 """Reports from the store: score tables, the k sweep, disagreement per horizon, learning curves.
 
-    python -m flows.report --root DIR [--out DIR]
+    python -m flows.report --root DIR [--out DIR] [--results docs/results.md]
 
 Reads only committed groups under ``--root`` and writes to ``--out`` (default ``<root>/report``):
 ``scores.csv``/``scores.md`` (Tables 11–14: mean ± std over seeds per dataset, Total row),
@@ -13,7 +13,9 @@ check admits), ``model_error.csv``/``.md`` (our true-simulator analog: one-step 
 imagined samples against the simulator, MuJoCo and RiskWorld), ``data_sources.csv``,
 ``imagined_stats.csv`` (per buffer, direction and step: samples, disagreement, variance),
 ``cells.csv`` (every cell result) and ``learning_curves.png`` / ``learning_curves.csv``.
-Plain Python: no Prefect server is started.
+``--results FILE`` also writes a study's results page there (``cabi_core.results_page``: X alone
+against CABI+X beside the paper, Tables 8 and 9, budgets and stage times) with its learning-curve
+figure beside it. Plain Python: no Prefect server is started.
 """
 
 from __future__ import annotations
@@ -68,9 +70,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.report", description=__doc__.split("\n\n")[0])
     p.add_argument("--root", required=True)
     p.add_argument("--out")
+    p.add_argument("--results", metavar="FILE", help="also write the study's results page (Markdown) there")
     a = p.parse_args(argv)
     try:
         written = build_report(a.root, a.out)
+        if a.results:
+            from cabi_core.results_page import write_results
+
+            command = f"python -m flows.report --root {a.root} --results {a.results}"
+            written.update(write_results(a.root, a.results, command))
     except FileNotFoundError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -27,7 +27,7 @@ from pydantic import ValidationError
 
 from cabi_core import store
 from cabi_core.lease import stage_lease
-from cabi_core.config import METHODS_HELP, CellConfig, CellRequest
+from cabi_core.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
 from cabi_core.plan import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from tasks.cell import (dataset_fingerprint, evaluate_task, fit_cvae_task, fit_dynamics_task,
                         imagine_task, import_dataset_task, select_elites_task, train_agent_task)
@@ -210,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", required=True, help="dataset name, e.g. pen-human, hopper-medium, riskworld-random")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--base", choices=["td3_bc", "bcq", "iql"], help="default: BCQ on Adroit, TD3_BC otherwise")
-    p.add_argument("--preset", choices=["paper", "quick"], default="paper")
+    p.add_argument("--preset", choices=list(PRESETS), default="paper")
     p.add_argument("--method", default="cabi", help=METHODS_HELP)
     p.add_argument("--k", type=float, help="double-check keep percentage (default 20)")
     p.add_argument("--eta", type=float, help="real data ratio (default: Table 7)")

@@ -106,3 +106,34 @@ def test_store_names_cannot_escape_the_root(name):
         safe_name(name)
     with pytest.raises(ValueError):
         data_store("/root", name)
+
+
+def test_study_preset_keeps_the_paper_networks_and_cuts_budgets_only():
+    from cabi_core.config import STUDY_BUDGETS
+
+    paper = CellRequest(task="walker2d-random").resolve()
+    study = CellRequest(task="walker2d-random", preset="study").resolve()
+    door = CellRequest(task="door-human", base="iql", preset="study").resolve()
+    same = lambda a, b, skip: {k: v for k, v in a.model_dump().items() if k not in skip} == {  # noqa: E731
+        k: v for k, v in b.model_dump().items() if k not in skip}
+    assert same(paper.dynamics, study.dynamics, {"epochs"}) and study.dynamics.epochs == 10
+    assert door.dynamics.epochs == STUDY_BUDGETS["dynamics_epochs"]["adroit"]
+    assert same(paper.cvae, study.cvae, {"max_steps", "eval_every"})
+    assert same(paper.imagination, study.imagination, {"rollout_batch", "rounds", "capacity"})
+    assert (study.train.eta, door.train.eta) == (0.1, 0.5)  # Table 7, whatever the preset
+    assert study.train.steps == STUDY_BUDGETS["train"]["steps"] and study.train.learner_preset == "paper"
+
+
+def test_study_grid_gives_each_dataset_its_learner():
+    from deployments.register import GRID_DEPLOYMENTS
+    from flows.grid import GridParams
+
+    params = GridParams.model_validate(GRID_DEPLOYMENTS["study"][1])
+    cells = params.cells()
+    assert len(cells) == 4 * 5 * 2
+    bases = {(c.task, c.base) for c in cells}
+    assert bases == {("door-human", "iql"), ("halfcheetah-random", "td3_bc"), ("walker2d-random", "td3_bc"),
+                     ("halfcheetah-medium", "td3_bc")}
+    assert {c.method for c in cells} == {"none", "cabi"} and {c.preset for c in cells} == {"study"}
+    with pytest.raises(ValueError):
+        GridParams(datasets=["door-human"], learners={"door-human": "sac"})

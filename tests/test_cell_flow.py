@@ -219,3 +219,27 @@ def test_a_corrupted_chunk_reruns_its_stage_and_what_follows(cell_root):
     states = task_states(run, STAGES)
     assert {name for (name, state) in states if state == "Completed"} == {"imagine", "train-agent", "evaluate"}
     assert again["score"] == pytest.approx(first["score"])
+
+
+def test_results_page_from_the_store(cell_root, tmp_path):
+    """The study's results page: both arms beside each other with their test, the figure, the
+    budgets and stage times, all read from the store."""
+    import re
+
+    from flows.report import main as report_main
+
+    for seed in (0, 1):  # CABI cells are cached from the tests above; the plain learner is new
+        run_cell(tiny_cell(seed=seed), cell_root)
+        run_cell(tiny_cell(seed=seed, method="none"), cell_root)
+    page = tmp_path / "docs" / "results.md"
+    assert report_main(["--root", str(cell_root), "--out", str(tmp_path / "report"), "--results", str(page)]) == 0
+    text = page.read_text()
+    assert (tmp_path / "docs" / "results-curves.png").stat().st_size > 1000
+    assert "![learning curves](results-curves.png)" in text
+    row = next(line for line in text.splitlines() if line.startswith("| riskworld-random | td3_bc |"))
+    assert re.search(r"\| 2 / 2 \| -?\d+\.\d ± \d+\.\d \| -?\d+\.\d ± \d+\.\d \| [+-]\d+\.\d \| [01]\.\d{3} \|", row), row
+    assert "generated, " in row  # RiskWorld's data is generated, and the page says so
+    assert "Wall time of each stage" in text and "fit-dynamics" not in text.split("Wall time")[0]
+    times = text.split("Wall time of each stage")[1]
+    assert "dynamics-forward" in times and "train" in times
+    assert "quick" in text.split("## Budgets")[1]

@@ -42,10 +42,21 @@ def test_makespan_packs_longest_first():
     assert makespan([1.0] * 10, 1) == 10.0
 
 
-def test_dataset_rows_from_the_file_or_the_published_size():
+def test_dataset_rows_from_the_file_or_the_published_size(tmp_path, monkeypatch):
     rows, source = dataset_rows("door-human", str(DOOR))
     assert rows == 6729 and source.startswith("file")
+    for var in ("CABI_DATASET_DIR", "D4RL_DATASET_DIR"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setenv("CABI_REBUILT_DIR", str(tmp_path / "rebuilt"))
+    monkeypatch.setenv("CABI_DOWNLOAD", "0")
     assert dataset_rows("hopper-medium-replay") == (200_918, "D4RL size")
+    # a rebuilt copy where a cell would find it is what the plan prices
+    from cabi_core.datasets.rebuild import rebuild
+
+    rebuild("hopper-random", steps=1500, out=tmp_path / "rebuilt")
+    rows, source = dataset_rows("hopper-random")
+    assert rows == 1500 and "rebuilt" in source
     assert dataset_rows("riskworld-random")[1] == "generated"
 
 
@@ -77,6 +88,18 @@ def test_grid_plan_cli_runs_without_a_server(tmp_path, capsys):
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["cells"] == 1 and summary["wall_seconds"] > 0
     assert (tmp_path / "estimates" / "rates.json").exists()
+
+
+def test_grid_cli_starts_from_a_deployment_and_takes_per_dataset_learners(tmp_path, capsys):
+    from flows.grid import main
+
+    # the smoke deployment's datasets, narrowed by a flag; a dataset's own learner
+    assert main(["--plan", "--deployment", "smoke", "--datasets", "riskworld-random", "--learner",
+                 "riskworld-random=iql", "--root", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "riskworld-random/iql/cabi/seed0" in out and "door-human" not in out
+    assert main(["--plan", "--deployment", "smoke", "--learner", "door-human", "--root", str(tmp_path)]) == 2
+    assert "DATASET=BASE" in capsys.readouterr().err
 
 
 def test_a_stacked_unit_is_priced_with_the_stacked_rate_and_scheduled_as_one_job(tmp_path):

@@ -1,0 +1,127 @@
+"""The results page of a study: X alone against CABI+X beside the paper, from the store alone.
+
+``write_results(root, out)`` writes ``out`` (Markdown) and, beside it, the learning-curve figure
+``<stem>-curves.png``: what ran (data, budgets, hardware, code version), the comparison per dataset
+with an exact permutation test, the paper's numbers, Tables 8 and 9 as the paper defines them with
+the paper's beside ours, our true-simulator analog of Table 8, and the wall time of each stage.
+Every number is read from committed groups; nothing on the page is typed by hand.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from cabi_core import beside_paper, report, store
+
+
+def stage_times(root: str | Path) -> pd.DataFrame:
+    """Median wall seconds of each stage per dataset over the committed groups (and their count)."""
+    rows = []
+    for path in report.iter_cell_stores(root):
+        cell = store.open_root(path, mode="r")
+        for family in cell.group_keys():
+            for name in cell[family].group_keys():
+                attrs = cell[family][name].attrs
+                if attrs.get("complete") and "seconds" in attrs and "stage" in attrs:
+                    rows.append({"task": path.parent.name, "stage": attrs["stage"], "seconds": float(attrs["seconds"])})
+    frame = pd.DataFrame(rows, columns=["task", "stage", "seconds"])
+    if frame.empty:
+        return frame
+    table = frame.groupby(["task", "stage"])["seconds"].agg(["median", "count"]).unstack("stage")
+    return table.apply(lambda col: col.map(lambda v: "" if pd.isna(v) else f"{v:.0f}")).rename_axis("dataset")
+
+
+def _budgets(results: pd.DataFrame) -> pd.DataFrame:
+    """The budgets the cells ran with, one row per dataset and learner (read from their configs)."""
+    rows = []
+    for path in report.iter_cell_stores(results.attrs.get("root", ".")):
+        cell = store.open_root(path, mode="r")
+        for name in cell["results"].group_keys() if "results" in cell else []:
+            attrs = cell["results"][name].attrs
+            if not attrs.get("complete"):
+                continue
+            cfg, im = attrs["cell"], attrs["cell"].get("imagination")
+            rows.append({"dataset": cfg["task"], "learner": cfg["base"], "preset": cfg["preset"],
+                         "ensemble": f"{cfg['dynamics']['ensemble_size']}×{cfg['dynamics']['hidden_layers']}×"
+                                     f"{cfg['dynamics']['hidden_units']}, {cfg['dynamics']['epochs']} epochs",
+                         "CVAE steps ≤": cfg["cvae"]["max_steps"],
+                         "imagination": "" if not im else f"{im['rounds']} × {im['rollout_batch']:,}, FIFO {im['capacity']:,}",
+                         "updates": f"{cfg['train']['steps']:,}",
+                         "episodes (per eval / final)": f"{cfg['train']['eval_episodes']} / {cfg['train']['final_eval_episodes']}"})
+    frame = pd.DataFrame(rows)
+    if frame.empty:
+        return frame
+    return frame.groupby(["dataset", "learner"]).agg(lambda v: ", ".join(sorted({str(x) for x in v if x != ""})))
+
+
+def _provenance(root: str | Path) -> dict[str, Any]:
+    """The code versions and hardware the committed groups name (a set: a study may span several)."""
+    commits, cpus, versions = set(), set(), set()
+    for path in report.iter_cell_stores(root):
+        cell = store.open_root(path, mode="r")
+        for family in cell.group_keys():
+            for name in cell[family].group_keys():
+                prov = cell[family][name].attrs.get("provenance") or {}
+                commits.add(str(prov.get("git_commit") or "unknown")[:10])
+                hw = prov.get("hardware") or {}
+                if hw:
+                    cpus.add(f"{hw.get('cpu')} ({'AMX' if hw.get('amx_bf16') else 'no AMX'})")
+                versions.add(f"torch {prov.get('torch', '?')}")
+    return {"commits": sorted(commits), "cpus": sorted(cpus), "versions": sorted(versions)}
+
+
+def _section(title: str, table: pd.DataFrame, note: str = "") -> list[str]:
+    body = report.markdown(table) if not table.empty else "(nothing committed for this table)"
+    return [f"## {title}", "", *([note, ""] if note else []), body, ""]
+
+
+def results_markdown(root: str | Path, figure: str | None, command: str) -> str:
+    results = report.cell_results(root)
+    results.attrs["root"] = str(root)
+    sources = report.data_sources(root)
+    prov = _provenance(root)
+    curves_line = [f"![learning curves]({figure})", ""] if figure else []
+    lines = [
+        "# Results: CABI against its base learner",
+        "",
+        f"Generated from the store by `{command}`; nothing here is typed by hand.",
+        f"{len(results)} committed cells; code {', '.join(prov['commits'])}; {', '.join(prov['versions'])}; "
+        f"hardware: {'; '.join(prov['cpus']) or 'not recorded'}.",
+        "The paper measured the real D4RL files at 1M updates; a rebuilt set is other data (see *data*),",
+        "so beside it only the effect of CABI (Δ) compares, and at these budgets even that is a first look.",
+        "",
+        *_section("Scores: X alone and CABI+X (final evaluation, normalised)", beside_paper.method_comparison(results, sources),
+                  "Mean ± std over seeds; Δ = CABI+X − X; p: exact two-sided permutation test of the "
+                  "difference of means (5 against 5 seeds: the smallest possible p is 0.008)."),
+        *curves_line,
+        *_section("Every method's score table", report.score_table(results)),
+        *_section("Table 8 as the paper defines it (one-step error against the dataset)",
+                  beside_paper.prediction_error_beside_paper(report.prediction_error_table(root)),
+                  "ε = ‖s' − ŝ'‖² + (r − r̂)² of each fitted ensemble on the real transitions: *model* over "
+                  "all of them (the paper's unidirectional column), *admitted* over the 20 % the double "
+                  "check admits (the paper's CABI column); mean over seeds."),
+        *_section("Table 8, our true-simulator analog", report.model_error_table(root),
+                  "Mean ‖s' − f(s, a)‖ of kept imagined samples against the simulator (MuJoCo only)."),
+        *_section("Table 9: double-check deviation of the kept samples per rollout step",
+                  beside_paper.disagreement_beside_paper(report.disagreement_table(root))),
+        *_section("Budgets", _budgets(results)),
+        *_section("Wall time of each stage (median seconds, and the number of groups)", stage_times(root)),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(root: str | Path, out: str | Path, command: str) -> dict[str, str]:
+    """Write the page and its figure; returns their paths."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    curves = report.cell_curves(root)
+    figure = report.plot_learning_curves(curves, out.with_name(f"{out.stem}-curves.png"), by=("base", "method", "k"))
+    text = results_markdown(root, figure.name if figure else None, command)
+    out.write_text(text)
+    written = {"results": str(out)}
+    if figure:
+        written["results_figure"] = str(figure)
+    return written
