@@ -24,16 +24,16 @@ MUJOCO_RANDOM_MEDIUM = [f"{t}-{k}" for t in ("halfcheetah", "hopper", "walker2d"
 MUJOCO_MEDIUM = ["halfcheetah-medium", "hopper-medium", "walker2d-medium"]
 SEEDS = [0, 1, 2, 3, 4]
 # Where the paper reports a clear CABI gain and we have data: door-human is D4RL's own file
-# (IQL, Table 11: 3.3 -> 11.5); the MuJoCo sets are rebuilt (TD3_BC, Table 14: 10.2 -> 15.1,
-# 1.4 -> 6.4, 42.8 -> 45.1).
-STUDY_DATASETS = ["door-human", "halfcheetah-random", "walker2d-random", "halfcheetah-medium"]
+# (IQL, Table 11: 3.3 -> 11.5); the random MuJoCo sets are rebuilt (TD3_BC, Table 14:
+# 10.2 -> 15.1 and 1.4 -> 6.4). Three sets keep the study near 2 hours on 2 cores.
+STUDY_DATASETS = ["door-human", "halfcheetah-random", "walker2d-random"]
 
 #: deployment name → (description, grid parameters); every one validates as GridParams
 GRID_DEPLOYMENTS: dict[str, tuple[str, dict[str, Any]]] = {
     "full-grid": ("All 27 datasets x seeds 0-4 at the paper's settings (Table 7 horizons and eta).",
                   {"datasets": ["paper"], "seeds": SEEDS, "preset": "paper"}),
     "study": ("CABI against its base learner alone, seeds 0-4, at the study preset: door-human with IQL, "
-              "rebuilt halfcheetah-random, walker2d-random and halfcheetah-medium with TD3_BC.",
+              "rebuilt halfcheetah-random and walker2d-random with TD3_BC.",
               {"datasets": STUDY_DATASETS, "seeds": SEEDS, "preset": "study", "methods": ["none", "cabi"],
                "learners": {"door-human": "iql"}, "seed_layout": "stacked", "seed_precision": "bf16"}),
     "smoke": ("Two small datasets at the quick preset: a check that the stack works, in minutes.",

@@ -130,10 +130,9 @@ def test_study_grid_gives_each_dataset_its_learner():
 
     params = GridParams.model_validate(GRID_DEPLOYMENTS["study"][1])
     cells = params.cells()
-    assert len(cells) == 4 * 5 * 2
+    assert len(cells) == 3 * 5 * 2
     bases = {(c.task, c.base) for c in cells}
-    assert bases == {("door-human", "iql"), ("halfcheetah-random", "td3_bc"), ("walker2d-random", "td3_bc"),
-                     ("halfcheetah-medium", "td3_bc")}
+    assert bases == {("door-human", "iql"), ("halfcheetah-random", "td3_bc"), ("walker2d-random", "td3_bc")}
     assert {c.method for c in cells} == {"none", "cabi"} and {c.preset for c in cells} == {"study"}
     with pytest.raises(ValueError):
         GridParams(datasets=["door-human"], learners={"door-human": "sac"})
