@@ -39,6 +39,13 @@ def _arm(results: pd.DataFrame) -> pd.Series:
     return pd.Series(np.where(alone, "base", np.where(cabi, "cabi", "")), index=results.index)
 
 
+def _data_label(task: str, sources: pd.DataFrame | None) -> str:
+    if sources is None or task not in sources.index:
+        return "?"
+    row = sources.loc[task]
+    return f"{row['source']}, {row['transitions']} transitions"
+
+
 def _mean_std(v: np.ndarray) -> str:
     return f"{np.mean(v):.1f} ± {np.std(v, ddof=1) if len(v) > 1 else 0.0:.1f}"
 
@@ -65,27 +72,27 @@ def method_comparison(results: pd.DataFrame, sources: pd.DataFrame | None = None
         if len(alone) == 0 or len(cabi) == 0:
             continue
         paper_base, paper_cabi, paper_diff = _paper_pair(task, base)
-        source = sources.loc[task].to_dict() if sources is not None and task in sources.index else {}
         rows.append({"dataset": task, "learner": base, "seeds": f"{len(alone)} / {len(cabi)}",
                      "ours X": _mean_std(alone), "ours CABI+X": _mean_std(cabi),
                      "ours Δ": f"{cabi.mean() - alone.mean():+.1f}",
                      "p": f"{permutation_p_value(cabi, alone):.3f}" if len(alone) > 1 and len(cabi) > 1 else "—",
                      "paper X": paper_base, "paper CABI+X": paper_cabi, "paper Δ": paper_diff,
-                     "data": f"{source.get('source', '?')}, {source.get('transitions', '?')} transitions"})
+                     "data": _data_label(task, sources)})
     return pd.DataFrame(rows).set_index("dataset") if rows else pd.DataFrame()
 
 
-def k_sweep_beside_paper(sweep: pd.DataFrame) -> pd.DataFrame:
+def k_sweep_beside_paper(sweep: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.DataFrame:
     """Table 6 (ours, 'k=…' columns) with the paper's CABI+TD3_BC value of each k beside it."""
     if sweep.empty:
         return sweep
     out = sweep.copy()
     for k in (0.0, 10.0, 20.0, 50.0, 100.0):
         out[f"paper k={k:g}"] = [f"{paper.K_SWEEP[t][k]:.1f}" if t in paper.K_SWEEP else "" for t in out.index]
+    out["data"] = [_data_label(t, sources) if t != "Total" else "" for t in out.index]
     return out
 
 
-def disagreement_beside_paper(table: pd.DataFrame) -> pd.DataFrame:
+def disagreement_beside_paper(table: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.DataFrame:
     """Table 9 (ours: rows dataset × method, columns f1…, b1…) with the paper's beside each."""
     if table.empty:
         return table
@@ -93,14 +100,16 @@ def disagreement_beside_paper(table: pd.DataFrame) -> pd.DataFrame:
     for column in table.columns:
         out[f"paper {column}"] = [paper.DISAGREEMENT.get((task, method), {}).get(column, np.nan)
                                   for task, method in table.index]
+    out["data"] = [_data_label(task, sources) for task, _ in table.index]
     return out
 
 
-def prediction_error_beside_paper(table: pd.DataFrame) -> pd.DataFrame:
+def prediction_error_beside_paper(table: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.DataFrame:
     """Table 8 as the paper defines it (ours) with the paper's four numbers beside them."""
     if table.empty:
         return table
     out = table.copy()
     for column in ("fwd_model", "bwd_model", "fwd_admitted", "bwd_admitted"):
         out[f"paper {column}"] = [paper.PREDICTION_ERROR.get(task, {}).get(column, np.nan) for task in table.index]
+    out["data"] = [_data_label(task, sources) for task in table.index]
     return out

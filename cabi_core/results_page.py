@@ -99,14 +99,14 @@ def results_markdown(root: str | Path, figure: str | None, command: str) -> str:
         *curves_line,
         *_section("Every method's score table", report.score_table(results)),
         *_section("Table 8 as the paper defines it (one-step error against the dataset)",
-                  beside_paper.prediction_error_beside_paper(report.prediction_error_table(root)),
+                  beside_paper.prediction_error_beside_paper(report.prediction_error_table(root), sources),
                   "ε = ‖s' − ŝ'‖² + (r − r̂)² of each fitted ensemble on the real transitions: *model* over "
                   "all of them (the paper's unidirectional column), *admitted* over the 20 % the double "
                   "check admits (the paper's CABI column); mean over seeds."),
         *_section("Table 8, our true-simulator analog", report.model_error_table(root),
                   "Mean ‖s' − f(s, a)‖ of kept imagined samples against the simulator (MuJoCo only)."),
         *_section("Table 9: double-check deviation of the kept samples per rollout step",
-                  beside_paper.disagreement_beside_paper(report.disagreement_table(root))),
+                  beside_paper.disagreement_beside_paper(report.disagreement_table(root), sources)),
         *_section("Budgets", _budgets(results)),
         *_section("Wall time of each stage (median seconds, and the number of groups)", stage_times(root)),
     ]

@@ -44,10 +44,11 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
     sources.to_csv(out / "data_sources.csv")
     tables = {"scores": report.score_table(results),
               "comparison": beside_paper.method_comparison(results, sources),
-              "k_sweep": beside_paper.k_sweep_beside_paper(report.k_sweep_table(results)),
+              "k_sweep": beside_paper.k_sweep_beside_paper(report.k_sweep_table(results), sources),
               "eta_grid": report.eta_table(results),
-              "disagreement": beside_paper.disagreement_beside_paper(report.disagreement_table(root)),
-              "prediction_error": beside_paper.prediction_error_beside_paper(report.prediction_error_table(root)),
+              "disagreement": beside_paper.disagreement_beside_paper(report.disagreement_table(root), sources),
+              "prediction_error": beside_paper.prediction_error_beside_paper(report.prediction_error_table(root),
+                                                                             sources),
               "model_error": report.model_error_table(root)}
     for name, table in tables.items():
         _write(table, out, name)
