@@ -15,7 +15,7 @@ networks and budgets for a demo or a test in minutes. Every deviation from the p
 
 from __future__ import annotations
 
-from typing import Any, Literal, Mapping
+from typing import Any, Literal, Mapping, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -25,7 +25,7 @@ from cabi_core.imagination import ImaginationConfig, parse_method
 
 Base = Literal["td3_bc", "bcq", "iql"]
 Preset = Literal["paper", "study", "quick"]
-PRESETS: tuple[str, ...] = ("paper", "study", "quick")
+PRESETS: tuple[str, ...] = get_args(Preset)
 METHODS_HELP = "cabi | bomi | forward | reverse | ev<K> (e.g. ev20) | none"
 
 
