@@ -30,8 +30,9 @@ def stage_times(root: str | Path) -> pd.DataFrame:
     frame = pd.DataFrame(rows, columns=["task", "stage", "seconds"])
     if frame.empty:
         return frame
-    table = frame.groupby(["task", "stage"])["seconds"].agg(["median", "count"]).unstack("stage")
-    return table.apply(lambda col: col.map(lambda v: "" if pd.isna(v) else f"{v:.0f}")).rename_axis("dataset")
+    stats = frame.groupby(["task", "stage"])["seconds"].agg(["median", "count"])
+    cells = stats.apply(lambda r: f"{r['median']:.0f} ({int(r['count'])})", axis=1)
+    return cells.unstack("stage").fillna("").rename_axis("dataset")
 
 
 def _budgets(results: pd.DataFrame) -> pd.DataFrame:
