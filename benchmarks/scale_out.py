@@ -35,7 +35,8 @@ def one(workers: int, args: argparse.Namespace) -> dict:
     record = stack.up(state, port=None, workers=0)
     try:
         for i in range(workers):
-            record["pids"][f"worker-{i}"] = stack.start_worker(state, record["api_url"], record["pool"], i, limit=1)
+            stack.record_process(record, f"worker-{i}", stack.start_worker(state, record["api_url"], record["pool"], i,
+                                                                        limit=1))
             stack._write_stack(state, record)
         env = stack.prefect_env(state, record["api_url"])
         cmd = [sys.executable, "-m", "flows.grid", "--mode", "dispatch", "--preset", args.preset,

@@ -284,6 +284,34 @@ def plan(cells: list[CellConfig], *, parallelism: int, dataset_dir: str | None =
             "wall_seconds": makespan(durations, parallelism), "hardware": detect().to_dict()}
 
 
+def cached_unit_seconds(units: list[list[CellConfig]], cache: str | Path, dataset_dir: str | None = None,
+                        precision: str = "fp32", done: set[str] | None = None) -> list[float] | None:
+    """Each unit's estimated seconds (cells in ``done`` count 0) from rates already in ``cache``,
+    or None when a rate is missing: measuring one runs the real stage code for about a minute,
+    too slow for a progress line."""
+    path = Path(cache)
+    try:
+        known: dict[str, dict] = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    keys = [rates_key(unit[0], len(unit), precision) for unit in units]
+    if any(key not in known for key in keys):
+        return None
+    rows_of: dict[str, int] = {}
+    out = []
+    for unit, key in zip(units, keys):
+        rates = Rates(**known[key])
+        seconds = 0.0
+        for cfg in unit:
+            if cell_id(cfg) in (done or set()):
+                continue
+            if cfg.task not in rows_of:
+                rows_of[cfg.task] = dataset_rows(cfg.task, dataset_dir)[0]
+            seconds += sum(stage_seconds(cfg, rows_of[cfg.task], rates, stacked=len(unit) > 1).values())
+        out.append(seconds)
+    return out
+
+
 def hours(seconds: float) -> str:
     if seconds < 90:
         return f"{seconds:.0f} s"

@@ -48,6 +48,8 @@ def riskworld_figure(panels: Mapping[str, Transitions], path: str | Path, max_po
         )
         ax.scatter(states[idx, 0], states[idx, 1], s=2, c=colours, alpha=0.5, linewidths=0)
         _draw_regions(ax)
+        if direction is not None and name != "dataset" and len(np.unique(np.asarray(direction)[idx])) > 1:
+            _direction_legend(ax)
         ax.set_title(PANEL_TITLES.get(name, name), fontsize=9)
         ax.set_xlim(-2.0, 2.0)
         ax.set_ylim(-2.0, 2.0)
@@ -58,6 +60,15 @@ def riskworld_figure(panels: Mapping[str, Transitions], path: str | Path, max_po
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return path
+
+
+def _direction_legend(ax) -> None:
+    """Which colour is which direction, on panels that hold both (BOMI, CABI)."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], marker="o", ls="", color=colour, markersize=4, label=label)
+               for colour, label in (("tab:blue", "forward"), ("tab:orange", "backward"))]
+    ax.legend(handles=handles, loc="lower right", fontsize=7, framealpha=0.8, handletextpad=0.2)
 
 
 def _draw_regions(ax) -> None:

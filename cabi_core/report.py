@@ -287,8 +287,10 @@ def cell_curves(root: str | Path) -> pd.DataFrame:
             s = attrs["summary"]
             steps, scores = np.asarray(train["eval_step"][...]), np.asarray(train["eval_score"][...])
             rows += [{"task": s["task"], "seed": s["seed"], "base": s["base"], "method": s["method"], "k": s.get("k"),
-                      "eta": s.get("eta"), "step": int(a), "score": float(b)} for a, b in zip(steps, scores)]
-    return pd.DataFrame(rows, columns=["task", "seed", "base", "method", "k", "eta", "step", "score"])
+                      "eta": s.get("eta"), "preset": s.get("preset"), "cell_id": s.get("cell_id", name),
+                      "step": int(a), "score": float(b)} for a, b in zip(steps, scores)]
+    return pd.DataFrame(rows, columns=["task", "seed", "base", "method", "k", "eta", "preset", "cell_id", "step",
+                                       "score"])
 
 
 def plot_learning_curves(curves: pd.DataFrame, out: str | Path, by: tuple[str, ...] = ("base",)) -> Path | None:
@@ -309,7 +311,7 @@ def plot_learning_curves(curves: pd.DataFrame, out: str | Path, by: tuple[str, .
         part = curves[curves["task"] == task]
         for key, line in part.groupby(list(by), dropna=False):
             key = key if isinstance(key, tuple) else (key,)
-            label = "/".join(_fmt(v) if not isinstance(v, float) else f"k={v:g}" for v in key if not pd.isna(v))
+            label = "/".join(_curve_label(column, v) for column, v in zip(by, key) if not pd.isna(v))
             mean = line.groupby("step")["score"].agg(["mean", "std"]).fillna(0.0)
             ax.plot(mean.index, mean["mean"], label=f"{label} (n={line['seed'].nunique()})")
             ax.fill_between(mean.index, mean["mean"] - mean["std"], mean["mean"] + mean["std"], alpha=0.2)
@@ -324,6 +326,16 @@ def plot_learning_curves(curves: pd.DataFrame, out: str | Path, by: tuple[str, .
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+CURVE_NAMES = {"k": "k", "eta": "η"}
+
+
+def _curve_label(column: str, value: Any) -> str:
+    """A line's name part: numbers say which setting they are (k=20, η=0.5), names stand alone."""
+    if column in CURVE_NAMES and not isinstance(value, str):
+        return f"{CURVE_NAMES[column]}={float(value):g}"
+    return _fmt(value)
 
 
 def markdown(table: pd.DataFrame) -> str:

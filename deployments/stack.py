@@ -7,10 +7,14 @@ the deployments, the zombie-run automation, and a worker.
     python -m deployments.stack restart server|worker-N   # after a crash
 
 ``up`` on a machine with nothing running starts everything and prints the dashboard URL and the
-``PREFECT_API_URL`` to export; ``down`` stops every process it started, by the process ids
-recorded in ``<state-dir>/stack.json``. The server's database and home live in the state folder,
-so the dashboard keeps its history across restarts. Workers run flow runs with heartbeats every
-30 s, which is what lets the automation mark a killed run Crashed.
+``PREFECT_API_URL`` to export; a port that something else listens on is refused before anything
+starts, naming who holds it. ``down`` stops every process it started, by the process ids recorded
+in ``<state-dir>/stack.json``, and only those whose command line and start time still match the
+record (a pid the system has since given to another process is never signalled). The server's
+database and home live in the state folder, so the dashboard keeps its history across restarts.
+Workers run flow runs with heartbeats every 30 s, which is what lets the automation mark a killed
+run Crashed. The workers inherit this shell's environment, ``CABI_DATASET_DIR`` included: set it
+before ``up``.
 """
 
 from __future__ import annotations
@@ -91,28 +95,56 @@ def start_worker(state: Path, api_url: str, pool: str, index: int, extra_env: di
                    "--limit", str(limit or worker_limit())], env, state / "logs" / f"worker-{index}.log")
 
 
+class StackError(RuntimeError):
+    """A stack that cannot start as asked (port taken, already running): one line for the user."""
+
+
 def up(state: Path = DEFAULT_STATE, port: int | None = 4200, workers: int = 1, pool: str = POOL,
        worker_env: dict[str, str] | None = None) -> dict[str, Any]:
     """Start server, pool, deployments, automation and workers; returns the recorded stack."""
     state = state.resolve()
-    if (state / "stack.json").exists() and any(pid_alive(p) for p in read_stack(state).get("pids", {}).values()):
-        raise RuntimeError(f"a stack is already running from {state} (stop it with: python -m deployments.stack down)")
+    previous = read_stack(state)
+    running = [name for name in previous.get("pids", {}) if owned(state, previous, name)]
+    if running:
+        raise StackError(f"a stack is already running from {state} ({', '.join(running)}; "
+                         "stop it with: python -m deployments.stack down)")
     port = port or free_port()
+    holder = port_holder(port)
+    if holder is not None:
+        raise StackError(f"port {port} is already in use by {holder}: stop it, or pick another port with --port")
     api_url = f"http://127.0.0.1:{port}/api"
-    server = start_server(state, port)
     record: dict[str, Any] = {"api_url": api_url, "ui_url": f"http://127.0.0.1:{port}", "pool": pool,
-                              "port": port, "pids": {"server": server}, "started_at": time.time()}
+                              "port": port, "pids": {}, "processes": {}, "started_at": time.time()}
+    record_process(record, "server", start_server(state, port))
     _write_stack(state, record)
     try:
-        wait_healthy(api_url, pid=server)
+        wait_healthy(api_url, pid=record["pids"]["server"])
+        _check_listener(port, record["pids"]["server"])
         _setup_in_subprocess(state, api_url, pool)
         for i in range(workers):
-            record["pids"][f"worker-{i}"] = start_worker(state, api_url, pool, i, worker_env)
+            record_process(record, f"worker-{i}", start_worker(state, api_url, pool, i, worker_env))
             _write_stack(state, record)
     except BaseException:
         down(state)
         raise
     return record
+
+
+def _check_listener(port: int, server: int) -> None:
+    """The server answering on ``port`` must be ours: a server that lost the race for the port
+    exits, and another one's health answer must not pass for it."""
+    ours = {server, *descendants(server)}
+    listeners = listening_pids(port)
+    if listeners and not listeners & ours:
+        raise StackError(f"port {port} is held by {describe(min(listeners))}, not by this stack's server")
+
+
+def record_process(record: dict[str, Any], name: str, pid: int) -> None:
+    """Put ``pid`` in the record with what identifies it later: command line and start time."""
+    record.setdefault("pids", {})[name] = pid
+    identity = process_identity(pid)
+    if identity is not None:
+        record.setdefault("processes", {})[name] = identity
 
 
 def start_server(state: Path, port: int) -> int:
@@ -128,12 +160,18 @@ def restart(state: Path, name: str, worker_env: dict[str, str] | None = None) ->
     """Start the recorded ``server`` or ``worker-<i>`` again (after a crash); returns its pid."""
     state = state.resolve()
     record = read_stack(state)
+    if name in record.get("pids", {}) and owned(state, record, name):
+        raise StackError(f"{name} is still running (pid {record['pids'][name]})")
     if name == "server":
+        holder = port_holder(int(record["port"]))
+        if holder is not None:
+            raise StackError(f"port {record['port']} is already in use by {holder}")
         pid = start_server(state, int(record["port"]))
         wait_healthy(record["api_url"], pid=pid)
+        _check_listener(int(record["port"]), pid)
     else:
         pid = start_worker(state, record["api_url"], record["pool"], int(name.split("-")[1]), worker_env)
-    record["pids"][name] = pid
+    record_process(record, name, pid)
     _write_stack(state, record)
     return pid
 
@@ -214,22 +252,135 @@ def stop_pid(pid: int, timeout: float = 20.0) -> None:
 
 
 def down(state: Path = DEFAULT_STATE) -> list[int]:
-    """Stop every recorded process, workers first; returns the pids stopped."""
+    """Stop every recorded process that is still the one recorded, workers first; returns the
+    pids stopped. A recorded pid now held by another process is left alone."""
     state = state.resolve()
     record = read_stack(state)
     pids = record.get("pids", {})
-    order = sorted(pids, key=lambda name: name == "server")  # the server last
+    order = [n for n in sorted(pids, key=lambda name: name == "server") if owned(state, record, n)]  # server last
     for name in order:
         stop_pid(int(pids[name]))
     if record:
-        record["pids"], record["stopped_at"] = {}, time.time()
+        record["pids"], record["processes"], record["stopped_at"] = {}, {}, time.time()
         _write_stack(state, record)
     return [int(pids[n]) for n in order]
 
 
 def status(state: Path = DEFAULT_STATE) -> dict[str, Any]:
-    record = read_stack(state.resolve())
-    return {**record, "alive": {name: pid_alive(int(pid)) for name, pid in record.get("pids", {}).items()}}
+    """The record, ``alive``: whether each recorded process still runs as recorded, and
+    ``not_ours``: recorded pids that the system has given to another process since."""
+    state = state.resolve()
+    record = read_stack(state)
+    alive = {name: owned(state, record, name) for name in record.get("pids", {})}
+    reused = [name for name, ok in alive.items() if not ok and pid_alive(int(record["pids"][name]))]
+    return {**record, "alive": alive, "not_ours": reused}
+
+
+# ---- which process is which (Linux /proc) -------------------------------------------------------
+
+
+def _boot_id() -> str:
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
+
+
+def process_identity(pid: int) -> dict[str, Any] | None:
+    """A live process's pid, command line and start time (clock ticks after boot, with the boot
+    id): together they name one process, whereas a pid is reused once its process is gone."""
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+        for _ in range(100):  # a process still inside exec (just spawned) shows an empty one for a moment
+            if cmdline:
+                break
+            time.sleep(0.01)
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    if fields[0] == "Z":
+        return None
+    return {"pid": pid, "cmdline": [part.decode(errors="replace") for part in cmdline.split(b"\0") if part],
+            "start_ticks": int(fields[19]), "boot_id": _boot_id()}  # stat field 22 is starttime
+
+
+def owned(state: Path, record: dict[str, Any], name: str) -> bool:
+    """Whether ``record``'s process ``name`` still runs as the one this stack started."""
+    pid = record.get("pids", {}).get(name)
+    now = process_identity(int(pid)) if pid is not None else None
+    if now is None:
+        return False
+    known = record.get("processes", {}).get(name)
+    if known is not None:
+        return all(known.get(k) == now[k] for k in ("cmdline", "start_ticks", "boot_id"))
+    return _started_by(state, record, name, now)
+
+
+def _started_by(state: Path, record: dict[str, Any], name: str, now: dict[str, Any]) -> bool:
+    """For records written before identities were kept: the command this stack runs for ``name``
+    and this state folder's PREFECT_HOME in the process's environment."""
+    cmd = " ".join(now["cmdline"])
+    if name == "server":
+        role = "prefect server start" in cmd and f"--port {record.get('port')}" in cmd
+    else:
+        role = "prefect worker start" in cmd and f"--name cabi-{name}" in cmd
+    try:
+        environ = Path(f"/proc/{now['pid']}/environ").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return role and f"PREFECT_HOME={state / 'prefect-home'}".encode() in environ
+
+
+def _listening_inodes(port: int) -> set[str]:
+    """Socket inodes listening on TCP ``port`` (any address, IPv4 or IPv6)."""
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            if int(fields[1].rsplit(":", 1)[1], 16) == port and fields[3] == "0A":  # 0A: LISTEN
+                inodes.add(fields[9])
+    return inodes
+
+
+def listening_pids(port: int) -> set[int]:
+    """The processes (of this user; others' are unreadable) with a socket listening on ``port``."""
+    wanted = {f"socket:[{inode}]" for inode in _listening_inodes(port)}
+    found: set[int] = set()
+    if not wanted:
+        return found
+    for fd_dir in Path("/proc").glob("[0-9]*/fd"):
+        try:
+            if any(os.readlink(fd) in wanted for fd in fd_dir.iterdir()):
+                found.add(int(fd_dir.parent.name))
+        except OSError:  # gone, or another user's
+            continue
+    return found
+
+
+def describe(pid: int) -> str:
+    identity = process_identity(pid)
+    cmd = " ".join(identity["cmdline"]) if identity else "?"
+    return f"pid {pid} ({cmd[:160]})"
+
+
+def port_holder(port: int) -> str | None:
+    """None when a server could bind 127.0.0.1:``port``; else who holds it, as far as /proc says."""
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds: TIME_WAIT is no holder
+        try:
+            probe.bind(("127.0.0.1", port))
+            return None
+        except OSError:
+            pass
+    pids = listening_pids(port)
+    if pids:
+        return ", ".join(describe(pid) for pid in sorted(pids))
+    return "a process this user cannot see (another user's, or another network namespace)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -241,11 +392,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--pool", default=POOL)
     a = p.parse_args(argv)
+    try:
+        return _command(p, a)
+    except StackError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
+def dataset_dir_note() -> str:
+    """What the workers will use for data: they inherit this environment when ``up`` starts them."""
+    where = os.environ.get("CABI_DATASET_DIR")
+    if where:
+        return f"datasets: CABI_DATASET_DIR={where} (the workers inherit it)"
+    return ("note: CABI_DATASET_DIR is not set, so the workers find D4RL files only through $D4RL_DATASET_DIR, "
+            "~/.d4rl/datasets, Minari or a download (cabi/smoke's door-human needs it); set it before `up`")
+
+
+def _command(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     if a.command == "up":
         record = up(a.state_dir, a.port or None, a.workers, a.pool)
-        print(f"dashboard: {record['ui_url']}\nexport PREFECT_API_URL={record['api_url']}")
+        print(f"dashboard: {record['ui_url']}\nexport PREFECT_API_URL={record['api_url']}\n{dataset_dir_note()}")
     elif a.command == "down":
+        reused = status(a.state_dir)["not_ours"]
         print(f"stopped: {down(a.state_dir)}")
+        if reused:
+            print(f"left alone (their pids now belong to other processes): {', '.join(reused)}")
     elif a.command == "restart":
         if not a.name:
             p.error("restart needs what to restart: server or worker-N")

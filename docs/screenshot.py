@@ -35,7 +35,7 @@ def screenshot(ui: str, run_id: str, out: str, table_out: str | None = None, wid
                 break
         driver.save_screenshot(out)
         if table_out:  # the score table artifact itself
-            for element in driver.find_elements(By.XPATH, "//*[normalize-space(text())='grid-scores']"):
+            for element in driver.find_elements(By.XPATH, "//*[starts-with(normalize-space(text()),'grid-scores-')]"):
                 driver.execute_script("arguments[0].click();", element)
                 time.sleep(4)
                 break

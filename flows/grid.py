@@ -11,9 +11,13 @@ Two ways to run the cells:
   the pool — on any machine that shares the artefact root — takes cells from the same grid.
 
 Either way a cell's stages are cached in the store, so rerunning a grid (after a crash, on more
-machines, with more seeds) computes only what is missing. The run ends with the score table
-(mean ± std over seeds, per dataset, totals: the shape of the paper's Tables 11–14) as a table
-artifact ``grid-scores`` and a Markdown artifact, and it fails if any cell failed.
+machines, with more seeds) computes only what is missing. The log says each cell's score as it
+finishes, with cells done / total and an ETA (also in the ``grid-progress-<grid>`` artifact), and
+ends with the score table (mean ± std over seeds, per dataset, totals: the shape of the paper's
+Tables 11–14), which is also the table artifact ``grid-scores-<grid>``. ``<grid>`` names the grid:
+its deployment and a digest of its cells and root, so grids never overwrite each other's
+artifacts or figures (``<root>/figures/<grid>/``). A grid with a failed cell fails, and publishes
+its partial results on its own run only, so the last complete table of the same grid stays.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import argparse
 import contextvars
 import itertools
 import json
+import logging
 import os
 import sys
 import time
@@ -29,19 +34,51 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import pandas as pd
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_progress_artifact, create_table_artifact, update_progress_artifact
+from prefect.states import State
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from cabi_core import report
 from cabi_core.config import PRESETS, Base, CellConfig, CellRequest, Preset
+from cabi_core.datasets.registry import canonical_name, valid_names
 from flows.transient import is_transient_state, with_retries
-from tasks.reporting import run_logger
+from tasks.reporting import artifact_key, run_logger
 
-DATASET_GROUPS = {"paper", "mujoco", "adroit"}
+DATASET_GROUPS = ("paper", "mujoco", "adroit")
+DATASET_CHOICES: tuple[str, ...] = (*DATASET_GROUPS, *valid_names())
+
+# The flow's parameter types: Prefect publishes them as the deployment's parameter schema (enum,
+# minimum, maximum, pattern), so the server refuses a bad value when a run is created instead of
+# a worker failing it later.
+DatasetName = Literal[DATASET_CHOICES]  # type: ignore[valid-type]
+Seed = Annotated[int, Field(ge=0)]
+KeepPercent = Annotated[float, Field(ge=0, le=100)]
+RealRatio = Annotated[float, Field(gt=0, le=1)]
+Method = Annotated[str, Field(pattern=r"^(none|forward|reverse|bomi|cabi|ev(\d+(\.\d+)?)?)$")]
+Horizon = Annotated[int, Field(ge=1)]
+Slots = Annotated[int, Field(ge=1)]
+Retries = Annotated[int, Field(ge=0)]
+PollSeconds = Annotated[float, Field(gt=0, le=600)]
+StuckSeconds = Annotated[float, Field(gt=0)]
+
+
+class GridError(Exception):
+    """A grid that cannot run as asked or whose cells failed: one line for the user, no traceback."""
+
+
+def known_dataset(name: Any) -> Any:
+    """A dataset name or group in its canonical spelling; an unknown one is refused by name."""
+    if not isinstance(name, str):
+        return name
+    key = canonical_name(name)
+    if key not in DATASET_CHOICES:
+        raise ValueError(f"unknown dataset {name!r}; groups: {', '.join(DATASET_GROUPS)}; "
+                         f"names: {', '.join(DATASET_CHOICES[len(DATASET_GROUPS):])}")
+    return key
 
 
 def expand_datasets(names: list[str]) -> list[str]:
@@ -63,36 +100,44 @@ class GridParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    datasets: list[str] = Field(["paper"], min_length=1, description="names or groups: paper, mujoco, adroit")
-    seeds: list[int] = Field([0, 1, 2, 3, 4], min_length=1)
+    datasets: list[DatasetName] = Field(["paper"], min_length=1, description="names or groups: paper, mujoco, adroit")
+    seeds: list[Seed] = Field([0, 1, 2, 3, 4], min_length=1)
     base: Base | None = Field(None, description="None: the paper's per-domain learner")
-    learners: dict[str, Base] = Field(default_factory=dict,
-                                      description="per-dataset base learner, over base (e.g. door-human: iql)")
-    methods: list[str] = Field(["cabi"], min_length=1)
+    learners: dict[DatasetName, Base] = Field(default_factory=dict,
+                                              description="per-dataset base learner, over base (e.g. door-human: iql)")
+    methods: list[Method] = Field(["cabi"], min_length=1)
     preset: Preset = "paper"
-    k: list[float] | None = Field(None, description="k values to sweep (None: the method's default)")
-    eta: list[float] | None = Field(None, description="η values to sweep (None: Table 7)")
-    horizon: int | None = Field(None, ge=1)
+    k: list[KeepPercent] | None = Field(None, description="k values to sweep (None: the method's default)")
+    eta: list[RealRatio] | None = Field(None, description="η values to sweep (None: Table 7)")
+    horizon: Horizon | None = None
     overrides: dict[str, Any] = Field(default_factory=dict)
     root: str | None = Field(None, description="artefact root (None: $CABI_ROOT or the user data dir)")
     dataset_dir: str | None = None
-    parallelism: int | None = Field(None, ge=1, description="cells at a time (inline default: cores)")
+    parallelism: Slots | None = Field(None, description="cells at a time (inline default: cores)")
     mode: Literal["inline", "dispatch"] = "inline"
     cell_deployment: str = "cabi-cell/cell"
-    cell_retries: int = Field(2, ge=0, description="new runs for a cell whose run Crashed or was failed by the API")
-    poll_seconds: float = Field(10.0, gt=0, le=600, description="dispatch: how often the cells' runs are read")
-    stuck_seconds: float = Field(600.0, gt=0, description="dispatch: a run Pending this long (its worker died "
-                                 "while submitting it) is given up and created again")
+    cell_retries: Retries = Field(2, description="new runs for a cell whose run Crashed or was failed by the API")
+    poll_seconds: PollSeconds = Field(10.0, description="dispatch: how often the cells' runs are read")
+    stuck_seconds: StuckSeconds = Field(600.0, description="dispatch: a run Pending this long (its worker died "
+                                        "while submitting it) is given up and created again")
     seed_layout: Literal["single", "stacked"] = Field(
         "single", description="stacked: the seeds of one dataset and method train together (TD3_BC, IQL)")
     seed_precision: Literal["fp32", "bf16"] = Field("fp32", description="the stacked learners' precision")
     seeds_deployment: str = "cabi-seeds/seeds"
 
+    @field_validator("datasets", mode="before")
+    @classmethod
+    def _dataset_names(cls, names: Any) -> Any:
+        return [known_dataset(n) for n in names] if isinstance(names, list) else names
+
+    @field_validator("learners", mode="before")
+    @classmethod
+    def _learner_datasets(cls, learners: Any) -> Any:
+        return {known_dataset(n): b for n, b in learners.items()} if isinstance(learners, dict) else learners
+
     @field_validator("seeds")
     @classmethod
-    def _non_negative(cls, seeds: list[int]) -> list[int]:
-        if any(s < 0 for s in seeds):
-            raise ValueError("seeds must be >= 0")
+    def _distinct(cls, seeds: list[int]) -> list[int]:
         return list(dict.fromkeys(seeds))
 
     @model_validator(mode="after")
@@ -149,98 +194,264 @@ def _grid_run_name() -> str:
 
 @flow(name="cabi", flow_run_name=_grid_run_name, log_prints=True, validate_parameters=True)
 def grid_flow(
-    datasets: list[str] = ["paper"],  # noqa: B006 (Prefect parameters; never mutated)
-    seeds: list[int] = [0, 1, 2, 3, 4],  # noqa: B006
+    datasets: list[DatasetName] = ["paper"],  # noqa: B006 (Prefect parameters; never mutated)
+    seeds: list[Seed] = [0, 1, 2, 3, 4],  # noqa: B006
     base: Base | None = None,
-    learners: dict[str, Base] | None = None,
-    methods: list[str] = ["cabi"],  # noqa: B006
+    learners: dict[DatasetName, Base] | None = None,
+    methods: list[Method] = ["cabi"],  # noqa: B006
     preset: Preset = "paper",
-    k: list[float] | None = None,
-    eta: list[float] | None = None,
-    horizon: int | None = None,
+    k: list[KeepPercent] | None = None,
+    eta: list[RealRatio] | None = None,
+    horizon: Horizon | None = None,
     overrides: dict[str, Any] | None = None,
     root: str | None = None,
     dataset_dir: str | None = None,
-    parallelism: int | None = None,
+    parallelism: Slots | None = None,
     mode: Literal["inline", "dispatch"] = "inline",
     cell_deployment: str = "cabi-cell/cell",
-    cell_retries: int = 2,
-    poll_seconds: float = 10.0,
-    stuck_seconds: float = 600.0,
+    cell_retries: Retries = 2,
+    poll_seconds: PollSeconds = 10.0,
+    stuck_seconds: StuckSeconds = 600.0,
     seed_layout: Literal["single", "stacked"] = "single",
     seed_precision: Literal["fp32", "bf16"] = "fp32",
     seeds_deployment: str = "cabi-seeds/seeds",
-) -> dict[str, Any]:
+) -> dict[str, Any] | State:
     """The grid. Each argument is a top-level flow parameter (so ``prefect deployment run
     cabi/smoke --param seeds='[0, 1]'`` changes only the seeds); together they are validated as
-    one :class:`GridParams` before any cell starts."""
-    params = GridParams(datasets=datasets, seeds=seeds, base=base, learners=learners or {}, methods=methods,
-                        preset=preset, k=k,
-                        eta=eta, horizon=horizon, overrides=overrides or {}, root=root,
-                        dataset_dir=dataset_dir, parallelism=parallelism, mode=mode,
-                        cell_deployment=cell_deployment, cell_retries=cell_retries, poll_seconds=poll_seconds,
-                        stuck_seconds=stuck_seconds, seed_layout=seed_layout, seed_precision=seed_precision, seeds_deployment=seeds_deployment)
-    return run_grid(params)
+    one :class:`GridParams` before any cell starts. A user error (settings that do not resolve,
+    failed cells) ends the run Failed with one line saying what, not a traceback."""
+    try:
+        params = GridParams(datasets=datasets, seeds=seeds, base=base, learners=learners or {}, methods=methods,
+                            preset=preset, k=k, eta=eta, horizon=horizon, overrides=overrides or {}, root=root,
+                            dataset_dir=dataset_dir, parallelism=parallelism, mode=mode,
+                            cell_deployment=cell_deployment, cell_retries=cell_retries, poll_seconds=poll_seconds,
+                            stuck_seconds=stuck_seconds, seed_layout=seed_layout, seed_precision=seed_precision,
+                            seeds_deployment=seeds_deployment)
+        return run_grid(params)
+    except ValidationError as err:
+        return _user_error(f"grid parameters: {one_line(err)}")
+    except GridError as err:
+        return _user_error(str(err))
+
+
+def one_line(err: ValidationError) -> str:
+    """Pydantic's errors as 'where: what; …' on one line."""
+    parts = []
+    for e in err.errors():
+        what = e["msg"].removeprefix("Value error, ")
+        parts.append(f"{'.'.join(str(p) for p in e['loc'])}: {what}" if e["loc"] else what)
+    return "; ".join(parts)
+
+
+_USER_ERRORS: set[str] = set()  # the messages this process failed grid runs with
+
+
+class _UserErrorTraceback(logging.Filter):
+    """Drops the engine's traceback for a grid run failed by :func:`_user_error`. Run by a worker,
+    Prefect's engine re-raises a run's Failed state as ``FailedRun`` and logs it with a traceback
+    into Prefect's own code, which says nothing beyond the message already logged on one line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        from prefect.exceptions import FailedRun
+
+        error = record.exc_info[1] if record.exc_info else None
+        return not (isinstance(error, FailedRun) and str(error) in _USER_ERRORS)
+
+
+logging.getLogger("prefect.flow_runs").addFilter(_UserErrorTraceback())
+
+
+def _user_error(message: str) -> State:
+    from prefect.states import Failed
+
+    _USER_ERRORS.add(message)
+    run_logger().error(message)
+    return Failed(message=message)
 
 
 def run_grid(params: GridParams) -> dict[str, Any]:
     from flows.single import check_root, default_root
 
-    root = check_root(params.root or default_root())
-    cells = params.cells()
+    try:
+        root = check_root(params.root or default_root())
+    except ValueError as err:
+        raise GridError(str(err)) from None
+    cells, units = params.cells(), params.units()
     log = run_logger()
     parallelism = params.parallelism or (len(cells) if params.mode == "dispatch" else (os.cpu_count() or 1))
-    log.info("%d cells (%s mode, %d at a time) under %s", len(cells), params.mode, parallelism, root)
-    progress = create_progress_artifact(0.0, key="grid-progress", description=f"{len(cells)} cells")
-    outcome = Outcome()
-
-    def finished() -> None:
-        update_progress_artifact(progress, 100.0 * (len(outcome.summaries) + len(outcome.failures)) / len(cells))
-
-    units = params.units()
+    name = grid_name(cells, root)
+    log.info("grid %s: %d cells (%s mode, %d at a time) under %s", name, len(cells), params.mode, parallelism, root)
     if len(units) < len(cells):
         log.info("%d cells in %d flows (seeds stacked, %s)", len(cells), len(units), params.seed_precision)
+    outcome = Outcome(progress=GridProgress.start(units, root, params, parallelism, name))
     if params.mode == "dispatch":
-        _dispatch_all(units, root, params, outcome, finished)
+        _dispatch_all(units, root, params, outcome)
     else:
-        _inline_all(units, root, params, min(parallelism, len(units)), outcome, finished)
-    table = publish_scores(outcome.summaries, outcome.failures)
-    publish_figures(root, outcome.summaries)
+        _inline_all(units, root, params, min(parallelism, len(units)), outcome)
+    publication = Publication(name, total=len(cells), failed=len(outcome.failures))
+    table = publish_scores(outcome.summaries, outcome.failures, publication)
+    publish_figures(root, outcome.summaries, publication)
     if outcome.retried:
         log.info("%d cell runs were retried after an orchestration fault", outcome.retried)
     if outcome.failures:
-        raise RuntimeError(f"{len(outcome.failures)} of {len(cells)} cells failed: "
-                           + "; ".join(f"{f['cell']}: {f['error']}" for f in outcome.failures[:5]))
+        raise GridError(f"{len(outcome.failures)} of {len(cells)} cells failed: "
+                        + "; ".join(f"{f['cell']}: {f['error']}" for f in outcome.failures[:5]))
     return {"cells": len(cells), "root": root, "scores": outcome.summaries, "table": table,
-            "retried": outcome.retried}
+            "retried": outcome.retried, "grid": name}
+
+
+def grid_name(cells: list[CellConfig], root: str) -> str:
+    """The grid's identity in artifact keys and figure folders: its deployment's name (when run
+    from one) and a digest of its cells and root, so the same grid run again keeps its names."""
+    from prefect.runtime import deployment
+
+    from cabi_core.plan import cell_id, digest
+
+    tag = digest({"cells": sorted(cell_id(c) for c in cells), "root": root}, length=8)
+    return artifact_key(*([deployment.name] if deployment.name else []), tag)
+
+
+class GridProgress:
+    """Cells done / total and an ETA, in the grid's log and its progress artifact. The ETA comes
+    from the ``--plan`` rates when every one is already measured (cached under the root), else
+    from the wall time per cell finished so far (cells already in the store not counted)."""
+
+    def __init__(self, units: list[list[CellConfig]], parallelism: int, key: str | None,
+                 planned: list[float] | None, already: set[str]) -> None:
+        """``key``: the progress artifact's (None: no artifact); ``planned``: each unit's estimated
+        seconds (None: none cached); ``already``: ids of cells committed before the grid began."""
+        from cabi_core.plan import cell_id
+
+        self.units = [[cell_id(c) for c in unit] for unit in units]
+        self.total = sum(len(u) for u in units)
+        self.parallelism, self.planned, self.already = parallelism, planned, already
+        self.finished: set[str] = set()
+        self.failed = 0
+        self.t0 = time.monotonic()
+        self.artifact = None
+        if key is not None:
+            self.artifact = _safe(lambda: create_progress_artifact(0.0, key=key, description=self.describe()))
+
+    @classmethod
+    def start(cls, units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int,
+              name: str) -> "GridProgress":
+        from cabi_core.estimate import cached_unit_seconds
+
+        already = _already_done([c for u in units for c in u], root)
+        planned = None
+        if "://" not in root:
+            planned = _safe(lambda: cached_unit_seconds(units, Path(root) / "estimates" / "rates.json",
+                                                        params.dataset_dir, params.seed_precision, done=already))
+        return cls(units, parallelism, artifact_key("grid-progress", name), planned, already)
+
+    def record(self, ids: list[str], failed: bool = False) -> None:
+        self.finished.update(ids)
+        self.failed += len(ids) if failed else 0
+        if self.artifact is not None:
+            _safe(lambda: update_progress_artifact(self.artifact, 100.0 * len(self.finished) / max(self.total, 1),
+                                                   description=self.describe()))
+
+    def describe(self) -> str:
+        failed = f", {self.failed} failed" if self.failed else ""
+        return f"{len(self.finished)} / {self.total} cells done{failed}, ETA {self.eta()}"
+
+    def eta(self) -> str:
+        from cabi_core.estimate import hours, makespan
+
+        left = [i for i, unit in enumerate(self.units) if not set(unit) <= self.finished]
+        if not left:
+            return "0 s"
+        if self.planned is not None:
+            return f"{hours(makespan([self.planned[i] for i in left], self.parallelism))} (--plan rates)"
+        fresh = len(self.finished - self.already)
+        if not fresh:
+            return "after the first cell"
+        todo = sum(len(set(self.units[i]) - self.finished - self.already) for i in left)
+        return hours((time.monotonic() - self.t0) / fresh * todo)
+
+
+def _safe(call: Callable[[], Any]) -> Any:
+    """Progress is a convenience: an artifact call or an estimate that fails must not fail the grid."""
+    try:
+        return call()
+    except Exception as err:
+        run_logger().warning("grid progress: %s: %s", type(err).__name__, err)
+        return None
+
+
+def _already_done(cells: list[CellConfig], root: str) -> set[str]:
+    """Ids of the cells whose result is already committed (reading only these cells' stores)."""
+    from cabi_core import store
+    from cabi_core.plan import cell_id, cell_store
+
+    done: set[str] = set()
+    if "://" in root:
+        return done
+    by_store: dict[str, list[str]] = {}
+    for cell in cells:
+        by_store.setdefault(cell_store(root, cell.task, cell.seed), []).append(cell_id(cell))
+    for path, ids in by_store.items():
+        if not Path(path).is_dir():
+            continue
+        try:
+            group = store.open_root(path, mode="r")
+            done.update(i for i in ids if f"results/{i}" in group and group[f"results/{i}"].attrs.get("complete"))
+        except Exception as err:  # a damaged store is the cell's business; here it only counts as not done
+            run_logger().warning("grid progress: %s unreadable (%s)", path, err)
+    return done
 
 
 @dataclass
 class Outcome:
     """What the grid collected: each cell's summary or failure, and how many cell runs were retried."""
 
+    progress: GridProgress | None = None
     summaries: list[dict[str, Any]] = field(default_factory=list)
     failures: list[dict[str, Any]] = field(default_factory=list)
     retried: int = 0
 
+    def completed(self, summaries: list[dict[str, Any]]) -> None:
+        self.summaries.extend(summaries)
+        if self.progress is not None:
+            self.progress.record([s["cell_id"] for s in summaries])
+        for s in summaries:
+            run_logger().info("cell %s done: score %.1f (mean of the last evaluations %.1f); %s", s["label"],
+                              s["score"], s["last_mean_score"], self._status())
+
     def failed(self, unit: list[CellConfig], error: str) -> None:
+        """Record the unit's cells as failed: one line each (the error's first line) in the log
+        and the table; the rest of the error (what was tried, what to do) once below them."""
+        from cabi_core.plan import cell_id
+
+        headline, _, details = error.strip().partition("\n")
+        if headline.endswith(":") and ". " in headline:  # "… not found. Tried:" introduces the details
+            headline = headline.rsplit(". ", 1)[0] + "."
         for cell in unit:
-            self.failures.append({"cell": cell.label, "error": error})
-            run_logger().error("cell %s failed: %s", cell.label, error)
+            self.failures.append({"cell": cell.label, "cell_id": cell_id(cell), "error": headline})
+        if self.progress is not None:
+            self.progress.record([cell_id(c) for c in unit], failed=True)
+        for cell in unit:
+            run_logger().error("cell %s failed: %s; %s", cell.label, headline, self._status())
+        if details.strip():
+            run_logger().info("%s, in full:\n%s", _unit_label(unit), error.strip())
+
+    def _status(self) -> str:
+        return self.progress.describe() if self.progress is not None else ""
 
 
 def _inline_all(units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int,
-                outcome: Outcome, finished: Callable[[], None]) -> None:
+                outcome: Outcome) -> None:
     """The units as subflows of this run, ``parallelism`` at a time in threads."""
     with ThreadPoolExecutor(max_workers=parallelism) as pool:
         futures = {pool.submit(contextvars.copy_context().run, _inline, unit, root, params, outcome): unit
                    for unit in units}
         for future in as_completed(futures):
             try:
-                outcome.summaries.extend(future.result())
+                summaries = future.result()
             except Exception as err:  # one failed cell must not lose the others' results
                 outcome.failed(futures[future], f"{type(err).__name__}: {err}")
-            finished()
+            else:
+                outcome.completed(summaries)
 
 
 def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outcome) -> list[dict[str, Any]]:
@@ -262,8 +473,7 @@ def _unit_label(unit: list[CellConfig]) -> str:
     return unit[0].label if len(unit) == 1 else f"{unit[0].label} (seeds {[c.seed for c in unit]})"
 
 
-def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, outcome: Outcome,
-                  finished: Callable[[], None]) -> None:
+def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, outcome: Outcome) -> None:
     """One deployment run per unit (a cell, or stacked seeds), all created up front (or
     ``parallelism`` at a time) so every worker on the pool can take one; then one API read per
     ``poll_seconds`` for all of them (not one poller per cell, which is what overloaded a SQLite
@@ -274,6 +484,7 @@ def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, 
     from prefect.runtime import flow_run
 
     from cabi_core.plan import cell_id
+    from flows.single import cell_run_name, seeds_run_name
 
     log = run_logger()
     grid_id = flow_run.get_id() or "local"
@@ -294,11 +505,13 @@ def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, 
             adopted += 1
             return
         key = "-".join([grid_id, *(cell_id(c) for c in unit), str(attempt)])
+        run_name = cell_run_name(unit[0]) if len(unit) == 1 else seeds_run_name(unit)
         run = with_retries(lambda: run_deployment(
-            name=name, timeout=0, as_subflow=True,
+            name=name, timeout=0, as_subflow=True, flow_run_name=run_name,
             idempotency_key=key,  # a lost answer cannot create two runs
             parameters=parameters),
             what=f"create the run of {_unit_label(unit)}", log=log)
+        _name_tracking_task(client, run, run_name, log)
         pending[run.id] = (unit, attempt)
 
     queue = list(reversed(units))
@@ -319,7 +532,7 @@ def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, 
                     continue
                 unit, attempt = pending.pop(run.id)
                 if run.state.is_completed():
-                    outcome.summaries.extend(_cell_summary(cell, root) for cell in unit)
+                    outcome.completed([_cell_summary(cell, root) for cell in unit])
                 elif is_transient_state(run.state) and attempt < params.cell_retries:
                     outcome.retried += 1
                     log.warning("%s: run %s ended %s (%s); creating it again", _unit_label(unit), run.name,
@@ -328,9 +541,19 @@ def _dispatch_all(units: list[list[CellConfig]], root: str, params: GridParams, 
                     continue
                 else:
                     outcome.failed(unit, f"flow run {run.name} ended {run.state.name}: {run.state.message or ''}")
-                finished()
     if adopted:
         log.info("%d units were waited on in runs an earlier grid had left queued or running", adopted)
+
+
+def _name_tracking_task(client: Any, run: Any, name: str, log: Any) -> None:
+    """Prefect tracks a dispatched run in the grid by a task run named after the deployment
+    ('cabi-cell/cell-3'); give it the cell's name, as the run itself has."""
+    if getattr(run, "parent_task_run_id", None) is None:
+        return
+    try:
+        client.set_task_run_name(run.parent_task_run_id, name)
+    except Exception as err:  # a name is a convenience: the grid goes on without it
+        log.warning("task run of %s not renamed: %s", name, err)
 
 
 def _stuck_pending(run: Any, stuck_seconds: float) -> bool:
@@ -410,32 +633,77 @@ def _cell_summary(cell: CellConfig, root: str) -> dict[str, Any]:
     return dict(group.attrs["summary"])
 
 
-def publish_scores(summaries: list[dict[str, Any]], failures: list[dict[str, Any]]) -> list[dict[str, str]]:
-    """The grid's score table as a table artifact and a Markdown artifact; returns its rows."""
+@dataclass(frozen=True)
+class Publication:
+    """Where a grid's results go: keyed artifacts and ``<root>/figures/<grid>/`` for a complete
+    grid; a grid with failed cells attaches its partial results to its own run only (no key) and
+    writes its figures beside, so it never replaces the last complete grid's."""
+
+    name: str
+    total: int = 0
+    failed: int = 0
+
+    @property
+    def complete(self) -> bool:
+        return self.failed == 0
+
+    def key(self, kind: str) -> str | None:
+        return artifact_key(kind, self.name) if self.complete else None
+
+    def figures(self, root: str) -> Path:
+        return Path(root) / "figures" / (self.name if self.complete else f"{self.name}-incomplete")
+
+    def describe(self, what: str) -> str:
+        if self.complete:
+            return what
+        return (f"{what}; INCOMPLETE: {self.failed} of {self.total} cells failed (artifact "
+                f"{artifact_key('grid-scores', self.name)} keeps the last complete table)")
+
+
+def publish_scores(summaries: list[dict[str, Any]], failures: list[dict[str, Any]],
+                   publication: Publication) -> list[dict[str, str]]:
+    """The grid's score table as a table artifact and a Markdown artifact, and in the log;
+    returns its rows."""
     results = pd.DataFrame(summaries)
     table = report.score_table(results) if not results.empty else pd.DataFrame()
     rows = table.reset_index().to_dict(orient="records") if not table.empty else []
-    create_table_artifact(key="grid-scores", table=rows or [{"dataset": "(no completed cell)"}],
-                          description="normalised score, mean ± std over seeds (Tables 11–14 layout)")
-    md = ["## CABI grid: normalised scores (mean ± std over seeds)", "", report.markdown(table)]
+    what = "normalised score, mean ± std over seeds (Tables 11–14 layout)"
+    create_table_artifact(key=publication.key("grid-scores"), table=rows or [{"dataset": "(no completed cell)"}],
+                          description=publication.describe(what))
+    md = [f"## CABI grid {publication.name}: normalised scores (mean ± std over seeds)", "", report.markdown(table)]
     if failures:
         md += ["", f"### {len(failures)} failed cells", ""] + [f"- `{f['cell']}`: {f['error']}" for f in failures]
-    create_markdown_artifact(key="grid-report", markdown="\n".join(md), description="grid score table")
+    create_markdown_artifact(key=publication.key("grid-report"), markdown="\n".join(md),
+                             description=publication.describe("grid score table"))
+    if not table.empty:
+        with pd.option_context("display.width", 200, "display.max_columns", 50):
+            run_logger().info("grid %s: normalised scores (mean ± std over seeds)\n%s", publication.name,
+                              table.to_string())
     return rows
 
 
-def publish_figures(root: str, summaries: list[dict[str, Any]]) -> list[str]:
-    """Learning curves of the grid's datasets and, with RiskWorld cells, the Figure 4 panels and
-    region table; PNGs under ``<root>/figures/`` and one Markdown artifact that embeds them."""
+def grid_curves(root: str, summaries: list[dict[str, Any]]) -> tuple[pd.DataFrame, tuple[str, ...]]:
+    """The learning curves of exactly these cells, and the settings to draw one line per:
+    learner and method, plus k, η and preset where one learner/method holds several values."""
+    curves = report.cell_curves(root)
+    curves = curves[curves["cell_id"].isin({s["cell_id"] for s in summaries})]
+    varying = tuple(c for c in ("k", "eta", "preset")
+                    if not curves.empty and (curves.groupby(["task", "base", "method"])[c].nunique(dropna=False) > 1).any())
+    return curves, ("base", "method", *varying)
+
+
+def publish_figures(root: str, summaries: list[dict[str, Any]], publication: Publication) -> list[str]:
+    """Learning curves of the grid's own cells and, with RiskWorld cells, the Figure 4 panels and
+    region table; PNGs (and the curves as CSV) under :meth:`Publication.figures` and one Markdown
+    artifact that embeds them."""
     if not summaries or "://" in root:
         return []
-    out = Path(root) / "figures"
+    out = publication.figures(root)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = sorted({s["task"] for s in summaries})
-    curves = report.learning_curves(root)
-    curves = curves[curves["task"].isin(tasks)]
-    written = [p for p in [report.plot_learning_curves(curves, out / "learning_curves.png")] if p]
-    md = ["## Learning curves (mean ± std over seeds)", ""]
+    curves, by = grid_curves(root, summaries)
+    curves.to_csv(out / "learning_curves.csv", index=False)
+    written = [p for p in [report.plot_learning_curves(curves, out / "learning_curves.png", by=by)] if p]
+    md = [f"## Learning curves of grid {publication.name} (mean ± std over seeds; n = seeds)", ""]
     md += [f"![learning curves]({_data_uri(p)})" for p in written]
     riskworld = [s for s in summaries if s["task"] == "riskworld-random"]
     if riskworld:
@@ -443,10 +711,13 @@ def publish_figures(root: str, summaries: list[dict[str, Any]]) -> list[str]:
         written.append(figure)
         md += ["", "## RiskWorld (Figure 4): imagined samples per method", "", f"![riskworld]({_data_uri(figure)})",
                "", report.markdown(table)]
-        create_table_artifact(key="riskworld-study", table=table.reset_index().to_dict(orient="records"),
-                              description="RiskWorld: shares of imagined s' in danger / outside, true errors")
+        create_table_artifact(key=publication.key("riskworld-study"),
+                              table=table.reset_index().to_dict(orient="records"),
+                              description=publication.describe(
+                                  "RiskWorld: shares of imagined s' in danger / outside, true errors"))
     md += ["", "Files: " + ", ".join(f"`{p}`" for p in written)]
-    create_markdown_artifact(key="grid-figures", markdown="\n".join(md), description="grid figures")
+    create_markdown_artifact(key=publication.key("grid-figures"), markdown="\n".join(md),
+                             description=publication.describe("grid figures"))
     return [str(p) for p in written]
 
 
@@ -554,7 +825,10 @@ def main(argv: list[str] | None = None) -> int:
             given["learners"] = _learner_pairs(a.learner)
         start = dict(GRID_DEPLOYMENTS[a.deployment][1]) if a.deployment else {}
         params = GridParams(**{**start, **given})
-    except (ValidationError, ValueError) as err:
+    except ValidationError as err:
+        print(f"error: {one_line(err)}", file=sys.stderr)
+        return 2
+    except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     import torch
@@ -562,8 +836,19 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     if a.plan:
         return print_plan(params)
-    out = grid_flow(**params.model_dump())
-    print(json.dumps({"cells": out["cells"], "root": out["root"], "table": out["table"]}))
+    from flows.server import ServerUnreachable, which_server
+
+    try:
+        print(which_server(), file=sys.stderr)
+    except ServerUnreachable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    state = grid_flow(**params.model_dump(), return_state=True)
+    if not state.is_completed():
+        print(f"error: {state.message}", file=sys.stderr)
+        return 1
+    out = state.result()
+    print(json.dumps({"cells": out["cells"], "grid": out["grid"], "root": out["root"], "table": out["table"]}))
     return 0
 
 

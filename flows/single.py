@@ -31,6 +31,7 @@ from cabi_core.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
 from cabi_core.plan import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from tasks.cell import (dataset_fingerprint, evaluate_task, fit_cvae_task, fit_dynamics_task,
                         imagine_task, import_dataset_task, select_elites_task, train_agent_task)
+from flows.server import ServerUnreachable, which_server
 from flows.transient import with_retries
 from tasks.reporting import artifact_key, run_logger
 
@@ -58,10 +59,23 @@ def check_root(root: str) -> str:
     return str(path)
 
 
-def _cell_run_name() -> str:
-    cell = flow_run.parameters.get("cell", {})
+def cell_run_name(cell: CellConfig | dict[str, Any]) -> str:
+    """A cell's flow-run name, 'hopper-medium-seed3-td3_bc-cabi': given at creation by the grid
+    and again by the run itself, so a queued run already says which cell it is."""
     cell = cell.model_dump() if hasattr(cell, "model_dump") else dict(cell)
     return f"{cell.get('task')}-seed{cell.get('seed')}-{cell.get('base')}-{cell.get('method')}"
+
+
+def seeds_run_name(cells: list[CellConfig] | list[dict[str, Any]]) -> str:
+    """The flow-run name of cells trained together: 'hopper-medium-seeds0,1,2-td3_bc-cabi'."""
+    dumped = [c.model_dump() if hasattr(c, "model_dump") else dict(c) for c in cells]
+    first = dumped[0] if dumped else {}
+    seeds = ",".join(str(c.get("seed")) for c in dumped)
+    return f"{first.get('task')}-seeds{seeds}-{first.get('base')}-{first.get('method')}"
+
+
+def _cell_run_name() -> str:
+    return cell_run_name(flow_run.parameters.get("cell", {}))
 
 
 def _directions(cfg: CellConfig) -> list[str]:
@@ -146,10 +160,7 @@ def finish_cell(cfg: CellConfig, prepared: Prepared) -> dict[str, Any]:
 
 
 def _seeds_run_name() -> str:
-    cells = [c.model_dump() if hasattr(c, "model_dump") else dict(c) for c in flow_run.parameters.get("cells", [])]
-    first = cells[0] if cells else {}
-    seeds = ",".join(str(c.get("seed")) for c in cells)
-    return f"{first.get('task')}-seeds{seeds}-{first.get('base')}-{first.get('method')}"
+    return seeds_run_name(flow_run.parameters.get("cells", []))
 
 
 @flow(name="cabi-seeds", flow_run_name=_seeds_run_name, log_prints=True)
@@ -201,7 +212,8 @@ def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -
 def _score_artifact(cfg: CellConfig, summary: dict[str, Any]) -> None:
     row = {k: summary[k] for k in ("task", "seed", "base", "method", "score", "last_mean_score",
                                    "final_train_score")}
-    create_table_artifact(key=artifact_key("cell", cfg.task, cfg.base, cfg.method, f"seed{cfg.seed}"),
+    # the cell id tells apart cells that differ only in k, η, preset or a setting
+    create_table_artifact(key=artifact_key("cell", cfg.task, cfg.base, cfg.method, f"seed{cfg.seed}", cell_id(cfg)[:8]),
                           table=[row], description=f"normalised score of {cfg.label} ({cfg.preset} preset)")
 
 
@@ -269,10 +281,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # before any Prefect server starts: a missing dataset is the data layer's clear error
         dataset_fingerprint(cfg.task, cfg.seed, args.dataset_dir, args.dataset_file)
+        print(which_server(), file=sys.stderr)
         summary = cell_flow(cell=cfg, root=root, dataset_dir=args.dataset_dir, dataset_file=args.dataset_file)
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
+    except ServerUnreachable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(json.dumps({"task": summary["task"], "seed": summary["seed"], "base": summary["base"],
                       "method": summary["method"], "score": summary["score"],
                       "last_mean_score": summary["last_mean_score"], "store": summary["store"]}))

@@ -27,6 +27,7 @@ from typing import Any
 from prefect import flow
 
 from cabi_core.seed_training import stackable, worth_stacking
+from flows.server import ServerUnreachable, which_server
 from tasks.train import TrainRequest, train_agent_task, train_seeds_task
 
 BASES = ("td3_bc", "bcq", "iql")
@@ -111,6 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(a.threads)
+    try:
+        print(which_server(), file=sys.stderr)
+    except ServerUnreachable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     result = train_flow(
         task=a.task, base=a.base, seed=a.seed[0] if len(a.seed) == 1 else a.seed, steps=a.steps, eta=a.eta, imagined=a.imagined,
         preset=a.preset, learner_overrides=overrides or None, eval_every=a.eval_every,

@@ -159,3 +159,25 @@ def test_replay_cli(shared_dir):
     bad = subprocess.run([sys.executable, "-m", "cabi_core.datasets", "replay", "hopper-medium"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "Adroit" in bad.stderr
+
+
+NOTICE_PROBE = """
+import builtins, sys
+printed = []
+builtins.print = lambda *args, **kwargs: printed.append(" ".join(map(str, args)))  # as log_prints does
+from cabi_core.envs.adroit import make_adroit_env
+make_adroit_env("door").close()
+sys.stdout.write(repr(printed))
+"""
+
+
+def test_the_reward_notice_of_gymnasium_robotics_is_not_printed():
+    """gymnasium-robotics prints a notice about the Adroit envs' changed reward when imported;
+    a Prefect run with log_prints turns every print into a log line, so each Adroit cell logged
+    it. The rewards here are D4RL's, recomputed, so the notice is dropped before the import."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", NOTICE_PROBE], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "reward functions were updated" not in out.stdout, out.stdout

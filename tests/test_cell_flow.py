@@ -178,16 +178,18 @@ def test_grid_inline_publishes_scores_and_figures(cell_root):
     assert out["cells"] == 2
     row = out["table"][0]
     assert row["dataset"] == "riskworld-random" and "td3_bc/bomi" in row and "td3_bc/cabi" in row
-    assert (cell_root / "figures" / "riskworld.png").stat().st_size > 1000
+    figures = cell_root / "figures" / out["grid"]
+    assert (figures / "riskworld.png").stat().st_size > 1000
     # each method's agent in its own group, both still committed after the two ran side by side
     cells = store.open_root(str(cell_root / "riskworld-random" / "seed0.zarr"), mode="r")
     trains = {cells[s["evaluate_group"]].attrs["inputs"]["train"] for s in out["scores"]}
     assert len(trains) == 2
     assert {g.attrs["token"] for _, g in cells["train"].groups()} >= trains
-    assert (cell_root / "figures" / "learning_curves.png").stat().st_size > 1000
+    assert (figures / "learning_curves.png").stat().st_size > 1000
     with get_client(sync_client=True) as client:
         keys = {a.key for a in client.read_latest_artifacts()}
-    assert {"grid-scores", "grid-report", "grid-figures", "riskworld-study", "grid-progress"} <= keys
+    assert {f"{kind}-{out['grid']}" for kind in ("grid-scores", "grid-report", "grid-figures", "riskworld-study",
+                                                 "grid-progress")} <= keys
 
 
 def test_grid_params_are_validated_before_any_cell(cell_root):
@@ -243,3 +245,109 @@ def test_results_page_from_the_store(cell_root, tmp_path):
     times = text.split("Wall time of each stage")[1]
     assert "dynamics-forward" in times and "train" in times
     assert "quick" in text.split("## Budgets")[1]
+
+
+def latest_artifact(key: str):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    with get_client(sync_client=True) as client:
+        (artifact,) = client.read_latest_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[key])))
+    data = artifact.data
+    if artifact.type == "table" and isinstance(data, str):
+        data = __import__("json").loads(data)
+    return artifact, data
+
+
+def run_grid_state(**kwargs):
+    from flows.grid import grid_flow
+
+    return grid_flow(preset="quick", overrides=TINY, parallelism=1, return_state=True, **kwargs)
+
+
+def run_log(flow_run_id, must_hold: list[str], timeout: float = 30.0) -> str:
+    """A run's log as the server has it (logs arrive in batches: wait for the lines expected)."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
+
+    deadline = time.monotonic() + timeout
+    with get_client(sync_client=True) as client:
+        while True:
+            logs = client.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=[flow_run_id])))
+            text = "\n".join(log.message for log in logs)
+            if all(line in text for line in must_hold) or time.monotonic() > deadline:
+                return text
+            time.sleep(1)
+
+
+def test_grids_keep_their_own_figures_and_artifacts(cell_root):
+    """Two grids over one root, seed 0 and seed 1: each figure draws exactly its own cell (a
+    figure picked by dataset would average both, and whatever else the root holds), and each
+    grid's artifacts and figure files keep their own names, so the second replaces nothing."""
+    from cabi_core import report
+    from cabi_core.plan import cell_id
+
+    outs, runs = {}, {}
+    for seed in (0, 1):  # both cells are cached by the tests above, or computed here
+        state = run_grid_state(datasets=["riskworld-random"], seeds=[seed], root=str(cell_root))
+        assert state.is_completed(), state
+        outs[seed], runs[seed] = state.result(), state.state_details.flow_run_id
+    assert outs[0]["grid"] != outs[1]["grid"]
+    every = report.cell_curves(cell_root)
+    assert set(every["seed"]) >= {0, 1}
+    for seed, out in outs.items():
+        drawn = __import__("pandas").read_csv(cell_root / "figures" / out["grid"] / "learning_curves.csv")
+        assert set(drawn["cell_id"]) == {cell_id(tiny_cell(seed=seed))} and set(drawn["seed"]) == {seed}
+        (score,) = [s["score"] for s in out["scores"]]
+        _, rows = latest_artifact(f"grid-scores-{out['grid']}")
+        assert rows[0]["td3_bc/cabi"] == f"{score:.1f} ± 0.0"  # still this grid's own table
+        _, markdown = latest_artifact(f"grid-figures-{out['grid']}")
+        assert str(cell_root / "figures" / out["grid"] / "learning_curves.png") in markdown
+        # the log says each cell's result and progress as it ends, and the table at the end
+        lines = [f"cell {tiny_cell(seed=seed).label} done: score {score:.1f} (mean of the last evaluations",
+                 "; 1 / 1 cells done, ETA 0 s", f"grid {out['grid']}: normalised scores (mean ± std over seeds)"]
+        log = run_log(runs[seed], lines)
+        assert all(line in log for line in lines), log[-3000:]
+
+
+def test_a_sweeps_curves_are_one_line_per_k(cell_root):
+    """Curves are grouped by every setting that tells the grid's cells apart, here k."""
+    from cabi_core import report
+    from flows.grid import grid_curves
+
+    for cfg in (tiny_cell(seed=0), tiny_cell(seed=0, k=50)):
+        run_cell(cfg, cell_root)
+    results = report.cell_results(cell_root)
+    sweep = results[(results["seed"] == 0) & (results["method"] == "cabi") & results["k"].isin([20, 50])]
+    curves, by = grid_curves(str(cell_root), sweep.to_dict(orient="records"))
+    assert by == ("base", "method", "k")
+    assert set(curves["k"]) == {20.0, 50.0} and curves["cell_id"].nunique() == 2
+
+
+def test_a_failed_grid_does_not_replace_the_last_complete_table(cell_root, shared_dir, monkeypatch, tmp_path):
+    """The same grid twice, the second time without its data: it fails with one line naming the
+    cell and the problem, and the grid's keyed table stays the complete one; the partial table
+    is attached to the failed run only."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId
+
+    grid = dict(datasets=["door-human"], seeds=[0], methods=["none"], root=str(cell_root))
+    monkeypatch.setenv("CABI_DOWNLOAD", "0")
+    monkeypatch.setenv("CABI_DATASET_DIR", str(shared_dir / "data" / "d4rl"))
+    good = run_grid_state(**grid)
+    assert good.is_completed(), good
+    name = good.result()["grid"]
+    for var, value in (("CABI_DATASET_DIR", tmp_path / "nothing"), ("D4RL_DATASET_DIR", tmp_path / "nothing"),
+                       ("MINARI_DATASETS_PATH", tmp_path / "nothing"), ("CABI_REBUILT_DIR", tmp_path / "nothing")):
+        monkeypatch.setenv(var, str(value))
+    failed = run_grid_state(**grid)
+    assert failed.is_failed()
+    assert failed.message.startswith("1 of 1 cells failed: door-human/bcq/none/seed0: DatasetNotFoundError: ")
+    assert failed.message.endswith("not found.") and "\n" not in failed.message
+    _, rows = latest_artifact(f"grid-scores-{name}")
+    assert rows[0]["dataset"] == "door-human" and "±" in rows[0]["bcq/none"]
+    with get_client(sync_client=True) as client:
+        attached = client.read_artifacts(artifact_filter=ArtifactFilter(
+            flow_run_id=ArtifactFilterFlowRunId(any_=[failed.state_details.flow_run_id])))
+    tables = [a for a in attached if a.type == "table"]
+    assert tables and all(a.key is None and "INCOMPLETE" in (a.description or "") for a in tables)

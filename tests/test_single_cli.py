@@ -73,6 +73,25 @@ def test_missing_dataset_gives_the_data_layers_error(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+def test_an_unreachable_prefect_server_is_one_line_not_a_minute_of_retries(tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a port that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = run_single(["--task", "riskworld-random", "--preset", "quick", "--root", str(tmp_path / "root")],
+                     cli_env(tmp_path, f"http://127.0.0.1:{port}/api"), timeout=60)
+    assert out.returncode == 2
+    assert f"error: PREFECT_API_URL=http://127.0.0.1:{port}/api does not answer" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_without_prefect_api_url_the_cli_says_a_temporary_server_starts(tmp_path):
+    out = subprocess.run([sys.executable, "-c", "from flows.server import which_server; print(which_server())"],
+                         cwd=REPO_ROOT, env=cli_env(tmp_path), capture_output=True, text=True, timeout=60)
+    assert out.stdout.startswith("PREFECT_API_URL is not set: starting a temporary Prefect server"), out.stderr
+
+
 @pytest.fixture(scope="module")
 def api_url(prefect_harness) -> str:
     from prefect.settings import PREFECT_API_URL

@@ -112,18 +112,27 @@ class FakeDispatch:
     def __init__(self, script: dict[str, list]):
         self.script = script
         self.created: list[tuple[str, str]] = []  # (cell label, idempotency key)
+        self.names: list[str] = []  # the flow-run name each run was created with
         self.runs: dict[uuid.UUID, SimpleNamespace] = {}
 
-    def run_deployment(self, *, parameters, idempotency_key, **_):
+    def run_deployment(self, *, parameters, idempotency_key, flow_run_name=None, **_):
         label = parameters["cell"]["task"]
         state = self.script[label].pop(0)
         run = SimpleNamespace(id=uuid.uuid4(), name=f"{label}-{len(self.created)}", state=state)
         self.created.append((label, idempotency_key))
+        self.names.append(flow_run_name)
         self.runs[run.id] = run
         return run
 
     def read_runs(self, client, ids):
         return [self.runs[i] for i in ids]
+
+
+def summary(cell) -> dict:
+    """What a finished cell's results group holds, as far as the grid reads it."""
+    from cabi_core.plan import cell_id
+
+    return {"task": cell.task, "label": cell.label, "cell_id": cell_id(cell), "score": 1.0, "last_mean_score": 1.0}
 
 
 def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_failure(monkeypatch, no_server):
@@ -145,15 +154,17 @@ def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_fail
     monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
     monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
     monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: {})
-    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: {"task": cell.task, "score": 1.0})
+    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: summary(cell))
     outcome = Outcome()
-    grid._dispatch_all([[c] for c in cells], "/unused", params, outcome, lambda: None)
+    grid._dispatch_all([[c] for c in cells], "/unused", params, outcome)
 
     assert [s["task"] for s in outcome.summaries] == ["hopper-medium"]
     assert sorted(f["cell"] for f in outcome.failures) == sorted([labels["door-human"], labels["pen-human"]])
     assert outcome.retried == 1 + 2  # hopper once; door-human until its retries ran out; pen-human never
     keys = [k for label, k in fake.created if label == "door-human"]
     assert len(keys) == 3 and len(set(keys)) == 3  # a new idempotency key per attempt
+    # each run is created under its cell's name, not a random one
+    assert set(fake.names) == {"hopper-medium-seed0-td3_bc-cabi", "door-human-seed0-bcq-cabi", "pen-human-seed0-bcq-cabi"}
 
 
 def test_a_retriggered_grid_waits_on_the_runs_an_earlier_grid_left_queued(monkeypatch, no_server):
@@ -175,9 +186,9 @@ def test_a_retriggered_grid_waits_on_the_runs_an_earlier_grid_left_queued(monkey
     monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
     monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
     monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: dict(left))
-    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: {"task": cell.task})
+    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: summary(cell))
     outcome = Outcome()
-    grid._dispatch_all([[c] for c in cells], "/r", params, outcome, lambda: None)
+    grid._dispatch_all([[c] for c in cells], "/r", params, outcome)
     assert [label for label, _ in fake.created] == ["door-human"]  # hopper's queued run was adopted
     assert sorted(s["task"] for s in outcome.summaries) == ["door-human", "hopper-medium"]
 
@@ -206,9 +217,9 @@ def test_a_run_stuck_pending_after_its_worker_died_is_given_up_and_created_again
     monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
     monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
     monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: {})
-    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: {"task": cell.task})
+    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: summary(cell))
     outcome = Outcome()
-    grid._dispatch_all([[c] for c in params.cells()], "/r", params, outcome, lambda: None)
+    grid._dispatch_all([[c] for c in params.cells()], "/r", params, outcome)
     assert len(fake.created) == 2 and outcome.retried == 1
     assert [name for _, name in marked] == ["Crashed"]
     assert [s["task"] for s in outcome.summaries] == ["hopper-medium"]

@@ -37,11 +37,33 @@ PEN_DROP_Z = 0.075
 _registered = False
 
 
+def _drop_reward_notice() -> None:
+    """Remove gymnasium-robotics' "reward functions were updated" notice before its import.
+
+    The package prints it on import, and inside a Prefect run with ``log_prints`` a print to
+    stderr becomes a log line, so every Adroit cell's log carried it (redirecting stderr does not
+    help: Prefect forwards whatever ``sys.stderr`` is). It is harmless here: it warns that the
+    door, hammer and relocate envs' reward changed without a version bump, and no score here
+    depends on that reward. :class:`D4RLAdroitWrapper` replaces it by D4RL's, recomputed from the
+    simulator state (:func:`d4rl_reward`; gymnasium's stays in ``info['env_reward']`` for
+    comparison only), and training reads the dataset's rewards. Other notices are kept.
+    """
+    try:
+        from farama_notifications import notifications
+    except ImportError:
+        return
+    versions = notifications.get("gymnasium_robotics", {})
+    for version, message in list(versions.items()):
+        if "reward functions were updated" in message:
+            del versions[version]
+
+
 def register_adroit() -> None:
     """Register gymnasium-robotics' envs (once), silencing its import-time chatter."""
     global _registered
     if _registered:
         return
+    _drop_reward_notice()
     with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(
         io.StringIO()
     ):

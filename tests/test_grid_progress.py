@@ -1,0 +1,49 @@
+"""The grid's progress line: cells done / total and an ETA, from the --plan rates when they are
+already measured, else from the wall time per cell the grid has finished (no server needed)."""
+
+from __future__ import annotations
+
+import json
+
+from cabi_core.estimate import Rates, cached_unit_seconds, rates_key
+from cabi_core.plan import cell_id
+from flows.grid import GridParams, GridProgress
+
+RATES = Rates(ensemble_steps=100.0, cvae_steps=100.0, imagination_step_s=0.01, learner_updates=100.0,
+              env_steps=1000.0)
+
+
+def three_units():
+    return GridParams(datasets=["hopper-medium"], seeds=[0, 1, 2], preset="quick").units()
+
+
+def test_eta_from_plan_rates_counts_the_units_left_on_the_slots():
+    units = three_units()
+    progress = GridProgress(units, parallelism=2, key=None, planned=[100.0, 200.0, 300.0], already=set())
+    assert progress.describe() == "0 / 3 cells done, ETA 5.0 min (--plan rates)"  # 300 s ‖ 200 + 100 s
+    progress.record([cell_id(units[2][0])])
+    assert progress.describe() == "1 / 3 cells done, ETA 3.3 min (--plan rates)"  # 200 s ‖ 100 s
+    progress.record([cell_id(units[0][0])], failed=True)
+    assert progress.describe() == "2 / 3 cells done, 1 failed, ETA 3.3 min (--plan rates)"
+
+
+def test_eta_from_elapsed_time_leaves_out_cells_found_in_the_store():
+    units = three_units()
+    ids = [cell_id(u[0]) for u in units]
+    progress = GridProgress(units, parallelism=1, key=None, planned=None, already={ids[0]})
+    progress.record([ids[0]])  # cached: finishes at once, says nothing about the others' time
+    assert progress.eta() == "after the first cell"
+    progress.t0 -= 60.0
+    progress.record([ids[1]])
+    assert progress.describe().startswith("2 / 3 cells done, ETA 6") and progress.eta().endswith(" s")
+
+
+def test_plan_seconds_come_only_from_rates_already_measured(tmp_path):
+    units = three_units()
+    cache = tmp_path / "rates.json"
+    assert cached_unit_seconds(units, cache) is None  # nothing measured: no estimate, no calibration
+    cache.write_text(json.dumps({rates_key(units[0][0]): RATES.to_dict()}))
+    seconds = cached_unit_seconds(units, cache)
+    assert seconds is not None and len(seconds) == 3 and seconds[0] == seconds[1] > 0
+    done = {cell_id(units[1][0])}
+    assert cached_unit_seconds(units, cache, done=done)[1] == 0.0
