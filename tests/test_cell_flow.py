@@ -159,7 +159,8 @@ def test_report_from_the_store(cell_root, tmp_path):
     assert errors.loc["riskworld-random", "cabi/fwd"] > 0  # against RiskWorld's true dynamics
     table8 = __import__("pandas").read_csv(tmp_path / "prediction_error.csv", index_col=0)
     row = table8.loc["riskworld-random"]
-    assert row["seeds"] == 2  # the k = 50 cell reuses seed 0's ensembles: counted once
+    with_models = [p for p in cell_root.glob("riskworld-random/seed*.zarr") if (p / "imagine").exists()]
+    assert row["seeds"] == len(with_models) >= 2  # other tests of this module add seeds
     assert 0 < row["fwd_admitted"] <= row["fwd_model"] and 0 < row["bwd_admitted"] <= row["bwd_model"]
     assert "riskworld-random" in (tmp_path / "data_sources.csv").read_text()
 
@@ -239,7 +240,9 @@ def test_results_page_from_the_store(cell_root, tmp_path):
     assert (tmp_path / "docs" / "results-curves.png").stat().st_size > 1000
     assert "![learning curves](results-curves.png)" in text
     row = next(line for line in text.splitlines() if line.startswith("| riskworld-random | td3_bc |"))
-    assert re.search(r"\| 2 / 2 \| -?\d+\.\d ± \d+\.\d \| -?\d+\.\d ± \d+\.\d \| [+-]\d+\.\d \| [01]\.\d{3} \|", row), row
+    # seeds per arm: at least our two (other tests of this module add CABI cells of other seeds)
+    counts = re.search(r"\| (\d+) / (\d+) \| -?\d+\.\d ± \d+\.\d \| -?\d+\.\d ± \d+\.\d \| [+-]\d+\.\d \| [01]\.\d{3} \|", row)
+    assert counts and int(counts.group(1)) >= 2 and int(counts.group(2)) >= 2, row
     assert "generated, " in row  # RiskWorld's data is generated, and the page says so
     assert "Wall time of each stage" in text and "fit-dynamics" not in text.split("Wall time")[0]
     times = text.split("Wall time of each stage")[1]
