@@ -5,10 +5,19 @@ the target with ``os.replace`` (atomic on POSIX) and fsyncs the folder, so a pro
 moment leaves either the previous checkpoint or the new one, never a torn file.
 ``load_checkpoint`` uses ``torch.load(weights_only=True)``: only tensors and plain Python
 containers/numbers/strings are accepted, which is why RNG states are stored as tensors and lists.
+
+A checkpoint file is torch's zip followed by a trailer, ``MAGIC`` and the sha256 of the zip:
+torch's loader reads past the trailer, and ``load_checkpoint`` refuses a file whose bytes no
+longer match it, because bytes overwritten inside a tensor's data load without any error. A
+file that cannot be read raises :class:`UnreadableCheckpoint` naming it; the training loops set
+such a file aside (:func:`set_aside`) and continue from the other generation or the start.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
+import logging
 import os
 import random
 import tempfile
@@ -20,6 +29,28 @@ import torch
 
 from cabi_core.faults import fault_point
 
+log = logging.getLogger("cabi.checkpoint")
+
+MAGIC = b"\0cabi-sha256\0"
+
+
+class UnreadableCheckpoint(ValueError):
+    """A checkpoint file that does not load: truncated, overwritten, or not a checkpoint."""
+
+
+class _Hashing:
+    """A file that hashes what is written to it (torch.save needs only ``write``)."""
+
+    def __init__(self, f: Any) -> None:
+        self.f, self.sha256 = f, hashlib.sha256()
+
+    def write(self, data: bytes) -> int:
+        self.sha256.update(data)
+        return self.f.write(data)
+
+    def flush(self) -> None:
+        self.f.flush()
+
 
 def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
     path = Path(path)
@@ -27,7 +58,9 @@ def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
+            hashing = _Hashing(f)
+            torch.save(obj, hashing)
+            f.write(MAGIC + hashing.sha256.digest())
             f.flush()
             os.fsync(f.fileno())
         fault_point("checkpoint")
@@ -47,7 +80,39 @@ def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    return torch.load(Path(path), map_location="cpu", weights_only=True)
+    """The checkpoint's dict; :class:`UnreadableCheckpoint` (naming the file) if its bytes do not
+    match their checksum or do not load. A file without the trailer (written before it existed)
+    is loaded unchecked."""
+    path = Path(path)
+    data = path.read_bytes()
+    trailer = len(MAGIC) + 32
+    if data[-trailer:-32] == MAGIC:
+        if hashlib.sha256(data[:-trailer]).digest() != data[-32:]:
+            raise UnreadableCheckpoint(f"{path} does not match its checksum")
+        data = data[:-trailer]
+    try:
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated zip, garbage, a pickle weights_only refuses to run
+        first = (str(err).strip().splitlines() or [""])[0][:200]  # torch's messages run to paragraphs
+        raise UnreadableCheckpoint(f"{path} cannot be read ({type(err).__name__}: {first})") from err
+    if not isinstance(state, dict):
+        raise UnreadableCheckpoint(f"{path} holds a {type(state).__name__}, not a checkpoint")
+    return state
+
+
+def previous_generation(path: str | Path) -> Path:
+    """Where a checkpoint's previous generation is kept (the stacked-seed loop keeps two)."""
+    path = Path(path)
+    return path.with_name(path.name + ".prev")
+
+
+def set_aside(path: Path, reason: str, why: str) -> Path:
+    """Rename a checkpoint that must not be continued to ``<file>.<reason>``, with a warning;
+    it stays for inspection (one per generation and reason: a later one replaces it)."""
+    aside = path.with_name(f"{path.name}.{reason}")
+    os.replace(path, aside)
+    log.warning("%s: set aside as %s", why, aside)
+    return aside
 
 
 def global_rng_state() -> dict[str, Any]:

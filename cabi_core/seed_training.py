@@ -10,11 +10,15 @@ same run up to float rounding (fp32) — bf16 is a different computation altoget
 
 Checkpoints keep two generations: before a seed's file is replaced it is moved to ``<file>.prev``.
 A kill between the seeds' writes leaves some seeds one evaluation ahead; the resume takes the
-newest step every seed has, so the seeds always restart together from one consistent state.
+newest step every seed has, so the seeds always restart together from one consistent state. An
+unreadable generation is set aside (``training.usable_checkpoints``) and the other one counts;
+seeds left with no step in common are refused, unless ``restart_stale``: then every seed starts
+from the beginning (the same result, a run being deterministic), with a warning.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -26,11 +30,13 @@ from cabi_core.agents import Learner
 from cabi_core.agents.bcq import BCQSeeds
 from cabi_core.agents.iql import IQLSeeds
 from cabi_core.agents.td3_bc import TD3BCSeeds
-from cabi_core.checkpoint import save_checkpoint, seeded_rng_state
+from cabi_core.checkpoint import previous_generation, save_checkpoint, seeded_rng_state
 from cabi_core.faults import fault_point
 from cabi_core.mixing import MixedSampler
-from cabi_core.training import (CHECKPOINT_FORMAT, Evaluator, TrainConfig, TrainResult, derive_seed,
-                                 load_run_checkpoint, run_id)
+from cabi_core.training import (CHECKPOINT_FORMAT, Evaluator, TrainConfig, TrainResult, derive_seed, run_id,
+                                 usable_checkpoints)
+
+log = logging.getLogger("cabi.seed_training")
 
 # learner name → its stacked implementation
 STACKED: dict[str, Callable[..., Any]] = {"td3_bc": TD3BCSeeds, "iql": IQLSeeds, "bcq": BCQSeeds}
@@ -52,34 +58,28 @@ def worth_stacking(name: str, precision: str) -> bool:
     return stackable(name) and (precision == "bf16" or name in FASTER_STACKED_IN_FP32)
 
 
-def _prev(path: Path) -> Path:
-    return path.with_name(path.name + ".prev")
-
-
-def _load_common(paths: Sequence[Path], run_ids: Sequence[dict]) -> list[dict] | None:
-    """Each seed's checkpoint at the newest step all seeds have (current or previous generation)."""
-    per_seed: list[dict[int, dict]] = []
-    for path, run in zip(paths, run_ids):
-        found = {}
-        for candidate in (path, _prev(path)):
-            if candidate.exists():
-                state = load_run_checkpoint(candidate, run)
-                found[int(state["step"])] = state
-        per_seed.append(found)
+def _load_common(paths: Sequence[Path], run_ids: Sequence[dict], restart_stale: bool) -> list[dict] | None:
+    """Each seed's checkpoint at the newest step all seeds have (current or previous generation);
+    None to start every seed from the beginning."""
+    per_seed = [usable_checkpoints(path, run, restart_stale) for path, run in zip(paths, run_ids)]
     if not any(per_seed):
         return None
     common = set.intersection(*(set(f) for f in per_seed))
-    if not common:
-        have = [sorted(f) for f in per_seed]
+    if common:
+        step = max(common)
+        return [f[step] for f in per_seed]
+    have = [sorted(f) for f in per_seed]
+    if not restart_stale:
         raise ValueError(f"the seeds' checkpoints share no step ({have}); "
                          "remove them to restart, or train the seeds separately")
-    step = max(common)
-    return [f[step] for f in per_seed]
+    log.warning("the checkpoints of seeds trained together share no step (%s, in %s): every seed starts "
+                "from the beginning", have, paths[0].parent)
+    return None
 
 
 def _save(path: Path, state: dict) -> None:
     if path.exists():
-        os.replace(path, _prev(path))
+        os.replace(path, previous_generation(path))
         fault_point("checkpoint")
     save_checkpoint(state, path)
 
@@ -96,11 +96,14 @@ def train_seeds(
     progress: bool = True,
     run_infos: Sequence[Mapping[str, Any]] | None = None,
     on_eval: Callable[[int, dict[str, Any]], None] | None = None,
+    restart_stale: bool = False,
 ) -> tuple[Any, list[TrainResult]]:
     """Run (or continue) S seeds to ``configs[i].steps`` updates; returns the stack and one
     :class:`TrainResult` per seed. ``learners`` are freshly built and prepared single learners
     (their weights are the initial ones unless a checkpoint is found); ``configs`` differ only in
-    ``seed``. ``on_eval(i, record)`` is called after seed i's checkpoint at each evaluation."""
+    ``seed``. ``on_eval(i, record)`` is called after seed i's checkpoint at each evaluation.
+    ``restart_stale``: checkpoints of another run, or seeds with no step in common, start every
+    seed fresh (with a warning) instead of being refused."""
     n = len(learners)
     if not n or len(samplers) != n or len(configs) != n:
         raise ValueError("train_seeds needs one sampler and one config per learner")
@@ -121,7 +124,7 @@ def train_seeds(
     run_ids = [run_id(c, info) for c, info in zip(configs, infos)]
     generators = [torch.Generator().manual_seed(derive_seed(c.seed, 0)) for c in configs]
     step, evals, resumed_from = 0, [[] for _ in range(n)], None
-    states = _load_common(paths, run_ids) if paths is not None else None
+    states = _load_common(paths, run_ids, restart_stale) if paths is not None else None
     if states is not None:
         for learner, sampler, gen, state in zip(learners, samplers, generators, states):
             learner.load_state_dict(state["learner"])
@@ -185,6 +188,7 @@ def train_offline_seeds(
     progress: bool = True,
     run_infos: Sequence[Mapping[str, Any]] | None = None,
     on_eval: Callable[[int, dict[str, Any]], None] | None = None,
+    restart_stale: bool = False,
 ) -> tuple[Any, list[TrainResult]]:
     """:func:`cabi_core.training.train_offline` for several seeds trained together: each seed is
     built exactly as its single-seed run would be (:func:`~cabi_core.training.build_run`).
@@ -202,4 +206,4 @@ def train_offline_seeds(
     return train_seeds([r[0] for r in runs], [r[1] for r in runs],
                        make_evaluator(env_factory, train_config.eval_episodes, normalizer), configs,
                        checkpoint_paths=checkpoint_paths, precision=precision, stop_after=stop_after,
-                       progress=progress, run_infos=run_infos, on_eval=on_eval)
+                       progress=progress, run_infos=run_infos, on_eval=on_eval, restart_stale=restart_stale)

@@ -3,6 +3,13 @@
 A group counts as done only when its attrs say ``complete: true`` (written last, after every
 array), so a reader never mistakes a half-written group for a result. Model weights are stored
 one array per tensor; transitions one array per column.
+
+Damaged metadata never blocks a run. A stage group whose ``zarr.json`` is missing or does not
+parse counts as not done (with a warning naming it) and is wiped at the storage level, below
+zarr, since zarr's own API parses the metadata it is asked to delete. The metadata of a store's
+root and of the stage families between it and the stage groups (``train/``) hold no attributes,
+so a missing or unreadable one is rewritten whole (with a warning naming the file); without it
+zarr would leave the family out of listings or fail to list at all.
 """
 
 from __future__ import annotations
@@ -19,6 +26,10 @@ from typing import Any, Mapping
 
 import numpy as np
 import zarr
+from zarr.abc.store import Store
+from zarr.core.buffer import default_buffer_prototype
+from zarr.core.sync import sync
+from zarr.storage import FsspecStore, LocalStore
 
 from cabi_core.faults import fault_point
 from cabi_core.transitions import Transitions
@@ -26,15 +37,31 @@ from cabi_core.transitions import Transitions
 log = logging.getLogger("cabi.store")
 
 
+# What zarr writes for a group without attributes: the stores' roots and the stage families.
+EMPTY_GROUP_META = json.dumps({"attributes": {}, "zarr_format": 3, "node_type": "group"}, indent=2).encode()
+META = "zarr.json"
+
+
 def open_root(path: str | Path, mode: str = "a") -> zarr.Group:
-    """The root group of a store; a local path or an fsspec URL."""
+    """The root group of a store; a local path or an fsspec URL. Opened for writing, a store
+    whose root metadata is missing or unreadable has it rewritten first (with a warning)."""
+    if mode in ("a", "r+"):
+        _repair_meta(_raw_store(str(path)), "", str(path))
     return zarr.open_group(str(path), mode=mode)
 
 
 def begin_group(root: zarr.Group, name: str) -> zarr.Group:
-    """Wipe ``name`` and mark it incomplete before any array is written."""
-    if name in root:
-        del root[name]
+    """Wipe ``name`` and mark it incomplete before any array is written.
+
+    The wipe removes the group's keys in the store directly: whatever is there (half-written,
+    stale, or with metadata that no longer parses) goes without being read.
+    """
+    repair_parents(root, name)
+    store, prefix = root.store, _key(root, name)
+    problem = _meta_damage(store, prefix)
+    if problem:
+        log.warning("%s/%s: its %s is %s; wiping the group at the storage level", root.store, name, META, problem)
+    sync(store.delete_dir(prefix))
     group = root.require_group(name)
     group.attrs.update({"complete": False})
     fault_point("begin")
@@ -59,10 +86,14 @@ def committed_token(root: zarr.Group, name: str, key: str, verify: bool = False)
     """
     try:
         if name not in root:
+            if _has_keys(root.store, _key(root, name)):  # arrays left without their group's zarr.json
+                log.warning("%s/%s has files but no group metadata (%s missing): treated as not done",
+                            root.store, name, META)
             return None
         attrs = dict(root[name].attrs)
     except Exception as err:  # unparsable zarr.json, unreadable folder
-        log.warning("%s/%s cannot be read (%s): treated as not done", root.store, name, err)
+        log.warning("%s/%s cannot be read (%s: %s): treated as not done", root.store, name,
+                    type(err).__name__, err)
         return None
     if not attrs.get("complete", False) or attrs.get("key") != key:
         return None
@@ -72,6 +103,19 @@ def committed_token(root: zarr.Group, name: str, key: str, verify: bool = False)
             log.warning("%s/%s is corrupt (%s): treated as not done", root.store, name, problem)
             return None
     return attrs.get("token")
+
+
+def damaged_parents(root: zarr.Group, name: str) -> list[str]:
+    """The metadata files above ``name`` (the store's root, each intermediate group) that are
+    missing or unreadable, as store keys."""
+    return [_meta_key(prefix) for prefix in _parents(root, name) if _meta_damage(root.store, prefix)]
+
+
+def repair_parents(root: zarr.Group, name: str) -> list[str]:
+    """Rewrite the missing or unreadable metadata above ``name``, a warning for each; returns
+    the keys rewritten. These groups hold no attributes, so nothing is lost."""
+    return [_meta_key(prefix) for prefix in _parents(root, name)
+            if _repair_meta(root.store, prefix, str(root.store))]
 
 
 def commit_stage(group: zarr.Group, key: str, attrs: Mapping[str, Any]) -> str:
@@ -123,6 +167,68 @@ def verify_checksums(group: zarr.Group, expected: Mapping[str, str] | None) -> s
     except Exception as err:  # a truncated chunk that no longer decodes
         return f"an array cannot be read: {type(err).__name__}: {err}"
     return None
+
+
+# ---- keys below zarr: what repairs damaged metadata without parsing it --------------------------
+
+
+def _parents(root: zarr.Group, name: str) -> list[str]:
+    """Store prefixes of the groups from ``root`` down to the parent of ``name``."""
+    parts = name.strip("/").split("/")[:-1]
+    return [_key(root, "/".join(parts[:i])) for i in range(len(parts) + 1)]
+
+
+def _repair_meta(store: Store, prefix: str, where: str) -> bool:
+    """Rewrite the (attribute-free) group metadata at ``prefix`` if it is damaged."""
+    problem = _meta_damage(store, prefix)
+    if problem is None:
+        return False
+    log.warning("%s/%s is %s: rewritten (the group holds no attributes)", where.rstrip("/"), _meta_key(prefix),
+                problem)
+    sync(store.set(_meta_key(prefix), default_buffer_prototype().buffer.from_bytes(EMPTY_GROUP_META)))
+    return True
+
+
+def _key(group: zarr.Group, name: str) -> str:
+    """The store key prefix of ``name`` below ``group``."""
+    return "/".join(p for p in (group.path.strip("/"), name.strip("/")) if p)
+
+
+def _meta_key(prefix: str) -> str:
+    return f"{prefix}/{META}" if prefix else META
+
+
+def _raw_store(path: str) -> Store:
+    """The store at a local path or fsspec URL, for reading and writing keys below zarr."""
+    if "://" in path and not path.startswith("file://"):
+        return FsspecStore.from_url(path)
+    return LocalStore(path.removeprefix("file://"))
+
+
+def _meta_damage(store: Store, prefix: str) -> str | None:
+    """What is wrong with the group metadata at ``prefix``, or None. Missing metadata counts as
+    damage only where the group has members: a group not created yet is not damaged."""
+    try:
+        buf = sync(store.get(_meta_key(prefix), prototype=default_buffer_prototype()))
+        if buf is None:
+            return "missing" if _has_keys(store, prefix) else None
+        meta = json.loads(buf.to_bytes())
+    except Exception as err:  # truncated, garbage (not UTF-8, not JSON), unreadable
+        return f"unreadable ({type(err).__name__}: {err})"
+    if not isinstance(meta, dict) or meta.get("node_type") != "group":
+        return "not a group's metadata"
+    return None
+
+
+def _has_keys(store: Store, prefix: str) -> bool:
+    """Whether anything is stored under ``prefix`` (other than that prefix's own metadata)."""
+    async def first() -> bool:
+        async for key in store.list_prefix(f"{prefix}/" if prefix else ""):
+            if key != _meta_key(prefix):
+                return True
+        return False
+
+    return sync(first())
 
 
 def write_arrays(group: zarr.Group, arrays: Mapping[str, np.ndarray]) -> None:

@@ -2,11 +2,18 @@
 evaluation, and exact resume from the last checkpoint.
 
 One run (learner × data × seed) is ``train(learner, sampler, evaluator, config, checkpoint_path)``.
-If ``checkpoint_path`` holds a checkpoint of the same run, training continues from it; because
+If ``checkpoint_path`` (or its previous generation, which the stacked-seed loop keeps) holds a
+checkpoint of the same run, training continues from the newest; because
 the checkpoint carries the learner's complete state (networks, targets, optimisers, schedules,
 update counter), the sampler's Generator state and every process-wide RNG state, and evaluation
 runs on its own forked RNG, a run killed at any moment and restarted ends with the same weights
 and evaluations as an uninterrupted run (bitwise on CPU with a fixed torch thread count).
+
+A checkpoint file that cannot be read is set aside with a warning naming it and never blocks the
+run: it continues from the other generation or from the start, which gives the same result. A
+readable checkpoint of another run is refused, unless ``restart_stale``: then it is set aside
+too. The cell's train stage asks for that, since its checkpoint path belongs to one stage slot,
+where another run's file can only be left over from inputs that have since been recomputed.
 
 ``train_offline`` is the convenience entry point used by the flow: real (+ imagined) data, an
 environment factory and a normaliser in, a :class:`TrainResult` out.
@@ -24,7 +31,8 @@ from pydantic import BaseModel, ConfigDict
 from tqdm.auto import tqdm
 
 from cabi_core.agents import Learner, LearnerConfig, make_learner
-from cabi_core.checkpoint import global_rng_state, load_checkpoint, save_checkpoint, set_global_rng_state
+from cabi_core.checkpoint import (UnreadableCheckpoint, global_rng_state, load_checkpoint, previous_generation,
+                                  save_checkpoint, set_aside, set_global_rng_state)
 from cabi_core.faults import fault_point
 from cabi_core.evaluation import EnvFactory, EvaluationResult, Normalizer, evaluate
 from cabi_core.mixing import MixedSampler
@@ -89,14 +97,43 @@ def run_id(config: TrainConfig, run_info: Mapping[str, Any] | None) -> dict[str,
     return {"train": config.model_dump(mode="json"), "info": dict(run_info or {})}
 
 
+class CheckpointMismatch(ValueError):
+    """A readable checkpoint this run must not continue: another run's, or of an unknown format."""
+
+
 def load_run_checkpoint(path: Path, run: dict[str, Any]) -> dict[str, Any]:
-    """A checkpoint of this run, refused if its format is unknown or it belongs to another run."""
+    """A checkpoint of this run: :class:`~cabi_core.checkpoint.UnreadableCheckpoint` if the file
+    does not load, :class:`CheckpointMismatch` if its format is unknown or it is another run's."""
     state = load_checkpoint(path)
     if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: unknown checkpoint format {state.get('format')!r}")
-    if state["run"] != run:
-        raise ValueError(f"{path} belongs to another run:\n  {state['run']}\n  vs {run}")
+        raise CheckpointMismatch(f"{path}: unknown checkpoint format {state.get('format')!r}")
+    if state.get("run") != run:
+        raise CheckpointMismatch(f"{path} belongs to another run:\n  {state.get('run')}\n  vs {run}")
     return state
+
+
+def usable_checkpoints(path: Path, run: dict[str, Any], restart_stale: bool = False) -> dict[int, dict[str, Any]]:
+    """This run's checkpoints at ``path`` and its previous generation, by step.
+
+    An unreadable file is set aside (``<file>.unreadable``, warning) and skipped; another run's
+    is set aside as ``<file>.stale`` if ``restart_stale``, else refused (CheckpointMismatch).
+    """
+    found: dict[int, dict[str, Any]] = {}
+    for candidate in (path, previous_generation(path)):
+        if not candidate.exists():
+            continue
+        try:
+            state = load_run_checkpoint(candidate, run)
+        except UnreadableCheckpoint as err:
+            set_aside(candidate, "unreadable", f"checkpoint {err}")
+            continue
+        except CheckpointMismatch as err:
+            if not restart_stale:
+                raise
+            set_aside(candidate, "stale", f"checkpoint {str(err).splitlines()[0].rstrip(':')}")
+            continue
+        found[int(state["step"])] = state
+    return found
 
 
 def seed_everything(seed: int) -> None:
@@ -118,11 +155,13 @@ def train(
     progress: bool = True,
     run_info: Mapping[str, Any] | None = None,
     on_eval: Callable[[dict[str, Any]], None] | None = None,
+    restart_stale: bool = False,
 ) -> TrainResult:
     """Run (or continue) a training run to ``config.steps`` updates.
 
     ``stop_after``: return after the first checkpoint at or beyond that step (simulates a kill).
     ``run_info``: JSON-able description stored in (and checked against) the checkpoint.
+    ``restart_stale``: set another run's checkpoint aside and start fresh instead of refusing it.
     ``on_eval``: called with each evaluation record after its checkpoint is written (progress
     reporting; it must not touch the learner or any RNG).
     """
@@ -131,8 +170,9 @@ def train(
     ckpt = Path(checkpoint_path) if checkpoint_path is not None else None
     run = run_id(config, run_info)
     step, evals, resumed_from = 0, [], None
-    if ckpt is not None and ckpt.exists():
-        state = load_run_checkpoint(ckpt, run)
+    found = usable_checkpoints(ckpt, run, restart_stale) if ckpt is not None else {}
+    if found:
+        state = found[max(found)]
         learner.load_state_dict(state["learner"])
         sampler.load_state_dict(state["sampler"])
         set_global_rng_state(state["rng"])
@@ -223,13 +263,15 @@ def train_offline(
     progress: bool = True,
     run_info: Mapping[str, Any] | None = None,
     on_eval: Callable[[dict[str, Any]], None] | None = None,
+    restart_stale: bool = False,
 ) -> tuple[Learner, TrainResult]:
     """Build the learner (IQL's cosine schedule set to the run's length), fit its preprocessing
     on the real data, and train it on the η mix with seeded evaluations."""
     learner, sampler = build_run(base, real, imagined, train_config, learner_config, episode_returns)
     evaluator = make_evaluator(env_factory, train_config.eval_episodes, normalizer)
     result = train(learner, sampler, evaluator, train_config, checkpoint_path=checkpoint_path,
-                   stop_after=stop_after, progress=progress, run_info=run_info, on_eval=on_eval)
+                   stop_after=stop_after, progress=progress, run_info=run_info, on_eval=on_eval,
+                   restart_stale=restart_stale)
     return learner, result
 
 

@@ -27,9 +27,14 @@ log = logging.getLogger("cabi.cache")
 
 
 def stage_is_committed(ref: StageRef) -> bool:
+    """Whether the stage's group is committed with its key, intact, and reachable: metadata
+    above it that is missing or unreadable makes it not committed, so the task runs and its
+    body repairs that metadata (a Cached task would skip the repair)."""
     try:
         root = store.open_root(ref.store, mode="r")
-    except (FileNotFoundError, ValueError, KeyError, OSError):
+    except Exception:  # no store yet, or root metadata that does not parse: the task sees to it
+        return False
+    if store.damaged_parents(root, ref.group):
         return False
     return store.committed_token(root, ref.group, ref.key, verify=True) is not None
 

@@ -35,6 +35,7 @@ def run_stage(ref: StageRef, compute: Callable[[zarr.Group], dict[str, Any]]) ->
     """Reuse the committed group or (re)compute it; returns the ref, token and the summary."""
     ref = StageRef.model_validate(ref)
     root = store.open_root(ref.store)
+    store.repair_parents(root, ref.group)  # a reused group must show up in listings (reports) too
     token = store.committed_token(root, ref.group, ref.key, verify=True)
     if token is None:
         with stage_lease(ref.store, ref.group):  # one computer per group; waiters then reuse it
@@ -240,7 +241,12 @@ def imagine_task(ref: StageRef, data: StageRef, models: dict[str, StageRef], con
 
 def checkpoint_path(ref: StageRef) -> Path:
     """Where training checkpoints live while the stage runs: next to a local store, or under
-    ``$CABI_CHECKPOINT_DIR`` (default ~/.cache/cabi/checkpoints) for a remote root."""
+    ``$CABI_CHECKPOINT_DIR`` (default ~/.cache/cabi/checkpoints) for a remote root.
+
+    The path belongs to the stage's slot, and the run id in the file holds the stage key (which
+    changes whenever an input is recomputed), so a file there of another run can only be left
+    over from inputs since recomputed: training sets it aside and starts fresh (restart_stale).
+    """
     if "://" not in ref.store:
         return Path(ref.store).parent / "checkpoints" / Path(ref.store).stem / f"{ref.group.replace('/', '-')}.pt"
     base = Path(os.environ.get("CABI_CHECKPOINT_DIR", Path.home() / ".cache" / "cabi" / "checkpoints"))
@@ -267,6 +273,7 @@ def train_agent_task(ref: StageRef, data: StageRef, imagined: StageRef | None, c
                 learner_config=run.learner_config, imagined=run.imagined, episode_returns=run.returns,
                 normalizer=run.spec.normalized_score, checkpoint_path=run.checkpoint, progress=False,
                 run_info=run.info, on_eval=lambda rec: bar.update_to(rec["step"], score=f"{rec['score']:.1f}"),
+                restart_stale=True,  # see checkpoint_path: another run's file there is left over
             )
         return run.write(group, learner, result)
 
@@ -276,9 +283,12 @@ def train_agent_task(ref: StageRef, data: StageRef, imagined: StageRef | None, c
 
 
 def drop_checkpoint(path: Path) -> None:
-    """Remove a finished stage's checkpoint and the older generation a stacked run keeps."""
+    """Remove a finished stage's checkpoint and the older generation a stacked run keeps (files
+    set aside as unreadable or stale stay, for whoever reads the warning that named them)."""
+    from cabi_core.checkpoint import previous_generation
+
     path.unlink(missing_ok=True)
-    path.with_name(path.name + ".prev").unlink(missing_ok=True)
+    previous_generation(path).unlink(missing_ok=True)
 
 
 @task(name="train-agents-stacked", cache_policy=NONE, persist_result=False)
@@ -319,7 +329,7 @@ def _train_stacked(todo: list[_AgentRun], precision: str) -> list[dict]:
         train_config=first.train_config, learner_config=first.learner_config,
         imagined=[r.imagined for r in todo], episode_returns=[r.returns for r in todo],
         normalizer=first.spec.normalized_score, checkpoint_paths=[r.checkpoint for r in todo],
-        precision=precision, progress=False, run_infos=[r.info for r in todo])
+        precision=precision, progress=False, run_infos=[r.info for r in todo], restart_stale=True)
     layout = {"layout": "stacked", "seeds_together": [r.cfg.seed for r in todo], "precision": precision,
               "hardware": detect().to_dict()}
     out = []

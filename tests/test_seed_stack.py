@@ -46,8 +46,31 @@ def single(seed, ckpt=None, steps=60):
 
 
 def max_gap(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    """The largest absolute difference between two learners' tensors (exactness, distinctness)."""
     assert a.keys() == b.keys()
     return max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+
+
+def rounding_gap(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    """The largest difference between two learners' tensors, each against that tensor's scale
+    (its largest magnitude, at least 1): how far apart fp32 rounding leaves two computations of
+    the same numbers in different summation orders.
+
+    A different order (S stacked ``baddbmm`` against one ``Linear``, and whichever kernel oneDNN
+    picks on the CPU: AMX-capable Intel Xeons get other fp32 kernels than AMD EPYC) moves a
+    result by a few units in the last place of its own magnitude, so the bound must scale with
+    it. Most tensors here are O(1), where this is the plain difference; Adam's second moment of
+    IQL's critics is ~1e3 (``return_range`` scales these rewards by 500), where one ulp is 6.1e-5
+    and a fixed bound of 1e-4 asked for agreement to under 2 ulps. Measured on an Intel Xeon with
+    AMX (one thread, the tests below): IQL 1.83e-4 absolute = 3 ulps of 980, 1.9e-7 scaled; TD3+BC
+    6e-8; BCQ 1.1e-7, with its bf16 target 6.7e-7 (a rounding that crosses a bf16 step). So the
+    bounds below (1e-5: 84 ulps of the scale, 1e-4: 840) keep a margin over rounding on either CPU
+    and stay far under what a real difference between the layouts leaves: one update fewer, or
+    other batches, gave 0.025-0.09 on this measure (40 updates of each learner, same settings).
+    """
+    assert a.keys() == b.keys()
+    return max(float((a[k].float() - b[k].float()).abs().max()) / max(1.0, float(b[k].float().abs().max()))
+               for k in a)
 
 
 def test_stacked_update_matches_separate_learners():
@@ -63,7 +86,7 @@ def test_stacked_update_matches_separate_learners():
         torch.manual_seed(10 + s)  # the single learner draws its noise from the global RNG
         for step in idx:
             learner.update(Batch.from_transitions(REAL.take(step[s])))
-        assert max_gap(weights(stack.member(s)), weights(learner)) < 1e-5
+        assert rounding_gap(weights(stack.member(s)), weights(learner)) < 1e-5
         assert stack.member(s).total_updates == learner.total_updates == 25
     # and the seeds really differ from each other (each its own init, batches and noise)
     assert max_gap(weights(stack.member(0)), weights(stack.member(1))) > 0.05
@@ -73,7 +96,7 @@ def test_stacked_seeds_match_single_runs_and_checkpoint_in_their_format(tmp_path
     stack, results, paths = stacked(tmp_path)
     for i, seed in enumerate(SEEDS):
         alone, alone_res = single(seed)
-        assert max_gap(weights(stack.member(i)), weights(alone)) < 1e-4
+        assert rounding_gap(weights(stack.member(i)), weights(alone)) < 1e-4
         assert [e["step"] for e in results[i].evals] == [e["step"] for e in alone_res.evals] == [20, 40, 60]
         assert np.allclose([e["score"] for e in results[i].evals], [e["score"] for e in alone_res.evals], atol=1e-3)
         state = load_checkpoint(paths[i])
@@ -87,7 +110,7 @@ def test_single_run_continues_a_stacked_seed(tmp_path):
     continued, res = single(SEEDS[1], ckpt=paths[1])
     assert res.resumed_from == 20 and res.completed
     alone, _ = single(SEEDS[1])
-    assert max_gap(weights(continued), weights(alone)) < 1e-4
+    assert rounding_gap(weights(continued), weights(alone)) < 1e-4
 
 
 def test_stop_and_resume_is_bitwise_identical(tmp_path):
@@ -145,7 +168,7 @@ def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
     full, full_res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, **common)
     for i, seed in enumerate(SEEDS):
         alone, alone_res = train_offline("iql", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)
-        assert max_gap(weights(full.member(i)), weights(alone)) < 1e-4
+        assert rounding_gap(weights(full.member(i)), weights(alone)) < 1e-4
         assert alone.actor_opt.param_groups[0]["lr"] == pytest.approx(full.actor_opt.param_groups[0]["lr"])
     train_offline_seeds("iql", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, stop_after=20, **common)
     resumed, res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, **common)
@@ -181,7 +204,7 @@ def test_stacked_bcq_matches_separate_learners_and_resumes_exactly(tmp_path, ext
     full, full_res = train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, **common)
     for i, seed in enumerate(SEEDS):
         alone, alone_res = train_offline("bcq", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)
-        assert max_gap(weights(full.member(i)), weights(alone)) < 1e-5
+        assert rounding_gap(weights(full.member(i)), weights(alone)) < 1e-5
         assert np.allclose([e["score"] for e in full_res[i].evals], [e["score"] for e in alone_res.evals], atol=1e-3)
         assert full.member(i).state_dict()["optimizers"].keys() == alone.state_dict()["optimizers"].keys()
     assert max_gap(weights(full.member(0)), weights(full.member(1))) > 0.05
@@ -189,7 +212,7 @@ def test_stacked_bcq_matches_separate_learners_and_resumes_exactly(tmp_path, ext
     train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, stop_after=20, **common)
     continued, res = train_offline("bcq", REAL, train_config=tc.model_copy(update={"seed": SEEDS[2]}),
                                    checkpoint_path=paths[2], **common)  # one seed goes on alone
-    assert res.resumed_from == 20 and max_gap(weights(continued), weights(full.member(2))) < 1e-5
+    assert res.resumed_from == 20 and rounding_gap(weights(continued), weights(full.member(2))) < 1e-5
     resumed, res = train_offline_seeds("bcq", REAL, SEEDS[:2], train_config=tc, checkpoint_paths=paths[:2], **common)
     assert res[0].resumed_from == 20
     for i in range(2):
