@@ -31,6 +31,7 @@ from cabi_core.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
 from cabi_core.plan import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from tasks.cell import (dataset_fingerprint, evaluate_task, fit_cvae_task, fit_dynamics_task,
                         imagine_task, import_dataset_task, select_elites_task, train_agent_task)
+from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
 from flows.transient import with_retries
 from tasks.reporting import artifact_key, run_logger
@@ -220,7 +221,7 @@ def _score_artifact(cfg: CellConfig, summary: dict[str, Any]) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flows.single", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. pen-human, hopper-medium, riskworld-random")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--base", choices=["td3_bc", "bcq", "iql"], help="default: BCQ on Adroit, TD3_BC otherwise")
     p.add_argument("--preset", choices=list(PRESETS), default="paper")
     p.add_argument("--method", default="cabi", help=METHODS_HELP)
@@ -232,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default=None, help="artefact root (default: $CABI_ROOT or ~/.local/share/cabi)")
     p.add_argument("--dataset-dir", help="folder with D4RL files")
     p.add_argument("--dataset-file", help="an explicit dataset file")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
     p.add_argument("--show-settings", action="store_true",
                    help="print the cell's fully resolved settings as one JSON object and exit (runs nothing)")
     return p

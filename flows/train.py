@@ -22,11 +22,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
 
 from prefect import flow
 
 from cabi_core.seed_training import stackable, worth_stacking
+from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
 from tasks.train import TrainRequest, train_agent_task, train_seeds_task
 
@@ -88,26 +90,30 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert or door-human")
     p.add_argument("--base", required=True, choices=BASES)
-    p.add_argument("--seed", type=int, nargs="+", required=True, help="one seed, or several to train together")
+    p.add_argument("--seed", type=non_negative_int, nargs="+", required=True, help="one seed, or several to train together")
     p.add_argument("--layout", choices=("auto", "single", "stacked"), default="auto",
                    help="several seeds: stacked in one computation (auto: where that is faster) or one by one")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                    help="stacked seeds' arithmetic (auto: fp32 until the bf16 guard passes)")
-    p.add_argument("--steps", type=int, default=1_000_000)
+    p.add_argument("--steps", type=positive_int, default=1_000_000)
     p.add_argument("--eta", type=float, help="real fraction of each batch (default: 1, or Table 7 with --imagined)")
     p.add_argument("--imagined", help="Zarr group of imagined transitions")
     p.add_argument("--preset", help="learner preset (td3_bc/bcq: paper|cabi_code; iql: mujoco|adroit)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one learner setting (JSON value), e.g. --set alpha=5 --set n_hidden=3")
-    p.add_argument("--eval-every", type=int, default=5000)
-    p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--last-evals", type=int, default=10)
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--eval-every", type=positive_int, default=5000)
+    p.add_argument("--eval-episodes", type=positive_int, default=10)
+    p.add_argument("--last-evals", type=positive_int, default=10)
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
     p.add_argument("--out", default="runs/train")
     p.add_argument("--dataset-dir")
     p.add_argument("--dataset-file")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    if a.imagined and "://" not in a.imagined and not Path(a.imagined).exists():
+        print(f"error: --imagined {a.imagined}: no such Zarr group (expected ROOT/DATASET/seedS.zarr/imagine/SLOT)",
+              file=sys.stderr)
+        return 3
     overrides = parse_settings(a.set)
     import torch
 

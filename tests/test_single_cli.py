@@ -177,3 +177,29 @@ def test_a_bad_dataset_file_exits_3_naming_the_file_and_leaves_artefacts_alone(t
     assert out.returncode == 3, out.stderr[-2000:]
     assert "error: " in out.stderr and str(path) in out.stderr and needle.lower() in out.stderr.lower(), out.stderr[-2000:]
     assert keep.read_text() == "an earlier artefact"
+
+
+@pytest.mark.parametrize("argv, code, words", [
+    (["-m", "flows.single", "--task", "riskworld-random", "--threads", "0"], 2, "--threads: must be a positive integer"),
+    (["-m", "flows.single", "--task", "riskworld-random", "--seed", "-1"], 2, "--seed: must be 0 or more"),
+    (["-m", "flows.train", "--task", "hopper-expert", "--base", "td3_bc", "--seed", "0", "--threads", "x"], 2,
+     "--threads: must be an integer"),
+    (["-m", "flows.train", "--task", "hopper-expert", "--base", "td3_bc", "--seed", "0", "--imagined", "no/such.zarr"],
+     3, "--imagined no/such.zarr: no such Zarr group"),
+])
+def test_bad_command_lines_are_one_line_before_anything_starts(argv, code, words, tmp_path):
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT)
+    assert done.returncode == code, done.stderr
+    assert words in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_dataset_file_that_is_a_folder_says_so(tmp_path):
+    from cabi_core.datasets.errors import DatasetNotFoundError
+    from cabi_core.datasets.locate import locate
+    from cabi_core.datasets.registry import get_spec
+
+    with pytest.raises(DatasetNotFoundError, match="is a folder, not a file"):
+        locate(get_spec("door-human"), file=tmp_path, download=False)

@@ -144,9 +144,8 @@ def locate(
         if p.is_file():
             kind = "minari" if p.name == "main_data.hdf5" else "hdf5"
             return Located(p, kind, "file", tried)
-        raise DatasetNotFoundError(
-            f"{spec.name}: the file {p} does not exist. Check the path given with --file.", tried
-        )
+        problem = "is a folder, not a file (pass the folder as --dataset-dir)" if p.is_dir() else "does not exist"
+        raise DatasetNotFoundError(f"{spec.name}: {p} {problem}. Check the dataset file's path.", tried)
     if dataset_dir is not None:
         d = Path(dataset_dir).expanduser()
         if not d.is_dir():
