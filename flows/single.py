@@ -239,6 +239,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_dataset(task: str, dataset_dir: str | None, dataset_file: str | None) -> None:
+    """Read the dataset with every check of its reader (raises the data layer's DatasetError)."""
+    from cabi_core.datasets import load_dataset
+    from cabi_core.datasets.registry import get_spec
+
+    if get_spec(task).domain != "toy" or dataset_file is not None:
+        load_dataset(task, dataset_dir=dataset_dir, file=dataset_file, progress=False)
+
+
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items:
@@ -280,8 +289,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     try:
-        # before any Prefect server starts: a missing dataset is the data layer's clear error
+        # before any Prefect server starts: missing or bad data is the data layer's one clear line,
+        # and no stage has written anything yet
         dataset_fingerprint(cfg.task, cfg.seed, args.dataset_dir, args.dataset_file)
+        check_dataset(cfg.task, args.dataset_dir, args.dataset_file)
         print(which_server(), file=sys.stderr)
         summary = cell_flow(cell=cfg, root=root, dataset_dir=args.dataset_dir, dataset_file=args.dataset_file)
     except DatasetError as err:

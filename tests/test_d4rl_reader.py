@@ -299,3 +299,20 @@ def test_riskworld_random_is_generated():
     assert np.isclose(ds.episode_returns.sum(), ds.transitions.rewards.sum(), atol=1e-3)
     info = describe(ds)
     assert info["source"] == "generated" and info["transitions"] == 10_000
+
+
+def test_a_file_without_usable_transitions_is_refused_with_the_count(tmp_path, capsys):
+    from cabi_core.datasets import load_file
+    from cabi_core.datasets.__main__ import main as datasets_main
+    from cabi_core.datasets.errors import DatasetFormatError
+    from cabi_core.datasets.registry import get_spec
+    from tests.data_helpers import mujoco_v0_arrays, write_h5
+
+    arrays = mujoco_v0_arrays()
+    arrays["timeouts"][:] = True  # every row ends by time: none has a next observation
+    arrays["terminals"][:] = False
+    path = write_h5(tmp_path / "hopper_medium.hdf5", arrays)
+    with pytest.raises(DatasetFormatError, match="0 usable transitions from 12 rows"):
+        load_file(get_spec("hopper-medium"), path)
+    assert datasets_main(["info", "hopper-medium", "--file", str(path)]) == 2  # info's exit code for bad data
+    assert "0 usable transitions" in capsys.readouterr().err

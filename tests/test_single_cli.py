@@ -155,6 +155,7 @@ def test_two_runs_of_the_same_cell_at_once_compute_each_stage_once(tmp_path, api
 
 @pytest.mark.parametrize("damage, needle", [
     ("nan", "NaN/inf"), ("truncated", "truncated"), ("empty", "hdf5"), ("shape", "dim"),
+    ("timeouts", "0 usable transitions"),
 ])
 def test_a_bad_dataset_file_exits_3_naming_the_file_and_leaves_artefacts_alone(tmp_path, api_url, damage, needle):
     from tests.data_helpers import mujoco_v0_arrays, write_h5
@@ -163,6 +164,9 @@ def test_a_bad_dataset_file_exits_3_naming_the_file_and_leaves_artefacts_alone(t
     arrays = mujoco_v0_arrays(obs_dim=11 if damage != "shape" else 9, act_dim=3)
     if damage == "nan":
         arrays["observations"][3, 1] = np.nan
+    if damage == "timeouts":  # every row ends an episode by time: nothing has a next observation
+        arrays["timeouts"][:] = True
+        arrays["terminals"][:] = False
     write_h5(path, arrays)
     if damage == "truncated":
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
@@ -176,7 +180,9 @@ def test_a_bad_dataset_file_exits_3_naming_the_file_and_leaves_artefacts_alone(t
                       "--root", str(root)], cli_env(tmp_path, api_url))
     assert out.returncode == 3, out.stderr[-2000:]
     assert "error: " in out.stderr and str(path) in out.stderr and needle.lower() in out.stderr.lower(), out.stderr[-2000:]
+    assert "Traceback" not in out.stderr and "temporary server" not in out.stderr  # refused before any server
     assert keep.read_text() == "an earlier artefact"
+    assert not (root / "hopper-medium" / "data.zarr").exists()  # no half-written dataset group
 
 
 @pytest.mark.parametrize("argv, code, words", [

@@ -105,8 +105,22 @@ def _load_generated(spec: DatasetSpec, seed: int) -> LoadedDataset:
     )
 
 
+# Fitting an ensemble or a CVAE holds rows out: a cell needs one to train on and one to hold out.
+MIN_TRANSITIONS = 2
+
+
 def load_file(spec: DatasetSpec, path: str | os.PathLike, *, kind: str | None = None, found_by: str = "file") -> LoadedDataset:
-    """Read one file (D4RL layout, or Minari ``main_data.hdf5``) as the dataset ``spec``."""
+    """Read one file (D4RL layout, or Minari ``main_data.hdf5``) as the dataset ``spec``; a file
+    with fewer usable transitions than a cell needs is refused with the count."""
+    loaded = _read_file(spec, Path(path), kind, found_by)
+    if len(loaded.transitions) < MIN_TRANSITIONS:
+        raise DatasetFormatError(
+            loaded.path, f"{len(loaded.transitions)} usable transitions from {loaded.rows} rows (timeout rows and "
+            f"each episode's last row have no next observation); a cell needs at least {MIN_TRANSITIONS}")
+    return loaded
+
+
+def _read_file(spec: DatasetSpec, path: Path, kind: str | None, found_by: str) -> LoadedDataset:
     from cabi_core.datasets.d4rl import qlearning_transitions, read_d4rl_file
     from cabi_core.datasets.minari import read_minari_metadata, read_minari_transitions
 
