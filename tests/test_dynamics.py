@@ -153,11 +153,11 @@ def test_loss_is_the_authors_mean_on_a_hand_computed_case():
     # member 0: 0.5*1 + 0, 0.5*4 + 0; member 1: 0.5*1/4 + ln 2, 0.5*4/4 + ln 2
     terms = [0.5, 2.0, 0.125 + np.log(2.0), 0.5 + np.log(2.0)]
     bound = 0.01 * (1.0 - (-5.0))
-    loss, nll = ensemble_loss(net, mean, logstd, target, cfg)
+    loss, nll = (t.detach() for t in ensemble_loss(net, mean, logstd, target, cfg))
     assert float(nll) == pytest.approx(sum(terms) / 4, abs=1e-6)
     assert float(loss) == pytest.approx(sum(terms) / 4 + bound, abs=1e-6)
     summed = cfg.model_copy(update={"loss_form": "summed"})
-    loss, nll = ensemble_loss(net, mean, logstd, target, summed)
+    loss, nll = (t.detach() for t in ensemble_loss(net, mean, logstd, target, summed))
     assert float(nll) == pytest.approx(sum(terms), abs=1e-6)  # rows 1: members' dim-sums added
     assert float(loss) == pytest.approx(sum(terms) + bound, abs=1e-6)
 
