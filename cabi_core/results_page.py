@@ -66,6 +66,8 @@ def _provenance(root: str | Path) -> dict[str, Any]:
         for family in cell.group_keys():
             for name in cell[family].group_keys():
                 prov = cell[family][name].attrs.get("provenance") or {}
+                if not prov:  # an uncommitted or provenance-free group says nothing about the run
+                    continue
                 commits.add(str(prov.get("git_commit") or "unknown")[:10])
                 hw = prov.get("hardware") or {}
                 if hw:
