@@ -76,6 +76,14 @@ def is_stale(path: Path, stale_after: float) -> bool:
     return holder.get("host") == socket.gethostname() and not pid_alive(int(holder.get("pid", -1)))
 
 
+def waiting_message(path: Path, holder: dict | None, stale_after: float) -> str:
+    """Who holds the lease and how long the wait can last, for a user watching a silent run."""
+    who = "an unknown holder" if holder is None else f"pid {holder.get('pid')} on {holder.get('host')}"
+    where = "this host" if holder and holder.get("host") == socket.gethostname() else "another host"
+    return (f"waiting for {path.name}: held by {who} ({where}); the wait ends when it finishes, or at most "
+            f"{stale_after:.0f} s after its last heartbeat if it is gone")
+
+
 def _try_take(path: Path) -> bool:
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -100,7 +108,7 @@ def lease(path: Path, *, stale_after: float = 90.0, heartbeat: float = 15.0, tim
             _break(path, judged)
             continue
         if not announced:
-            log.info("waiting for %s, held by %s", path.name, _read(path))
+            log.warning("%s", waiting_message(path, judged, stale_after))
             announced = True
         if deadline is not None and time.monotonic() > deadline:
             raise LeaseTimeout(f"lease {path} still held by {_read(path)} after {timeout:.0f} s")

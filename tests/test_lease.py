@@ -32,6 +32,22 @@ def test_a_second_taker_waits_for_the_first(tmp_path):
     assert not path.exists()
 
 
+def test_a_waiter_says_who_holds_the_lease_and_how_long_the_wait_can_be(tmp_path, caplog):
+    import json
+    import logging
+    import os
+
+    path = tmp_path / "x.lease"
+    path.write_text(json.dumps({"host": "elsewhere", "pid": 4242}))  # a holder on another machine
+    os.utime(path)
+    with caplog.at_level(logging.WARNING, logger="cabi.lease"):
+        with pytest.raises(LeaseTimeout):
+            with lease(path, timeout=0.2, poll=0.05, stale_after=90):
+                pass
+    (line,) = [r.getMessage() for r in caplog.records if "waiting for" in r.getMessage()]
+    assert "pid 4242 on elsewhere (another host)" in line and "at most 90 s" in line
+
+
 def test_timeout_names_the_holder(tmp_path):
     path = tmp_path / "x.lease"
     with lease(path):
