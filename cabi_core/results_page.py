@@ -10,23 +10,26 @@ Every number is read from committed groups; nothing on the page is typed by hand
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import pandas as pd
 
 from cabi_core import beside_paper, report, store
 
 
-def stage_times(root: str | Path) -> pd.DataFrame:
-    """Median wall seconds of each stage per dataset over the committed groups (and their count)."""
-    rows = []
+def _group_attrs(root: str | Path) -> Iterator[tuple[str, dict[str, Any]]]:
+    """(dataset, attrs) of every group one level below each cell store's families."""
     for path in report.iter_cell_stores(root):
         cell = store.open_root(path, mode="r")
         for family in cell.group_keys():
             for name in cell[family].group_keys():
-                attrs = cell[family][name].attrs
-                if attrs.get("complete") and "seconds" in attrs and "stage" in attrs:
-                    rows.append({"task": path.parent.name, "stage": attrs["stage"], "seconds": float(attrs["seconds"])})
+                yield path.parent.name, dict(cell[family][name].attrs)
+
+
+def stage_times(groups: list[tuple[str, dict[str, Any]]]) -> pd.DataFrame:
+    """Median wall seconds of each stage per dataset over the committed groups (and their count)."""
+    rows = [{"task": task, "stage": attrs["stage"], "seconds": float(attrs["seconds"])}
+            for task, attrs in groups if attrs.get("complete") and "seconds" in attrs and "stage" in attrs]
     frame = pd.DataFrame(rows, columns=["task", "stage", "seconds"])
     if frame.empty:
         return frame
@@ -35,15 +38,11 @@ def stage_times(root: str | Path) -> pd.DataFrame:
     return cells.unstack("stage").fillna("").rename_axis("dataset")
 
 
-def _budgets(results: pd.DataFrame) -> pd.DataFrame:
+def _budgets(groups: list[tuple[str, dict[str, Any]]]) -> pd.DataFrame:
     """The budgets the cells ran with, one row per dataset and learner (read from their configs)."""
     rows = []
-    for path in report.iter_cell_stores(results.attrs.get("root", ".")):
-        cell = store.open_root(path, mode="r")
-        for name in cell["results"].group_keys() if "results" in cell else []:
-            attrs = cell["results"][name].attrs
-            if not attrs.get("complete"):
-                continue
+    for _, attrs in groups:
+        if attrs.get("complete") and "cell" in attrs and "stage" not in attrs:  # a results/<cell id> group
             cfg, im = attrs["cell"], attrs["cell"].get("imagination")
             rows.append({"dataset": cfg["task"], "learner": cfg["base"], "preset": cfg["preset"],
                          "ensemble": f"{cfg['dynamics']['ensemble_size']}×{cfg['dynamics']['hidden_layers']}×"
@@ -58,21 +57,18 @@ def _budgets(results: pd.DataFrame) -> pd.DataFrame:
     return frame.groupby(["dataset", "learner"]).agg(lambda v: ", ".join(sorted({str(x) for x in v if x != ""})))
 
 
-def _provenance(root: str | Path) -> dict[str, Any]:
+def _provenance(groups: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     """The code versions and hardware the committed groups name (a set: a study may span several)."""
     commits, cpus, versions = set(), set(), set()
-    for path in report.iter_cell_stores(root):
-        cell = store.open_root(path, mode="r")
-        for family in cell.group_keys():
-            for name in cell[family].group_keys():
-                prov = cell[family][name].attrs.get("provenance") or {}
-                if not prov:  # an uncommitted or provenance-free group says nothing about the run
-                    continue
-                commits.add(str(prov.get("git_commit") or "unknown")[:10])
-                hw = prov.get("hardware") or {}
-                if hw:
-                    cpus.add(f"{hw.get('cpu')} ({'AMX' if hw.get('amx_bf16') else 'no AMX'})")
-                versions.add(f"torch {prov.get('torch', '?')}")
+    for _, attrs in groups:
+        prov = attrs.get("provenance") or {}
+        if not prov:  # an uncommitted or provenance-free group says nothing about the run
+            continue
+        commits.add(str(prov.get("git_commit") or "unknown")[:10])
+        hw = prov.get("hardware") or {}
+        if hw:
+            cpus.add(f"{hw.get('cpu')} ({'AMX' if hw.get('amx_bf16') else 'no AMX'})")
+        versions.add(f"torch {prov.get('torch', '?')}")
     return {"commits": sorted(commits), "cpus": sorted(cpus), "versions": sorted(versions)}
 
 
@@ -83,9 +79,9 @@ def _section(title: str, table: pd.DataFrame, note: str = "") -> list[str]:
 
 def results_markdown(root: str | Path, figure: str | None, command: str) -> str:
     results = report.cell_results(root)
-    results.attrs["root"] = str(root)
+    groups = list(_group_attrs(root))  # read once: provenance, budgets and stage times share it
     sources = report.data_sources(root)
-    prov = _provenance(root)
+    prov = _provenance(groups)
     curves_line = [f"![learning curves]({figure})", ""] if figure else []
     lines = [
         "# Results: CABI against its base learner",
@@ -110,8 +106,8 @@ def results_markdown(root: str | Path, figure: str | None, command: str) -> str:
                   "Mean ‖s' − f(s, a)‖ of kept imagined samples against the simulator (MuJoCo only)."),
         *_section("Table 9: double-check deviation of the kept samples per rollout step",
                   beside_paper.disagreement_beside_paper(report.disagreement_table(root), sources)),
-        *_section("Budgets", _budgets(results)),
-        *_section("Wall time of each stage (median seconds, and the number of groups)", stage_times(root)),
+        *_section("Budgets", _budgets(groups)),
+        *_section("Wall time of each stage (median seconds, and the number of groups)", stage_times(groups)),
     ]
     return "\n".join(lines) + "\n"
 
