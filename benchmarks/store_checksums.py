@@ -70,7 +70,7 @@ def run(root: Path, out: Path) -> None:
         env = _env(Path(home))
         for cell in SINGLE_CELLS:
             _run("flows.single", [*cell, "--preset", "quick", "--root", str(root), *TINY], env)
-            _run("flows.grid", [*GRID, "--preset", "quick", "--root", str(root)], env)
+        _run("flows.grid", [*GRID, "--preset", "quick", "--root", str(root)], env)
     groups = committed_groups(root)
     out.write_text(json.dumps(groups, indent=1, sort_keys=True))
     print(f"{len(groups)} committed groups under {root} → {out}")
