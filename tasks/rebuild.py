@@ -23,7 +23,9 @@ from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
 from cabi_core.datasets import rebuild as rb
+from cabi_core.datasets.locate import sha256_file
 from cabi_core.datasets.registry import get_spec
+from cabi_core.datasets.sac_replay import rebuild_medium_replay
 
 STAGE_VERSIONS = {"collect": "1", "medium-expert": "1", "cloned": "1", "medium-replay": "1"}
 
@@ -79,7 +81,7 @@ def _ref(path: Path, key: str, cached: bool, **extra) -> dict[str, Any]:
 
 
 def _sha(path) -> str:
-    return rb.file_sha256(path) if path else ""
+    return sha256_file(path) if path else ""
 
 
 @task(name="rebuild-collect", cache_policy=NO_CACHE)
@@ -164,7 +166,6 @@ def cloned_stage(name: str, human_file: str, out_path: str, *, steps: int | None
 def medium_replay_stage(name: str, out_path: str, *, seed: int = 0, sac_kwargs: dict | None = None,
                         progress: bool = False) -> dict[str, Any]:
     """SAC's replay buffer; the final actor goes next to it as ``<name>.sac-policy.npz``."""
-    from cabi_core.datasets.sac_replay import rebuild_medium_replay
 
     spec = get_spec(name)
     sac = dict(sac_kwargs or {})

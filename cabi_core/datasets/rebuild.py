@@ -14,14 +14,14 @@ Recipes:
   ignored (D4RL v0); ``terminals`` true at the last step of each episode (a v0 quirk, kept).
 * ``cloned``: a behaviour-cloning policy fitted to the human demos; its fixed-length rollouts
   mixed 50/50 with the human rows tiled to the same length.
-* ``medium-replay`` (SAC's replay buffer) lives in :mod:`cabi_core.datasets.sac_replay`.
+* ``medium-replay`` (SAC's replay buffer) lives in :mod:`cabi_core.datasets.sac_replay`
+  (the SAC learner in :mod:`cabi_core.datasets.sac`).
 
 Human sets cannot be rebuilt: the teleoperated demos are needed (:func:`recipe_for` says so).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -31,7 +31,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cabi_core.datasets.locate import rebuilt_dir, sha256_file
 from cabi_core.datasets.registry import DatasetSpec, get_spec
+from cabi_core.datasets.sac_replay import rebuild_medium_replay
 
 ROW_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 RECIPE_VERSION = "1"
@@ -68,26 +70,7 @@ def default_steps(spec: DatasetSpec) -> int:
     return 1_000_000
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 # ---- collecting rows --------------------------------------------------------------------------
-
-
-def _sim_state(env) -> dict[str, np.ndarray]:
-    u = env.unwrapped
-    if hasattr(u, "get_env_state"):  # Adroit: qpos, qvel and the scene's targets
-        return {k: np.asarray(v, dtype=np.float32).ravel() for k, v in u.get_env_state().items()}
-    data = getattr(u, "data", None)
-    if data is not None and hasattr(data, "qpos"):
-        return {"qpos": np.asarray(data.qpos, dtype=np.float32).copy(),
-                "qvel": np.asarray(data.qvel, dtype=np.float32).copy()}
-    return {}
 
 
 def collect_rows(
@@ -112,6 +95,8 @@ def collect_rows(
     """
     from tqdm.auto import tqdm
 
+    from cabi_core.envs import sim_state
+
     obs_space, act_space = env.observation_space, env.action_space
     obs_dim = int(np.prod(obs_space.shape))
     act_dim = int(np.prod(act_space.shape))
@@ -129,7 +114,7 @@ def collect_rows(
     bar = tqdm(total=steps, desc=desc, disable=not progress, mininterval=2.0)
     for i in range(steps):
         if record_state:
-            for k, v in _sim_state(env).items():
+            for k, v in sim_state(env).items():
                 if k not in infos:
                     infos[k] = np.zeros((steps, v.size), np.float32)
                 infos[k][i] = v
@@ -207,7 +192,7 @@ def rebuild_random(spec: DatasetSpec, steps: int, seed: int = 0, progress: bool 
 def _policy_meta(policy, policy_path) -> dict:
     meta = {"policy_source": policy.source, "policy_file": os.path.basename(str(policy_path))}
     if policy_path and os.path.isfile(policy_path):
-        meta["policy_sha256"] = file_sha256(policy_path)
+        meta["policy_sha256"] = sha256_file(policy_path)
     return meta
 
 
@@ -231,7 +216,7 @@ def rebuild_from_policy(
     progress: bool = False,
 ) -> tuple[Rows, dict]:
     """expert / medium (MuJoCo: obey env ends) and Adroit expert (fixed-length episodes)."""
-    from cabi_core.policies import load_policy
+    from cabi_core.datasets.behaviour_policies import load_policy
 
     policy = load_policy(policy_path)
     _check_policy(spec, policy)
@@ -276,7 +261,7 @@ def clone_policy(
     """
     import torch
 
-    from cabi_core.policies import MLPPolicy
+    from cabi_core.datasets.behaviour_policies import MLPPolicy
 
     torch.manual_seed(seed)
     obs = torch.as_tensor(observations, dtype=torch.float32)
@@ -337,7 +322,7 @@ def rebuild_cloned(
 ) -> tuple[Rows, dict]:
     """BC on the human demos, fixed-length rollouts for steps/2 rows, + human rows tiled."""
     from cabi_core.datasets.d4rl import read_d4rl_file
-    from cabi_core.policies import save_policy
+    from cabi_core.datasets.behaviour_policies import save_policy
 
     human = read_d4rl_file(human_file, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
     policy = clone_policy(human.observations, human.actions, steps=bc_steps, seed=seed,
@@ -357,7 +342,7 @@ def rebuild_cloned(
         "cabi_recipe": "cloned",
         "policy_source": policy.meta["source"],
         "human_file": os.path.basename(str(human_file)),
-        "human_sha256": file_sha256(human_file),
+        "human_sha256": sha256_file(human_file),
         "bc_steps": bc_steps,
     }
     return rows, meta
@@ -410,8 +395,6 @@ def write_rebuilt(path: str | os.PathLike, spec: DatasetSpec, rows: Rows, meta: 
 
 
 def default_out_path(spec: DatasetSpec, out_dir: str | os.PathLike | None = None) -> Path:
-    from cabi_core.datasets.locate import rebuilt_dir
-
     return Path(out_dir or rebuilt_dir()) / f"{spec.name}.hdf5"
 
 
@@ -450,8 +433,6 @@ def rebuild(
             raise RebuildError(f"{spec.name} needs --human-file {spec.task}-v0_demos_clipped.hdf5")
         rows, meta = rebuild_cloned(spec, human_file, steps, seed, progress=progress)
     elif recipe == "medium-replay":
-        from cabi_core.datasets.sac_replay import rebuild_medium_replay
-
         rows, meta = rebuild_medium_replay(spec, seed=seed, progress=progress, **(sac_kwargs or {}))
     else:
         raise RebuildError(f"{spec.name}: recipe {recipe!r} is not a file rebuild")

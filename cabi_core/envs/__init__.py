@@ -9,11 +9,12 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 
 from cabi_core.envs.adroit import ADROIT_ENV_IDS, make_adroit_env
 from cabi_core.envs.mujoco import MUJOCO_ENV_IDS, make_mujoco_env
 
-__all__ = ["make_env", "resolve_task", "TASKS"]
+__all__ = ["make_env", "resolve_task", "sim_state", "TASKS"]
 
 TASKS = (*MUJOCO_ENV_IDS, *ADROIT_ENV_IDS, "riskworld")
 _ENV_ID_TO_TASK = {v.lower(): k for k, v in {**MUJOCO_ENV_IDS, **ADROIT_ENV_IDS}.items()}
@@ -61,3 +62,16 @@ def make_env(name_or_task: str, seed: int | None = None, **kwargs) -> gym.Env:
         env.reset(seed=int(seed))
         env.action_space.seed(int(seed))
     return env
+
+
+def sim_state(env) -> dict[str, np.ndarray]:
+    """The simulator state D4RL stores as ``infos/*``: Adroit's ``get_env_state()`` (qpos, qvel and
+    the scene's targets), MuJoCo's qpos and qvel, nothing for envs without a simulator."""
+    u = env.unwrapped
+    if hasattr(u, "get_env_state"):
+        return {k: np.asarray(v, dtype=np.float32).ravel() for k, v in u.get_env_state().items()}
+    data = getattr(u, "data", None)
+    if data is not None and hasattr(data, "qpos"):
+        return {"qpos": np.asarray(data.qpos, dtype=np.float32).copy(),
+                "qvel": np.asarray(data.qvel, dtype=np.float32).copy()}
+    return {}
