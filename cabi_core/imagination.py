@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Callable
 
 import numpy as np
 import torch
@@ -40,10 +40,10 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from cabi_core.cvae import RolloutPolicy
 from cabi_core.dynamics import DynamicsModel
+from cabi_core.methods import DEFAULT_KEEP_PERCENT, KEEP_ALL_METHODS, Method, method_label
+from cabi_core.methods import parse_method  # noqa: F401  (re-exported: importers of the config parse names with it)
 from cabi_core.transitions import Transitions
 
-Method = Literal["forward", "reverse", "bomi", "cabi", "ev"]
-METHOD_NAMES = ("forward", "reverse", "bomi", "cabi", "ev")
 DIRECTION_CODES = {"forward": 0, "backward": 1}
 
 
@@ -53,7 +53,7 @@ class ImaginationConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     method: Method = "cabi"
-    keep_percent: float = Field(20.0, ge=0, le=100, description="k: share kept per step (cabi, ev)")
+    keep_percent: float = Field(DEFAULT_KEEP_PERCENT, ge=0, le=100, description="k: share kept per step (cabi, ev)")
     forward_horizon: int = Field(3, ge=1)
     backward_horizon: int = Field(3, ge=1)
     rollout_batch: int = Field(60_000, ge=1, description="start states per direction per round")
@@ -73,13 +73,18 @@ class ImaginationConfig(BaseModel):
         values = dict(values)
         method = values.get("method", "cabi")
         k = values.get("keep_percent")
-        if method in ("forward", "reverse", "bomi"):
+        if method in KEEP_ALL_METHODS:
             if k is not None and float(k) != 100.0:
                 raise ValueError(f"method {method!r} keeps every sample (k = 100); got keep_percent={k}")
             values["keep_percent"] = 100.0
         elif k is None:
-            values["keep_percent"] = 20.0
+            values["keep_percent"] = DEFAULT_KEEP_PERCENT
         return values
+
+    @property
+    def label(self) -> str:
+        """The method as cells, tables and figures name it (``ev20`` for EV with k = 20)."""
+        return method_label(self.method, self.keep_percent)
 
     @property
     def directions(self) -> tuple[str, ...]:
@@ -110,24 +115,6 @@ class ImaginationConfig(BaseModel):
         if not self.skip_discarded_rounds:
             return self.rounds
         return min(self.rounds, math.ceil(self.capacity / per_round))
-
-
-def parse_method(name: str, keep_percent: float | None = None) -> dict:
-    """CLI names to settings: 'cabi', 'bomi', 'forward', 'reverse', 'ev' or 'evK' (e.g. 'ev20')."""
-    name = name.strip().lower()
-    out: dict = {}
-    if name.startswith("ev") and name[2:].replace(".", "", 1).isdigit():
-        name, out["keep_percent"] = "ev", float(name[2:])
-        if keep_percent is not None and keep_percent != out["keep_percent"]:
-            raise ValueError(f"method ev{name[2:]} fixes k; it conflicts with keep_percent={keep_percent}")
-    if name not in METHOD_NAMES:
-        raise ValueError(
-            f"unknown imagination method {name!r}; choose from forward, reverse, bomi, cabi, ev, evK (e.g. ev20)"
-        )
-    out["method"] = name
-    if keep_percent is not None:
-        out.setdefault("keep_percent", keep_percent)
-    return out
 
 
 @dataclass

@@ -8,7 +8,8 @@ import torch
 
 from cabi_core.cvae import CVAEConfig, fit_rollout_policy
 from cabi_core.dynamics import DynamicsConfig, fit_dynamics
-from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine, parse_method
+from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
+from cabi_core.methods import method_label, names_own_k, parse_method, split_method, takes_k
 from cabi_core.metrics import true_one_step_errors
 from tests.helpers import linear_gaussian, linear_step
 
@@ -153,6 +154,8 @@ def test_bad_settings_are_refused(setup):
         ImaginationConfig(method="bomi", keep_percent=20)
     with pytest.raises(ValueError, match="unknown imagination method"):
         parse_method("sideways")
+    with pytest.raises(ValueError, match="fixes k"):
+        parse_method("ev20", 30)
     with pytest.raises(ValueError):
         ImaginationConfig(keep_percent=120)
     with pytest.raises(ValueError, match="needs"):
@@ -176,3 +179,15 @@ def test_dataset_prediction_errors_price_planted_errors_and_the_check_removes_th
     assert clean["fwd_admitted"] <= clean["fwd_model"] and clean["bwd_admitted"] <= clean["bwd_model"]
     # the backward predictions are drawn the same way; only their check used the spoiled model
     assert planted["bwd_model"] == clean["bwd_model"]
+
+
+def test_the_method_rule_parses_labels_and_says_which_take_k():
+    assert split_method(" EV20 ") == ("ev", 20.0) and split_method("cabi") == ("cabi", None)
+    assert parse_method("ev12.5") == {"method": "ev", "keep_percent": 12.5}
+    assert parse_method("cabi", 30) == {"method": "cabi", "keep_percent": 30}
+    assert [takes_k(m) for m in ("cabi", "ev", "ev20", "bomi", "forward", "reverse")] == [True, True, False, False, False, False]
+    assert names_own_k("ev20") and not names_own_k("ev")
+    assert method_label("ev", 20.0) == "ev20" and method_label("ev5") == "ev5" and method_label("cabi", 20.0) == "cabi"
+    assert ImaginationConfig(**parse_method("ev20")).label == "ev20"
+    assert ImaginationConfig(method="bomi").label == "bomi"
+
