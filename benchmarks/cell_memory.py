@@ -1,4 +1,4 @@
-"""Peak memory of one CABI cell at 2M transitions (issue 6: <= 4 GiB).
+"""Peak memory of one CABI cell at 2M transitions (the target: <= 4 GiB).
 
     .venv/bin/python benchmarks/cell_memory.py [--rows 2000000] [--task halfcheetah-medium-expert]
     .venv/bin/python benchmarks/cell_memory.py --stacked 5 [--task door-cloned] [--rows 1000000]

@@ -1,6 +1,6 @@
 """How long to train the CVAE rollout policies: held-out reconstruction against gradient steps.
 
-    python benchmarks/cvae_length.py [--max-steps 20000] [--door ../shared/data/d4rl/door-v0_demos_clipped.hdf5]
+    python benchmarks/cvae_length.py [--max-steps 20000] [--door door-v0_demos_clipped.hdf5]
 
 The authors' code trains each CVAE for 200 steps of batch 256. This script trains the paper's
 architecture (2 x 750 ReLU, latent 2|A|, MSE + 0.5 KL) without early stopping and prints the

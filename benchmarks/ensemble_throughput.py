@@ -20,7 +20,7 @@ random nonlinear teacher system of hopper's size (no dataset download needed).
 ``--guard-data FILE`` adds the guard on real data: the real ``fit_dynamics`` at the paper's size on
 that D4RL-layout file (e.g. a rebuilt hopper-medium), forward direction, for ``--guard-epochs``
 epochs in fp32 and in bf16 from the same seed, and the elites' mean best hold-out MSE of each
-(issue 6: bf16 within 2 % of fp32).
+(the guard: bf16 within 2 % of fp32).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/flop_floor.py [--task hopper-medium] [--rows N] [--preset paper]
         [--threads 2] [--stack 5]
 
-Why: issue 6 asks for a paper-budget cell in <= 4 h on 2 cores. Whether that is a matter of
+Why: the target is a paper-budget cell in <= 4 h on 2 cores. Whether that is a matter of
 engineering or of hardware is decided by arithmetic, not by tuning. This script
 
 1. counts the floating-point work of one unit of each stage by running the real stage code once

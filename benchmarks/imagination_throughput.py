@@ -11,7 +11,7 @@ The baseline is the authors' schedule: all 200 rounds, most of whose output the 
 discards. Ours runs only the rounds whose samples the FIFO keeps (``skip_discarded_rounds``), with
 each elite evaluated only on the rows assigned to it. Both are timed per round in the same process
 (``--rounds`` timed rounds of each, default all of ours and 3 of the baseline's, extrapolated to
-200), and the kept buffers of the two are the same size. Issue 6's target: <= 10 minutes.
+200), and the kept buffers of the two are the same size. The target: <= 10 minutes.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ the advantage Q − V (mean, std, 99th percentile), the AWR weights exp(β (Q �
 squared error of its mean against the batch actions and the actor lr. Every ``--eval-every`` it
 evaluates the mean action and prints, over a fixed subsample of the data, the share of the total
 AWR weight that falls on transitions within 100 steps of an episode's terminal (a fall) next to
-that region's share of the data. Issue 4 (rebuilt hopper-expert): a quarter of the weight sat on
+that region's share of the data. On a rebuilt hopper-expert where IQL collapsed, a quarter of the weight sat on
 the 4.5 % of transitions before falls and the effective batch was ~5 %, with raw and normalised
 states alike; what separated the collapsing run from the working one was state normalisation
 (see ``cabi_core/agents/iql.py``).

@@ -2,7 +2,7 @@
 on 1 thread, on 2 threads, and as two single-thread processes side by side (the plain layouts);
 then, for learners with a stacked implementation, S seeds trained as one batched computation in
 one process on 2 threads, fp32 and bf16, as total seed-updates/s and the ratio against the best
-plain layout (issue 6's target: >= 3x).
+plain layout (the target: >= 3x).
 
     .venv/bin/python benchmarks/learner_throughput.py [--seconds 4] [--learners td3_bc bcq iql] [--stack 5]
 

@@ -31,7 +31,7 @@ Direction = Literal["forward", "backward"]
 
 
 class DynamicsConfig(BaseModel):
-    """Ensemble settings; defaults are CABI's (appendix + the authors' code, cabi-notes.md)."""
+    """Ensemble settings; defaults are CABI's (the paper's appendix, and the authors' code where it is silent)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -299,13 +299,12 @@ def make_training_pairs(data: Transitions, direction: Direction) -> tuple[torch.
     return torch.cat([anchor, act], -1), torch.cat([other - anchor, rew], -1)
 
 
-# bf16 training of the ensemble passed its guard, hold-out MSE within 2 % of fp32 at the paper's size
-# (benchmarks/ensemble_throughput.py): +0.3 % on the teacher system after 400 steps, -0.7 % on a
-# rebuilt hopper-medium (20k rows, 20 epochs, forward); with the fused Adam as well (fused_adam):
-# +0.1 % / +0.3 % (teacher, 1 / 2 threads) and +0.9 % (hopper-medium), at 2.06x the plain fp32 fit's
-# samples/s there (1.45x for bf16 alone). Narrow ensembles gain nothing from bf16
-# (their matmuls are too small), so auto keeps them in fp32.
-BF16_GUARD_PASSED = True
+# ``auto`` may train wide ensembles in bf16 because it keeps the hold-out MSE within 2 % of fp32 at
+# the paper's size (benchmarks/ensemble_throughput.py measures it): +0.3 % on the teacher system
+# after 400 steps, -0.7 % on a rebuilt hopper-medium (20k rows, 20 epochs, forward); with the fused
+# Adam as well (fused_adam): +0.1 % / +0.3 % (teacher, 1 / 2 threads) and +0.9 % (hopper-medium),
+# at 2.06x the plain fp32 fit's samples/s there (1.45x for bf16 alone). Narrower ensembles gain
+# nothing from bf16 (their matmuls are too small), so auto keeps them in fp32.
 BF16_MIN_WIDTH = 256
 
 
@@ -313,7 +312,7 @@ def training_precision(config: DynamicsConfig) -> str:
     """The precision ``fit_dynamics`` trains in on this CPU (recorded in its report)."""
     from cabi_core.hardware import choose_precision
 
-    guard = BF16_GUARD_PASSED and config.hidden_units >= BF16_MIN_WIDTH
+    guard = config.hidden_units >= BF16_MIN_WIDTH
     return choose_precision(config.precision, guard_passed=guard)
 
 

@@ -12,7 +12,7 @@ estimate is an upper bound on work at the measured speed.
 
 Rates are measured per (shape, stage config, threads, CPU) and cached in a JSON file, so a second
 plan of the same grid is instant. Dataset sizes come from the file when it can be found, else
-from D4RL's published sizes (``APPROX_ROWS``, from ``d4rl-notes.md``; human sets approximate).
+from D4RL's published sizes (``APPROX_ROWS``; human sets approximate).
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ from cabi_core.config import CellConfig
 from cabi_core.hardware import detect
 from cabi_core.plan import cell_id, digest
 
-# Transitions after D4RL's qlearning_dataset step (d4rl-notes.md §3, §5); human sets: demo rows.
+# Transitions after D4RL's qlearning_dataset step (v0 files; timeout rows and the last row dropped);
+# human sets: demo rows.
 APPROX_ROWS: dict[str, int] = {
     "halfcheetah-medium-replay": 100_899, "hopper-medium-replay": 200_918,
     "walker2d-medium-replay": 100_929, "hopper-medium-expert": 1_199_953,

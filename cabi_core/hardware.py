@@ -8,7 +8,7 @@ is refused: torch would emulate it, slower than fp32.
 
 Measured on these machines (torch 2.13 CPU, one thread, S = 5 stacked 256 x 256 x 256 matmuls):
 AMD EPYC with AVX-512 BF16 and no AMX: fp32 ~95 GFLOP/s, bf16 ~200 GFLOP/s (2x); an Intel CPU
-with AMX-BF16 measured 700–1000 GFLOP/s in bf16 (``../shared/docs/design.md``). The gain from
+with AMX-BF16 measured 700–1000 GFLOP/s in bf16 on 256–1024-wide matrices. The gain from
 bf16 therefore depends on the machine; :func:`detect` is recorded in each artefact's provenance.
 """
 

@@ -48,7 +48,7 @@ DIRECTION_CODES = {"forward": 0, "backward": 1}
 
 
 class ImaginationConfig(BaseModel):
-    """Rollout amounts and the filter; defaults are the authors' code (cabi-notes.md)."""
+    """Rollout amounts and the filter; defaults are the authors' code."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 

@@ -68,7 +68,7 @@ def generated_states(buffer: Transitions) -> np.ndarray:
 def riskworld_stats(buffer: Transitions, config: riskworld.RiskWorldConfig | None = None) -> dict[str, float]:
     """The RiskWorld table's row for one buffer.
 
-    ``danger_share`` / ``outside_share`` are over next states s' (the issue's definition);
+    ``danger_share`` / ``outside_share`` are over next states s' (where each imagined step lands);
     ``gen_*`` repeat them over the states the models invented (s' forward, s backward).
     """
     n = len(buffer)

@@ -1,6 +1,6 @@
 """Loader (and writer) for ``mlp-policy/1`` files: small Gaussian MLP policies in a neutral .npz.
 
-Format (../shared/policies/README.md): array ``meta`` holds a JSON string (format, task, env_id,
+Format: array ``meta`` holds a JSON string (format, task, env_id,
 activation relu|tanh, squash tanh|clip, obs_clip, log_std_range, source, measured); float32
 arrays ``obs_shift``, ``obs_scale``, hidden layers ``W0, b0, W1, b1, …`` (W is out × in),
 ``W_mean, b_mean``, optional ``out_scale``/``out_shift`` on the mean, and either ``log_std``

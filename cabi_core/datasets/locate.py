@@ -8,7 +8,7 @@ Search order (first hit wins), see :func:`locate`:
 4. ``$D4RL_DATASET_DIR``, then ``~/.d4rl/datasets`` (D4RL's own cache, D4RL's file names);
 5. local Minari datasets (``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``, ``D4RL`` namespace;
    Adroit only — Minari's ``mujoco/*`` sets are different data);
-6. a previously rebuilt copy (``$CABI_REBUILT_DIR`` or ``~/.cabi/rebuilt``);
+6. a rebuilt copy (``$CABI_REBUILT_DIR`` or ``~/.cabi/rebuilt``);
 7. a download from D4RL's URL into the first writable cache dir (when ``download`` is true).
 
 In a directory a file may be named as D4RL names it (``hopper_medium.hdf5``), by its D4RL id

@@ -1,4 +1,4 @@
-"""Rebuilding D4RL datasets offline with D4RL's recipes on gymnasium envs (notes §5).
+"""Rebuilding D4RL datasets offline with D4RL's recipes on gymnasium envs.
 
 Each recipe returns *rows* in D4RL layout (a dict: observations, actions, rewards, terminals,
 timeouts, ``infos/*`` with the simulator state) plus metadata; :func:`write_rebuilt` writes them as
@@ -257,7 +257,7 @@ def clone_policy(
 
     The state-independent log std is set to the log of the per-dimension residual std, so the
     clone's stochastic rollouts are as noisy as its fit. (D4RL's cloned sets used a BC policy
-    with added noise; its exact net and noise are not documented in the notes.)
+    with added noise; its exact net and noise are not published.)
     """
     import torch
 

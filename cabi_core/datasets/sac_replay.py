@@ -21,7 +21,7 @@ import numpy as np
 from cabi_core.datasets.registry import DatasetSpec
 from cabi_core.datasets.sac import SAC
 
-# D4RL v0 medium-replay buffer sizes (rows), notes §3/§5.
+# D4RL v0 medium-replay buffer sizes in env steps (its files hold 100,899 / 200,918 / 100,929 transitions).
 DEFAULT_STEPS = {"hopper": 200_000, "halfcheetah": 100_000, "walker2d": 100_000}
 
 

@@ -1,6 +1,6 @@
 """Adroit evaluation envs (gymnasium-robotics ``AdroitHand*-v1``) with D4RL's rewards and rules.
 
-Two differences from D4RL are undone here (see ../shared/docs/d4rl-notes.md §4):
+Two differences from D4RL are undone here:
 
 1. gymnasium-robotics 1.4.2 *adds* 0.1·‖palm − target‖ in door, hammer and relocate where D4RL
    subtracts it. :func:`d4rl_reward` recomputes D4RL's reward from the simulator state after each
