@@ -1,10 +1,12 @@
-"""Small synthetic systems with known answers, shared by the core tests."""
+"""Small synthetic systems with known answers, and shared fixtures, for the core tests."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
+from cabi_core import store
 from cabi_core.transitions import Transitions
 
 A = np.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.2], [-0.1, 0.0, 0.95]])
@@ -43,3 +45,16 @@ class Bandit(gym.Env):
     def step(self, action):
         r = -float((np.asarray(action)[0] - 0.5 * self.s[0]) ** 2)
         return self.s, r, True, False, {}
+
+
+@pytest.fixture
+def committed(tmp_path):
+    """A store with one committed group ``stage/slot`` (key k1): arrays, a sub-group; (path, token)."""
+    root = store.open_root(tmp_path / "s.zarr")
+    group = store.begin_group(root, "stage/slot")
+    store.write_arrays(group, {"weights": np.arange(200_000, dtype=np.float32).reshape(1000, 200),
+                               "bias": np.ones(7, np.float64)})
+    store.write_arrays(group.require_group("episodes"), {"returns": np.linspace(0, 1, 11)})
+    token = store.commit_stage(group, "k1", {"summary": {}})
+    return tmp_path / "s.zarr", token
+

@@ -5,21 +5,10 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
 import pytest
 
 from cabi_core import store
-
-
-@pytest.fixture
-def committed(tmp_path):
-    root = store.open_root(tmp_path / "s.zarr")
-    group = store.begin_group(root, "stage/slot")
-    store.write_arrays(group, {"weights": np.arange(200_000, dtype=np.float32).reshape(1000, 200),
-                               "bias": np.ones(7, np.float64)})
-    store.write_arrays(group.require_group("episodes"), {"returns": np.linspace(0, 1, 11)})
-    token = store.commit_stage(group, "k1", {"summary": {}})
-    return tmp_path / "s.zarr", token
+from tests.helpers import committed  # noqa: F401  (the fixture: stage/slot committed with key k1)
 
 
 def reopen(path):

@@ -15,7 +15,7 @@ import pytest
 from cabi_core import store
 from cabi_core.plan import StageRef
 from tasks.cache import stage_is_committed
-from tests.test_store_integrity import committed  # noqa: F401  (the fixture: stage/slot committed with key k1)
+from tests.helpers import committed  # noqa: F401  (the fixture: stage/slot committed with key k1)
 
 
 def reopen(path: Path, mode: str = "a"):
