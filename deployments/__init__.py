@@ -1,6 +1,6 @@
-"""Deployment definitions for the Prefect server (work pool, the ``cabi`` grid deployments).
+"""Putting the flows on a Prefect server: ``register`` (deployments, work pool, zombie-run
+automation), ``stack`` (the local server and workers, up and down) and ``soak``.
 
-The grid flow and its deployments (``full-grid``, ``smoke``, ``k-sweep``, ``eta-grid``,
-``ablation``, ``riskworld``) are defined with the orchestration work; nothing here is imported by
-``cabi_core``.
+The flows never import this package's registration at their own import: the named grids live in
+:mod:`flows.grid.catalog`, which ``register`` publishes; nothing here is imported by ``cabi_core``.
 """

@@ -2,11 +2,12 @@
 
     python -m deployments.register [--pool cabi] [--source DIR]     # against $PREFECT_API_URL
 
-Deployments of flow ``cabi`` (the grid): ``full-grid``, ``study``, ``smoke``, ``k-sweep``, ``eta-grid``,
-``ablation``, ``riskworld``; and ``cabi-cell/cell``, the one-cell flow that dispatch mode runs once
-per cell (``cabi-seeds/seeds`` once per group of seeds with ``seed_layout=stacked``). Each deployment's code is this checkout (``--source``): a worker runs it from that
-folder, so every machine with a worker needs the checkout at the same path (the compose stack
-mounts it at /app).
+Deployments of flow ``cabi`` (the grid): the named grids of :mod:`flows.grid.catalog`
+(``full-grid``, ``study``, ``smoke``, ``k-sweep``, ``eta-grid``, ``ablation``, ``riskworld``); and
+``cabi-cell/cell``, the one-cell flow that dispatch mode runs once per cell (``cabi-seeds/seeds``
+once per group of seeds with ``seed_layout=stacked``). Each deployment's code is this checkout
+(``--source``): a worker runs it from that folder, so every machine with a worker needs the
+checkout at the same path (the compose stack mounts it at /app).
 """
 
 from __future__ import annotations
@@ -17,48 +18,26 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
+from flows.grid.catalog import GRID_DEPLOYMENTS
+
+__all__ = ["GRID_DEPLOYMENTS", "POOL", "REPO", "ZOMBIE_AUTOMATION", "deployment_specs", "ensure_pool",
+           "ensure_zombie_automation", "register", "setup"]
+
 REPO = Path(__file__).resolve().parent.parent
 POOL = "cabi"
 ZOMBIE_AUTOMATION = "cabi-crash-zombie-flow-runs"
-MUJOCO_RANDOM_MEDIUM = [f"{t}-{k}" for t in ("halfcheetah", "hopper", "walker2d") for k in ("random", "medium")]
-MUJOCO_MEDIUM = ["halfcheetah-medium", "hopper-medium", "walker2d-medium"]
-SEEDS = [0, 1, 2, 3, 4]
-# Where the paper reports a clear CABI gain and we have data: door-human is D4RL's own file
-# (IQL, Table 11: 3.3 -> 11.5); the random MuJoCo sets are rebuilt (TD3_BC, Table 14:
-# 10.2 -> 15.1 and 1.4 -> 6.4). Three sets keep the study near 2 hours on 2 cores.
-STUDY_DATASETS = ["door-human", "halfcheetah-random", "walker2d-random"]
-
-#: deployment name → (description, grid parameters); every one validates as GridParams
-GRID_DEPLOYMENTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "full-grid": ("All 27 datasets x seeds 0-4 at the paper's settings (Table 7 horizons and eta).",
-                  {"datasets": ["paper"], "seeds": SEEDS, "preset": "paper"}),
-    "study": ("CABI against its base learner alone, seeds 0-4, at the study preset: door-human with IQL, "
-              "rebuilt halfcheetah-random and walker2d-random with TD3_BC.",
-              {"datasets": STUDY_DATASETS, "seeds": SEEDS, "preset": "study", "methods": ["none", "cabi"],
-               "learners": {"door-human": "iql"}, "seed_layout": "stacked", "seed_precision": "bf16"}),
-    "smoke": ("Two small datasets at the quick preset: a check that the stack works, in minutes.",
-              {"datasets": ["riskworld-random", "door-human"], "seeds": [0], "preset": "quick"}),
-    "k-sweep": ("Table 6: k in {0, 10, 20, 50, 100} on the random and medium MuJoCo datasets.",
-                {"datasets": MUJOCO_RANDOM_MEDIUM, "seeds": SEEDS, "k": [0, 10, 20, 50, 100]}),
-    "eta-grid": ("The real-ratio grid eta in {0.1, 0.3, 0.5, 0.7, 0.9} on the medium MuJoCo datasets.",
-                 {"datasets": MUJOCO_MEDIUM, "seeds": SEEDS, "eta": [0.1, 0.3, 0.5, 0.7, 0.9]}),
-    "ablation": ("Forward / reverse / BOMI / EV-20 / CABI imagination on the medium MuJoCo datasets.",
-                 {"datasets": MUJOCO_MEDIUM, "seeds": SEEDS,
-                  "methods": ["forward", "reverse", "bomi", "ev20", "cabi"]}),
-    "riskworld": ("The RiskWorld toy (appendix A): every imagination method, seeds 0-4, plus TD3_BC.",
-                  {"datasets": ["riskworld-random"], "seeds": SEEDS,
-                   "methods": ["forward", "reverse", "bomi", "ev20", "cabi"]}),
-}
 
 
 def deployment_specs() -> list[dict[str, Any]]:
     """(flow entrypoint, name, parameters, description) of every deployment, validated."""
-    from flows.grid import GridParams
+    # the model imports torch: kept out of this module's import, which `python -m deployments.stack
+    # status` and `down` pay for
+    from flows.grid.parameters import GridParams
 
     specs = []
     for name, (description, params) in GRID_DEPLOYMENTS.items():
         GridParams.model_validate(params)
-        specs.append({"entrypoint": "flows/grid.py:grid_flow", "name": name, "description": description,
+        specs.append({"entrypoint": "flows/grid/flow.py:grid_flow", "name": name, "description": description,
                       "parameters": params, "tags": ["cabi", "grid"]})
     specs.append({"entrypoint": "flows/single.py:cell_flow", "name": "cell", "parameters": {},
                   "description": "One cell; the unit that dispatch mode runs on any worker.",

@@ -6,6 +6,11 @@ Trains forward/backward ensembles and rollout CVAEs on RiskWorld-random (10^4 ra
 100 epochs), imagines 10^4 transitions with each method at horizon 3, and writes
 DIR/riskworld.png (the Figure 4 panels), DIR/riskworld.csv (region shares and true one-step
 errors per method) and DIR/artefacts.zarr (every dataset, model and buffer, with provenance).
+
+The models are fitted by the cells' own chain (:mod:`flows.chain`) with its seed rule: for
+``--seed S`` the forward models use seeds 1000·S (dynamics, elites) and 1000·S + 1 (CVAE), the
+backward ones 1000·S + 10 and 1000·S + 11; the imagination uses S. The figure and the table are
+the ones the grid draws for its RiskWorld cells (:func:`tasks.riskworld.figure_and_table`).
 """
 
 from __future__ import annotations
@@ -25,11 +30,12 @@ from cabi_core.cvae import CVAEConfig
 from cabi_core.dynamics import DynamicsConfig
 from cabi_core.envs.riskworld import MAX_ACTION, RiskWorldConfig
 from cabi_core.imagination import ImaginationConfig, parse_method
+from cabi_core.plan import stage_ref
+from flows.chain import fit_models, imagine, run_committed
 from tasks.riskworld import collect_dataset_task, report_task
-from cabi_core.plan import Committed, stage_ref
-from tasks.cell import fit_cvae_task, fit_dynamics_task, imagine_task, select_elites_task
 
 METHODS = ("forward", "reverse", "bomi", "cabi", "ev20")
+DIRECTIONS = ("forward", "backward")
 
 
 class RiskWorldStudy(BaseModel):
@@ -81,35 +87,17 @@ def quick_preset(**overrides) -> RiskWorldStudy:
 @flow(name="riskworld", log_prints=True)
 def riskworld_flow(study: RiskWorldStudy) -> dict:
     """The study's stages are the cell stages (cached in ``artefacts.zarr``): a rerun reuses them."""
-    from flows.single import run_committed
-
     torch.set_num_threads(study.threads)
     study.out.mkdir(parents=True, exist_ok=True)
     store_path = str(study.out / "artefacts.zarr")
     seed = study.seed
-    data = run_committed(collect_dataset_task, stage_ref("dataset", store_path, {"steps": study.dataset_steps,
-                                                                         "seed": seed, "env": study.env}),
-                study.dataset_steps, seed, study.env)
-    models: dict[str, Committed] = {}
-    for i, d in enumerate(("forward", "backward")):
-        dyn_seed, cvae_seed = seed + 100 * i, seed + 100 * i + 1
-        dyn = run_committed(fit_dynamics_task, stage_ref(f"dynamics-{d}", store_path, {"config": study.dynamics,
-                                                                              "seed": dyn_seed}, {"data": data}),
-                   data.ref, d, study.dynamics.model_dump(), dyn_seed)
-        elites = run_committed(select_elites_task, stage_ref(f"elites-{d}", store_path, {"seed": dyn_seed},
-                                                    {"data": data, "dynamics": dyn}),
-                      data.ref, dyn.ref, dyn_seed)
-        cvae = run_committed(fit_cvae_task, stage_ref(f"cvae-{d}", store_path, {"config": study.cvae, "seed": cvae_seed},
-                                             {"data": data}),
-                    data.ref, d, [MAX_ACTION, MAX_ACTION], study.cvae.model_dump(), cvae_seed)
-        models.update({f"dynamics-{d}": dyn, f"elites-{d}": elites, f"cvae-{d}": cvae})
+    data = run_committed(collect_dataset_task,
+                         stage_ref("dataset", store_path, {"steps": study.dataset_steps, "seed": seed, "env": study.env}),
+                         study.dataset_steps, seed, study.env)
+    models = fit_models(data, store_path, DIRECTIONS, study.dynamics, study.cvae, [MAX_ACTION, MAX_ACTION], seed)
     groups = {"dataset": data.ref}
     for label in study.methods:
-        config = study.imagination(label)
-        groups[label] = run_committed(imagine_task, stage_ref("imagine", store_path, {"config": config, "seed": seed},
-                                                     {"data": data, **models}),
-                             data.ref, {k: v.ref for k, v in models.items()}, config.model_dump(mode="json"),
-                             seed).ref
+        groups[label] = imagine(data, models, store_path, study.imagination(label), seed).ref
     result = report_task(groups, str(study.out), seed, study.env)
     (study.out / "study.json").write_text(json.dumps(study.model_dump(mode="json"), indent=2))
     return result

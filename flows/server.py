@@ -12,6 +12,8 @@ from __future__ import annotations
 import urllib.error
 import urllib.request
 
+from deployments import stack
+
 
 class ServerUnreachable(RuntimeError):
     """PREFECT_API_URL names a server that does not answer."""
@@ -35,8 +37,6 @@ def answers(api_url: str, timeout: float = 5.0) -> bool:
 
 def _local_stack_url() -> str | None:
     """The API of this checkout's default stack (``.cabi-stack``) when its server still runs."""
-    from deployments import stack
-
     record = stack.read_stack(stack.DEFAULT_STATE)
     if not record or not stack.owned(stack.DEFAULT_STATE, record, "server"):
         return None

@@ -5,8 +5,8 @@
     python -m flows.single --task hopper-medium --base iql --method bomi --seed 3
 
 The flow ``cabi-cell`` chains the stages import-dataset → fit-dynamics (forward, backward) →
-select-elites → fit-cvae → imagine → train-agent → evaluate; each commits one Zarr group under
-``--root`` (see :mod:`cabi_core.plan`). Rerunning the same command reuses every committed stage
+select-elites → fit-cvae → imagine (the model chain of :mod:`flows.chain`, with its seed rule) →
+train-agent → evaluate; each commits one Zarr group under ``--root`` (see :mod:`cabi_core.plan`). Rerunning the same command reuses every committed stage
 (Prefect shows them Cached) and resumes agent training from its last checkpoint. The last line
 printed is one JSON object: task, seed, base, method, score and where the artefacts are.
 """
@@ -29,8 +29,8 @@ from cabi_core import store
 from cabi_core.lease import stage_lease
 from cabi_core.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
 from cabi_core.plan import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
-from tasks.cell import (dataset_fingerprint, evaluate_task, fit_cvae_task, fit_dynamics_task,
-                        imagine_task, import_dataset_task, select_elites_task, train_agent_task)
+from tasks.cell import dataset_fingerprint, evaluate_task, import_dataset_task, train_agent_task, train_agents_task
+from flows.chain import fit_models, imagine, run_committed
 from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
 from flows.transient import with_retries
@@ -115,31 +115,11 @@ def prepare_cell(cfg: CellConfig, root: str, dataset_dir: str | None = None,
     seed, cell_path = cfg.seed, cell_store(root, cfg.task, cfg.seed)
     fingerprint = dataset_fingerprint(cfg.task, seed, dataset_dir, dataset_file)
     data = run_committed(import_dataset_task, stage_ref("dataset", data_store(root, cfg.task), fingerprint),
-                cfg.task, seed, dataset_dir, dataset_file)
-    models: dict[str, Committed] = {}
+                         cfg.task, seed, dataset_dir, dataset_file)
     imagined = None
     if cfg.imagination is not None:
-        max_action = _max_action(cfg.task)
-        for i, d in enumerate(_directions(cfg)):
-            dyn_seed, cvae_seed = seed * 1000 + 10 * i, seed * 1000 + 10 * i + 1
-            dyn = run_committed(fit_dynamics_task,
-                       stage_ref(f"dynamics-{d}", cell_path, {"config": cfg.dynamics, "seed": dyn_seed},
-                                 {"data": data}),
-                       data.ref, d, cfg.dynamics.model_dump(), dyn_seed)
-            elites = run_committed(select_elites_task,
-                          stage_ref(f"elites-{d}", cell_path, {"seed": dyn_seed},
-                                    {"data": data, "dynamics": dyn}),
-                          data.ref, dyn.ref, dyn_seed)
-            cvae = run_committed(fit_cvae_task,
-                        stage_ref(f"cvae-{d}", cell_path, {"config": cfg.cvae, "seed": cvae_seed},
-                                  {"data": data}),
-                        data.ref, d, max_action, cfg.cvae.model_dump(), cvae_seed)
-            models.update({f"dynamics-{d}": dyn, f"elites-{d}": elites, f"cvae-{d}": cvae})
-        imagined = run_committed(imagine_task,
-                        stage_ref("imagine", cell_path, {"config": cfg.imagination, "seed": seed},
-                                  {"data": data, **models}),
-                        data.ref, {k: v.ref for k, v in models.items()},
-                        cfg.imagination.model_dump(mode="json"), seed)
+        models = fit_models(data, cell_path, _directions(cfg), cfg.dynamics, cfg.cvae, _max_action(cfg.task), seed)
+        imagined = imagine(data, models, cell_path, cfg.imagination, seed)
     train_inputs = {"data": data, **({"imagined": imagined} if imagined else {})}
     train = stage_ref("train", cell_path, {"base": cfg.base, "train": cfg.train, "seed": seed, "task": cfg.task},
                       train_inputs)
@@ -171,8 +151,6 @@ def seeds_flow(cells: list[CellConfig], root: str, dataset_dir: str | None = Non
     computation, ``cabi_core.seed_training``). Each cell keeps its own stages and groups, so the
     unit of caching is still the cell: a cell run alone afterwards finds everything Cached, and a
     cell trained alone before is left as it is."""
-    from tasks.cell import train_agents_task
-
     cfgs = [CellConfig.model_validate(c) for c in cells]
     if len({c.model_copy(update={"seed": 0}).model_dump_json() for c in cfgs}) != 1:
         raise ValueError("seeds_flow takes cells that differ only in their seed")
@@ -183,18 +161,6 @@ def seeds_flow(cells: list[CellConfig], root: str, dataset_dir: str | None = Non
         [c.model_dump(mode="json") for c in cfgs], precision), what="stage train-agents-stacked",
         log=run_logger())
     return [finish_cell(c, p) for c, p in zip(cfgs, prepared)]
-
-
-def run_committed(stage_task, ref: StageRef, *args: Any) -> Committed:
-    """Run one stage; the token is read back from the store (the truth), not from Prefect's
-    possibly cached return value. A stage whose orchestration call failed (the API busy or
-    gone) is called again: its work is idempotent, see :mod:`flows.transient`."""
-    with_retries(lambda: stage_task(ref, *args), what=f"stage {ref.stage}", log=run_logger())
-    root = store.open_root(ref.store, mode="r")
-    token = store.committed_token(root, ref.group, ref.key)
-    if token is None:
-        raise RuntimeError(f"stage {ref.stage} finished but {ref.store}/{ref.group} is not committed")
-    return Committed(ref, token)
 
 
 def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -> dict[str, Any]:

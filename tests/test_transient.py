@@ -100,10 +100,9 @@ def no_server(monkeypatch):
     """The dispatcher's client, for tests whose API reads are all scripted."""
     import contextlib
 
-    import prefect.client.orchestration
+    from flows.grid import dispatch
 
-    monkeypatch.setattr(prefect.client.orchestration, "get_client",
-                        lambda **_: contextlib.nullcontext(SimpleNamespace()))
+    monkeypatch.setattr(dispatch, "get_client", lambda **_: contextlib.nullcontext(SimpleNamespace()))
 
 
 class FakeDispatch:
@@ -136,10 +135,7 @@ def summary(cell) -> dict:
 
 
 def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_failure(monkeypatch, no_server):
-    import prefect.deployments
-
-    from flows import grid
-    from flows.grid import GridParams, Outcome
+    from flows.grid import GridParams, Outcome, dispatch
 
     params = GridParams(datasets=["hopper-medium", "door-human", "pen-human"], seeds=[0], preset="quick",
                         mode="dispatch", poll_seconds=0.01, cell_retries=2)
@@ -151,12 +147,12 @@ def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_fail
                        Failed(message=str(api_error(503)))],
         "pen-human": [Failed(message="DatasetNotFoundError: pen-human")],
     })
-    monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
-    monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
-    monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: {})
-    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: summary(cell))
+    monkeypatch.setattr(dispatch, "run_deployment", fake.run_deployment)
+    monkeypatch.setattr(dispatch, "_read_runs", fake.read_runs)
+    monkeypatch.setattr(dispatch, "adoptable_runs", lambda client, names, lost, log: {})
+    monkeypatch.setattr(dispatch, "cell_summary", lambda cell, root: summary(cell))
     outcome = Outcome()
-    grid._dispatch_all([[c] for c in cells], "/unused", params, outcome)
+    dispatch.dispatch_all([[c] for c in cells], "/unused", params, outcome)
 
     assert [s["task"] for s in outcome.summaries] == ["hopper-medium"]
     assert sorted(f["cell"] for f in outcome.failures) == sorted([labels["door-human"], labels["pen-human"]])
@@ -170,10 +166,7 @@ def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_fail
 def test_a_retriggered_grid_waits_on_the_runs_an_earlier_grid_left_queued(monkeypatch, no_server):
     """The earlier grid crashed after creating its cells' runs; they are still queued. The new
     grid adopts the run of the cell whose parameters match instead of creating a second one."""
-    import prefect.deployments
-
-    from flows import grid
-    from flows.grid import GridParams, Outcome
+    from flows.grid import GridParams, Outcome, dispatch
 
     params = GridParams(datasets=["hopper-medium", "door-human"], seeds=[0], preset="quick", mode="dispatch",
                         poll_seconds=0.01)
@@ -182,13 +175,13 @@ def test_a_retriggered_grid_waits_on_the_runs_an_earlier_grid_left_queued(monkey
     queued = SimpleNamespace(id=uuid.uuid4(), name="left-by-an-earlier-grid", state=Completed())
     fake.runs[queued.id] = queued
     hopper = next(c for c in cells if c.task == "hopper-medium")
-    left = {grid._parameters_key({"cell": hopper.model_dump(mode="json"), "root": "/r", "dataset_dir": None}): queued}
-    monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
-    monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
-    monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: dict(left))
-    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: summary(cell))
+    left = {dispatch.parameters_key({"cell": hopper.model_dump(mode="json"), "root": "/r", "dataset_dir": None}): queued}
+    monkeypatch.setattr(dispatch, "run_deployment", fake.run_deployment)
+    monkeypatch.setattr(dispatch, "_read_runs", fake.read_runs)
+    monkeypatch.setattr(dispatch, "adoptable_runs", lambda client, names, lost, log: dict(left))
+    monkeypatch.setattr(dispatch, "cell_summary", lambda cell, root: summary(cell))
     outcome = Outcome()
-    grid._dispatch_all([[c] for c in cells], "/r", params, outcome)
+    dispatch.dispatch_all([[c] for c in cells], "/r", params, outcome)
     assert [label for label, _ in fake.created] == ["door-human"]  # hopper's queued run was adopted
     assert sorted(s["task"] for s in outcome.summaries) == ["door-human", "hopper-medium"]
 
@@ -199,28 +192,25 @@ def test_a_run_stuck_pending_after_its_worker_died_is_given_up_and_created_again
     import contextlib
     from datetime import datetime, timedelta, timezone
 
-    import prefect.client.orchestration
-    import prefect.deployments
     from prefect.states import Pending
 
-    from flows import grid
-    from flows.grid import GridParams, Outcome
+    from flows.grid import GridParams, Outcome, dispatch
 
     stuck = Pending(message="Submitting")
     stuck.timestamp = datetime.now(timezone.utc) - timedelta(hours=1)
     fresh = Pending()
     marked = []
     client = SimpleNamespace(set_flow_run_state=lambda run_id, state, force: marked.append((run_id, state.name)))
-    monkeypatch.setattr(prefect.client.orchestration, "get_client", lambda **_: contextlib.nullcontext(client))
+    monkeypatch.setattr(dispatch, "get_client", lambda **_: contextlib.nullcontext(client))
     params = GridParams(datasets=["hopper-medium"], seeds=[0], preset="quick", mode="dispatch", poll_seconds=0.01)
     fake = FakeDispatch({"hopper-medium": [stuck, Completed()]})
-    monkeypatch.setattr(prefect.deployments, "run_deployment", fake.run_deployment)
-    monkeypatch.setattr(grid, "_read_runs", fake.read_runs)
-    monkeypatch.setattr(grid, "_unfinished_runs", lambda client, names: {})
-    monkeypatch.setattr(grid, "_cell_summary", lambda cell, root: summary(cell))
+    monkeypatch.setattr(dispatch, "run_deployment", fake.run_deployment)
+    monkeypatch.setattr(dispatch, "_read_runs", fake.read_runs)
+    monkeypatch.setattr(dispatch, "adoptable_runs", lambda client, names, lost, log: {})
+    monkeypatch.setattr(dispatch, "cell_summary", lambda cell, root: summary(cell))
     outcome = Outcome()
-    grid._dispatch_all([[c] for c in params.cells()], "/r", params, outcome)
+    dispatch.dispatch_all([[c] for c in params.cells()], "/r", params, outcome)
     assert len(fake.created) == 2 and outcome.retried == 1
     assert [name for _, name in marked] == ["Crashed"]
     assert [s["task"] for s in outcome.summaries] == ["hopper-medium"]
-    assert not grid._stuck_pending(SimpleNamespace(state=fresh), 600)  # a run just taken is not stuck
+    assert not dispatch.stuck_pending(SimpleNamespace(state=fresh), 600)  # a run just taken is not stuck

@@ -1,0 +1,192 @@
+"""``python -m flows.grid``: the grid from the command line, or its ``--plan`` dry run.
+
+    python -m flows.grid --datasets hopper-medium door-human --seeds 0 1 --preset quick
+    python -m flows.grid --deployment study --plan --parallelism 2
+    python -m flows.grid --datasets riskworld-random --set dynamics.epochs=2 --set train.steps=500
+
+Every flag but ``--deployment`` and ``--plan`` is generated from a field of
+:class:`flows.grid.parameters.GridParams` (``seed_layout`` → ``--seed-layout``; a list takes
+several values, a ``Literal`` its choices), so the command line and the flow's parameters cannot
+drift apart. The two mapping fields have a flag of their own spelling: ``learners`` is
+``--learner DATASET=BASE`` and ``overrides`` is ``--set SECTION.KEY=JSON``, as in
+``flows.single``; both repeat. A flag that is not given leaves the field at its default, or at the
+``--deployment``'s value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import types
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
+
+import pandas as pd
+import torch
+from pydantic import ValidationError
+from pydantic.fields import FieldInfo
+
+from cabi_core.estimate import hours, plan
+from cabi_core.report import cell_results
+from flows.grid.catalog import GRID_DEPLOYMENTS
+from flows.grid.flow import grid_flow
+from flows.grid.parameters import GridParams, one_line
+from flows.server import ServerUnreachable, which_server
+from flows.single import default_root, parse_overrides
+
+DESCRIPTION = "The grid flow ``cabi``: many cells (datasets × seeds × methods × k × η), resumable."
+
+
+def _learner_pairs(items: list[str]) -> dict[str, str]:
+    pairs = {}
+    for item in items:
+        name, sep, base = item.partition("=")
+        if not sep:
+            raise ValueError(f"--learner {item!r}: expected DATASET=BASE, e.g. door-human=iql")
+        pairs[name] = base
+    return pairs
+
+
+class MappingFlag:
+    """The flag of a mapping field: repeated ``--flag ITEM``, the items parsed into the mapping."""
+
+    def __init__(self, flag: str, metavar: str, help: str, parse: Callable[[list[str]], dict[str, Any]]) -> None:
+        self.flag, self.metavar, self.help, self.parse = flag, metavar, help, parse
+
+
+MAPPING_FLAGS = {
+    "learners": MappingFlag("--learner", "DATASET=BASE", "a dataset's own base learner, e.g. door-human=iql",
+                            _learner_pairs),
+    "overrides": MappingFlag("--set", "SECTION.KEY=JSON",
+                             "override a setting of every cell, e.g. --set dynamics.epochs=20 --set train.steps=50000",
+                             parse_overrides),
+}
+
+
+def _unwrap(annotation: Any) -> Any:
+    """The type under ``Annotated[...]`` and ``X | None``."""
+    while True:
+        if get_origin(annotation) is Annotated:
+            annotation = get_args(annotation)[0]
+        elif get_origin(annotation) in (Union, types.UnionType):
+            args = [a for a in get_args(annotation) if a is not type(None)]
+            if len(args) != 1:
+                return annotation
+            annotation = args[0]
+        else:
+            return annotation
+
+
+def field_argument(name: str, field: FieldInfo) -> tuple[str, dict[str, Any]]:
+    """The argparse flag and keywords of one GridParams field."""
+    annotation = _unwrap(field.annotation)
+    default = field.get_default(call_default_factory=True)
+    shown = "" if default is None or default == {} else f"(default: {_shown(default)})"
+    help_text = " ".join(part for part in (field.description, shown) if part) or None
+    keywords: dict[str, Any] = {"dest": name, "default": None, "help": help_text}
+    if get_origin(annotation) is list:
+        item = _unwrap(get_args(annotation)[0])
+        keywords.update(nargs="+", type=_scalar(item, name))  # names are checked by the model (aliases, groups)
+    elif get_origin(annotation) is Literal:
+        keywords.update(choices=list(get_args(annotation)))
+    else:
+        keywords.update(type=_scalar(annotation, name))
+    return f"--{name.replace('_', '-')}", keywords
+
+
+def _scalar(annotation: Any, name: str) -> type:
+    if get_origin(annotation) is Literal:
+        return str
+    if annotation in (int, float, str):
+        return annotation
+    raise TypeError(f"GridParams.{name}: no command-line form for {annotation!r}; give it a MappingFlag")
+
+
+def _shown(default: Any) -> str:
+    return " ".join(str(v) for v in default) if isinstance(default, list) else str(default)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m flows.grid", description=DESCRIPTION)
+    p.add_argument("--deployment", choices=sorted(GRID_DEPLOYMENTS),
+                   help="start from that deployment's parameters (the flags below change them)")
+    for name, field in GridParams.model_fields.items():
+        if name in MAPPING_FLAGS:
+            spec = MAPPING_FLAGS[name]
+            p.add_argument(spec.flag, action="append", dest=name, metavar=spec.metavar, help=spec.help)
+        else:
+            flag, keywords = field_argument(name, field)
+            p.add_argument(flag, **keywords)
+    p.add_argument("--plan", action="store_true",
+                   help="dry run: print each cell's estimated time and the grid's, from rates measured here")
+    return p
+
+
+def params_from_args(a: argparse.Namespace) -> GridParams:
+    """The deployment's parameters (if any), then every flag given; raises ValidationError or
+    ValueError on a bad value."""
+    start = dict(GRID_DEPLOYMENTS[a.deployment][1]) if a.deployment else {}
+    given: dict[str, Any] = {}
+    for name in GridParams.model_fields:
+        value = getattr(a, name)
+        if value is None:
+            continue
+        given[name] = MAPPING_FLAGS[name].parse(value) if name in MAPPING_FLAGS else value
+    if "overrides" in given:  # --set adds to the deployment's overrides, setting by setting
+        merged = {section: dict(values) for section, values in start.get("overrides", {}).items()}
+        for section, values in given["overrides"].items():
+            merged.setdefault(section, {}).update(values)
+        given["overrides"] = merged
+    return GridParams(**{**start, **given})
+
+
+def print_plan(params: GridParams) -> int:
+    """The ``--plan`` dry run: no server, no stage; rates cached under the root."""
+    root = params.root or default_root()
+    done = set(cell_results(root)["cell_id"]) if Path(root).is_dir() else set()
+    slots = params.parallelism or (os.cpu_count() or 1)
+    result = plan(params.cells(), parallelism=slots, dataset_dir=params.dataset_dir,
+                  cache=Path(root) / "estimates" / "rates.json", done=done, units=params.units(),
+                  precision=params.seed_precision)
+    frame = pd.DataFrame([{"cell": e.label, "rows": e.rows, **{k: v / 60 for k, v in e.stages.items()},
+                           "total_h": e.seconds / 3600, "status": "done" if e.done else "to run"}
+                          for e in result["cells"]])
+    with pd.option_context("display.width", 200, "display.max_columns", 30, "display.max_rows", 500):
+        print("minutes per stage (upper bounds: early stopping and short episodes only shorten them)")
+        print(frame.round(2).to_string(index=False))
+    print(f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done; "
+          f"{hours(result['cpu_seconds'])} of cell time; {slots} cells at a time → about "
+          f"{hours(result['wall_seconds'])} wall on {result['hardware']['cpu']}")
+    print(json.dumps({"cells": len(result["cells"]), "cpu_seconds": result["cpu_seconds"],
+                      "wall_seconds": result["wall_seconds"], "parallelism": slots}))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        params = params_from_args(a)
+    except ValidationError as err:
+        print(f"error: {one_line(err)}", file=sys.stderr)
+        return 2
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    if a.plan:
+        return print_plan(params)
+    try:
+        print(which_server(), file=sys.stderr)
+    except ServerUnreachable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    state = grid_flow(**params.model_dump(), return_state=True)
+    if not state.is_completed():
+        print(f"error: {state.message}", file=sys.stderr)
+        return 1
+    out = state.result()
+    print(json.dumps({"cells": out["cells"], "grid": out["grid"], "root": out["root"], "table": out["table"]}))
+    return 0

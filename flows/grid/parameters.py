@@ -1,0 +1,180 @@
+"""The grid's parameters: one pydantic model, :class:`GridParams`, the only place they are written.
+
+The Prefect flow's signature (:func:`flow_signature`) and the command line
+(:mod:`flows.grid.cli`) are both generated from its fields, so a field added here is a flow
+parameter, a deployment parameter and a flag at once, with the same type, bounds and default.
+The field types are what Prefect publishes as a deployment's parameter schema (enum, minimum,
+maximum, pattern), so the server refuses a bad value when a run is created instead of a worker
+failing it later.
+
+This module imports none of the other grid modules, so ``deployments.register`` can validate the
+deployment table against it without an import cycle.
+"""
+
+from __future__ import annotations
+
+import inspect
+import itertools
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from cabi_core.config import Base, CellConfig, CellRequest, Preset
+from cabi_core.datasets.registry import PAPER_DATASETS, canonical_name, get_spec, valid_names
+from cabi_core.seed_training import worth_stacking
+from tasks.cell import _learner_config
+
+DATASET_GROUPS = ("paper", "mujoco", "adroit")
+DATASET_CHOICES: tuple[str, ...] = (*DATASET_GROUPS, *valid_names())
+
+DatasetName = Literal[DATASET_CHOICES]  # type: ignore[valid-type]
+Seed = Annotated[int, Field(ge=0)]
+KeepPercent = Annotated[float, Field(ge=0, le=100)]
+RealRatio = Annotated[float, Field(gt=0, le=1)]
+Method = Annotated[str, Field(pattern=r"^(none|forward|reverse|bomi|cabi|ev(\d+(\.\d+)?)?)$")]
+Horizon = Annotated[int, Field(ge=1)]
+Slots = Annotated[int, Field(ge=1)]
+Retries = Annotated[int, Field(ge=0)]
+PollSeconds = Annotated[float, Field(gt=0, le=600)]
+StuckSeconds = Annotated[float, Field(gt=0)]
+
+
+class GridError(Exception):
+    """A grid that cannot run as asked or whose cells failed: one line for the user, no traceback."""
+
+
+def known_dataset(name: Any) -> Any:
+    """A dataset name or group in its canonical spelling; an unknown one is refused by name."""
+    if not isinstance(name, str):
+        return name
+    key = canonical_name(name)
+    if key not in DATASET_CHOICES:
+        raise ValueError(f"unknown dataset {name!r}; groups: {', '.join(DATASET_GROUPS)}; "
+                         f"names: {', '.join(DATASET_CHOICES[len(DATASET_GROUPS):])}")
+    return key
+
+
+def expand_datasets(names: list[str]) -> list[str]:
+    """Dataset names, with the groups 'paper' (all 27), 'mujoco' (15) and 'adroit' (12)."""
+    out: list[str] = []
+    for name in names:
+        if name in DATASET_GROUPS:
+            specs = [get_spec(n) for n in PAPER_DATASETS]
+            out += [s.name for s in specs if name == "paper" or s.domain == name]
+        else:
+            out.append(get_spec(canonical_name(name)).name)
+    return list(dict.fromkeys(out))
+
+
+class GridParams(BaseModel):
+    """The grid's parameters, validated together before any cell starts."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    datasets: list[DatasetName] = Field(["paper"], min_length=1, description="names or groups: paper, mujoco, adroit")
+    seeds: list[Seed] = Field([0, 1, 2, 3, 4], min_length=1)
+    base: Base | None = Field(None, description="None: the paper's per-domain learner")
+    learners: dict[DatasetName, Base] = Field(default_factory=dict,
+                                              description="per-dataset base learner, over base (e.g. door-human: iql)")
+    methods: list[Method] = Field(["cabi"], min_length=1)
+    preset: Preset = "paper"
+    k: list[KeepPercent] | None = Field(None, description="k values to sweep (None: the method's default)")
+    eta: list[RealRatio] | None = Field(None, description="η values to sweep (None: Table 7)")
+    horizon: Horizon | None = Field(None, description="forward and backward horizon (None: Table 7)")
+    overrides: dict[str, Any] = Field(default_factory=dict, description="settings over the preset, "
+                                      "{section: {key: value}}, as flows.single's --set")
+    root: str | None = Field(None, description="artefact root (None: $CABI_ROOT or the user data dir)")
+    dataset_dir: str | None = Field(None, description="folder with D4RL files")
+    parallelism: Slots | None = Field(None, description="cells at a time (inline default: cores)")
+    mode: Literal["inline", "dispatch"] = Field("inline", description="dispatch: each cell is a run of "
+                                                "cell_deployment, taken by any worker on the pool")
+    cell_deployment: str = "cabi-cell/cell"
+    cell_retries: Retries = Field(2, description="new runs for a cell whose run Crashed or was failed by the API")
+    poll_seconds: PollSeconds = Field(10.0, description="dispatch: how often the cells' runs are read")
+    stuck_seconds: StuckSeconds = Field(600.0, description="dispatch: a run Pending this long (its worker died "
+                                        "while submitting it) is given up and created again")
+    lost_seconds: StuckSeconds = Field(150.0, description="dispatch: a run an earlier grid left Running without "
+                                       "a heartbeat this long (its machine or server stopped; workers beat every "
+                                       "30 s) is marked Crashed and created again")
+    seed_layout: Literal["single", "stacked"] = Field(
+        "single", description="stacked: the seeds of one dataset and method train together (TD3_BC, IQL)")
+    seed_precision: Literal["fp32", "bf16"] = Field("fp32", description="the stacked learners' precision")
+    seeds_deployment: str = "cabi-seeds/seeds"
+
+    @field_validator("datasets", mode="before")
+    @classmethod
+    def _dataset_names(cls, names: Any) -> Any:
+        return [known_dataset(n) for n in names] if isinstance(names, list) else names
+
+    @field_validator("learners", mode="before")
+    @classmethod
+    def _learner_datasets(cls, learners: Any) -> Any:
+        return {known_dataset(n): b for n, b in learners.items()} if isinstance(learners, dict) else learners
+
+    @field_validator("seeds")
+    @classmethod
+    def _distinct(cls, seeds: list[int]) -> list[int]:
+        return list(dict.fromkeys(seeds))
+
+    @model_validator(mode="after")
+    def _cells_resolve(self) -> "GridParams":
+        self.cells()  # every cell must resolve (unknown dataset, bad k/η, …) before anything runs
+        return self
+
+    def cells(self) -> list[CellConfig]:
+        datasets = expand_datasets(self.datasets)
+        ks: list[float | None] = list(self.k) if self.k else [None]
+        etas: list[float | None] = list(self.eta) if self.eta else [None]
+        cells = []
+        learners = {expand_datasets([name])[0]: base for name, base in self.learners.items()}
+        for task, method, k, eta, seed in itertools.product(datasets, self.methods, ks, etas, self.seeds):
+            k_here = k if method in ("cabi", "ev") else None
+            request = CellRequest(task=task, seed=seed, base=learners.get(task, self.base), method=method,
+                                  preset=self.preset,
+                                  k=k_here, eta=eta, horizon=self.horizon, overrides=self.overrides)
+            cells.append(request.resolve())
+        return list({c.model_dump_json(): c for c in cells}.values())
+
+    def units(self) -> list[list[CellConfig]]:
+        """What runs as one flow: a cell, or (``seed_layout='stacked'``) the cells that differ
+        only in their seed, when their learner can be stacked. Caching stays per cell either way."""
+        if self.seed_layout == "single":
+            return [[c] for c in self.cells()]
+        groups: dict[str, list[CellConfig]] = {}
+        for cell in self.cells():
+            stack = can_stack(cell, self.seed_precision)
+            key = cell.model_copy(update={"seed": 0}).model_dump_json() if stack else cell.model_dump_json()
+            groups.setdefault(key, []).append(cell)
+        return list(groups.values())
+
+
+def can_stack(cell: CellConfig, precision: str = "fp32") -> bool:
+    """Whether this cell's seeds gain from training stacked (``cabi_core.seed_training``): TD3_BC
+    and IQL without actor dropout in either precision, BCQ in bf16 only (its fp32 stack is slower
+    than training alone)."""
+    if not worth_stacking(cell.base, precision):
+        return False
+    return getattr(_learner_config(cell, get_spec(cell.task).domain), "actor_dropout", 0.0) == 0.0
+
+
+def one_line(err: ValidationError) -> str:
+    """Pydantic's errors as 'where: what; …' on one line."""
+    parts = []
+    for e in err.errors():
+        what = e["msg"].removeprefix("Value error, ")
+        parts.append(f"{'.'.join(str(p) for p in e['loc'])}: {what}" if e["loc"] else what)
+    return "; ".join(parts)
+
+
+def flow_signature(model: type[BaseModel] = GridParams) -> inspect.Signature:
+    """One keyword parameter per field of ``model``, with the field's type, constraints,
+    description and default: what Prefect reads to validate a run's parameters and to publish a
+    deployment's parameter schema. Each field is its own flow parameter, so ``prefect deployment
+    run cabi/smoke --param seeds='[0, 1]'`` changes only the seeds."""
+    parameters = []
+    for name, field in model.model_fields.items():
+        metadata = [*field.metadata, *([Field(description=field.description)] if field.description else [])]
+        annotation = Annotated[(field.annotation, *metadata)] if metadata else field.annotation
+        parameters.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation,
+                                            default=field.get_default(call_default_factory=True)))
+    return inspect.Signature(parameters)

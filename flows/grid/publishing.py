@@ -1,0 +1,132 @@
+"""What a finished grid publishes: the score table (Tables 11–14 layout) as table and Markdown
+artifacts and in the log, and its figures (learning curves; Figure 4 and the region table for
+RiskWorld cells) under ``<root>/figures/<grid>/`` and as one Markdown artifact.
+
+A grid with failed cells attaches its partial results to its own run only (no artifact key) and
+writes its figures beside the complete grid's, so it never replaces the last complete table.
+"""
+
+from __future__ import annotations
+
+import base64
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+
+from cabi_core import report, store
+from tasks.reporting import artifact_key, run_logger
+from tasks.riskworld import figure_and_table
+
+
+@dataclass(frozen=True)
+class Publication:
+    """Where a grid's results go: keyed artifacts and ``<root>/figures/<grid>/`` for a complete
+    grid; a grid with failed cells attaches its partial results to its own run only (no key) and
+    writes its figures beside, so it never replaces the last complete grid's."""
+
+    name: str
+    total: int = 0
+    failed: int = 0
+
+    @property
+    def complete(self) -> bool:
+        return self.failed == 0
+
+    def key(self, kind: str) -> str | None:
+        return artifact_key(kind, self.name) if self.complete else None
+
+    def figures(self, root: str) -> Path:
+        return Path(root) / "figures" / (self.name if self.complete else f"{self.name}-incomplete")
+
+    def describe(self, what: str) -> str:
+        if self.complete:
+            return what
+        return (f"{what}; INCOMPLETE: {self.failed} of {self.total} cells failed (artifact "
+                f"{artifact_key('grid-scores', self.name)} keeps the last complete table)")
+
+
+def publish_scores(summaries: list[dict[str, Any]], failures: list[dict[str, Any]],
+                   publication: Publication) -> list[dict[str, str]]:
+    """The grid's score table as a table artifact and a Markdown artifact, and in the log;
+    returns its rows."""
+    results = pd.DataFrame(summaries)
+    table = report.score_table(results) if not results.empty else pd.DataFrame()
+    rows = table.reset_index().to_dict(orient="records") if not table.empty else []
+    what = "normalised score, mean ± std over seeds (Tables 11–14 layout)"
+    create_table_artifact(key=publication.key("grid-scores"), table=rows or [{"dataset": "(no completed cell)"}],
+                          description=publication.describe(what))
+    md = [f"## CABI grid {publication.name}: normalised scores (mean ± std over seeds)", "", report.markdown(table)]
+    if failures:
+        md += ["", f"### {len(failures)} failed cells", ""] + [f"- `{f['cell']}`: {f['error']}" for f in failures]
+    create_markdown_artifact(key=publication.key("grid-report"), markdown="\n".join(md),
+                             description=publication.describe("grid score table"))
+    if not table.empty:
+        with pd.option_context("display.width", 200, "display.max_columns", 50):
+            run_logger().info("grid %s: normalised scores (mean ± std over seeds)\n%s", publication.name,
+                              table.to_string())
+    return rows
+
+
+def grid_curves(root: str, summaries: list[dict[str, Any]]) -> tuple[pd.DataFrame, tuple[str, ...]]:
+    """The learning curves of exactly these cells, and the settings to draw one line per:
+    learner and method, plus k, η and preset where one learner/method holds several values."""
+    curves = report.cell_curves(root)
+    curves = curves[curves["cell_id"].isin({s["cell_id"] for s in summaries})]
+    varying = tuple(c for c in ("k", "eta", "preset")
+                    if not curves.empty and (curves.groupby(["task", "base", "method"])[c].nunique(dropna=False) > 1).any())
+    return curves, ("base", "method", *varying)
+
+
+def publish_figures(root: str, summaries: list[dict[str, Any]], publication: Publication) -> list[str]:
+    """Learning curves of the grid's own cells and, with RiskWorld cells, the Figure 4 panels and
+    region table; PNGs (and the curves as CSV) under :meth:`Publication.figures` and one Markdown
+    artifact that embeds them."""
+    if not summaries or "://" in root:
+        return []
+    out = publication.figures(root)
+    out.mkdir(parents=True, exist_ok=True)
+    curves, by = grid_curves(root, summaries)
+    curves.to_csv(out / "learning_curves.csv", index=False)
+    written = [p for p in [report.plot_learning_curves(curves, out / "learning_curves.png", by=by)] if p]
+    md = [f"## Learning curves of grid {publication.name} (mean ± std over seeds; n = seeds)", ""]
+    md += [f"![learning curves]({_data_uri(p)})" for p in written]
+    riskworld = [s for s in summaries if s["task"] == "riskworld-random"]
+    if riskworld:
+        figure, table = riskworld_study(riskworld, out)
+        written.append(figure)
+        md += ["", "## RiskWorld (Figure 4): imagined samples per method", "", f"![riskworld]({_data_uri(figure)})",
+               "", report.markdown(table)]
+        create_table_artifact(key=publication.key("riskworld-study"),
+                              table=table.reset_index().to_dict(orient="records"),
+                              description=publication.describe(
+                                  "RiskWorld: shares of imagined s' in danger / outside, true errors"))
+    md += ["", "Files: " + ", ".join(f"`{p}`" for p in written)]
+    create_markdown_artifact(key=publication.key("grid-figures"), markdown="\n".join(md),
+                             description=publication.describe("grid figures"))
+    return [str(p) for p in written]
+
+
+def riskworld_study(summaries: list[dict[str, Any]], out: Path) -> tuple[Path, pd.DataFrame]:
+    """The RiskWorld study's figure and table (:func:`tasks.riskworld.figure_and_table`) from the
+    grid's RiskWorld cells: the panels of the lowest seed, the table's mean per method over seeds."""
+    data_root = store.open_root(str(Path(summaries[0]["store"]).parent / "data.zarr"), mode="r")
+    dataset = next((store.read_transitions(data_root[f"dataset/{name}"]) for name in data_root["dataset"].group_keys()),
+                   None)
+    buffers = {s["seed"]: ({} if dataset is None else {"dataset": dataset}) for s in summaries}
+    for s in summaries:
+        if s.get("imagine_group"):
+            group = store.open_root(s["store"], mode="r")[s["imagine_group"]]
+            buffers[s["seed"]][_method_label(group.attrs["config"])] = store.read_transitions(group)
+    figure, table = figure_and_table(buffers, out)
+    return figure, table.groupby("method").mean(numeric_only=True).drop(columns="seed")
+
+
+def _method_label(config: dict[str, Any]) -> str:
+    return f"ev{config['keep_percent']:g}" if config["method"] == "ev" else config["method"]
+
+
+def _data_uri(path: Path) -> str:
+    return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode()
