@@ -8,7 +8,7 @@ Everything reads committed groups only (``results/<cell id>`` summaries, ``imagi
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import pandas as pd
@@ -21,17 +21,22 @@ def iter_cell_stores(root: str | Path) -> Iterable[Path]:
     yield from sorted(Path(root).glob("*/seed*.zarr"))
 
 
+def committed_groups(group: Any, family: str) -> Iterator[tuple[str, Any]]:
+    """(name, group) of every committed group of ``family`` under an open store group, by name."""
+    if family not in group:
+        return
+    for name in sorted(group[family].group_keys()):
+        member = group[family][name]
+        if member.attrs.get("complete"):
+            yield name, member
+
+
 def cell_results(root: str | Path) -> pd.DataFrame:
     """One row per committed cell result (task, seed, base, method, k, η, score, …)."""
     rows = []
     for path in iter_cell_stores(root):
-        group = store.open_root(path, mode="r")
-        if "results" not in group:
-            continue
-        for name in sorted(group["results"].group_keys()):
-            attrs = group["results"][name].attrs
-            if not attrs.get("complete"):
-                continue
+        for _, result in committed_groups(store.open_root(path, mode="r"), "results"):
+            attrs = result.attrs
             cell = attrs["cell"]
             imagination = cell.get("imagination") or {}
             rows.append({**attrs["summary"], "k": imagination.get("keep_percent"),
@@ -92,13 +97,7 @@ def imagined_stats(root: str | Path) -> pd.DataFrame:
     samples."""
     rows = []
     for path in iter_cell_stores(root):
-        group = store.open_root(path, mode="r")
-        if "imagine" not in group:
-            continue
-        for name in sorted(group["imagine"].group_keys()):
-            g = group["imagine"][name]
-            if not g.attrs.get("complete"):
-                continue
+        for _, g in committed_groups(store.open_root(path, mode="r"), "imagine"):
             cfg = g.attrs["config"]
             cols = {c: np.asarray(g[c][...]) for c in ("direction", "step", "deviation", "variance") if c in g}
             if "direction" not in cols:
@@ -144,12 +143,10 @@ def model_error_table(root: str | Path, max_samples: int = 5000, seed: int = 0) 
         task = path.parent.name
         if task not in steps:
             steps[task] = true_step_for(task)
-        group = store.open_root(path, mode="r")
-        if steps[task] is None or "imagine" not in group:
+        if steps[task] is None:
             continue
-        for name in sorted(group["imagine"].group_keys()):
-            g = group["imagine"][name]
-            if not g.attrs.get("complete") or g["rewards"].shape[0] == 0:
+        for _, g in committed_groups(store.open_root(path, mode="r"), "imagine"):
+            if g["rewards"].shape[0] == 0:
                 continue
             buffer = store.read_transitions(g)
             keep = rng.choice(len(buffer), size=min(max_samples, len(buffer)), replace=False)
@@ -174,12 +171,9 @@ def data_sources(root: str | Path) -> pd.DataFrame:
     transitions, since a rebuilt set's absolute score is not the paper's."""
     rows = []
     for path in sorted(Path(root).glob("*/data.zarr")):
-        group = store.open_root(path, mode="r")
-        for name in sorted(group["dataset"].group_keys()) if "dataset" in group else []:
-            attrs = group["dataset"][name].attrs
-            if attrs.get("complete"):
-                info = attrs["dataset"]
-                rows.append({"task": path.parent.name, "source": info["source"], "transitions": info["transitions"]})
+        for _, dataset in committed_groups(store.open_root(path, mode="r"), "dataset"):
+            info = dataset.attrs["dataset"]
+            rows.append({"task": path.parent.name, "source": info["source"], "transitions": info["transitions"]})
     frame = pd.DataFrame(rows, columns=["task", "source", "transitions"]).drop_duplicates()
     return frame.groupby("task").agg(lambda v: ", ".join(str(x) for x in v.unique()))
 
@@ -254,13 +248,7 @@ def learning_curves(root: str | Path) -> pd.DataFrame:
     """Every committed train group's evaluations: task, seed, base, step, score."""
     rows = []
     for path in iter_cell_stores(root):
-        group = store.open_root(path, mode="r")
-        if "train" not in group:
-            continue
-        for name in sorted(group["train"].group_keys()):
-            g = group["train"][name]
-            if not g.attrs.get("complete"):
-                continue
+        for name, g in committed_groups(store.open_root(path, mode="r"), "train"):
             steps, scores = np.asarray(g["eval_step"][...]), np.asarray(g["eval_score"][...])
             for s, v in zip(steps, scores):
                 rows.append({"task": path.parent.name, "seed": int(path.stem.removeprefix("seed")),

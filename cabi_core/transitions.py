@@ -14,8 +14,24 @@ import numpy as np
 FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals")
 
 
+class RowDims:
+    """``len``, ``obs_dim`` and ``act_dim`` of a type with ``observations`` (N, obs_dim) and
+    ``actions`` (N, act_dim): transitions and raw dataset rows alike."""
+
+    def __len__(self) -> int:
+        return len(self.observations)
+
+    @property
+    def obs_dim(self) -> int:
+        return self.observations.shape[1]
+
+    @property
+    def act_dim(self) -> int:
+        return self.actions.shape[1]
+
+
 @dataclass(frozen=True)
-class Transitions:
+class Transitions(RowDims):
     """Aligned float32 arrays; ``rewards`` and ``terminals`` are 1-D, the rest (N, dim).
 
     ``extras`` holds optional per-transition columns (e.g. imagination provenance, timeouts)
@@ -49,17 +65,6 @@ class Transitions:
             if len(v) != n:
                 raise ValueError(f"extra column {k!r} has {len(v)} rows, expected {n}")
         object.__setattr__(self, "extras", extras)
-
-    def __len__(self) -> int:
-        return len(self.observations)
-
-    @property
-    def obs_dim(self) -> int:
-        return self.observations.shape[1]
-
-    @property
-    def act_dim(self) -> int:
-        return self.actions.shape[1]
 
     def arrays(self) -> dict[str, np.ndarray]:
         """All columns, core fields first, as a flat name → array mapping (for storage)."""

@@ -89,18 +89,26 @@ def _load_generated(spec: DatasetSpec, seed: int) -> LoadedDataset:
     ep = np.asarray(tr.extras.get("episode", np.zeros(len(tr), dtype=np.int64)))
     _, inverse = np.unique(ep, return_inverse=True)
     returns = np.bincount(inverse, weights=tr.rewards.astype(np.float64))
+    return _loaded_transitions(spec, tr, returns, np.bincount(inverse), source="generated", path=None,
+                               metadata={"cabi_recipe": "riskworld-random", "seed": seed}, found_by="generated")
+
+
+def _loaded_transitions(spec: DatasetSpec, tr: Transitions, returns: np.ndarray, lengths: np.ndarray, *,
+                        source: str, path: Path | None, metadata: dict, found_by: str) -> LoadedDataset:
+    """A dataset read straight as transitions (generated, Minari), with its episodes' returns and
+    lengths; the same returns stand for the terminal-split ones (these readers split only one way)."""
     return LoadedDataset(
         spec=spec,
         transitions=tr,
-        source="generated",
-        path=None,
+        source=source,
+        path=path,
         episode_returns=returns,
         rows=len(tr),
         raw_terminals=int(tr.terminals.sum()),
         raw_timeouts=int(np.asarray(tr.extras.get("timeouts", np.zeros(len(tr)))).sum()),
-        episode_lengths=np.bincount(inverse),
-        metadata={"cabi_recipe": "riskworld-random", "seed": seed},
-        found_by="generated",
+        episode_lengths=lengths,
+        metadata=metadata,
+        found_by=found_by,
         terminal_split_returns=returns,
     )
 
@@ -129,21 +137,8 @@ def _read_file(spec: DatasetSpec, path: Path, kind: str | None, found_by: str) -
         kind = "minari" if path.name == "main_data.hdf5" else "hdf5"
     if kind == "minari":
         tr, returns = read_minari_transitions(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
-        lengths = np.bincount(tr.extras["episode"])
-        return LoadedDataset(
-            spec=spec,
-            transitions=tr,
-            source="minari",
-            path=path,
-            episode_returns=returns,
-            rows=len(tr),
-            raw_terminals=int(tr.terminals.sum()),
-            raw_timeouts=int(tr.extras["timeouts"].sum()),
-            episode_lengths=lengths,
-            metadata=read_minari_metadata(path),
-            found_by=found_by,
-            terminal_split_returns=returns,
-        )
+        return _loaded_transitions(spec, tr, returns, np.bincount(tr.extras["episode"]), source="minari", path=path,
+                                   metadata=read_minari_metadata(path), found_by=found_by)
     raw = read_d4rl_file(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim, load_infos=False)
     if not raw.has_timeouts:  # D4RL's fallback: a step counter against the env's limit
         from dataclasses import replace

@@ -28,14 +28,14 @@ from typing import Any, Mapping
 import numpy as np
 
 from cabi_core.datasets.errors import DatasetFormatError
-from cabi_core.transitions import Transitions
+from cabi_core.transitions import RowDims, Transitions
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 FLAG_KEYS = ("terminals", "timeouts")
 
 
 @dataclass
-class RawDataset:
+class RawDataset(RowDims):
     """The validated rows of one D4RL-layout file (float32 arrays, bool flags)."""
 
     path: str
@@ -48,17 +48,6 @@ class RawDataset:
     infos: dict[str, np.ndarray] = field(default_factory=dict)
     metadata: dict[str, Any] = field(default_factory=dict)
     extra_keys: list[str] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return len(self.observations)
-
-    @property
-    def obs_dim(self) -> int:
-        return self.observations.shape[1]
-
-    @property
-    def act_dim(self) -> int:
-        return self.actions.shape[1]
 
     def episode_ids(self) -> np.ndarray:
         """Episode index of every row; an episode ends at a terminal or timeout row."""
