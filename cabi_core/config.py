@@ -19,31 +19,16 @@ from typing import Any, Literal, Mapping, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from cabi_core.agents import default_preset, learner_overrides_for, resolve_config
 from cabi_core.cvae import CVAEConfig
 from cabi_core.dynamics import DynamicsConfig
 from cabi_core.imagination import ImaginationConfig, parse_method
+from cabi_core.train_settings import TrainSettings
 
 Base = Literal["td3_bc", "bcq", "iql"]
 Preset = Literal["paper", "study", "quick"]
 PRESETS: tuple[str, ...] = get_args(Preset)
 METHODS_HELP = "cabi | bomi | forward | reverse | ev<K> (e.g. ev20) | none"
-
-
-class TrainSettings(BaseModel):
-    """The base learner's run: budget, evaluation, and the learner preset with overrides."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    steps: int = Field(1_000_000, ge=1, description="gradient steps (paper: 1M)")
-    batch_size: int = Field(256, ge=1)
-    eta: float = Field(1.0, gt=0, le=1, description="real share of each batch")
-    eval_every: int = Field(5000, ge=1)
-    eval_episodes: int = Field(10, ge=1, description="episodes per evaluation (authors' code: 100)")
-    last_evals: int = Field(10, ge=1, description="the result's 'mean of the last evaluations'")
-    final_eval_episodes: int = Field(10, ge=1, description="episodes of the evaluate stage")
-    learner_preset: str | None = Field(
-        None, description="None: the learner's default preset (resolve_cell names it, so keys are concrete)")
-    learner_overrides: dict[str, Any] = Field(default_factory=dict)
 
 
 class CellConfig(BaseModel):
@@ -192,14 +177,12 @@ class CellRequest(BaseModel):
 
 def _learner_choice(train: dict[str, Any], base: str, spec: Any) -> dict[str, Any]:
     """The learner preset named, and its source's settings for this dataset under the user's."""
-    from cabi_core.agents import dataset_overrides, default_preset, resolve_config
-
     preset = train.get("learner_preset") or default_preset(base, spec.domain)
     try:
         resolve_config(base, preset)  # an unknown preset is refused here, before any stage runs
     except KeyError as err:
         raise ValueError(err.args[0]) from None
-    overrides = {**dataset_overrides(base, preset, spec.name), **train.get("learner_overrides", {})}
+    overrides = learner_overrides_for(base, preset, spec.name, train.get("learner_overrides", {}))
     return {**train, "learner_preset": preset, "learner_overrides": overrides}
 
 

@@ -5,8 +5,8 @@
     python -m flows.train --task hopper-medium --base iql --imagined runs/x.zarr/imagination --eta 0.7 --seed 0
     python -m flows.train --task hopper-expert --base td3_bc --seed 0 1 2 3 4 --threads 2   # seeds stacked
 
-Several seeds of a learner with a stacked implementation (TD3_BC) train together as one batched
-computation (``cabi_core/seed_training.py``); each seed still gets its own directory, checkpoint
+Several seeds of a learner with a stacked implementation train together as one batched
+computation where that is faster (``cabi_core.training``'s loop over a stack of seeds); each seed still gets its own directory, checkpoint
 and results, exactly where its single-seed run would put them (``--layout single`` runs the seeds
 one after another instead). ``--precision auto`` (default) stays fp32 until the bf16 learner guard
 has passed; ``--precision bf16`` forces it where the CPU has bf16 units.
@@ -27,10 +27,12 @@ from typing import Any
 
 from prefect import flow
 
-from cabi_core.seed_training import stackable, worth_stacking
+from cabi_core.agents import stackable, worth_stacking
+from cabi_core.hardware import choose_precision
+from cabi_core.train_stage import TrainRequest
 from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
-from tasks.train import TrainRequest, train_agent_task, train_seeds_task
+from tasks.train import train_learner_task
 
 BASES = ("td3_bc", "bcq", "iql")
 
@@ -55,7 +57,7 @@ def train_flow(
     layout: str = "auto",
     precision: str = "auto",
 ) -> dict[str, Any] | list[dict[str, Any]]:
-    request = TrainRequest(task=task, base=base, steps=steps, eta=eta, imagined=imagined, preset=preset,
+    request = TrainRequest(task=task, base=base, steps=steps, eta=eta, imagined=imagined, learner_preset=preset,
                            learner_overrides=learner_overrides or {}, eval_every=eval_every,
                            eval_episodes=eval_episodes, last_evals=last_evals, out=out,
                            dataset_dir=dataset_dir, dataset_file=dataset_file)
@@ -65,12 +67,10 @@ def train_flow(
     if layout == "stacked" and not stackable(base):
         raise ValueError(f"{base} has no stacked implementation yet; use --layout single")
     if len(seeds) > 1 and layout != "single" and stackable(base):
-        from cabi_core.hardware import choose_precision
-
         # auto stacks only where it is faster: BCQ's fp32 stack is slower than its seeds alone
         if layout == "stacked" or worth_stacking(base, choose_precision(precision, guard_passed=False)):
-            return train_seeds_task(request, seeds, precision=precision, progress=progress)
-    results = [train_agent_task(request, s, progress=progress) for s in seeds]
+            return train_learner_task(request, seeds, precision=precision, progress=progress)
+    results = [train_learner_task(request, [s], progress=progress)[0] for s in seeds]
     return results[0] if isinstance(seed, int) else results
 
 

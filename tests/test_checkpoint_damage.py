@@ -113,7 +113,7 @@ def test_seeds_without_a_common_step_restart_together_when_asked(tmp_path, caplo
     paths[1].unlink()  # seed 4 has nothing left: no step the two share
     with pytest.raises(ValueError, match="share no step"):
         stacked(tmp_path / "part", seeds=[3, 4])
-    with caplog.at_level(logging.WARNING, logger="cabi.seed_training"):
+    with caplog.at_level(logging.WARNING, logger="cabi.training"):
         again, res = train_offline_seeds("td3_bc", REAL, [3, 4], env_factory=Bandit, train_config=CFG,
                                          learner_config=SMALL, imagined=IMAGINED,
                                          normalizer=lambda r: 100 * (r + 1), checkpoint_paths=paths,

@@ -183,14 +183,14 @@ def test_train_task_on_toy_dataset_writes_results_and_resumes(tmp_path):
         pytest.skip(f"riskworld-random unavailable: {exc}")
     import json
 
-    from tasks.train import train_agent_task
+    from tasks.train import train_learner_task
 
     kw = dict(task="riskworld-random", base="td3_bc", steps=40, eval_every=20, eval_episodes=1,
               out=str(tmp_path), learner_overrides={"hidden_dim": 16})
-    first = train_agent_task.fn(kw, 0, progress=False)
+    first, = train_learner_task.fn(kw, [0], progress=False)
     assert first["resumed_from"] is None and first["evals"] == 2 and first["eta"] == 1.0
     saved = json.loads((Path(first["out"]) / "results.json").read_text())
     assert saved["final_score"] == first["final_score"] and len(saved["evals"]) == 2
     assert (Path(first["out"]) / "curve.csv").read_text().count("\n") == 3
-    again = train_agent_task.fn(kw, 0, progress=False)
+    again, = train_learner_task.fn(kw, [0], progress=False)
     assert again["resumed_from"] == 40 and again["final_score"] == first["final_score"]

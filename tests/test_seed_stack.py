@@ -180,13 +180,13 @@ def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
 
 
 def test_stacked_task_writes_each_seed_where_its_single_run_looks(tmp_path):
-    from tasks.train import train_agent_task, train_seeds_task
+    from tasks.train import train_learner_task
 
     request = dict(task="riskworld-random", base="td3_bc", steps=40, eval_every=20, eval_episodes=1,
                    out=str(tmp_path), learner_overrides={"hidden_dim": 16})
-    together = train_seeds_task.fn(request, [0, 1], precision="fp32", progress=False)
+    together = train_learner_task.fn(request, [0, 1], precision="fp32", progress=False)
     assert [r["seed"] for r in together] == [0, 1] and together[0]["layout"] == "stacked"
-    alone = train_agent_task.fn(request, 1, progress=False)
+    alone, = train_learner_task.fn(request, [1], progress=False)
     assert alone["out"] == together[1]["out"] and alone["resumed_from"] == 40
     assert alone["final_score"] == together[1]["final_score"]
 

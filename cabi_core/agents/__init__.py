@@ -7,7 +7,11 @@
     state = learner.state_dict()                         # everything needed to continue exactly
 
 ``config`` may be a preset name (see ``PRESETS``), a dict of overrides on the default config,
-a config object, or None for the default. One module per learner: td3_bc, bcq, iql.
+a config object, or None for the default. One module per learner: td3_bc, bcq, iql; each also
+has a stacked form (``TD3BCSeeds`` …) that trains several seeds as one computation.
+
+:func:`choose_learner` is the one rule for which preset and settings a run trains with, shared by
+the cell config (which writes the choice into its key) and the learner-alone flow.
 """
 
 from __future__ import annotations
@@ -18,9 +22,9 @@ import torch
 
 from cabi_core.agents import bcq, iql, td3_bc
 from cabi_core.agents.base import Batch, Learner, LearnerConfig
-from cabi_core.agents.bcq import BCQ, BCQConfig
-from cabi_core.agents.iql import IQL, IQLConfig
-from cabi_core.agents.td3_bc import TD3BC, TD3BCConfig
+from cabi_core.agents.bcq import BCQ, BCQConfig, BCQSeeds
+from cabi_core.agents.iql import IQL, IQLConfig, IQLSeeds
+from cabi_core.agents.td3_bc import TD3BC, TD3BCConfig, TD3BCSeeds
 
 LEARNERS: dict[str, tuple[type[Learner], type[LearnerConfig]]] = {
     "td3_bc": (TD3BC, TD3BCConfig),
@@ -35,6 +39,24 @@ PRESETS: dict[str, dict[str, LearnerConfig]] = {
 }
 
 DEFAULT_PRESET = {"td3_bc": "paper", "bcq": "cabi_code", "iql": "mujoco"}
+
+# learner name → its stacked implementation (several seeds as one computation)
+STACKED: dict[str, type] = {"td3_bc": TD3BCSeeds, "iql": IQLSeeds, "bcq": BCQSeeds}
+
+# Learners whose stacked update beats their plain layout in fp32 too. BCQ's matmuls are already
+# large (B·n candidate rows through 750-wide layers), and its fp32 stack measured 0.76-0.84x the
+# plain layout (benchmarks/learner_throughput.py --learners bcq --obs-dim 39 --act-dim 28): only
+# its bf16 stack is faster (1.7-1.9x).
+FASTER_STACKED_IN_FP32 = frozenset({"td3_bc", "iql"})
+
+
+def stackable(name: str) -> bool:
+    return name in STACKED
+
+
+def worth_stacking(name: str, precision: str) -> bool:
+    """Whether training this learner's seeds stacked in ``precision`` is faster than alone."""
+    return stackable(name) and (precision == "bf16" or name in FASTER_STACKED_IN_FP32)
 
 
 def default_preset(base: str, domain: str) -> str:
@@ -53,6 +75,21 @@ def dataset_overrides(base: str, preset: str, task: str) -> dict[str, Any]:
     """Settings a preset's source changes for one dataset (e.g. the authors' KL weight on pen-human)."""
     per_task = {"bcq": bcq.DATASET_OVERRIDES}.get(base, {}).get(preset, {})
     return dict(per_task.get(task, {}))
+
+
+def learner_overrides_for(base: str, preset: str, task: str, overrides: Mapping[str, Any] | None = None
+                          ) -> dict[str, Any]:
+    """The preset's per-dataset settings under the user's ``overrides`` (the user's win)."""
+    return {**dataset_overrides(base, preset, task), **dict(overrides or {})}
+
+
+def choose_learner(base: str, domain: str, task: str, preset: str | None = None,
+                   overrides: Mapping[str, Any] | None = None) -> tuple[str, LearnerConfig]:
+    """The preset (``preset`` or the domain's default) and the learner config a run trains with
+    on dataset ``task``: the preset, its source's settings for the dataset, the user's overrides.
+    Overrides that already hold the dataset's settings (a resolved cell's) give the same config."""
+    preset = preset or default_preset(base, domain)
+    return preset, resolve_config(base, preset, **learner_overrides_for(base, preset, task, overrides))
 
 
 def resolve_config(
@@ -107,8 +144,13 @@ __all__ = [
     "LEARNERS",
     "PRESETS",
     "DEFAULT_PRESET",
+    "STACKED",
+    "choose_learner",
     "dataset_overrides",
     "default_preset",
+    "learner_overrides_for",
+    "stackable",
+    "worth_stacking",
     "TD3BC",
     "TD3BCConfig",
     "BCQ",
