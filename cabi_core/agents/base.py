@@ -1,4 +1,5 @@
-"""What every base learner shares: the batch type, the learner interface, and three small helpers.
+"""What every base learner shares: the batch type, the learner interface, small network helpers,
+and the loss pieces both forms of a learner (one seed, a stack of seeds) compute with.
 
 A learner is updated on a :class:`Batch` of torch tensors and acts on numpy observations. Data-
 dependent preprocessing (state normalisation, reward scaling) is fitted once on the *real* data
@@ -8,6 +9,13 @@ imagined rows alike, so imagined samples always get exactly the treatment real o
 Everything a learner needs to continue bit-for-bit (networks, target networks, optimisers,
 schedules, its update counter, the preprocessing constants) is in ``state_dict()``: plain dicts
 of tensors and Python numbers that ``torch.load(weights_only=True)`` accepts.
+
+Each learner's losses are written once, as functions of tensors and a :class:`Reduction`: a single
+learner's batch is (B, ·) and its losses are scalars; a stack's is (S, B, ·) and its losses are
+one per seed, (S,). The single form reduces with exactly the operations it always used
+(``Tensor.mean``, ``F.mse_loss``), so a single learner's numbers are those of its own update; a
+stack with one seed computes the same numbers too (measured bitwise on CPU in fp32), but is not
+faster for IQL and BCQ, so the single form stays the plain networks.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ from typing import Any, ClassVar, Literal, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict
 from torch import nn
 
@@ -100,6 +109,39 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging: θ_target ← (1 − τ) θ_target + τ θ."""
     for tp, sp in zip(target.parameters(), source.parameters()):
         tp.lerp_(sp, tau)
+
+
+class Reduction:
+    """How a loss averages over the batch: all of it (one learner, a scalar) or per seed (a stack
+    whose first dimension is the seed, one value per seed)."""
+
+    def __init__(self, per_seed: bool) -> None:
+        self.per_seed = per_seed
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        return x.mean(tuple(range(1, x.ndim))) if self.per_seed else x.mean()
+
+    def mse(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return self.mean((x - y).pow(2)) if self.per_seed else F.mse_loss(x, y)
+
+    def total(self, loss: torch.Tensor) -> torch.Tensor:
+        """The scalar to differentiate: the seeds share no parameters, so the sum of their losses
+        gives each seed exactly its own loss's gradient."""
+        return loss.sum() if self.per_seed else loss
+
+
+ONE_SEED, PER_SEED = Reduction(per_seed=False), Reduction(per_seed=True)
+
+
+def bellman_target(rewards: torch.Tensor, terminals: torch.Tensor, discount: float,
+                   next_value: torch.Tensor) -> torch.Tensor:
+    """r + γ (1 − d) · next_value."""
+    return rewards + discount * (1.0 - terminals) * next_value
+
+
+def twin_critic_loss(q1: torch.Tensor, q2: torch.Tensor, target: torch.Tensor, red: Reduction) -> torch.Tensor:
+    """Both critics' squared error to one target."""
+    return red.mse(q1, target) + red.mse(q2, target)
 
 
 def return_range_scale(episode_returns: np.ndarray) -> float:

@@ -11,7 +11,8 @@ Three parts, updated in this order on every batch:
 3. A perturbation model ξ(s, a) = clip(a + φ · max_a · tanh(f(s, a)), ±max_a) trained to
    maximise Q_1(s, ξ(s, D(s, z))).  φ bounds how far the policy may move from the VAE's samples.
 
-:class:`BCQSeeds` is the same update for S seeds at once (``stacked.py``), reading and writing
+:class:`BCQSeeds` is the same update for S seeds at once (``stacked.py``), with the same loss
+functions (:func:`vae_loss_terms`, :func:`soft_clipped_target`), reading and writing
 :class:`BCQ`'s state format per seed.
 
 Acting: decode ``n_eval_candidates`` actions per state, perturb them, take the one with the
@@ -33,10 +34,10 @@ import copy
 from typing import ClassVar, Literal, Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, mlp_forward, soft_update
+from cabi_core.agents.base import (ONE_SEED, PER_SEED, Batch, Learner, LearnerConfig, Reduction, bellman_target, mlp,
+                                   mlp_forward, soft_update, twin_critic_loss)
 from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
 
 
@@ -79,6 +80,27 @@ PRESETS: dict[str, BCQConfig] = {
 DATASET_OVERRIDES: dict[str, dict[str, dict[str, float]]] = {
     "cabi_code": {"pen-human": {"kl_weight": 0.5}},
 }
+
+
+def vae_loss_terms(recon: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, act: torch.Tensor, c: BCQConfig,
+                   red: Reduction) -> tuple[torch.Tensor, torch.Tensor]:
+    """(reconstruction + kl_weight · KL, reconstruction), reduced as ``vae_loss_reduction`` says."""
+    kl = -0.5 * (1 + torch.log(std.pow(2)) - mean.pow(2) - std.pow(2))
+    sq = (recon - act).pow(2)
+    if c.vae_loss_reduction == "sum":
+        recon_loss, kl_loss = red.mean(sq.sum(-1)), red.mean(kl.sum(-1))
+    else:
+        recon_loss, kl_loss = red.mean(sq), red.mean(kl)
+    return recon_loss + c.kl_weight * kl_loss, recon_loss
+
+
+def soft_clipped_target(tq1: torch.Tensor, tq2: torch.Tensor, rewards: torch.Tensor, terminals: torch.Tensor,
+                        c: BCQConfig) -> torch.Tensor:
+    """BCQ's target from the target critics over n candidates per state (row i·n + k is state
+    i's k-th): λ min + (1 − λ) max of the twins, the best candidate, bootstrapped."""
+    tq = c.lmbda * torch.min(tq1, tq2) + (1.0 - c.lmbda) * torch.max(tq1, tq2)
+    tq = tq.view(*rewards.shape, c.n_target_samples).max(dim=-1).values
+    return bellman_target(rewards, terminals, c.discount, tq)
 
 
 class VAE(nn.Module):
@@ -150,13 +172,7 @@ class BCQ(Learner):
 
     def vae_loss(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         recon, mean, std = self.vae(obs, act)
-        kl = -0.5 * (1 + torch.log(std.pow(2)) - mean.pow(2) - std.pow(2))
-        sq = (recon - act).pow(2)
-        if self.config.vae_loss_reduction == "sum":
-            recon_loss, kl_loss = sq.sum(-1).mean(), kl.sum(-1).mean()
-        else:
-            recon_loss, kl_loss = sq.mean(), kl.mean()
-        return recon_loss + self.config.kl_weight * kl_loss, recon_loss
+        return vae_loss_terms(recon, mean, std, act, self.config, ONE_SEED)
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         c = self.config
@@ -171,18 +187,15 @@ class BCQ(Learner):
 
         # 2. Critics: soft clipped double Q, max over n sampled candidate next actions.
         with torch.no_grad():
-            n, bsz = c.n_target_samples, len(b)
-            next_obs = b.next_observations.repeat_interleave(n, dim=0)  # (B·n, obs), row i → state i // n
+            next_obs = b.next_observations.repeat_interleave(c.n_target_samples, dim=0)  # (B·n, obs)
             lp = c.bf16_target
             next_act = self.actor_target(next_obs, self.vae.decode(next_obs, bf16=lp), bf16=lp)
             tq1 = self.critic1_target(next_obs, next_act, bf16=lp)
             tq2 = self.critic2_target(next_obs, next_act, bf16=lp)
-            tq = c.lmbda * torch.min(tq1, tq2) + (1.0 - c.lmbda) * torch.max(tq1, tq2)
-            tq = tq.view(bsz, n).max(dim=1).values
-            target_q = b.rewards + c.discount * (1.0 - b.terminals) * tq
+            target_q = soft_clipped_target(tq1, tq2, b.rewards, b.terminals, c)
         q1 = self.critic1(b.observations, b.actions)
         q2 = self.critic2(b.observations, b.actions)
-        critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        critic_loss = twin_critic_loss(q1, q2, target_q, ONE_SEED)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
@@ -190,7 +203,7 @@ class BCQ(Learner):
         # 3. Perturbation model: improve the VAE's samples by Q_1, within ±φ.
         with torch.no_grad():
             sampled = self.vae.decode(b.observations)
-        actor_loss = -self.critic1(b.observations, self.actor(b.observations, sampled)).mean()
+        actor_loss = -ONE_SEED.mean(self.critic1(b.observations, self.actor(b.observations, sampled)))
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
@@ -279,13 +292,7 @@ class BCQSeeds(SeedStack):
         std = log_std.clamp(-4.0, 15.0).exp()
         z = mean + std * self._noise(obs.shape[1], clip=False)
         recon = self.config.max_action * torch.tanh(self._net(self.decoder, torch.cat([obs, z], -1)))
-        kl = -0.5 * (1 + torch.log(std.pow(2)) - mean.pow(2) - std.pow(2))
-        sq = (recon - act).pow(2)
-        if self.config.vae_loss_reduction == "sum":
-            recon_loss, kl_loss = sq.sum(-1).mean(1), kl.sum(-1).mean(1)
-        else:
-            recon_loss, kl_loss = sq.mean((1, 2)), kl.mean((1, 2))
-        return recon_loss + self.config.kl_weight * kl_loss, recon_loss  # (S,) each
+        return vae_loss_terms(recon, mean, std, act, self.config, PER_SEED)  # (S,) each
 
     def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
         """One BCQ step for every seed (VAE → critics → perturbation → targets); per-seed metrics (S,).
@@ -296,31 +303,29 @@ class BCQSeeds(SeedStack):
 
         vae_loss, recon_loss = self._vae_loss(b.observations, b.actions)
         self.vae_opt.zero_grad(set_to_none=True)
-        vae_loss.sum().backward()
+        PER_SEED.total(vae_loss).backward()
         self.vae_opt.step()
 
         with torch.no_grad():
-            s, bsz, n = self.n_seeds, b.observations.shape[1], c.n_target_samples
-            next_obs = b.next_observations.repeat_interleave(n, dim=1)  # (S, B·n, obs)
+            next_obs = b.next_observations.repeat_interleave(c.n_target_samples, dim=1)  # (S, B·n, obs)
             next_act = self._perturb(self.actor_target, next_obs, self._decode(next_obs, target=True), target=True)
             tq1 = self._q(self.critic1_target, next_obs, next_act, target=True)
             tq2 = self._q(self.critic2_target, next_obs, next_act, target=True)
-            tq = c.lmbda * torch.min(tq1, tq2) + (1.0 - c.lmbda) * torch.max(tq1, tq2)
-            tq = tq.view(s, bsz, n).max(dim=2).values
-            target_q = b.rewards + c.discount * (1.0 - b.terminals) * tq
+            target_q = soft_clipped_target(tq1, tq2, b.rewards, b.terminals, c)
         q1 = self._q(self.critic1, b.observations, b.actions)
         q2 = self._q(self.critic2, b.observations, b.actions)
-        critic_loss = (q1 - target_q).pow(2).mean(1) + (q2 - target_q).pow(2).mean(1)
+        critic_loss = twin_critic_loss(q1, q2, target_q, PER_SEED)
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.sum().backward()
+        PER_SEED.total(critic_loss).backward()
         self.critic_opt.step()
 
         with torch.no_grad():
             sampled = self._decode(b.observations)
-        actor_loss = -self._q(self.critic1, b.observations, self._perturb(self.actor, b.observations, sampled)).mean(1)
+        actor_loss = -PER_SEED.mean(self._q(self.critic1, b.observations,
+                                            self._perturb(self.actor, b.observations, sampled)))
         actor_params = list(self.actor.parameters())
         # gradients for the perturbation model only: the critic's would be thrown away
-        for p, g in zip(actor_params, torch.autograd.grad(actor_loss.sum(), actor_params)):
+        for p, g in zip(actor_params, torch.autograd.grad(PER_SEED.total(actor_loss), actor_params)):
             p.grad = g
         self.actor_opt.step()
 
@@ -329,7 +334,7 @@ class BCQSeeds(SeedStack):
             soft_update(target, source, c.tau)
         return {"vae_loss": vae_loss.detach(), "recon_loss": recon_loss.detach(),
                 "critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
-                "q1": q1.detach().mean(1)}
+                "q1": PER_SEED.mean(q1.detach())}
 
     def _member_modules(self, i: int) -> dict:
         vae = {**self.encoder.member_state(i, prefix="encoder."), **self.decoder.member_state(i, prefix="decoder.")}

@@ -18,7 +18,7 @@ The policy acts with the Gaussian's mean. Presets (official IQL configs, one dev
   **states normalised** with the real data's mean/std (default).
 - ``adroit`` — τ = 0.7, β = 0.5, actor dropout 0.1, rewards unscaled, raw states (as official).
 
-**Deviation (measured, issue 4):** the official code feeds MuJoCo states raw; CORL's IQL and our
+**Deviation (measured):** the official code feeds MuJoCo states raw; CORL's IQL and our
 TD3_BC normalise them. Hopper's posture features (height, torso and joint angles, std 0.06–0.56)
 sit beside joint velocities (std up to ~6). On raw states the learned policy responded 2–4× less
 than the expert to height and angles (per std of each feature), fell during the start-up and
@@ -26,8 +26,9 @@ decayed (rebuilt hopper-expert, seed 0, 100k steps: 32.8 at 10k, 1.7 at 60k, 21.
 normalised states the same run reached 93.6 at 80k and 114.3 at 100k. ``normalize_states=False``
 restores the official behaviour. The Adroit preset keeps raw states (official; not re-measured).
 
-:class:`IQLSeeds` is the same update for S seeds at once (``stacked.py``), reading and writing
-:class:`IQL`'s state format per seed; actor dropout (the Adroit preset) is not stacked yet.
+:class:`IQLSeeds` is the same update for S seeds at once (``stacked.py``), with the same loss
+functions, reading and writing :class:`IQL`'s state format per seed; actor dropout (the Adroit
+preset) is not stacked.
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ from typing import ClassVar, Literal, Sequence
 import torch
 from torch import nn
 
-from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
+from cabi_core.agents.base import (ONE_SEED, PER_SEED, Batch, Learner, LearnerConfig, Reduction, bellman_target, mlp,
+                                   soft_update)
 from cabi_core.agents.stacked import SeedStack, StackedMLP, from_members, member_adam_state, stack_adam_states, to_member
 
 EXP_ADV_MAX = 100.0
@@ -68,13 +70,27 @@ PRESETS: dict[str, IQLConfig] = {
 }
 
 
-def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+def expectile_loss(diff: torch.Tensor, expectile: float, red: Reduction = ONE_SEED) -> torch.Tensor:
     """Mean asymmetric squared loss |τ − 1(u < 0)| u² of u = target − prediction.
 
     Its minimiser over a constant prediction is the τ-expectile of the target's distribution.
     """
     weight = torch.where(diff > 0, expectile, 1.0 - expectile)
-    return (weight * diff.pow(2)).mean()
+    return red.mean(weight * diff.pow(2))
+
+
+def awr_weights(adv: torch.Tensor, beta: float) -> torch.Tensor:
+    """exp(β · advantage), capped at ``EXP_ADV_MAX``."""
+    return torch.exp(adv * beta).clamp(max=EXP_ADV_MAX)
+
+
+def awr_loss(weights: torch.Tensor, log_prob: torch.Tensor, red: Reduction) -> torch.Tensor:
+    return -red.mean(weights * log_prob)
+
+
+def td_critic_loss(q1: torch.Tensor, q2: torch.Tensor, td_target: torch.Tensor, red: Reduction) -> torch.Tensor:
+    """Both critics' squared TD error, averaged together."""
+    return red.mean((q1 - td_target).pow(2) + (q2 - td_target).pow(2))
 
 
 class GaussianActor(nn.Module):
@@ -145,7 +161,7 @@ class IQL(Learner):
         # 1. Value: expectile regression onto the target critics.
         v = self.value(b.observations)
         adv = target_q - v
-        value_loss = expectile_loss(adv, c.expectile)
+        value_loss = expectile_loss(adv, c.expectile, ONE_SEED)
         self.value_opt.zero_grad(set_to_none=True)
         value_loss.backward()
         self.value_opt.step()
@@ -153,9 +169,9 @@ class IQL(Learner):
         # 2. Actor: advantage-weighted regression with the updated value.
         with torch.no_grad():
             adv = target_q - self.value(b.observations)
-            weights = torch.exp(adv * c.beta).clamp(max=EXP_ADV_MAX)
+            weights = awr_weights(adv, c.beta)
         log_prob = self.actor(b.observations).log_prob(b.actions).sum(-1)
-        actor_loss = -(weights * log_prob).mean()
+        actor_loss = awr_loss(weights, log_prob, ONE_SEED)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
@@ -163,10 +179,10 @@ class IQL(Learner):
 
         # 3. Critics: TD regression onto r + γ (1 − d) V(s').
         with torch.no_grad():
-            td_target = b.rewards + c.discount * (1.0 - b.terminals) * self.value(b.next_observations)
+            td_target = bellman_target(b.rewards, b.terminals, c.discount, self.value(b.next_observations))
         q1 = self.critic1(b.observations, b.actions)
         q2 = self.critic2(b.observations, b.actions)
-        critic_loss = ((q1 - td_target).pow(2) + (q2 - td_target).pow(2)).mean()
+        critic_loss = td_critic_loss(q1, q2, td_target, ONE_SEED)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
@@ -242,35 +258,34 @@ class IQLSeeds(SeedStack):
                                  self._q(self.critic2_target, b.observations, b.actions))
 
         v = self._net(self.value, b.observations).squeeze(-1)
-        diff = target_q - v
-        value_loss = (torch.where(diff > 0, c.expectile, 1.0 - c.expectile) * diff.pow(2)).mean(1)
+        value_loss = expectile_loss(target_q - v, c.expectile, PER_SEED)
         self.value_opt.zero_grad(set_to_none=True)
-        value_loss.sum().backward()
+        PER_SEED.total(value_loss).backward()
         self.value_opt.step()
 
         with torch.no_grad():
             adv = target_q - self._net(self.value, b.observations).squeeze(-1)
-            weights = torch.exp(adv * c.beta).clamp(max=EXP_ADV_MAX)
+            weights = awr_weights(adv, c.beta)
         log_prob = self._policy(b.observations).log_prob(b.actions).sum(-1)
-        actor_loss = -(weights * log_prob).mean(1)
+        actor_loss = awr_loss(weights, log_prob, PER_SEED)
         self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.sum().backward()
+        PER_SEED.total(actor_loss).backward()
         self.actor_opt.step()
         self.actor_sched.step()
 
         with torch.no_grad():
             next_v = self._net(self.value, b.next_observations).squeeze(-1)
-            td_target = b.rewards + c.discount * (1.0 - b.terminals) * next_v
+            td_target = bellman_target(b.rewards, b.terminals, c.discount, next_v)
         q1 = self._q(self.critic1, b.observations, b.actions)
         q2 = self._q(self.critic2, b.observations, b.actions)
-        critic_loss = ((q1 - td_target).pow(2) + (q2 - td_target).pow(2)).mean(1)
+        critic_loss = td_critic_loss(q1, q2, td_target, PER_SEED)
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.sum().backward()
+        PER_SEED.total(critic_loss).backward()
         self.critic_opt.step()
         soft_update(self.critic1_target, self.critic1, c.tau)
         soft_update(self.critic2_target, self.critic2, c.tau)
         return {"value_loss": value_loss.detach(), "actor_loss": actor_loss.detach(),
-                "critic_loss": critic_loss.detach(), "adv_mean": adv.mean(1), "q1": q1.detach().mean(1)}
+                "critic_loss": critic_loss.detach(), "adv_mean": PER_SEED.mean(adv), "q1": PER_SEED.mean(q1.detach())}
 
     def _member_modules(self, i: int) -> dict:
         actor = {**self.actor.member_state(i, prefix="net."), "log_std": to_member(self.log_std.detach(), i)}

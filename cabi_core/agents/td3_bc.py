@@ -13,19 +13,21 @@ term covers the whole mixed batch, imagined rows included. Presets:
 :class:`TD3BCSeeds` is the same update for S seeds at once (one batched matmul per layer, see
 ``stacked.py``): each seed keeps its own networks, optimiser state, noise generator and sampler,
 and reads and writes :class:`TD3BC`'s own state format, so the unit of checkpointing stays one
-seed. In fp32 it computes what S separate :class:`TD3BC` runs compute, up to float rounding.
+seed. Both forms compute their losses with the same functions (:func:`smoothed_target`,
+:func:`actor_loss`); in fp32 the stack computes what S separate :class:`TD3BC` runs compute, up
+to float rounding.
 """
 
 from __future__ import annotations
 
 import copy
-from typing import ClassVar, Literal, Sequence
+from typing import Callable, ClassVar, Literal, Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from cabi_core.agents.base import Batch, Learner, LearnerConfig, mlp, soft_update
+from cabi_core.agents.base import (ONE_SEED, PER_SEED, Batch, Learner, LearnerConfig, Reduction, bellman_target, mlp,
+                                   soft_update, twin_critic_loss)
 from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
 
 
@@ -45,6 +47,27 @@ PRESETS: dict[str, TD3BCConfig] = {
     "paper": TD3BCConfig(),
     "cabi_code": TD3BCConfig(n_hidden=3),
 }
+
+
+Policy = Callable[[torch.Tensor], torch.Tensor]
+QFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def smoothed_target(b: Batch, raw_noise: torch.Tensor, actor_target: Policy, critic1_target: QFunction,
+                    critic2_target: QFunction, c: TD3BCConfig) -> torch.Tensor:
+    """The clipped double-Q target with target-policy smoothing (``raw_noise`` ~ N(0, 1))."""
+    noise = (raw_noise * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
+    next_act = (actor_target(b.next_observations) + noise).clamp(-c.max_action, c.max_action)
+    target_q = torch.min(critic1_target(b.next_observations, next_act), critic2_target(b.next_observations, next_act))
+    return bellman_target(b.rewards, b.terminals, c.discount, target_q)
+
+
+def actor_loss(pi: torch.Tensor, q: torch.Tensor, actions: torch.Tensor, c: TD3BCConfig,
+               red: Reduction) -> tuple[torch.Tensor, torch.Tensor]:
+    """(−λ · mean Q + BC, BC) with λ = α / mean |Q| (no gradient through λ)."""
+    lmbda = c.alpha / red.mean(q.abs()).detach()
+    bc_loss = red.mse(pi, actions)
+    return -lmbda * red.mean(q) + bc_loss, bc_loss
 
 
 class Actor(nn.Module):
@@ -94,16 +117,11 @@ class TD3BC(Learner):
 
         # Critic: clipped double-Q target with target-policy smoothing.
         with torch.no_grad():
-            noise = (torch.randn_like(b.actions) * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
-            next_act = (self.actor_target(b.next_observations) + noise).clamp(-c.max_action, c.max_action)
-            target_q = torch.min(
-                self.critic1_target(b.next_observations, next_act),
-                self.critic2_target(b.next_observations, next_act),
-            )
-            target_q = b.rewards + c.discount * (1.0 - b.terminals) * target_q
+            target_q = smoothed_target(b, torch.randn_like(b.actions), self.actor_target, self.critic1_target,
+                                       self.critic2_target, c)
         q1 = self.critic1(b.observations, b.actions)
         q2 = self.critic2(b.observations, b.actions)
-        critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        critic_loss = twin_critic_loss(q1, q2, target_q, ONE_SEED)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
@@ -112,17 +130,14 @@ class TD3BC(Learner):
         # Actor and targets, every policy_freq critic updates.
         if self.total_updates % c.policy_freq == 0:
             pi = self.actor(b.observations)
-            q = self.critic1(b.observations, pi)
-            lmbda = c.alpha / q.abs().mean().detach()
-            bc_loss = F.mse_loss(pi, b.actions)
-            actor_loss = -lmbda * q.mean() + bc_loss
+            loss, bc_loss = actor_loss(pi, self.critic1(b.observations, pi), b.actions, c, ONE_SEED)
             self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            loss.backward()
             self.actor_opt.step()
             soft_update(self.critic1_target, self.critic1, c.tau)
             soft_update(self.critic2_target, self.critic2, c.tau)
             soft_update(self.actor_target, self.actor, c.tau)
-            metrics.update(actor_loss=actor_loss.detach(), bc_loss=bc_loss.detach())
+            metrics.update(actor_loss=loss.detach(), bc_loss=bc_loss.detach())
         return metrics
 
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
@@ -178,36 +193,31 @@ class TD3BCSeeds(SeedStack):
 
         with torch.no_grad():
             shape = b.actions.shape[1:]
-            noise = torch.stack([torch.randn(shape, generator=g) for g in self.generators])
-            noise = (noise * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
-            next_act = (self._pi(self.actor_target, b.next_observations) + noise).clamp(-c.max_action, c.max_action)
-            target_q = torch.min(self._q(self.critic1_target, b.next_observations, next_act),
-                                 self._q(self.critic2_target, b.next_observations, next_act))
-            target_q = b.rewards + c.discount * (1.0 - b.terminals) * target_q
+            raw_noise = torch.stack([torch.randn(shape, generator=g) for g in self.generators])
+            target_q = smoothed_target(b, raw_noise, lambda o: self._pi(self.actor_target, o),
+                                       lambda o, a: self._q(self.critic1_target, o, a),
+                                       lambda o, a: self._q(self.critic2_target, o, a), c)
         q1 = self._q(self.critic1, b.observations, b.actions)
         q2 = self._q(self.critic2, b.observations, b.actions)
-        critic_loss = (q1 - target_q).pow(2).mean(1) + (q2 - target_q).pow(2).mean(1)  # (S,)
+        critic_loss = twin_critic_loss(q1, q2, target_q, PER_SEED)  # (S,)
         self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.sum().backward()
+        PER_SEED.total(critic_loss).backward()
         self.critic_opt.step()
-        metrics = {"critic_loss": critic_loss.detach(), "q1": q1.detach().mean(1)}
+        metrics = {"critic_loss": critic_loss.detach(), "q1": PER_SEED.mean(q1.detach())}
 
         if self.total_updates % c.policy_freq == 0:
             pi = self._pi(self.actor, b.observations)
-            q = self._q(self.critic1, b.observations, pi)
-            lmbda = c.alpha / q.abs().mean(1).detach()  # (S,)
-            bc_loss = (pi - b.actions).pow(2).mean((1, 2))
-            actor_loss = -lmbda * q.mean(1) + bc_loss
+            loss, bc_loss = actor_loss(pi, self._q(self.critic1, b.observations, pi), b.actions, c, PER_SEED)
             actor_params = list(self.actor.parameters())
             # gradients for the actor only: the critic's weight gradients would be thrown away
-            grads = torch.autograd.grad(actor_loss.sum(), actor_params)
+            grads = torch.autograd.grad(PER_SEED.total(loss), actor_params)
             for p, g in zip(actor_params, grads):
                 p.grad = g
             self.actor_opt.step()
             for target, source in ((self.critic1_target, self.critic1), (self.critic2_target, self.critic2),
                                    (self.actor_target, self.actor)):
                 soft_update(target, source, c.tau)
-            metrics.update(actor_loss=actor_loss.detach(), bc_loss=bc_loss.detach())
+            metrics.update(actor_loss=loss.detach(), bc_loss=bc_loss.detach())
         return metrics
 
     def _member_modules(self, i: int) -> dict:
