@@ -1,15 +1,18 @@
 """Run a fixed set of quick cells through the command line and record what they commit.
 
     python benchmarks/store_checksums.py run --root /tmp/before --out before.json
+    python benchmarks/store_checksums.py scan --root /tmp/before --out before.json
     python benchmarks/store_checksums.py compare before.json after.json
 
 A refactor that claims "behaviour unchanged" must leave every committed group of the same cells
-with the same stage key (config, inputs and stage version) and the same array checksums. ``run``
+at the same path (its slot hashes stage, stage version, config and input groups), fed by the
+same input groups, with the same array checksums. ``run``
 drives the public command lines (``flows.single``, ``flows.grid``) on the generated RiskWorld
 data with tiny budgets: each base learner, the plain learner and CABI/BOMI, single seeds and
 stacked seeds, so every stage of the pipeline and both training layouts commit at least once.
-``compare`` prints each group that differs (missing, other key, other arrays) and exits 1 if any
-does. Tokens and timings are run-specific and are not compared.
+``scan`` records a store that already exists. ``compare`` prints each group that differs
+(missing, other inputs, other arrays) and exits 1 if any does. Tokens (and so the keys, which
+hash the inputs' tokens) and timings are run-specific and are not compared.
 """
 
 from __future__ import annotations
@@ -61,8 +64,26 @@ def committed_groups(root: Path) -> dict[str, dict[str, Any]]:
         if "checksums" not in attrs or "key" not in attrs:
             continue
         rel = str(attrs_file.parent.relative_to(root))
-        found[rel] = {"stage": attrs.get("stage"), "key": attrs["key"], "checksums": attrs["checksums"]}
-    return found
+        found[rel] = {"stage": attrs.get("stage"), "token": attrs.get("token"),
+                      "inputs": dict(attrs.get("inputs") or {}), "checksums": attrs["checksums"]}
+    return _resolve_inputs(found)
+
+
+def _resolve_inputs(groups: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Name each input by the group that holds its token: tokens are drawn afresh at every commit,
+    so two runs agree on which groups feed which, never on the tokens themselves. A group's path
+    already hashes its stage, stage version, config and input groups (the slot)."""
+    by_token = {g["token"]: name for name, g in groups.items() if g.get("token")}
+    for g in groups.values():
+        g["inputs"] = {slot: by_token.get(token, "(outside the store)") for slot, token in g["inputs"].items()}
+        g.pop("token", None)
+    return groups
+
+
+def scan(root: Path, out: Path) -> None:
+    groups = committed_groups(root)
+    out.write_text(json.dumps(groups, indent=1, sort_keys=True))
+    print(f"{len(groups)} committed groups under {root} → {out}")
 
 
 def run(root: Path, out: Path) -> None:
@@ -71,9 +92,7 @@ def run(root: Path, out: Path) -> None:
         for cell in SINGLE_CELLS:
             _run("flows.single", [*cell, "--preset", "quick", "--root", str(root), *TINY], env)
         _run("flows.grid", [*GRID, "--preset", "quick", "--root", str(root)], env)
-    groups = committed_groups(root)
-    out.write_text(json.dumps(groups, indent=1, sort_keys=True))
-    print(f"{len(groups)} committed groups under {root} → {out}")
+    scan(root, out)
 
 
 def compare(a: Path, b: Path) -> int:
@@ -83,8 +102,8 @@ def compare(a: Path, b: Path) -> int:
         x, y = before.get(name), after.get(name)
         if x is None or y is None:
             problems.append(f"{name}: only in {'after' if x is None else 'before'}")
-        elif x["key"] != y["key"]:
-            problems.append(f"{name}: stage key differs ({x['key'][:12]} vs {y['key'][:12]})")
+        elif x["inputs"] != y["inputs"]:
+            problems.append(f"{name}: fed by other groups ({x['inputs']} vs {y['inputs']})")
         elif x["checksums"] != y["checksums"]:
             names = sorted(k for k in set(x["checksums"]) | set(y["checksums"])
                            if x["checksums"].get(k) != y["checksums"].get(k))
@@ -101,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("run")
     r.add_argument("--root", type=Path, required=True, help="an empty folder for the store")
     r.add_argument("--out", type=Path, required=True)
+    s = sub.add_parser("scan")
+    s.add_argument("--root", type=Path, required=True)
+    s.add_argument("--out", type=Path, required=True)
     c = sub.add_parser("compare")
     c.add_argument("before", type=Path)
     c.add_argument("after", type=Path)
@@ -109,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
         if a.root.exists() and any(a.root.iterdir()):
             p.error(f"--root {a.root} is not empty")
         run(a.root, a.out)
+        return 0
+    if a.command == "scan":
+        scan(a.root, a.out)
         return 0
     return compare(a.before, a.after)
 
