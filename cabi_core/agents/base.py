@@ -155,6 +155,23 @@ def return_range_scale(episode_returns: np.ndarray) -> float:
     return 1000.0 / spread
 
 
+def learner_state(name: str, config: "LearnerConfig", total_updates: int, obs_mean: torch.Tensor,
+                  obs_std: torch.Tensor, reward_scale: float, modules: dict[str, Any],
+                  optimizers: dict[str, Any]) -> dict[str, Any]:
+    """The one format of a learner's state (a single learner's, or one seed's of a stack):
+    everything :meth:`Learner.load_state_dict` needs to continue exactly."""
+    return {
+        "name": name,
+        "config": config.model_dump(mode="json"),
+        "total_updates": total_updates,
+        "obs_mean": obs_mean.clone(),
+        "obs_std": obs_std.clone(),
+        "reward_scale": float(reward_scale),
+        "modules": modules,
+        "optimizers": optimizers,
+    }
+
+
 class Learner(ABC):
     """The interface the training loop sees. Subclasses set ``name`` and build their networks."""
 
@@ -239,16 +256,9 @@ class Learner(ABC):
             m.train(flag)
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "config": self.config.model_dump(mode="json"),
-            "total_updates": self.total_updates,
-            "obs_mean": self.obs_mean.clone(),
-            "obs_std": self.obs_std.clone(),
-            "reward_scale": float(self.reward_scale),
-            "modules": {k: m.state_dict() for k, m in self.modules().items()},
-            "optimizers": {k: o.state_dict() for k, o in self.optimizers().items()},
-        }
+        return learner_state(self.name, self.config, self.total_updates, self.obs_mean, self.obs_std,
+                             self.reward_scale, {k: m.state_dict() for k, m in self.modules().items()},
+                             {k: o.state_dict() for k, o in self.optimizers().items()})
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["name"] != self.name:

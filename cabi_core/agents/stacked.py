@@ -22,7 +22,7 @@ from typing import Any, ClassVar, Sequence
 import torch
 from torch import nn
 
-from cabi_core.agents.base import Batch
+from cabi_core.agents.base import Batch, learner_state
 
 
 class StackedMLP(nn.Module):
@@ -185,16 +185,8 @@ class SeedStack:
 
     def member_state(self, i: int) -> dict:
         """Seed i's complete state in the single learner's ``state_dict`` format."""
-        return {
-            "name": self.name,
-            "config": self.config.model_dump(mode="json"),
-            "total_updates": self.total_updates,
-            "obs_mean": self.obs_mean[i, 0].clone(),
-            "obs_std": self.obs_std[i, 0].clone(),
-            "reward_scale": float(self.reward_scale[i, 0]),
-            "modules": self._member_modules(i),
-            "optimizers": self._member_optimizers(i),
-        }
+        return learner_state(self.name, self.config, self.total_updates, self.obs_mean[i, 0], self.obs_std[i, 0],
+                             float(self.reward_scale[i, 0]), self._member_modules(i), self._member_optimizers(i))
 
     def member(self, i: int) -> Any:
         """Seed i as a stand-alone single learner (a copy: updating it does not touch the stack)."""
