@@ -266,7 +266,7 @@ def cell_curves(root: str | Path) -> pd.DataFrame:
         trains = _committed_by_token(cell, "train")
         evaluations = {f"evaluate/{name}": g for name, g in
                        ((n, cell["evaluate"][n]) for n in (cell["evaluate"].group_keys() if "evaluate" in cell else []))}
-        for name in cell["results"].group_keys() if "results" in cell else []:
+        for name in sorted(cell["results"].group_keys()) if "results" in cell else []:
             attrs = cell["results"][name].attrs
             evaluated = evaluations.get(attrs.get("summary", {}).get("evaluate_group", ""))
             train = trains.get((evaluated.attrs.get("inputs") or {}).get("train")) if evaluated is not None else None
