@@ -214,3 +214,64 @@ def test_a_run_stuck_pending_after_its_worker_died_is_given_up_and_created_again
     assert [name for _, name in marked] == ["Crashed"]
     assert [s["task"] for s in outcome.summaries] == ["hopper-medium"]
     assert not dispatch.stuck_pending(SimpleNamespace(state=fresh), 600)  # a run just taken is not stuck
+
+
+def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(monkeypatch, prefect_harness):
+    """The machine (and its Prefect server) stopped under a running cell; restarted, the server
+    still shows it Running, and the zombie automation never fires on heartbeats that stopped
+    before it came up. A re-triggered grid marks that run Crashed and creates its cell again
+    instead of waiting on it for good; a run that only just started, or that still sends
+    heartbeats, is adopted."""
+    import time
+
+    from prefect.client.orchestration import get_client
+    from prefect.events import emit_event
+    from prefect.events.filters import EventFilter, EventNameFilter, EventResourceFilter
+    from prefect.states import Running
+
+    from flows.grid import GridParams, Outcome, dispatch
+
+    lost_seconds = 8.0
+    params = GridParams(datasets=["hopper-medium", "door-human", "pen-human"], seeds=[0], preset="quick",
+                        mode="dispatch", poll_seconds=0.01, lost_seconds=lost_seconds,
+                        cell_deployment="cabi-cell/cell-zombie-test")
+    cells = {c.task: c for c in params.cells()}
+    with get_client(sync_client=True) as client:
+        deployment_id = client.create_deployment(flow_id=client.create_flow_from_name("cabi-cell"),
+                                                 name="cell-zombie-test")
+
+        def running(task: str):
+            parameters = {"cell": cells[task].model_dump(mode="json"), "root": "/r", "dataset_dir": None}
+            run = client.create_flow_run_from_deployment(deployment_id, parameters=parameters)
+            client.set_flow_run_state(run.id, Running(), force=True)
+            return run
+
+        lost, beating = running("hopper-medium"), running("pen-human")  # the server stamps the state now
+        started = time.monotonic()
+        time.sleep(lost_seconds / 2)
+        beat = f"prefect.flow-run.{beating.id}"
+        emit_event(event=dispatch.HEARTBEAT_EVENT, resource={"prefect.resource.id": beat})
+        for _ in range(100):  # the server stores events a moment after they arrive
+            heard = EventFilter(event=EventNameFilter(name=[dispatch.HEARTBEAT_EVENT]),
+                                resource=EventResourceFilter(id=[beat]))  # `until` defaults to now
+            if client.read_events(filter=heard, limit=1).events:
+                break
+            time.sleep(0.1)
+        time.sleep(max(0.0, started + lost_seconds + 0.5 - time.monotonic()))  # both Running for longer
+        fresh = running("door-human")  # started a moment ago: no heartbeat due yet
+
+        fake = FakeDispatch({"hopper-medium": [Completed()]})
+        for run in (fresh, beating):
+            fake.runs[run.id] = SimpleNamespace(id=run.id, name=run.name, state=Completed())
+        monkeypatch.setattr(dispatch, "run_deployment", fake.run_deployment)
+        monkeypatch.setattr(dispatch, "_read_runs", fake.read_runs)
+        monkeypatch.setattr(dispatch, "cell_summary", lambda cell, root: summary(cell))
+        outcome = Outcome()
+        dispatch.Dispatcher(client, "/r", params, outcome).run([[c] for c in cells.values()])
+
+        assert [label for label, _ in fake.created] == ["hopper-medium"]  # created again, not waited on
+        assert sorted(s["task"] for s in outcome.summaries) == ["door-human", "hopper-medium", "pen-human"]
+        state = client.read_flow_run(lost.id).state
+        assert state.is_crashed() and "without a heartbeat" in state.message
+        assert client.read_flow_run(fresh.id).state.is_running()  # adopted and left alone
+        assert client.read_flow_run(beating.id).state.is_running()

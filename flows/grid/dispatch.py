@@ -42,10 +42,11 @@ from cabi_core.plan import cell_id, cell_store
 from flows.grid.parameters import GridParams
 from flows.grid.progress import Outcome, unit_label
 from flows.single import cell_flow, cell_run_name, seeds_flow, seeds_run_name
-from flows.transient import is_transient_state, with_retries
+from flows.transient import is_transient_error, is_transient_state, with_retries
 from tasks.reporting import run_logger
 
 PAGE = 200  # the API's page limit for flow runs
+EVENTS_PAGE = 50  # and for events
 HEARTBEAT_EVENT = "prefect.flow-run.heartbeat"
 
 
@@ -230,18 +231,25 @@ def unfinished_runs(client: Any, deployments: list[str]) -> list[Any]:
             return runs
 
 
-def lost_running(client: Any, runs: list[Any], lost_seconds: float) -> list[Any]:
+def lost_running(client: Any, runs: list[Any], lost_seconds: float, log: Any) -> list[Any]:
     """The Running runs among ``runs`` with no heartbeat in the last ``lost_seconds`` that have
-    also been Running that long (a run that only just started has sent none yet)."""
+    also been Running that long (a run that only just started has sent none yet). Where the
+    heartbeats cannot be read, none is taken for lost: crashing a live run would be worse."""
     since = datetime.now(timezone.utc) - timedelta(seconds=lost_seconds)
     candidates = [r for r in runs if r.state is not None and r.state.is_running()
                   and _age_seconds(r.state.timestamp) > lost_seconds]
     alive: set[str] = set()
-    for start in range(0, len(candidates), PAGE):
-        chunk = [f"prefect.flow-run.{r.id}" for r in candidates[start:start + PAGE]]
-        page = client.read_events(filter=EventFilter(
-            occurred=EventOccurredFilter(since=since), event=EventNameFilter(name=[HEARTBEAT_EVENT]),
-            resource=EventResourceFilter(id=chunk, distinct=True)), limit=PAGE)
+    for start in range(0, len(candidates), EVENTS_PAGE):
+        chunk = [f"prefect.flow-run.{r.id}" for r in candidates[start:start + EVENTS_PAGE]]
+        flt = EventFilter(occurred=EventOccurredFilter(since=since), event=EventNameFilter(name=[HEARTBEAT_EVENT]),
+                          resource=EventResourceFilter(id=chunk, distinct=True))  # one event per run at most
+        try:
+            page = client.read_events(filter=flt, limit=EVENTS_PAGE)
+        except Exception as err:
+            if is_transient_error(err):
+                raise  # with_retries reads again
+            log.warning("heartbeats unreadable (%s): runs left Running are waited on", err)
+            return []
         alive.update(e.resource.id for e in page.events)
     return [r for r in candidates if f"prefect.flow-run.{r.id}" not in alive]
 
@@ -250,7 +258,7 @@ def adoptable_runs(client: Any, deployments: list[str], lost_seconds: float, log
     """The runs an earlier grid left that this grid may wait on, by their parameters; the Running
     ones whose process is gone are marked Crashed instead, so their units are created again."""
     runs = unfinished_runs(client, deployments)
-    lost = {r.id for r in lost_running(client, runs, lost_seconds)}
+    lost = {r.id for r in lost_running(client, runs, lost_seconds, log)}
     for run in runs:
         if run.id in lost:
             give_up(client, run, f"Running without a heartbeat for more than {lost_seconds:.0f} s: its process "
