@@ -1,0 +1,71 @@
+"""The grid's parameters are written once (GridParams): the flow's signature, the parameter
+schema a deployment publishes and the command line are generated from it and cannot drift."""
+
+from __future__ import annotations
+
+import inspect
+
+import pytest
+
+from flows.grid import GridParams, grid_flow
+from flows.grid.catalog import GRID_DEPLOYMENTS
+from flows.grid.cli import MAPPING_FLAGS, build_parser, params_from_args
+
+
+def test_the_flow_takes_every_field_as_its_own_parameter_with_the_fields_default():
+    signature = inspect.signature(grid_flow.fn)
+    assert list(signature.parameters) == list(GridParams.model_fields)
+    defaults = GridParams().model_dump()
+    assert {name: p.default for name, p in signature.parameters.items()} == defaults
+
+
+def test_the_published_schema_carries_the_fields_bounds_and_choices():
+    schema = grid_flow.parameters.model_dump()
+    props = schema["properties"]
+    assert list(props) == list(GridParams.model_fields) and not schema.get("required")
+    assert props["seeds"]["items"]["minimum"] == 0 and props["seeds"]["minItems"] == 1
+    assert "riskworld-random" in props["datasets"]["items"]["enum"]
+    assert props["mode"]["enum"] == ["inline", "dispatch"]
+    k = next(a for a in props["k"]["anyOf"] if a.get("type") == "array")["items"]
+    assert (k["minimum"], k["maximum"]) == (0, 100)
+    assert props["stuck_seconds"]["description"].startswith("dispatch:")
+
+
+def test_prefect_refuses_a_bad_parameter_before_the_run_body():
+    from prefect.exceptions import ParameterTypeError
+
+    with pytest.raises(ParameterTypeError):
+        grid_flow.validate_parameters({"seeds": [-1]})
+    assert grid_flow.validate_parameters({"mode": "dispatch"})["mode"] == "dispatch"
+
+
+def test_every_field_has_a_flag_and_the_flags_give_the_same_params():
+    parser = build_parser()
+    dests = {a.dest for a in parser._actions}
+    assert set(GridParams.model_fields) <= dests
+    a = parser.parse_args(["--datasets", "riskworld-random", "--seeds", "2", "3", "--methods", "cabi", "bomi",
+                           "--base", "td3_bc", "--k", "10", "20", "--cell-retries", "4", "--lost-seconds", "300",
+                           "--seed-layout", "stacked", "--learner", "riskworld-random=iql",
+                           "--set", "dynamics.epochs=3", "--set", "train.steps=300", "--set", "train.eta=0.5"])
+    params = params_from_args(a)
+    assert params == GridParams(datasets=["riskworld-random"], seeds=[2, 3], methods=["cabi", "bomi"], base="td3_bc",
+                                k=[10, 20], cell_retries=4, lost_seconds=300, seed_layout="stacked",
+                                learners={"riskworld-random": "iql"},
+                                overrides={"dynamics": {"epochs": 3}, "train": {"steps": 300, "eta": 0.5}})
+    assert all(c.dynamics.epochs == 3 and c.train.steps == 300 for c in params.cells())
+
+
+def test_set_adds_to_a_deployments_parameters_and_is_refused_like_flows_single(capsys):
+    from flows.grid import main
+
+    a = build_parser().parse_args(["--deployment", "smoke", "--set", "train.steps=10"])
+    params = params_from_args(a)
+    assert params.datasets == GRID_DEPLOYMENTS["smoke"][1]["datasets"] and params.overrides == {"train": {"steps": 10}}
+    assert main(["--plan", "--set", "steps=10"]) == 2
+    assert "SECTION.KEY" in capsys.readouterr().err
+    assert set(MAPPING_FLAGS) == {n for n, f in GridParams.model_fields.items() if "dict" in str(f.annotation)}
+
+
+def test_every_named_grid_validates():
+    for name, (_, params) in GRID_DEPLOYMENTS.items():
+        GridParams.model_validate(params)
