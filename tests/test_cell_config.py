@@ -136,3 +136,22 @@ def test_study_grid_gives_each_dataset_its_learner():
     assert {c.method for c in cells} == {"none", "cabi"} and {c.preset for c in cells} == {"study"}
     with pytest.raises(ValueError):
         GridParams(datasets=["door-human"], learners={"door-human": "sac"})
+
+
+def test_one_training_settings_model_serves_the_cell_the_loop_and_the_learner_alone():
+    """The cell's train settings hash into stage keys: their fields stay exactly these; the loop's
+    run (and a checkpoint's run id) holds the loop's fields and the seed only."""
+    from cabi_core.train_settings import TrainConfig, TrainSettings
+    from cabi_core.train_stage import TrainRequest
+
+    cfg = CellRequest(task="riskworld-random", preset="quick").resolve()
+    assert isinstance(cfg.train, TrainSettings) and issubclass(TrainConfig, TrainSettings)
+    assert issubclass(TrainRequest, TrainSettings)
+    assert list(cfg.train.model_dump()) == ["steps", "batch_size", "eta", "eval_every", "eval_episodes",
+                                            "last_evals", "final_eval_episodes", "learner_preset",
+                                            "learner_overrides"]
+    run = cfg.train.for_seed(3)
+    assert run.seed == 3 and run.run_fields() == {"steps": 1000, "batch_size": 256, "eta": cfg.train.eta,
+                                                  "eval_every": 500, "eval_episodes": 2, "last_evals": 2, "seed": 3}
+    request = TrainRequest(task="riskworld-random", base="td3_bc", steps=40)
+    assert request.eta is None and request.for_seed(1, eta=1.0).run_fields()["steps"] == 40

@@ -1,4 +1,4 @@
-"""Seeds trained together as one stacked computation (``cabi_core/seed_training.py``).
+"""Seeds trained together as one stacked computation (``cabi_core.training``'s loop over a stack).
 
 What must hold: in fp32 a stacked seed computes what the same seed's single run computes (up to
 float rounding, from the same initial weights, batches and noise); each seed's checkpoint is the
@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.agents import make_learner
+from cabi_core.agents import STACKED, make_learner
 from cabi_core.agents.base import Batch
 from cabi_core.agents.bcq import BCQSeeds
 from cabi_core.agents.td3_bc import TD3BCSeeds
 from cabi_core.checkpoint import load_checkpoint
+from cabi_core.mixing import MixedSampler
 from cabi_core.seed_training import train_offline_seeds, train_seeds
 from cabi_core.training import TrainConfig, train_offline
 from tests.helpers import Bandit
@@ -248,3 +249,25 @@ def test_auto_layout_stacks_bcq_only_where_that_is_faster(tmp_path, prefect_harn
     together = train_flow(**common, out=str(tmp_path / "stacked"), layout="stacked", precision="fp32")
     assert [r.get("layout") for r in together] == ["stacked", "stacked"]
     assert [r["final_score"] for r in together] == pytest.approx([r["final_score"] for r in alone], abs=1e-3)
+
+
+@pytest.mark.parametrize("base", ["td3_bc", "iql", "bcq"])
+def test_a_one_seed_stack_computes_the_single_learner(base):
+    """Both forms share their loss functions; a stack of one seed follows the single learner (fp32)."""
+    small = {"bcq": BCQ_SMALL, "td3_bc": {"hidden_dim": 16}, "iql": {"hidden_dim": 16}}[base]
+    single = make_learner(base, REAL.obs_dim, REAL.act_dim, small, seed=1)
+    single.prepare(REAL, np.asarray([1.0, 2.0]))
+    twin = make_learner(base, REAL.obs_dim, REAL.act_dim, small, seed=1)
+    twin.prepare(REAL, np.asarray([1.0, 2.0]))
+    sampler = MixedSampler(REAL, None, eta=1.0, batch_size=16, seed=0)
+    batches = [sampler.sample() for _ in range(6)]
+    torch.manual_seed(5)
+    for b in batches:
+        single.update(b)
+    stack = STACKED[base]([twin], [torch.Generator().manual_seed(5)])
+    for b in batches:
+        stack.update([b])
+    got, want = stack.member_state(0)["modules"], single.state_dict()["modules"]
+    for net in want:
+        for name in want[net]:
+            torch.testing.assert_close(got[net][name], want[net][name], rtol=1e-5, atol=1e-6)
