@@ -12,6 +12,8 @@ from __future__ import annotations
 import urllib.error
 import urllib.request
 
+from prefect.settings import get_current_settings
+
 from deployments import stack
 
 
@@ -21,8 +23,6 @@ class ServerUnreachable(RuntimeError):
 
 def configured_api_url() -> str | None:
     """``PREFECT_API_URL`` as Prefect resolves it (environment, then the active profile)."""
-    from prefect.settings import get_current_settings
-
     url = get_current_settings().api.url
     return str(url).rstrip("/") if url else None
 

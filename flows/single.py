@@ -20,14 +20,20 @@ import sys
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import torch
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 from prefect.runtime import flow_run
 from pydantic import ValidationError
 
 from cabi_core import store
-from cabi_core.lease import stage_lease
 from cabi_core.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
+from cabi_core.datasets import load_dataset
+from cabi_core.datasets.errors import DatasetError
+from cabi_core.datasets.registry import get_spec
+from cabi_core.envs import make_env
+from cabi_core.lease import stage_lease
+from cabi_core.settings import cell_settings
 from cabi_core.plan import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from tasks.cell import dataset_fingerprint, evaluate_task, import_dataset_task, train_agent_task, train_agents_task
 from flows.chain import fit_models, imagine, run_committed
@@ -84,8 +90,6 @@ def _directions(cfg: CellConfig) -> list[str]:
 
 
 def _max_action(task: str) -> list[float]:
-    from cabi_core.envs import make_env
-
     env = make_env(task)
     try:
         return [float(x) for x in env.action_space.high]
@@ -207,9 +211,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def check_dataset(task: str, dataset_dir: str | None, dataset_file: str | None) -> None:
     """Read the dataset with every check of its reader (raises the data layer's DatasetError)."""
-    from cabi_core.datasets import load_dataset
-    from cabi_core.datasets.registry import get_spec
-
     if get_spec(task).domain != "toy" or dataset_file is not None:
         load_dataset(task, dataset_dir=dataset_dir, file=dataset_file, progress=False)
 
@@ -230,8 +231,6 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from cabi_core.datasets.errors import DatasetError
-
     args = build_parser().parse_args(argv)
     try:
         request = CellRequest(task=args.task, seed=args.seed, base=args.base, method=args.method,
@@ -242,12 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.show_settings:
-        from cabi_core.settings import cell_settings
-
         print(json.dumps(cell_settings(cfg), indent=2))
         return 0
-    import torch
-
     torch.set_num_threads(args.threads)
     try:
         root = check_root(args.root or default_root())
