@@ -14,8 +14,9 @@ Each learner's losses are written once, as functions of tensors and a :class:`Re
 learner's batch is (B, ·) and its losses are scalars; a stack's is (S, B, ·) and its losses are
 one per seed, (S,). The single form reduces with exactly the operations it always used
 (``Tensor.mean``, ``F.mse_loss``), so a single learner's numbers are those of its own update; a
-stack with one seed computes the same numbers too (measured bitwise on CPU in fp32), but is not
-faster for IQL and BCQ, so the single form stays the plain networks.
+stack with one seed computes the same numbers too (bitwise on CPU in fp32, 1 and 2 threads), but
+it is not faster for every learner (IQL's one-seed stack measured about 9 % slower on one thread,
+small BCQ networks slower still), so the single form keeps its plain networks.
 """
 
 from __future__ import annotations
