@@ -56,9 +56,9 @@ def stacked_train_peak(args: argparse.Namespace, spec) -> None:
     import torch
 
     from cabi_core.agents import make_learner
-    from cabi_core.estimate import _synthetic
-    from cabi_core.mixing import MixedSampler
-    from cabi_core.seed_training import STACKED
+    from cabi_core.pipeline.estimate import _synthetic
+    from cabi_core.training.mixing import MixedSampler
+    from cabi_core.agents import STACKED
     from cabi_core.agents import default_preset
 
     torch.set_num_threads(args.threads)

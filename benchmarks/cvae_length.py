@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 import torch
 
-from cabi_core.cvae import CVAEConfig, fit_rollout_policy
+from cabi_core.models.cvae import CVAEConfig, fit_rollout_policy
 from cabi_core.datasets.riskworld import collect_random_dataset
 from cabi_core.transitions import Transitions
 

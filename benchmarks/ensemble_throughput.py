@@ -34,7 +34,7 @@ from contextlib import nullcontext
 
 import torch
 
-from cabi_core.dynamics import DynamicsConfig, GaussianEnsemble, _make_optimiser, _train_step, ensemble_loss
+from cabi_core.models.dynamics import DynamicsConfig, GaussianEnsemble, _make_optimiser, _train_step, ensemble_loss
 
 OBS, ACT = 11, 3
 
@@ -150,7 +150,7 @@ def main() -> None:
 
 def real_data_guard(path: str, epochs: int) -> None:
     from cabi_core.datasets.d4rl import qlearning_transitions, read_d4rl_file
-    from cabi_core.dynamics import fit_dynamics
+    from cabi_core.models.dynamics import fit_dynamics
 
     data = qlearning_transitions(read_d4rl_file(path))
     out = {}

@@ -24,8 +24,8 @@ import time
 import numpy as np
 import torch
 
-from cabi_core.cvae import ConditionalVAE, CVAEConfig, RolloutPolicy
-from cabi_core.dynamics import DynamicsConfig, DynamicsModel, GaussianEnsemble
+from cabi_core.models.cvae import ConditionalVAE, CVAEConfig, RolloutPolicy
+from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, GaussianEnsemble
 from cabi_core.hardware import detect
 from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
 from cabi_core.transitions import Transitions

@@ -77,8 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     from cabi_core.agents import make_learner, resolve_config
     from cabi_core.datasets import load_dataset
     from cabi_core.envs import make_env
-    from cabi_core.evaluation import evaluate
-    from cabi_core.mixing import MixedSampler
+    from cabi_core.training.evaluation import evaluate
+    from cabi_core.training.mixing import MixedSampler
 
     from flows.train import parse_settings
 

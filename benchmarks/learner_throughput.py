@@ -28,7 +28,7 @@ def worker(learner: str, threads: int, seconds: float, start_at: float, obs_dim:
 
     torch.set_num_threads(threads)
     from cabi_core.agents import make_learner
-    from cabi_core.mixing import MixedSampler
+    from cabi_core.training.mixing import MixedSampler
     from cabi_core.transitions import Transitions
 
     rng = np.random.default_rng(0)
@@ -45,7 +45,7 @@ def worker(learner: str, threads: int, seconds: float, start_at: float, obs_dim:
         agent.prepare(real, episode_returns=np.array([0.0, 1000.0]))
     samplers = [MixedSampler(real, imagined, eta=0.7, batch_size=batch, seed=s) for s in seeds]
     if stack:
-        from cabi_core.seed_training import STACKED
+        from cabi_core.agents import STACKED
 
         stacked = STACKED[learner](agents, [torch.Generator().manual_seed(s) for s in seeds], precision=precision)
 
@@ -125,7 +125,7 @@ def main() -> None:
         each = " / ".join(f"{r:.1f}" for r in pair)
         print(f"{learner:8s} {row['threads_1']:10.1f} {row['threads_2']:10.1f} {each:>24s}; {sum(pair):7.1f}",
               flush=True)
-    from cabi_core.seed_training import stackable
+    from cabi_core.agents import stackable
 
     best_plain = {r["learner"]: max(r["threads_1"], r["threads_2"], r["side_by_side_total"]) for r in results}
     stacked_rows = [name for name in args.learners if stackable(name)] if args.stack else []

@@ -46,9 +46,9 @@ def one(workers: int, args: argparse.Namespace) -> dict:
         wall = time.monotonic() - t0
         if out.returncode != 0:
             raise RuntimeError(f"grid with {workers} workers failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
-        from cabi_core import report
+        from cabi_core.reporting import tables
 
-        cells = len(report.cell_results(root))
+        cells = len(tables.cell_results(root))
     finally:
         stack.down(state)
     return {"workers": workers, "wall_seconds": wall, "cells": cells}

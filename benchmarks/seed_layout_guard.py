@@ -47,8 +47,9 @@ def _train_layout(a: argparse.Namespace, layout: str) -> dict:
     torch.set_num_threads(a.threads)
     from cabi_core.datasets import load_dataset
     from cabi_core.envs import make_env
-    from cabi_core.seed_training import train_offline_seeds
-    from cabi_core.training import TrainConfig, train_offline
+    from cabi_core.training.loop import train_offline_seeds
+    from cabi_core.training.loop import train_offline
+    from cabi_core.training.settings import TrainConfig
     from cabi_core.agents import default_preset
 
     data = load_dataset(a.task, file=a.dataset_file, dataset_dir=a.dataset_dir, progress=False)

@@ -38,10 +38,9 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from cabi_core.cvae import RolloutPolicy
-from cabi_core.dynamics import DynamicsModel
+from cabi_core.models.cvae import RolloutPolicy
+from cabi_core.models.dynamics import DynamicsModel
 from cabi_core.methods import DEFAULT_KEEP_PERCENT, KEEP_ALL_METHODS, Method, method_label
-from cabi_core.methods import parse_method  # noqa: F401  (re-exported: importers of the config parse names with it)
 from cabi_core.transitions import Transitions
 
 DIRECTION_CODES = {"forward": 0, "backward": 1}

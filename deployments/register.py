@@ -20,7 +20,7 @@ from typing import Any
 
 from flows.grid.catalog import GRID_DEPLOYMENTS
 
-__all__ = ["GRID_DEPLOYMENTS", "POOL", "REPO", "ZOMBIE_AUTOMATION", "deployment_specs", "ensure_pool",
+__all__ = ["POOL", "REPO", "ZOMBIE_AUTOMATION", "deployment_specs", "ensure_pool",
            "ensure_zombie_automation", "register", "setup"]
 
 REPO = Path(__file__).resolve().parent.parent

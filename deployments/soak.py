@@ -28,7 +28,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from cabi_core.config import PRESETS
+from cabi_core.pipeline.config import PRESETS
 from deployments import stack
 
 TERMINAL = {"Completed", "Failed", "Crashed", "Cancelled"}
@@ -64,9 +64,9 @@ def _client_states(api_url: str) -> dict[str, Any]:
 
 
 def _cells_in_store(root: Path) -> int:
-    from cabi_core import report
+    from cabi_core.reporting import tables
 
-    return len(report.cell_results(root))
+    return len(tables.cell_results(root))
 
 
 def soak(args: argparse.Namespace) -> dict[str, Any]:

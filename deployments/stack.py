@@ -32,7 +32,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-from cabi_core.lease import pid_alive
+from cabi_core.pipeline.lease import pid_alive
 from deployments.register import POOL, REPO, setup
 
 HEARTBEAT_SECONDS = 30

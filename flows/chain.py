@@ -5,13 +5,13 @@ study (:mod:`flows.riskworld`).
     dynamics-<d> → elites-<d> → cvae-<d>   for each direction d (forward, backward)
     imagine                                with every model fitted above
 
-Each stage is one Prefect task committing one Zarr group (:mod:`cabi_core.plan`); its slot and
+Each stage is one Prefect task committing one Zarr group (:mod:`cabi_core.pipeline.layout`); its slot and
 key hash its config, its seed and its input groups, so the seeds below are part of every model
 group's identity.
 
 The seed rule (:func:`model_seeds`): direction i (0 forward, 1 backward) of a cell with seed s
 fits its dynamics ensemble (and selects its elites) with seed ``1000·s + 10·i`` and its CVAE with
-``1000·s + 10·i + 1``. It is a plain formula rather than :func:`cabi_core.training.derive_seed`
+``1000·s + 10·i + 1``. It is a plain formula rather than :func:`cabi_core.training.loop.derive_seed`
 (a hash of the parts), because the formula's values are in the slot and key of every committed
 model group: changing the rule would make every committed cell recompute its models, and change
 their numbers. The RiskWorld study follows the same rule, so its seed s fits the same models
@@ -25,12 +25,12 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from cabi_core import store
+from cabi_core.pipeline import store
 from cabi_core.imagination import ImaginationConfig
-from cabi_core.plan import Committed, StageRef, stage_ref
+from cabi_core.pipeline.layout import Committed, StageRef, stage_ref
 from flows.transient import with_retries
 from tasks.cell import fit_cvae_task, fit_dynamics_task, imagine_task, select_elites_task
-from tasks.reporting import run_logger
+from tasks.run_log import run_logger
 
 
 def model_seeds(seed: int, index: int) -> tuple[int, int]:

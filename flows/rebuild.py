@@ -18,7 +18,7 @@ import sys
 
 from prefect import flow
 
-from cabi_core.datasets import rebuild as rb
+from cabi_core.datasets.rebuilding import recipes
 from cabi_core.datasets.registry import get_spec
 from tasks.rebuild import cloned_stage, collect_stage, medium_expert_stage, medium_replay_stage
 
@@ -36,18 +36,18 @@ def rebuild_flow(
     sac_kwargs: dict | None = None,
 ) -> dict:
     spec = get_spec(task)
-    recipe = rb.recipe_for(spec.name)
-    out_path = rb.default_out_path(spec, out)
+    recipe = recipes.recipe_for(spec.name)
+    out_path = recipes.default_out_path(spec, out)
     stages = out_path.parent / ".stages"
     if recipe == "random":
         ref = collect_stage(spec.name, str(out_path), policy=None, steps=steps, seed=seed, progress=progress)
     elif recipe in ("policy", "adroit-expert"):
         if not policy:
-            raise rb.RebuildError(f"{spec.name} needs --policy FILE (an mlp-policy/1 .npz)")
+            raise recipes.RebuildError(f"{spec.name} needs --policy FILE (an mlp-policy/1 .npz)")
         ref = collect_stage(spec.name, str(out_path), policy=policy, steps=steps, seed=seed, progress=progress)
     elif recipe == "medium-expert":
         if not policy or not expert_policy:
-            raise rb.RebuildError(f"{spec.name} needs --policy MEDIUM.npz and --expert-policy EXPERT.npz")
+            raise recipes.RebuildError(f"{spec.name} needs --policy MEDIUM.npz and --expert-policy EXPERT.npz")
         med = collect_stage(f"{spec.task}-medium", str(stages / f"{spec.task}-medium.hdf5"),
                             policy=policy, steps=steps, seed=seed, progress=progress)
         exp = collect_stage(f"{spec.task}-expert", str(stages / f"{spec.task}-expert.hdf5"),
@@ -55,12 +55,12 @@ def rebuild_flow(
         ref = medium_expert_stage(spec.name, med, exp, str(out_path), seed=seed)
     elif recipe == "cloned":
         if not human_file:
-            raise rb.RebuildError(f"{spec.name} needs --human-file {spec.task}-v0_demos_clipped.hdf5")
+            raise recipes.RebuildError(f"{spec.name} needs --human-file {spec.task}-v0_demos_clipped.hdf5")
         ref = cloned_stage(spec.name, human_file, str(out_path), steps=steps, seed=seed, progress=progress)
     elif recipe == "medium-replay":
         ref = medium_replay_stage(spec.name, str(out_path), seed=seed, sac_kwargs=sac_kwargs, progress=progress)
     else:
-        raise rb.RebuildError(f"{spec.name}: nothing to rebuild (recipe {recipe})")
+        raise recipes.RebuildError(f"{spec.name}: nothing to rebuild (recipe {recipe})")
     return ref
 
 
@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--progress", action="store_true")
     a = p.parse_args(argv)
     try:
-        rb.recipe_for(a.task)
-    except (rb.RebuildError, ValueError) as exc:
+        recipes.recipe_for(a.task)
+    except (recipes.RebuildError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     import torch
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ref = rebuild_flow(task=a.task, policy=a.policy, expert_policy=a.expert_policy, human_file=a.human_file,
                            steps=a.steps, seed=a.seed, out=a.out, progress=a.progress, sac_kwargs=sac)
-    except rb.RebuildError as exc:
+    except recipes.RebuildError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(ref, default=str))

@@ -13,7 +13,7 @@ check admits), ``model_error.csv``/``.md`` (our true-simulator analog: one-step 
 imagined samples against the simulator, MuJoCo and RiskWorld), ``data_sources.csv``,
 ``imagined_stats.csv`` (per buffer, direction and step: samples, disagreement, variance),
 ``cells.csv`` (every cell result) and ``learning_curves.png`` / ``learning_curves.csv``.
-``--results FILE`` also writes a study's results page there (``cabi_core.results_page``: X alone
+``--results FILE`` also writes a study's results page there (``cabi_core.reporting.results_page``: X alone
 against CABI+X beside the paper, Tables 8 and 9, budgets and stage times) with its learning-curve
 figure beside it. Plain Python: no Prefect server is started.
 """
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from cabi_core import beside_paper, report
+from cabi_core.reporting import beside_paper, tables
 
 
 def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, str]:
@@ -37,26 +37,26 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
     out = Path(out) if out else root / "report"
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, str] = {}
-    results = report.cell_results(root)
+    results = tables.cell_results(root)
     results.to_csv(out / "cells.csv", index=False)
     written["cells"] = str(out / "cells.csv")
-    sources = report.data_sources(root)
+    sources = tables.data_sources(root)
     sources.to_csv(out / "data_sources.csv")
-    tables = {"scores": report.score_table(results),
+    named = {"scores": tables.score_table(results),
               "comparison": beside_paper.method_comparison(results, sources),
-              "k_sweep": beside_paper.k_sweep_beside_paper(report.k_sweep_table(results), sources),
-              "eta_grid": report.eta_table(results),
-              "disagreement": beside_paper.disagreement_beside_paper(report.disagreement_table(root), sources),
-              "prediction_error": beside_paper.prediction_error_beside_paper(report.prediction_error_table(root),
+              "k_sweep": beside_paper.k_sweep_beside_paper(tables.k_sweep_table(results), sources),
+              "eta_grid": tables.eta_table(results),
+              "disagreement": beside_paper.disagreement_beside_paper(tables.disagreement_table(root), sources),
+              "prediction_error": beside_paper.prediction_error_beside_paper(tables.prediction_error_table(root),
                                                                              sources),
-              "model_error": report.model_error_table(root)}
-    for name, table in tables.items():
+              "model_error": tables.model_error_table(root)}
+    for name, table in named.items():
         _write(table, out, name)
         written[name] = str(out / f"{name}.md")
-    report.imagined_stats(root).to_csv(out / "imagined_stats.csv", index=False)
-    curves = report.learning_curves(root)
+    tables.imagined_stats(root).to_csv(out / "imagined_stats.csv", index=False)
+    curves = tables.learning_curves(root)
     curves.to_csv(out / "learning_curves.csv", index=False)
-    figure = report.plot_learning_curves(curves, out / "learning_curves.png")
+    figure = tables.plot_learning_curves(curves, out / "learning_curves.png")
     if figure:
         written["learning_curves"] = str(figure)
     return written
@@ -64,7 +64,7 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
 
 def _write(table: pd.DataFrame, out: Path, name: str) -> None:
     table.to_csv(out / f"{name}.csv")
-    (out / f"{name}.md").write_text(report.markdown(table) + "\n")
+    (out / f"{name}.md").write_text(tables.markdown(table) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         written = build_report(a.root, a.out)
         if a.results:
-            from cabi_core.results_page import write_results
+            from cabi_core.reporting.results_page import write_results
 
             command = f"python -m flows.report --root {a.root} --results {a.results}"
             written.update(write_results(a.root, a.results, command))

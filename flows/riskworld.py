@@ -26,11 +26,12 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from prefect import flow
 
-from cabi_core.cvae import CVAEConfig
-from cabi_core.dynamics import DynamicsConfig
+from cabi_core.models.cvae import CVAEConfig
+from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.envs.riskworld import MAX_ACTION, RiskWorldConfig
-from cabi_core.imagination import ImaginationConfig, parse_method
-from cabi_core.plan import stage_ref
+from cabi_core.imagination import ImaginationConfig
+from cabi_core.methods import parse_method
+from cabi_core.pipeline.layout import stage_ref
 from flows.chain import fit_models, imagine, run_committed
 from tasks.riskworld import collect_dataset_task, report_task
 

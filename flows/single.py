@@ -6,7 +6,7 @@
 
 The flow ``cabi-cell`` chains the stages import-dataset → fit-dynamics (forward, backward) →
 select-elites → fit-cvae → imagine (the model chain of :mod:`flows.chain`, with its seed rule) →
-train-agent → evaluate; each commits one Zarr group under ``--root`` (see :mod:`cabi_core.plan`). Rerunning the same command reuses every committed stage
+train-agent → evaluate; each commits one Zarr group under ``--root`` (see :mod:`cabi_core.pipeline.layout`). Rerunning the same command reuses every committed stage
 (Prefect shows them Cached) and resumes agent training from its last checkpoint. The last line
 printed is one JSON object: task, seed, base, method, score and where the artefacts are.
 """
@@ -26,21 +26,22 @@ from prefect.artifacts import create_table_artifact
 from prefect.runtime import flow_run
 from pydantic import ValidationError
 
-from cabi_core import store
-from cabi_core.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
+from cabi_core.pipeline import store
+from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
-from cabi_core.lease import stage_lease
-from cabi_core.settings import cell_settings
-from cabi_core.plan import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
-from tasks.cell import dataset_fingerprint, evaluate_task, import_dataset_task, train_agent_task, train_agents_task
+from cabi_core.pipeline.lease import stage_lease
+from cabi_core.reporting.settings_page import cell_settings
+from cabi_core.pipeline.stages import dataset_fingerprint
+from cabi_core.pipeline.layout import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
+from tasks.cell import evaluate_task, import_dataset_task, train_agent_task, train_agents_task
 from flows.chain import fit_models, imagine, run_committed
 from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
 from flows.transient import with_retries
-from tasks.reporting import artifact_key, run_logger
+from tasks.run_log import artifact_key, run_logger
 
 
 def default_root() -> str:
@@ -152,7 +153,7 @@ def _seeds_run_name() -> str:
 def seeds_flow(cells: list[CellConfig], root: str, dataset_dir: str | None = None,
                precision: str = "fp32") -> list[dict[str, Any]]:
     """Cells that differ only in their seed, their agents trained together (one stacked
-    computation, ``cabi_core.seed_training``). Each cell keeps its own stages and groups, so the
+    computation, ``cabi_core.agents.stacked``). Each cell keeps its own stages and groups, so the
     unit of caching is still the cell: a cell run alone afterwards finds everything Cached, and a
     cell trained alone before is left as it is."""
     cfgs = [CellConfig.model_validate(c) for c in cells]

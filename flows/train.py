@@ -6,7 +6,7 @@
     python -m flows.train --task hopper-expert --base td3_bc --seed 0 1 2 3 4 --threads 2   # seeds stacked
 
 Several seeds of a learner with a stacked implementation train together as one batched
-computation where that is faster (``cabi_core.training``'s loop over a stack of seeds); each seed still gets its own directory, checkpoint
+computation where that is faster (``cabi_core.training.loop``'s loop over a stack of seeds); each seed still gets its own directory, checkpoint
 and results, exactly where its single-seed run would put them (``--layout single`` runs the seeds
 one after another instead). ``--precision auto`` (default) stays fp32 until the bf16 learner guard
 has passed; ``--precision bf16`` forces it where the CPU has bf16 units.
@@ -29,7 +29,7 @@ from prefect import flow
 
 from cabi_core.agents import stackable, worth_stacking
 from cabi_core.hardware import choose_precision
-from cabi_core.train_stage import TrainRequest
+from cabi_core.pipeline.train_stage import TrainRequest
 from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
 from tasks.train import train_learner_task

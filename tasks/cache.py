@@ -1,7 +1,7 @@
 """A Prefect cache policy that trusts the Zarr commit, not Prefect's own record.
 
 Prefect's default policy folds the flow-run id into the key, so nothing is reused across runs.
-``CommittedStage`` keys a stage task by its :class:`~cabi_core.plan.StageRef` (store, group and
+``CommittedStage`` keys a stage task by its :class:`~cabi_core.pipeline.layout.StageRef` (store, group and
 the stage key, which already hashes config, version and input tokens). Before Prefect looks the
 key up, the policy checks the store: if the group is not committed with that key (never run,
 deleted, half-written, recomputed by a newer config), any record Prefect holds under the key is
@@ -20,8 +20,8 @@ from typing import Any
 
 from prefect.cache_policies import CachePolicy
 
-from cabi_core import store
-from cabi_core.plan import StageRef, digest
+from cabi_core.pipeline import store
+from cabi_core.pipeline.layout import StageRef, digest
 
 log = logging.getLogger("cabi.cache")
 

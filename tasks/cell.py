@@ -1,9 +1,9 @@
 """The stages of one cell as Prefect tasks: import dataset, fit dynamics, select elites, fit
 CVAEs, imagine and filter, train the agent, evaluate.
 
-Every task is thin and has the same shape (what a stage computes is in ``cabi_core.stages`` and
-``cabi_core.train_stage``): its first argument ``ref`` names the group it owns
-(:class:`~cabi_core.plan.StageRef`); if that group is already committed with the ref's key the
+Every task is thin and has the same shape (what a stage computes is in ``cabi_core.pipeline.stages`` and
+``cabi_core.pipeline.train_stage``): its first argument ``ref`` names the group it owns
+(:class:`~cabi_core.pipeline.layout.StageRef`); if that group is already committed with the ref's key the
 task reuses it, otherwise it wipes the group, calls ``cabi_core`` and commits. Tasks pass refs,
 never arrays. Prefect shows a task Cached exactly when its group is committed
 (:class:`~tasks.cache.CommittedStage`); results are tiny JSON dicts.
@@ -20,18 +20,16 @@ import zarr
 from prefect import task
 from prefect.cache_policies import NONE
 
-from cabi_core import stages, store
-from cabi_core.config import CellConfig
-from cabi_core.cvae import CVAEConfig
-from cabi_core.dynamics import DynamicsConfig
+from cabi_core.pipeline import stages, store
+from cabi_core.models.cvae import CVAEConfig
+from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.imagination import ImaginationConfig
-from cabi_core.lease import stage_lease
-from cabi_core.plan import StageRef
-from cabi_core.stages import committed_group, dataset_fingerprint, load_dynamics
-from cabi_core.train_stage import (CellRun, cell_learner_config, checkpoint_path, drop_checkpoint, evaluate_cell,
-                                   load_learner, train_cells_stacked)
+from cabi_core.pipeline.lease import stage_lease
+from cabi_core.pipeline.layout import StageRef
+from cabi_core.pipeline.train_stage import (CellRun, drop_checkpoint, evaluate_cell,
+                                   train_cells_stacked)
 from tasks.cache import CommittedStage
-from tasks.reporting import run_logger, stage_progress
+from tasks.run_log import run_logger, stage_progress
 
 STAGE_TASK = dict(cache_policy=CommittedStage(), persist_result=True, result_serializer="json")
 
@@ -72,12 +70,6 @@ def _commit_computed(ref: StageRef, group: zarr.Group, attrs: dict[str, Any], st
 def _summary(ref: StageRef, attrs: Any, token: str) -> dict[str, Any]:
     return {"ref": ref.model_dump(), "token": token, "summary": dict(attrs.get("summary", {}))}
 
-
-
-# names the flows import from here; they live in cabi_core
-__all__ = ["STAGE_TASK", "run_stage", "committed_group", "dataset_fingerprint", "load_dynamics", "load_learner",
-           "checkpoint_path", "drop_checkpoint", "import_dataset_task", "fit_dynamics_task", "select_elites_task",
-           "fit_cvae_task", "imagine_task", "train_agent_task", "train_agents_task", "evaluate_task"]
 
 
 @task(name="import-dataset", **STAGE_TASK)
@@ -177,11 +169,6 @@ def _train_stacked(todo: list[CellRun], precision: str) -> list[dict]:
         out.append(_commit_computed(run.ref, group, a, started))
         drop_checkpoint(run.checkpoint)
     return out
-
-
-def _learner_config(cfg: CellConfig, domain: str) -> Any:
-    """The learner config a cell trains with (``cabi_core.train_stage.cell_learner_config``)."""
-    return cell_learner_config(cfg, domain)
 
 
 @task(name="evaluate", **STAGE_TASK)

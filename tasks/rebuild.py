@@ -22,10 +22,10 @@ from typing import Any
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from cabi_core.datasets import rebuild as rb
+from cabi_core.datasets.rebuilding import recipes
 from cabi_core.datasets.locate import sha256_file
 from cabi_core.datasets.registry import get_spec
-from cabi_core.datasets.sac_replay import rebuild_medium_replay
+from cabi_core.datasets.rebuilding.medium_replay import rebuild_medium_replay
 
 STAGE_VERSIONS = {"collect": "1", "medium-expert": "1", "cloned": "1", "medium-replay": "1"}
 
@@ -34,7 +34,7 @@ def stage_key(stage: str, config: dict[str, Any], inputs: dict[str, str] | None 
     payload = {
         "stage": stage,
         "version": STAGE_VERSIONS.get(stage, "1"),
-        "recipe_version": rb.RECIPE_VERSION,
+        "recipe_version": recipes.RECIPE_VERSION,
         "config": config,
         "inputs": inputs or {},
     }
@@ -97,7 +97,7 @@ def collect_stage(
 ) -> dict[str, Any]:
     """Rows of one policy (or random) on one dataset's env, written to ``out_path``."""
     spec = get_spec(name)
-    steps = int(steps or rb.default_steps(spec))
+    steps = int(steps or recipes.default_steps(spec))
     config = {"name": spec.name, "steps": steps, "seed": seed, "stochastic": stochastic,
               "random": policy is None}
     key = stage_key("collect", config, {"policy": _sha(policy)})
@@ -107,18 +107,18 @@ def collect_stage(
         return _ref(out, key, True)
     t0 = time.time()
     if policy is None:
-        rows, meta = rb.rebuild_random(spec, steps, seed, progress)
+        rows, meta = recipes.rebuild_random(spec, steps, seed, progress)
     else:
-        rows, meta = rb.rebuild_from_policy(spec, policy, steps, seed, stochastic=stochastic, progress=progress)
+        rows, meta = recipes.rebuild_from_policy(spec, policy, steps, seed, stochastic=stochastic, progress=progress)
     meta["cabi_stage_key"] = key
-    res = rb.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
+    res = recipes.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
     _logger().info("collect %s: %d rows, mean return %.1f (%.1f normalised) in %.0f s",
                    spec.name, res.rows, res.mean_return, res.normalized_mean_return, res.seconds)
     return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return,
                 normalized=res.normalized_mean_return)
 
 
-def _read_rows(path: str) -> rb.Rows:
+def _read_rows(path: str) -> recipes.Rows:
     import h5py
     import numpy as np
 
@@ -137,10 +137,10 @@ def medium_expert_stage(name: str, medium: dict, expert: dict, out_path: str, se
     if committed_key(out) == key:
         _logger().info("medium-expert %s: cached at %s", spec.name, out)
         return _ref(out, key, True)
-    rows = rb.rebuild_medium_expert(_read_rows(medium["path"]), _read_rows(expert["path"]))
+    rows = recipes.rebuild_medium_expert(_read_rows(medium["path"]), _read_rows(expert["path"]))
     meta = {"cabi_recipe": "medium-expert", "medium_file": medium["path"], "expert_file": expert["path"],
             "cabi_stage_key": key}
-    res = rb.write_rebuilt(out, spec, rows, meta, seed=seed)
+    res = recipes.write_rebuilt(out, spec, rows, meta, seed=seed)
     return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return, normalized=res.normalized_mean_return)
 
 
@@ -148,17 +148,17 @@ def medium_expert_stage(name: str, medium: dict, expert: dict, out_path: str, se
 def cloned_stage(name: str, human_file: str, out_path: str, *, steps: int | None = None, seed: int = 0,
                  bc_steps: int = 20_000, progress: bool = False) -> dict[str, Any]:
     spec = get_spec(name)
-    steps = int(steps or rb.default_steps(spec))
+    steps = int(steps or recipes.default_steps(spec))
     key = stage_key("cloned", {"name": spec.name, "steps": steps, "seed": seed, "bc_steps": bc_steps},
                     {"human": _sha(human_file)})
     out = Path(out_path)
     if committed_key(out) == key:
         return _ref(out, key, True)
     t0 = time.time()
-    rows, meta = rb.rebuild_cloned(spec, human_file, steps, seed, bc_steps=bc_steps, progress=progress,
+    rows, meta = recipes.rebuild_cloned(spec, human_file, steps, seed, bc_steps=bc_steps, progress=progress,
                                    policy_out=out.with_suffix(".bc-policy.npz"))
     meta["cabi_stage_key"] = key
-    res = rb.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
+    res = recipes.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
     return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return, normalized=res.normalized_mean_return)
 
 
@@ -178,5 +178,5 @@ def medium_replay_stage(name: str, out_path: str, *, seed: int = 0, sac_kwargs: 
     rows, meta = rebuild_medium_replay(spec, seed=seed, progress=progress,
                                        policy_out=str(policy_out or out.with_suffix(".sac-policy.npz")), **sac)
     meta["cabi_stage_key"] = key
-    res = rb.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
+    res = recipes.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
     return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return, normalized=res.normalized_mean_return)

@@ -10,14 +10,15 @@ import pandas as pd
 from prefect import task
 from prefect.cache_policies import NONE
 
-from cabi_core import store
+from cabi_core.pipeline import store
 from cabi_core.datasets.riskworld import collect_random_dataset
 from cabi_core.envs.riskworld import RiskWorldConfig
-from cabi_core.figures import riskworld_figure
-from cabi_core.metrics import riskworld_stats
-from cabi_core.plan import StageRef
+from cabi_core.reporting.figures import riskworld_figure
+from cabi_core.reporting.metrics import riskworld_stats
+from cabi_core.pipeline.layout import StageRef
+from cabi_core.pipeline.stages import committed_group
 from cabi_core.transitions import Transitions
-from tasks.cell import STAGE_TASK, committed_group, run_stage
+from tasks.cell import STAGE_TASK, run_stage
 
 TABLE_COLUMNS = ["method", "samples", "danger_share", "outside_share", "true_state_error",
                  "true_reward_error", "gen_danger_share", "gen_outside_share", "seed"]

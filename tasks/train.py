@@ -1,6 +1,6 @@
 """Prefect task of the learner-alone flow (``flows.train``): train one base learner on a registry
 dataset (optionally η-mixed with an imagined buffer) for one seed, or several seeds as one stacked
-computation. Thin: the run's set-up and what it writes are ``cabi_core.train_stage``'s.
+computation. Thin: the run's set-up and what it writes are ``cabi_core.pipeline.train_stage``'s.
 
 A rerun with the same arguments resumes from each seed's ``checkpoint.pt`` (or, if the run
 finished, replays nothing and returns the stored result after one checkpoint load).
@@ -13,10 +13,8 @@ from typing import Any
 from prefect import task
 from prefect.cache_policies import NONE
 
-from cabi_core.train_stage import TrainRequest, run_dir, train_request
-from tasks.reporting import run_logger
-
-__all__ = ["TrainRequest", "run_dir", "train_learner_task"]
+from cabi_core.pipeline.train_stage import TrainRequest, train_request
+from tasks.run_log import run_logger
 
 
 @task(name="train-learner", cache_policy=NONE, persist_result=False)

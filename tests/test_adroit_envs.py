@@ -127,7 +127,7 @@ def test_door_human_replay_all_25(shared_dir):
 def test_replay_of_rebuilt_files_with_full_state(tmp_path, shared_dir, task, policy):
     """Rebuilt Adroit files record the whole env state, so every task replays exactly."""
     from cabi_core.datasets.d4rl import read_d4rl_file
-    from cabi_core.datasets.rebuild import rebuild
+    from cabi_core.datasets.rebuilding.recipes import rebuild
 
     pol = shared_dir / "policies" / policy
     if not pol.is_file():

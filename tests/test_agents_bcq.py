@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from cabi_core.agents import BCQConfig, make_learner, resolve_config
-from cabi_core.mixing import MixedSampler
+from cabi_core.training.mixing import MixedSampler
 from cabi_core.transitions import Transitions
 
 torch.set_num_threads(1)
@@ -81,7 +81,7 @@ def test_presets():
 
 
 def test_cabi_cells_default_to_the_authors_bcq():
-    from cabi_core.config import CellRequest
+    from cabi_core.pipeline.config import CellRequest
 
     door = CellRequest(task="door-human").resolve()
     assert (door.base, door.train.learner_preset, door.train.learner_overrides) == ("bcq", "cabi_code", {})

@@ -9,7 +9,7 @@ import torch
 
 from cabi_core.agents import Batch, make_learner, resolve_config
 from cabi_core.agents.iql import expectile_loss
-from cabi_core.mixing import MixedSampler
+from cabi_core.training.mixing import MixedSampler
 from cabi_core.transitions import Transitions
 
 torch.set_num_threads(1)
@@ -140,7 +140,7 @@ def test_mujoco_preset_learns_the_same_in_any_observation_units(tmp_path, shared
     (s ↦ k·s + c per dimension) must leave the trained policy unchanged; on raw states the
     actions differ by 0.4 on average."""
     from cabi_core.datasets import load_dataset
-    from cabi_core.datasets.rebuild import rebuild
+    from cabi_core.datasets.rebuilding.recipes import rebuild
 
     policy = shared_dir / "policies" / "hopper-tqc.npz"
     if not policy.is_file():

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from cabi_core.agents import Batch, TD3BCConfig, make_learner, resolve_config
-from cabi_core.mixing import MixedSampler
+from cabi_core.training.mixing import MixedSampler
 from cabi_core.transitions import Transitions
 
 torch.set_num_threads(1)

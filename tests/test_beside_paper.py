@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cabi_core.beside_paper import method_comparison, permutation_p_value, prediction_error_beside_paper
+from cabi_core.reporting.beside_paper import method_comparison, permutation_p_value, prediction_error_beside_paper
 
 
 def test_permutation_p_value_is_exact():

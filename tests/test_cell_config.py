@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from cabi_core.config import CellRequest
+from cabi_core.pipeline.config import CellRequest
 from cabi_core.datasets.registry import get_spec
-from cabi_core.plan import Committed, StageRef, cell_store, data_store, digest, safe_name, stage_ref
+from cabi_core.pipeline.layout import Committed, StageRef, cell_store, data_store, digest, safe_name, stage_ref
 
 
 def test_paper_defaults_follow_the_domain_and_table_7():
@@ -109,7 +109,7 @@ def test_store_names_cannot_escape_the_root(name):
 
 
 def test_study_preset_keeps_the_paper_networks_and_cuts_budgets_only():
-    from cabi_core.config import STUDY_BUDGETS
+    from cabi_core.pipeline.config import STUDY_BUDGETS
 
     paper = CellRequest(task="walker2d-random").resolve()
     study = CellRequest(task="walker2d-random", preset="study").resolve()
@@ -125,7 +125,7 @@ def test_study_preset_keeps_the_paper_networks_and_cuts_budgets_only():
 
 
 def test_study_grid_gives_each_dataset_its_learner():
-    from deployments.register import GRID_DEPLOYMENTS
+    from flows.grid.catalog import GRID_DEPLOYMENTS
     from flows.grid import GridParams
 
     params = GridParams.model_validate(GRID_DEPLOYMENTS["study"][1])
@@ -141,8 +141,8 @@ def test_study_grid_gives_each_dataset_its_learner():
 def test_one_training_settings_model_serves_the_cell_the_loop_and_the_learner_alone():
     """The cell's train settings hash into stage keys: their fields stay exactly these; the loop's
     run (and a checkpoint's run id) holds the loop's fields and the seed only."""
-    from cabi_core.train_settings import TrainConfig, TrainSettings
-    from cabi_core.train_stage import TrainRequest
+    from cabi_core.training.settings import TrainConfig, TrainSettings
+    from cabi_core.pipeline.train_stage import TrainRequest
 
     cfg = CellRequest(task="riskworld-random", preset="quick").resolve()
     assert isinstance(cfg.train, TrainSettings) and issubclass(TrainConfig, TrainSettings)

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cabi_core import store
-from cabi_core.config import CellRequest
-from cabi_core.plan import Committed, StageRef, stage_ref
+from cabi_core.pipeline import store
+from cabi_core.pipeline.config import CellRequest
+from cabi_core.pipeline.layout import Committed, StageRef, stage_ref
 
 TINY = {"dynamics": {"epochs": 3}, "cvae": {"max_steps": 200}, "train": {"steps": 300, "eval_every": 150}}
 STAGES = 10  # dataset, 2 x (dynamics, elites, cvae), imagine, train, evaluate
@@ -287,8 +287,8 @@ def test_grids_keep_their_own_figures_and_artifacts(cell_root):
     """Two grids over one root, seed 0 and seed 1: each figure draws exactly its own cell (a
     figure picked by dataset would average both, and whatever else the root holds), and each
     grid's artifacts and figure files keep their own names, so the second replaces nothing."""
-    from cabi_core import report
-    from cabi_core.plan import cell_id
+    from cabi_core.reporting import tables
+    from cabi_core.pipeline.layout import cell_id
 
     outs, runs = {}, {}
     for seed in (0, 1):  # both cells are cached by the tests above, or computed here
@@ -296,7 +296,7 @@ def test_grids_keep_their_own_figures_and_artifacts(cell_root):
         assert state.is_completed(), state
         outs[seed], runs[seed] = state.result(), state.state_details.flow_run_id
     assert outs[0]["grid"] != outs[1]["grid"]
-    every = report.cell_curves(cell_root)
+    every = tables.cell_curves(cell_root)
     assert set(every["seed"]) >= {0, 1}
     for seed, out in outs.items():
         drawn = __import__("pandas").read_csv(cell_root / "figures" / out["grid"] / "learning_curves.csv")
@@ -315,12 +315,12 @@ def test_grids_keep_their_own_figures_and_artifacts(cell_root):
 
 def test_a_sweeps_curves_are_one_line_per_k(cell_root):
     """Curves are grouped by every setting that tells the grid's cells apart, here k."""
-    from cabi_core import report
+    from cabi_core.reporting import tables
     from flows.grid import grid_curves
 
     for cfg in (tiny_cell(seed=0), tiny_cell(seed=0, k=50)):
         run_cell(cfg, cell_root)
-    results = report.cell_results(cell_root)
+    results = tables.cell_results(cell_root)
     sweep = results[(results["seed"] == 0) & (results["method"] == "cabi") & results["k"].isin([20, 50])]
     curves, by = grid_curves(str(cell_root), sweep.to_dict(orient="records"))
     assert by == ("base", "method", "k")
@@ -352,5 +352,5 @@ def test_a_failed_grid_does_not_replace_the_last_complete_table(cell_root, share
     with get_client(sync_client=True) as client:
         attached = client.read_artifacts(artifact_filter=ArtifactFilter(
             flow_run_id=ArtifactFilterFlowRunId(any_=[failed.state_details.flow_run_id])))
-    tables = [a for a in attached if a.type == "table"]
-    assert tables and all(a.key is None and "INCOMPLETE" in (a.description or "") for a in tables)
+    table_artifacts = [a for a in attached if a.type == "table"]
+    assert table_artifacts and all(a.key is None and "INCOMPLETE" in (a.description or "") for a in table_artifacts)

@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.checkpoint import MAGIC, UnreadableCheckpoint, load_checkpoint, previous_generation, save_checkpoint
-from cabi_core.training import TrainConfig, train_offline
+from cabi_core.training.checkpoint import MAGIC, UnreadableCheckpoint, load_checkpoint, previous_generation, save_checkpoint
+from cabi_core.training.loop import train_offline
+from cabi_core.training.settings import TrainConfig
 from tests.helpers import Bandit
 from tests.test_resume import IMAGINED, REAL, TINY, assert_bitwise_equal, run
 from tests.test_seed_stack import CFG, SEEDS, SMALL, max_gap, single, stacked, weights
@@ -106,7 +107,7 @@ def test_a_stale_checkpoint_is_set_aside_where_the_caller_owns_the_path(tmp_path
 
 
 def test_seeds_without_a_common_step_restart_together_when_asked(tmp_path, caplog):
-    from cabi_core.seed_training import train_offline_seeds
+    from cabi_core.training.loop import train_offline_seeds
 
     full, _, _ = stacked(tmp_path / "full", seeds=[3, 4])
     _, _, paths = stacked(tmp_path / "part", stop_after=20, seeds=[3, 4])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.cvae import CVAEConfig, RolloutPolicy, fit_rollout_policy
+from cabi_core.models.cvae import CVAEConfig, RolloutPolicy, fit_rollout_policy
 from cabi_core.transitions import Transitions
 
 CFG = CVAEConfig(hidden_units=128, max_steps=3000, eval_every=250, patience=None)

@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import pytest
 
-from cabi_core import store
+from cabi_core.pipeline import store
 from tests.test_checkpoint_damage import damage
 from tests.test_kill_anywhere import api_url, committed, single  # noqa: F401  (api_url: a fixture)
 from tests.test_single_cli import cli_env, last_json

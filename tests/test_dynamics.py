@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.dynamics import (
+from cabi_core.models.dynamics import (
     DynamicsConfig,
     DynamicsModel,
     GaussianEnsemble,
@@ -143,7 +143,7 @@ def test_fused_adam_is_the_plain_update_up_to_rounding():
 
 
 def test_loss_is_the_authors_mean_on_a_hand_computed_case():
-    from cabi_core.dynamics import ensemble_loss
+    from cabi_core.models.dynamics import ensemble_loss
 
     cfg = DynamicsConfig(ensemble_size=2, num_elites=1, hidden_layers=1, hidden_units=4)
     net = GaussianEnsemble(3, 2, cfg)  # log-std bounds at their init: max +1, min -5 per dim
@@ -163,7 +163,7 @@ def test_loss_is_the_authors_mean_on_a_hand_computed_case():
 
 
 def test_authors_form_decays_every_parameter_and_summed_only_weights():
-    from cabi_core.dynamics import _make_optimiser
+    from cabi_core.models.dynamics import _make_optimiser
 
     cfg = DynamicsConfig(ensemble_size=2, num_elites=1, hidden_layers=1, hidden_units=4)
     net = GaussianEnsemble(3, 2, cfg)

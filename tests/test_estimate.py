@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core.config import CellRequest
-from cabi_core.plan import cell_id
-from cabi_core.estimate import Rates, dataset_rows, makespan, measured_rates, plan, stage_seconds
+from cabi_core.pipeline.config import CellRequest
+from cabi_core.pipeline.layout import cell_id
+from cabi_core.pipeline.estimate import Rates, dataset_rows, makespan, measured_rates, plan, stage_seconds
 
 DOOR = Path(__file__).resolve().parents[2] / "shared" / "data" / "d4rl"
 
@@ -52,7 +52,7 @@ def test_dataset_rows_from_the_file_or_the_published_size(tmp_path, monkeypatch)
     monkeypatch.setenv("CABI_DOWNLOAD", "0")
     assert dataset_rows("hopper-medium-replay") == (200_918, "D4RL size")
     # a rebuilt copy where a cell would find it is what the plan prices
-    from cabi_core.datasets.rebuild import rebuild
+    from cabi_core.datasets.rebuilding.recipes import rebuild
 
     rebuild("hopper-random", steps=1500, out=tmp_path / "rebuilt")
     rows, source = dataset_rows("hopper-random")

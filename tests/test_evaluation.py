@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.evaluation import episode_seeds, evaluate
+from cabi_core.training.evaluation import episode_seeds, evaluate
 from tests.helpers import Bandit
 
 torch.set_num_threads(1)

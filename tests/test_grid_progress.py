@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import json
 
-from cabi_core.estimate import Rates, cached_unit_seconds, rates_key
-from cabi_core.plan import cell_id
+from cabi_core.pipeline.estimate import Rates, cached_unit_seconds, rates_key
+from cabi_core.pipeline.layout import cell_id
 from flows.grid import GridParams, GridProgress
 
 RATES = Rates(ensemble_steps=100.0, cvae_steps=100.0, imagination_step_s=0.01, learner_updates=100.0,

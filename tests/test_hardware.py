@@ -39,7 +39,7 @@ def test_forcing_bf16_without_units_is_refused():
 
 
 def test_dynamics_auto_precision_follows_width_and_cpu():
-    from cabi_core.dynamics import BF16_MIN_WIDTH, DynamicsConfig, training_precision
+    from cabi_core.models.dynamics import BF16_MIN_WIDTH, DynamicsConfig, training_precision
 
     paper, narrow = DynamicsConfig(), DynamicsConfig(hidden_units=64)
     assert paper.precision == "auto" and paper.hidden_units >= BF16_MIN_WIDTH
@@ -51,7 +51,7 @@ def test_dynamics_auto_precision_follows_width_and_cpu():
 def test_fit_report_records_the_precision_used():
     import numpy as np
 
-    from cabi_core.dynamics import DynamicsConfig, fit_dynamics
+    from cabi_core.models.dynamics import DynamicsConfig, fit_dynamics
     from cabi_core.transitions import Transitions
 
     rng = np.random.default_rng(0)

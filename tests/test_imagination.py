@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.cvae import CVAEConfig, fit_rollout_policy
-from cabi_core.dynamics import DynamicsConfig, fit_dynamics
+from cabi_core.models.cvae import CVAEConfig, fit_rollout_policy
+from cabi_core.models.dynamics import DynamicsConfig, fit_dynamics
 from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
 from cabi_core.methods import method_label, names_own_k, parse_method, split_method, takes_k
-from cabi_core.metrics import true_one_step_errors
+from cabi_core.reporting.metrics import true_one_step_errors
 from tests.helpers import linear_gaussian, linear_step
 
 DYN = DynamicsConfig(ensemble_size=4, num_elites=3, hidden_layers=2, hidden_units=64, epochs=25)
@@ -163,7 +163,7 @@ def test_bad_settings_are_refused(setup):
 
 
 def test_dataset_prediction_errors_price_planted_errors_and_the_check_removes_them(setup):
-    from cabi_core.metrics import dataset_prediction_errors
+    from cabi_core.reporting.metrics import dataset_prediction_errors
 
     data, models = setup
     clean = dataset_prediction_errors(data, models.forward_model, models.backward_model, seed=4)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core import store
+from cabi_core.pipeline import store
 from tests.conftest import REPO_ROOT
 from tests.test_single_cli import TINY, cli_env, last_json
 

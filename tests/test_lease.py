@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from cabi_core.lease import LeaseTimeout, lease, lease_path
+from cabi_core.pipeline.lease import LeaseTimeout, lease, lease_path
 
 
 def test_a_second_taker_waits_for_the_first(tmp_path):

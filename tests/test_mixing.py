@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.mixing import MixedSampler, load_imagined, split_counts
+from cabi_core.training.mixing import MixedSampler, load_imagined, split_counts
 from cabi_core.transitions import Transitions
 
 

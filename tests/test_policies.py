@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cabi_core.datasets.registry import get_spec
-from cabi_core.datasets.behaviour_policies import PolicyFormatError, load_policy, save_policy
+from cabi_core.datasets.rebuilding.behaviour_policies import PolicyFormatError, load_policy, save_policy
 
 
 def _write(path, meta, arrays):
@@ -143,7 +143,7 @@ def test_shared_policies_load_with_registry_dims(shared_dir):
 
 def test_hopper_tqc_scores_like_its_readme(shared_dir):
     from cabi_core.envs import make_env
-    from cabi_core.datasets.behaviour_policies import evaluate_policy
+    from cabi_core.datasets.rebuilding.behaviour_policies import evaluate_policy
 
     path = shared_dir / "policies" / "hopper-tqc.npz"
     if not path.is_file():

@@ -7,7 +7,7 @@ import pytest
 
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.d4rl import read_d4rl_file
-from cabi_core.datasets.rebuild import (
+from cabi_core.datasets.rebuilding.recipes import (
     RebuildError,
     concat_rows,
     cut_at_last_episode_end,
@@ -115,7 +115,7 @@ def test_cloned_from_human_file(tmp_path, shared_dir):
     human = shared_dir / "data" / "d4rl" / "door-v0_demos_clipped.hdf5"
     if not human.is_file():
         pytest.skip("door-human missing")
-    from cabi_core.datasets.rebuild import rebuild_cloned, write_rebuilt
+    from cabi_core.datasets.rebuilding.recipes import rebuild_cloned, write_rebuilt
     from cabi_core.datasets.registry import get_spec
 
     spec = get_spec("door-cloned")
@@ -128,7 +128,7 @@ def test_cloned_from_human_file(tmp_path, shared_dir):
     res = write_rebuilt(tmp_path / "door-cloned.hdf5", spec, rows, meta, seed=0)
     ds = load_dataset("door-cloned", dataset_dir=tmp_path, download=False)
     assert ds.source == "rebuilt" and res.rows == 800
-    from cabi_core.datasets.behaviour_policies import load_policy
+    from cabi_core.datasets.rebuilding.behaviour_policies import load_policy
 
     assert load_policy(tmp_path / "bc.npz").act_dim == 28
 
@@ -174,7 +174,7 @@ def test_medium_replay_sac_tiny_budget(tmp_path):
     assert raw.metadata["sac_env_steps"] == 300
     assert raw.terminals.sum() >= 1  # early SAC hopper falls
     assert "qpos" in raw.infos
-    from cabi_core.datasets.behaviour_policies import load_policy
+    from cabi_core.datasets.rebuilding.behaviour_policies import load_policy
 
     pol = load_policy(tmp_path / "sac.npz")
     assert pol.act_dim == 3 and pol.squash == "tanh"
@@ -196,7 +196,7 @@ def test_medium_replay_stops_at_target_score(tmp_path):
 
 
 def test_medium_replay_stage_writes_policy_and_caches(tmp_path):
-    from cabi_core.datasets.behaviour_policies import load_policy
+    from cabi_core.datasets.rebuilding.behaviour_policies import load_policy
     from tasks.rebuild import medium_replay_stage
 
     sac = {"total_steps": 200, "start_steps": 100, "batch_size": 32, "hidden": 16, "eval_every": 200,
@@ -214,7 +214,7 @@ def test_medium_replay_stage_writes_policy_and_caches(tmp_path):
 def test_sac_update_keeps_critics_trainable():
     import torch
 
-    from cabi_core.datasets.sac import SAC
+    from cabi_core.datasets.rebuilding.sac import SAC
 
     torch.set_num_threads(1)
     agent = SAC(11, 3, hidden=16, seed=0)

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.checkpoint import load_checkpoint, save_checkpoint
-from cabi_core.training import TrainConfig, train_offline
+from cabi_core.training.checkpoint import load_checkpoint, save_checkpoint
+from cabi_core.training.loop import train_offline
+from cabi_core.training.settings import TrainConfig
 from cabi_core.transitions import Transitions
 from tests.helpers import Bandit
 

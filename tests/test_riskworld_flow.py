@@ -4,7 +4,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cabi_core import store
+from cabi_core.methods import method_label
+from cabi_core.pipeline import store
 from flows.riskworld import main, quick_preset, riskworld_flow
 from tasks.riskworld import TABLE_COLUMNS
 
@@ -59,7 +60,7 @@ def test_every_artefact_committed_with_provenance(study_out):
         group = root[f"imagine/{slot}"]
         assert group.attrs["complete"] is True
         config = group.attrs["config"]
-        label = f"ev{config['keep_percent']:g}" if config["method"] == "ev" else config["method"]
+        label = method_label(config["method"], config.get("keep_percent"))
         buffers[label] = group
     assert sorted(buffers) == ["bomi", "cabi", "ev20", "forward", "reverse"]
     cabi = store.read_transitions(buffers["cabi"])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core import store
+from cabi_core.pipeline import store
 from flows.grid import GridParams, can_stack
 from tests.test_cell_flow import STAGES, TINY, run_cell, task_states, tiny_cell
 

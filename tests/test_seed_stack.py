@@ -1,4 +1,4 @@
-"""Seeds trained together as one stacked computation (``cabi_core.training``'s loop over a stack).
+"""Seeds trained together as one stacked computation (``cabi_core.training.loop``'s loop over a stack).
 
 What must hold: in fp32 a stacked seed computes what the same seed's single run computes (up to
 float rounding, from the same initial weights, batches and noise); each seed's checkpoint is the
@@ -17,10 +17,11 @@ from cabi_core.agents import STACKED, make_learner
 from cabi_core.agents.base import Batch
 from cabi_core.agents.bcq import BCQSeeds
 from cabi_core.agents.td3_bc import TD3BCSeeds
-from cabi_core.checkpoint import load_checkpoint
-from cabi_core.mixing import MixedSampler
-from cabi_core.seed_training import train_offline_seeds, train_seeds
-from cabi_core.training import TrainConfig, train_offline
+from cabi_core.training.checkpoint import load_checkpoint
+from cabi_core.training.mixing import MixedSampler
+from cabi_core.training.loop import train_offline_seeds, train_seeds
+from cabi_core.training.loop import train_offline
+from cabi_core.training.settings import TrainConfig
 from tests.helpers import Bandit
 from tests.test_resume import IMAGINED, REAL, weights
 

@@ -7,15 +7,15 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core import settings
+from cabi_core.reporting import settings_page
 from cabi_core.datasets.registry import TABLE7
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "settings.md"
 
 
 def test_docs_settings_table_is_not_stale():
-    assert DOCS.read_text() == settings.settings_markdown(), (
-        "docs/settings.md is stale: run python -m cabi_core.settings --write docs/settings.md")
+    assert DOCS.read_text() == settings_page.settings_markdown(), (
+        "docs/settings.md is stale: run python -m cabi_core.reporting.settings_page --write docs/settings.md")
 
 
 def show(capsys, *argv: str) -> dict:
@@ -62,7 +62,7 @@ def test_show_settings_resolves_everything_and_runs_nothing(capsys, monkeypatch,
 
 
 def test_a_difference_without_a_reason_is_refused(monkeypatch):
-    bad = settings.PaperSetting("dynamics.hidden_units", 200, "made up for the test")
-    monkeypatch.setattr(settings, "PAPER_SETTINGS", (bad,))
+    bad = settings_page.PaperSetting("dynamics.hidden_units", 200, "made up for the test")
+    monkeypatch.setattr(settings_page, "PAPER_SETTINGS", (bad,))
     with pytest.raises(ValueError, match="no reason"):
-        settings.settings_rows()
+        settings_page.settings_rows()

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core import store
+from cabi_core.pipeline import store
 from deployments import stack
 from tests.test_stack_e2e import cli, client_for
 

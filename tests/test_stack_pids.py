@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core.lease import pid_alive
+from cabi_core.pipeline.lease import pid_alive
 from deployments import stack
 from tests.conftest import REPO_ROOT
 

@@ -7,7 +7,7 @@ import logging
 
 import pytest
 
-from cabi_core import store
+from cabi_core.pipeline import store
 from tests.helpers import committed  # noqa: F401  (the fixture: stage/slot committed with key k1)
 
 

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cabi_core import store
-from cabi_core.plan import StageRef
+from cabi_core.pipeline import store
+from cabi_core.pipeline.layout import StageRef
 from tasks.cache import stage_is_committed
 from tests.helpers import committed  # noqa: F401  (the fixture: stage/slot committed with key k1)
 

@@ -129,7 +129,7 @@ class FakeDispatch:
 
 def summary(cell) -> dict:
     """What a finished cell's results group holds, as far as the grid reads it."""
-    from cabi_core.plan import cell_id
+    from cabi_core.pipeline.layout import cell_id
 
     return {"task": cell.task, "label": cell.label, "cell_id": cell_id(cell), "score": 1.0, "last_mean_score": 1.0}
 

@@ -7,7 +7,7 @@ import pytest
 
 from cabi_core.envs import make_env
 from cabi_core.envs.mujoco import true_step_fn
-from cabi_core.metrics import true_one_step_errors
+from cabi_core.reporting.metrics import true_one_step_errors
 from cabi_core.transitions import Transitions
 
 

@@ -29,8 +29,8 @@ import torch
 from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
-from cabi_core.estimate import hours, plan
-from cabi_core.report import cell_results
+from cabi_core.pipeline.estimate import hours, plan
+from cabi_core.reporting.tables import cell_results
 from flows.grid.catalog import GRID_DEPLOYMENTS
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams, one_line

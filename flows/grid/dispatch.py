@@ -36,14 +36,14 @@ from prefect.exceptions import ObjectNotFound
 from prefect.runtime import flow_run
 from prefect.states import Crashed
 
-from cabi_core import store
-from cabi_core.config import CellConfig
-from cabi_core.plan import cell_id, cell_store
+from cabi_core.pipeline import store
+from cabi_core.pipeline.config import CellConfig
+from cabi_core.pipeline.layout import cell_id, cell_store
 from flows.grid.parameters import GridParams
 from flows.grid.progress import Outcome, unit_label
 from flows.single import cell_flow, cell_run_name, seeds_flow, seeds_run_name
 from flows.transient import is_transient_error, is_transient_state, with_retries
-from tasks.reporting import run_logger
+from tasks.run_log import run_logger
 
 PAGE = 200  # the API's page limit for flow runs
 EVENTS_PAGE = 50  # and for events

@@ -35,14 +35,14 @@ from prefect.runtime import deployment, flow_run
 from prefect.states import Failed, State
 from pydantic import ValidationError
 
-from cabi_core.config import CellConfig
-from cabi_core.plan import cell_id, digest
+from cabi_core.pipeline.config import CellConfig
+from cabi_core.pipeline.layout import cell_id, digest
 from flows.grid.dispatch import dispatch_all, inline_all
 from flows.grid.parameters import GridError, GridParams, flow_signature, one_line
 from flows.grid.progress import GridProgress, Outcome
 from flows.grid.publishing import Publication, publish_figures, publish_scores
 from flows.single import check_root, default_root
-from tasks.reporting import artifact_key, run_logger
+from tasks.run_log import artifact_key, run_logger
 
 
 def _grid_run_name() -> str:

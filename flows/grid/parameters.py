@@ -17,12 +17,13 @@ import inspect
 import itertools
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from cabi_core.config import Base, CellConfig, CellRequest, Preset
+from cabi_core.pipeline.config import Base, CellConfig, CellRequest, Preset
 from cabi_core.datasets.registry import PAPER_DATASETS, canonical_name, get_spec, valid_names
-from cabi_core.seed_training import worth_stacking
-from tasks.cell import _learner_config
+from cabi_core.agents import worth_stacking
+from cabi_core.methods import split_method, takes_k
+from cabi_core.pipeline.train_stage import cell_learner_config
 
 DATASET_GROUPS = ("paper", "mujoco", "adroit")
 DATASET_CHOICES: tuple[str, ...] = (*DATASET_GROUPS, *valid_names())
@@ -31,7 +32,16 @@ DatasetName = Literal[DATASET_CHOICES]  # type: ignore[valid-type]
 Seed = Annotated[int, Field(ge=0)]
 KeepPercent = Annotated[float, Field(ge=0, le=100)]
 RealRatio = Annotated[float, Field(gt=0, le=1)]
-Method = Annotated[str, Field(pattern=r"^(none|forward|reverse|bomi|cabi|ev(\d+(\.\d+)?)?)$")]
+
+
+def _known_method(name: str) -> str:
+    """A method name as :func:`cabi_core.methods.split_method` reads it, or ``none``."""
+    if name != "none":
+        split_method(name)
+    return name
+
+
+Method = Annotated[str, AfterValidator(_known_method)]
 Horizon = Annotated[int, Field(ge=1)]
 Slots = Annotated[int, Field(ge=1)]
 Retries = Annotated[int, Field(ge=0)]
@@ -128,7 +138,7 @@ class GridParams(BaseModel):
         cells = []
         learners = {expand_datasets([name])[0]: base for name, base in self.learners.items()}
         for task, method, k, eta, seed in itertools.product(datasets, self.methods, ks, etas, self.seeds):
-            k_here = k if method in ("cabi", "ev") else None
+            k_here = k if method != "none" and takes_k(method) else None
             request = CellRequest(task=task, seed=seed, base=learners.get(task, self.base), method=method,
                                   preset=self.preset,
                                   k=k_here, eta=eta, horizon=self.horizon, overrides=self.overrides)
@@ -149,12 +159,12 @@ class GridParams(BaseModel):
 
 
 def can_stack(cell: CellConfig, precision: str = "fp32") -> bool:
-    """Whether this cell's seeds gain from training stacked (``cabi_core.seed_training``): TD3_BC
+    """Whether this cell's seeds gain from training stacked (``cabi_core.agents.stacked``): TD3_BC
     and IQL without actor dropout in either precision, BCQ in bf16 only (its fp32 stack is slower
     than training alone)."""
     if not worth_stacking(cell.base, precision):
         return False
-    return getattr(_learner_config(cell, get_spec(cell.task).domain), "actor_dropout", 0.0) == 0.0
+    return getattr(cell_learner_config(cell, get_spec(cell.task).domain), "actor_dropout", 0.0) == 0.0
 
 
 def one_line(err: ValidationError) -> str:

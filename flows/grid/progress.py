@@ -11,12 +11,12 @@ from typing import Any
 
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
-from cabi_core import store
-from cabi_core.config import CellConfig
-from cabi_core.estimate import cached_unit_seconds, hours, makespan
-from cabi_core.plan import cell_id, cell_store
+from cabi_core.pipeline import store
+from cabi_core.pipeline.config import CellConfig
+from cabi_core.pipeline.estimate import cached_unit_seconds, hours, makespan
+from cabi_core.pipeline.layout import cell_id, cell_store
 from flows.grid.parameters import GridParams
-from tasks.reporting import artifact_key, run_logger
+from tasks.run_log import artifact_key, run_logger
 
 
 def unit_label(unit: list[CellConfig]) -> str:

@@ -16,8 +16,10 @@ from typing import Any
 import pandas as pd
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
-from cabi_core import report, store
-from tasks.reporting import artifact_key, run_logger
+from cabi_core.methods import method_label
+from cabi_core.pipeline import store
+from cabi_core.reporting import tables
+from tasks.run_log import artifact_key, run_logger
 from tasks.riskworld import figure_and_table
 
 
@@ -53,12 +55,12 @@ def publish_scores(summaries: list[dict[str, Any]], failures: list[dict[str, Any
     """The grid's score table as a table artifact and a Markdown artifact, and in the log;
     returns its rows."""
     results = pd.DataFrame(summaries)
-    table = report.score_table(results) if not results.empty else pd.DataFrame()
+    table = tables.score_table(results) if not results.empty else pd.DataFrame()
     rows = table.reset_index().to_dict(orient="records") if not table.empty else []
     what = "normalised score, mean ± std over seeds (Tables 11–14 layout)"
     create_table_artifact(key=publication.key("grid-scores"), table=rows or [{"dataset": "(no completed cell)"}],
                           description=publication.describe(what))
-    md = [f"## CABI grid {publication.name}: normalised scores (mean ± std over seeds)", "", report.markdown(table)]
+    md = [f"## CABI grid {publication.name}: normalised scores (mean ± std over seeds)", "", tables.markdown(table)]
     if failures:
         md += ["", f"### {len(failures)} failed cells", ""] + [f"- `{f['cell']}`: {f['error']}" for f in failures]
     create_markdown_artifact(key=publication.key("grid-report"), markdown="\n".join(md),
@@ -73,7 +75,7 @@ def publish_scores(summaries: list[dict[str, Any]], failures: list[dict[str, Any
 def grid_curves(root: str, summaries: list[dict[str, Any]]) -> tuple[pd.DataFrame, tuple[str, ...]]:
     """The learning curves of exactly these cells, and the settings to draw one line per:
     learner and method, plus k, η and preset where one learner/method holds several values."""
-    curves = report.cell_curves(root)
+    curves = tables.cell_curves(root)
     curves = curves[curves["cell_id"].isin({s["cell_id"] for s in summaries})]
     varying = tuple(c for c in ("k", "eta", "preset")
                     if not curves.empty and (curves.groupby(["task", "base", "method"])[c].nunique(dropna=False) > 1).any())
@@ -90,7 +92,7 @@ def publish_figures(root: str, summaries: list[dict[str, Any]], publication: Pub
     out.mkdir(parents=True, exist_ok=True)
     curves, by = grid_curves(root, summaries)
     curves.to_csv(out / "learning_curves.csv", index=False)
-    written = [p for p in [report.plot_learning_curves(curves, out / "learning_curves.png", by=by)] if p]
+    written = [p for p in [tables.plot_learning_curves(curves, out / "learning_curves.png", by=by)] if p]
     md = [f"## Learning curves of grid {publication.name} (mean ± std over seeds; n = seeds)", ""]
     md += [f"![learning curves]({_data_uri(p)})" for p in written]
     riskworld = [s for s in summaries if s["task"] == "riskworld-random"]
@@ -98,7 +100,7 @@ def publish_figures(root: str, summaries: list[dict[str, Any]], publication: Pub
         figure, table = riskworld_study(riskworld, out)
         written.append(figure)
         md += ["", "## RiskWorld (Figure 4): imagined samples per method", "", f"![riskworld]({_data_uri(figure)})",
-               "", report.markdown(table)]
+               "", tables.markdown(table)]
         create_table_artifact(key=publication.key("riskworld-study"),
                               table=table.reset_index().to_dict(orient="records"),
                               description=publication.describe(
@@ -119,13 +121,10 @@ def riskworld_study(summaries: list[dict[str, Any]], out: Path) -> tuple[Path, p
     for s in summaries:
         if s.get("imagine_group"):
             group = store.open_root(s["store"], mode="r")[s["imagine_group"]]
-            buffers[s["seed"]][_method_label(group.attrs["config"])] = store.read_transitions(group)
+            config = group.attrs["config"]
+            buffers[s["seed"]][method_label(config["method"], config.get("keep_percent"))] = store.read_transitions(group)
     figure, table = figure_and_table(buffers, out)
     return figure, table.groupby("method").mean(numeric_only=True).drop(columns="seed")
-
-
-def _method_label(config: dict[str, Any]) -> str:
-    return f"ev{config['keep_percent']:g}" if config["method"] == "ev" else config["method"]
 
 
 def _data_uri(path: Path) -> str:

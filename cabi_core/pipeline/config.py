@@ -20,15 +20,16 @@ from typing import Any, Literal, Mapping, get_args
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cabi_core.agents import default_preset, learner_overrides_for, resolve_config
-from cabi_core.cvae import CVAEConfig
-from cabi_core.dynamics import DynamicsConfig
-from cabi_core.imagination import ImaginationConfig, parse_method
-from cabi_core.train_settings import TrainSettings
+from cabi_core.models.cvae import CVAEConfig
+from cabi_core.models.dynamics import DynamicsConfig
+from cabi_core.imagination import ImaginationConfig
+from cabi_core.methods import METHOD_NAMES, names_own_k, parse_method
+from cabi_core.training.settings import TrainSettings
 
 Base = Literal["td3_bc", "bcq", "iql"]
 Preset = Literal["paper", "study", "quick"]
 PRESETS: tuple[str, ...] = get_args(Preset)
-METHODS_HELP = "cabi | bomi | forward | reverse | ev<K> (e.g. ev20) | none"
+METHODS_HELP = " | ".join([*METHOD_NAMES, "ev<K> (e.g. ev20)", "none"])
 
 
 class CellConfig(BaseModel):
@@ -136,7 +137,7 @@ class CellRequest(BaseModel):
     def _k_fits_method(self) -> "CellRequest":
         if self.k is not None and self.method == "none":
             raise ValueError("k has no meaning for method 'none' (no imagination)")
-        if self.k is not None and self.method.startswith("ev") and self.method != "ev":
+        if self.k is not None and names_own_k(self.method):
             raise ValueError(f"method {self.method!r} names its own k; use --method ev with --k")
         return self
 

@@ -43,12 +43,12 @@ import torch
 from tqdm.auto import tqdm
 
 from cabi_core.agents import STACKED, Learner, LearnerConfig, make_learner, resolve_config
-from cabi_core.checkpoint import (UnreadableCheckpoint, global_rng_state, load_checkpoint, previous_generation,
+from cabi_core.training.checkpoint import (UnreadableCheckpoint, global_rng_state, load_checkpoint, previous_generation,
                                   save_checkpoint, seeded_rng_state, set_aside, set_global_rng_state)
-from cabi_core.evaluation import EnvFactory, EvaluationResult, Normalizer, evaluate
-from cabi_core.faults import fault_point
-from cabi_core.mixing import MixedSampler
-from cabi_core.train_settings import TrainConfig, TrainSettings
+from cabi_core.training.evaluation import EnvFactory, EvaluationResult, Normalizer, evaluate
+from cabi_core.pipeline.faults import fault_point
+from cabi_core.training.mixing import MixedSampler
+from cabi_core.training.settings import TrainConfig, TrainSettings
 from cabi_core.transitions import Transitions
 
 log = logging.getLogger("cabi.training")
@@ -105,7 +105,7 @@ class CheckpointMismatch(ValueError):
 
 
 def load_run_checkpoint(path: Path, run: dict[str, Any]) -> dict[str, Any]:
-    """A checkpoint of this run: :class:`~cabi_core.checkpoint.UnreadableCheckpoint` if the file
+    """A checkpoint of this run: :class:`~cabi_core.training.checkpoint.UnreadableCheckpoint` if the file
     does not load, :class:`CheckpointMismatch` if its format is unknown or it is another run's."""
     state = load_checkpoint(path)
     if state.get("format") != CHECKPOINT_FORMAT:

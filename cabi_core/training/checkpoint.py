@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cabi_core.faults import fault_point
+from cabi_core.pipeline.faults import fault_point
 
 log = logging.getLogger("cabi.checkpoint")
 

@@ -7,7 +7,7 @@ silent, the authors' code) fixes, with its value and source; ``settings_markdown
 of each from the code itself, so the table in ``docs/settings.md`` cannot disagree with what runs.
 A row whose value differs from the paper's must say why, or the table is not written.
 
-    python -m cabi_core.settings --write docs/settings.md
+    python -m cabi_core.reporting.settings_page --write docs/settings.md
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cabi_core.config import CellConfig, CellRequest
+from cabi_core.pipeline.config import CellConfig, CellRequest
 
 _APPENDIX = "paper: appendix"
 _CODE = "authors' code"
@@ -31,8 +31,8 @@ def cell_settings(cfg: CellConfig) -> dict[str, Any]:
     """The fully resolved settings of one cell (nothing is run, no file is read)."""
     from cabi_core.agents import resolve_config
     from cabi_core.datasets.registry import TABLE7, TABLE7_SOURCE, get_spec
-    from cabi_core.dynamics import training_precision
-    from cabi_core.plan import STAGE_VERSIONS
+    from cabi_core.models.dynamics import training_precision
+    from cabi_core.pipeline.layout import STAGE_VERSIONS
 
     spec = get_spec(cfg.task)
     table7 = spec.settings(cfg.base)
@@ -230,7 +230,7 @@ def settings_markdown() -> str:
     return "\n".join([
         "# Settings beside the paper's",
         "",
-        "Generated from the code by `python -m cabi_core.settings --write docs/settings.md`; a test fails",
+        "Generated from the code by `python -m cabi_core.reporting.settings_page --write docs/settings.md`; a test fails",
         "when this file is stale. *Ours* is read from the resolved default cell named in each row",
         "(`python -m flows.single --task T --base B --show-settings` prints every setting of a cell).",
         "*Paper* is the paper's value, or the authors' code's (github.com/dmksjfl/CABI) where the",
@@ -251,7 +251,7 @@ def settings_markdown() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m cabi_core.settings", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m cabi_core.reporting.settings_page", description=__doc__.split("\n\n")[0])
     p.add_argument("--write", metavar="FILE", help="write the table there (default: print it)")
     a = p.parse_args(argv)
     text = settings_markdown()

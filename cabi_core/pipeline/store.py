@@ -31,7 +31,7 @@ from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore
 
-from cabi_core.faults import fault_point
+from cabi_core.pipeline.faults import fault_point
 from cabi_core.transitions import Transitions
 
 log = logging.getLogger("cabi.store")

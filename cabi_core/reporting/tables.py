@@ -13,7 +13,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 import pandas as pd
 
-from cabi_core import store
+from cabi_core.pipeline import store
 
 
 def iter_cell_stores(root: str | Path) -> Iterable[Path]:
@@ -135,7 +135,7 @@ def model_error_table(root: str | Path, max_samples: int = 5000, seed: int = 0) 
     ``max_samples`` kept samples per buffer. Backward samples are checked in forward time: the
     simulator is stepped from the imagined s with the sampled a and compared with the real s'
     they lead to. Datasets whose observation does not determine the state (Adroit) are skipped."""
-    from cabi_core.metrics import true_one_step_errors
+    from cabi_core.reporting.metrics import true_one_step_errors
 
     rows, steps = [], {}
     rng = np.random.default_rng(seed)
@@ -185,22 +185,16 @@ def _committed_by_token(group: Any, family: str) -> dict[str, Any]:
     return {g.attrs["token"]: g for g in members if g.attrs.get("complete")}
 
 
-def _dynamics_model(fitted: Any, elites: Any):
-    from cabi_core.dynamics import DynamicsModel
-
-    meta = {**dict(fitted.attrs["model"]), "elites": list(elites.attrs["elites"]),
-            "holdout_mse": list(elites.attrs["holdout_mse"])}
-    return DynamicsModel.from_arrays(store.read_arrays(fitted), meta)
-
-
 def prediction_error_table(root: str | Path, max_rows: int = 50_000, keep_percent: float = 20.0,
                            seed: int = 0) -> pd.DataFrame:
     """Table 8 as the appendix defines it, per dataset (mean over seeds): the one-step error
     ‖s' − ŝ'‖² + (r − r̂)² of each fitted ensemble on up to ``max_rows`` real transitions, alone
     (``*_model``) and on the ``keep_percent`` % the double check admits (``*_admitted``); see
-    :func:`cabi_core.metrics.dataset_prediction_errors`. Every pair of committed ensembles an
+    :func:`cabi_core.reporting.metrics.dataset_prediction_errors`. Every pair of committed ensembles an
     imagine group used counts once, whatever its method or k."""
-    from cabi_core.metrics import dataset_prediction_errors
+    # why: the stages load the models, which import torch; the other tables and `flows.report`'s start do without it
+    from cabi_core.pipeline.stages import load_dynamics
+    from cabi_core.reporting.metrics import dataset_prediction_errors
 
     rows, seen = [], set()
     for path in iter_cell_stores(root):
@@ -223,8 +217,8 @@ def prediction_error_table(root: str | Path, max_rows: int = 50_000, keep_percen
                 pick = np.random.default_rng(seed).choice(len(transitions), max_rows, replace=False)
                 transitions = transitions.take(np.sort(pick))
             errors = dataset_prediction_errors(
-                transitions, _dynamics_model(groups["dynamics-forward"], groups["elites-forward"]),
-                _dynamics_model(groups["dynamics-backward"], groups["elites-backward"]), keep_percent, seed)
+                transitions, load_dynamics(groups["dynamics-forward"], groups["elites-forward"]),
+                load_dynamics(groups["dynamics-backward"], groups["elites-backward"]), keep_percent, seed)
             rows.append({"task": path.parent.name, "seed": int(path.stem.removeprefix("seed")), **errors})
     columns = ["fwd_model", "bwd_model", "fwd_admitted", "bwd_admitted"]
     frame = pd.DataFrame(rows, columns=["task", "seed", "rows", "admitted", *columns])

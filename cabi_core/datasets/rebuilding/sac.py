@@ -1,6 +1,6 @@
 """A compact soft actor-critic: twin Q, tanh-Gaussian actor, learned temperature.
 
-It trains the behaviour policy of the ``medium-replay`` recipe (:mod:`cabi_core.datasets.sac_replay`);
+It trains the behaviour policy of the ``medium-replay`` recipe (:mod:`cabi_core.datasets.rebuilding.medium_replay`);
 its final actor converts to an ``mlp-policy/1`` policy.
 """
 
@@ -100,7 +100,7 @@ class SAC:
 
     def to_policy(self, meta: dict | None = None):
         """The actor as an mlp-policy/1 ``MLPPolicy`` (tanh squash, state-dependent std)."""
-        from cabi_core.datasets.behaviour_policies import MLPPolicy
+        from cabi_core.datasets.rebuilding.behaviour_policies import MLPPolicy
 
         lin = [m for m in self.actor if hasattr(m, "weight")]
         f64 = lambda t: t.detach().double().numpy()  # noqa: E731

@@ -14,12 +14,13 @@ from typing import Any, Iterator
 
 import pandas as pd
 
-from cabi_core import beside_paper, report, store
+from cabi_core.pipeline import store
+from cabi_core.reporting import beside_paper, tables
 
 
 def _group_attrs(root: str | Path) -> Iterator[tuple[str, dict[str, Any]]]:
     """(dataset, attrs) of every group one level below each cell store's families."""
-    for path in report.iter_cell_stores(root):
+    for path in tables.iter_cell_stores(root):
         cell = store.open_root(path, mode="r")
         for family in cell.group_keys():
             for name in cell[family].group_keys():
@@ -73,14 +74,14 @@ def _provenance(groups: list[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
 
 
 def _section(title: str, table: pd.DataFrame, note: str = "") -> list[str]:
-    body = report.markdown(table) if not table.empty else "(nothing committed for this table)"
+    body = tables.markdown(table) if not table.empty else "(nothing committed for this table)"
     return [f"## {title}", "", *([note, ""] if note else []), body, ""]
 
 
 def results_markdown(root: str | Path, figure: str | None, command: str) -> str:
-    results = report.cell_results(root)
+    results = tables.cell_results(root)
     groups = list(_group_attrs(root))  # read once: provenance, budgets and stage times share it
-    sources = report.data_sources(root)
+    sources = tables.data_sources(root)
     prov = _provenance(groups)
     curves_line = [f"![learning curves]({figure})", ""] if figure else []
     lines = [
@@ -96,16 +97,16 @@ def results_markdown(root: str | Path, figure: str | None, command: str) -> str:
                   "Mean ± std over seeds; Δ = CABI+X − X; p: exact two-sided permutation test of the "
                   "difference of means (5 against 5 seeds: the smallest possible p is 0.008)."),
         *curves_line,
-        *_section("Every method's score table", report.score_table(results)),
+        *_section("Every method's score table", tables.score_table(results)),
         *_section("Table 8 as the paper defines it (one-step error against the dataset)",
-                  beside_paper.prediction_error_beside_paper(report.prediction_error_table(root), sources),
+                  beside_paper.prediction_error_beside_paper(tables.prediction_error_table(root), sources),
                   "ε = ‖s' − ŝ'‖² + (r − r̂)² of each fitted ensemble on the real transitions: *model* over "
                   "all of them (the paper's unidirectional column), *admitted* over the 20 % the double "
                   "check admits (the paper's CABI column); mean over seeds."),
-        *_section("Table 8, our true-simulator analog", report.model_error_table(root),
+        *_section("Table 8, our true-simulator analog", tables.model_error_table(root),
                   "Mean ‖s' − f(s, a)‖ of kept imagined samples against the simulator (MuJoCo only)."),
         *_section("Table 9: double-check deviation of the kept samples per rollout step",
-                  beside_paper.disagreement_beside_paper(report.disagreement_table(root), sources)),
+                  beside_paper.disagreement_beside_paper(tables.disagreement_table(root), sources)),
         *_section("Budgets", _budgets(groups)),
         *_section("Wall time of each stage (median seconds, and the number of groups)", stage_times(groups)),
     ]
@@ -116,8 +117,8 @@ def write_results(root: str | Path, out: str | Path, command: str) -> dict[str, 
     """Write the page and its figure; returns their paths."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    curves = report.cell_curves(root)
-    figure = report.plot_learning_curves(curves, out.with_name(f"{out.stem}-curves.png"), by=("base", "method", "k"))
+    curves = tables.cell_curves(root)
+    figure = tables.plot_learning_curves(curves, out.with_name(f"{out.stem}-curves.png"), by=("base", "method", "k"))
     text = results_markdown(root, figure.name if figure else None, command)
     out.write_text(text)
     written = {"results": str(out)}

@@ -28,9 +28,9 @@ from typing import Any, Iterable
 import numpy as np
 import torch
 
-from cabi_core.config import CellConfig
+from cabi_core.pipeline.config import CellConfig
 from cabi_core.hardware import detect
-from cabi_core.plan import cell_id, digest
+from cabi_core.pipeline.layout import cell_id, digest
 
 # Transitions after D4RL's qlearning_dataset step (v0 files; timeout rows and the last row dropped);
 # human sets: demo rows.
@@ -98,7 +98,7 @@ def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = Fals
     """Each stage's budget divided by its measured rate; ``stacked``: this cell's share of a
     stacked-seed training (its updates at the stack's seed-updates/s)."""
     from cabi_core.datasets.registry import get_spec
-    from cabi_core.dynamics import holdout_size
+    from cabi_core.models.dynamics import holdout_size
 
     spec = get_spec(cfg.task)
     out: dict[str, float] = {}
@@ -132,9 +132,9 @@ def _synthetic(obs_dim: int, act_dim: int, n: int, seed: int = 0):
 def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates:
     """Run each stage's real code for a moment on synthetic rows of the task's shape (and, for
     ``stack`` > 1, ``stack`` seeds' learners trained together in ``precision``)."""
-    from cabi_core.cvae import fit_rollout_policy
+    from cabi_core.models.cvae import fit_rollout_policy
     from cabi_core.datasets.registry import get_spec
-    from cabi_core.dynamics import fit_dynamics
+    from cabi_core.models.dynamics import fit_dynamics
     from cabi_core.envs import make_env
     from cabi_core.imagination import ImaginationModels, imagine
 
@@ -179,7 +179,7 @@ def probe_learners(cfg: CellConfig, data: Any, n: int) -> tuple[list[Any], list[
     """``n`` of the cell's learners (seeds 0..n-1), prepared on ``data``, each with an η-mixed
     sampler over it: what a rate or work probe of the learner stage runs."""
     from cabi_core.agents import make_learner, resolve_config
-    from cabi_core.mixing import MixedSampler
+    from cabi_core.training.mixing import MixedSampler
 
     lcfg = resolve_config(cfg.base, cfg.train.learner_preset, **cfg.train.learner_overrides)
     learners = [make_learner(cfg.base, data.obs_dim, data.act_dim, lcfg, seed=i) for i in range(n)]
@@ -191,8 +191,8 @@ def probe_learners(cfg: CellConfig, data: Any, n: int) -> tuple[list[Any], list[
 
 
 def _stacked_rate(cfg: CellConfig, data: Any, stack: int, precision: str) -> float:
-    """Seed-updates/s of ``stack`` seeds trained as one computation (``cabi_core.seed_training``)."""
-    from cabi_core.seed_training import STACKED
+    """Seed-updates/s of ``stack`` seeds trained as one computation (``cabi_core.agents.stacked``)."""
+    from cabi_core.agents import STACKED
 
     learners, samplers = probe_learners(cfg, data, stack)
     gens = [torch.Generator().manual_seed(i) for i in range(stack)]

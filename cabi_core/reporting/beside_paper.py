@@ -1,7 +1,7 @@
 """Our tables with the paper's numbers beside them, and the test that says whether CABI helped.
 
-Every function takes a table ``cabi_core.report`` built from the store and adds the paper's value
-of each cell where the paper reports one (``cabi_core.paper_results``), with the data's source,
+Every function takes a table ``cabi_core.reporting.tables`` built from the store and adds the paper's value
+of each cell where the paper reports one (``cabi_core.reporting.paper_results``), with the data's source,
 since the paper measured real D4RL files and most of our sets are rebuilt.
 """
 
@@ -12,7 +12,7 @@ from itertools import combinations
 import numpy as np
 import pandas as pd
 
-from cabi_core import paper_results as paper
+from cabi_core.reporting import paper_results as paper
 
 CABI_K = 20.0  # the paper's k for CABI
 

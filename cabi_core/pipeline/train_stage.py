@@ -5,7 +5,7 @@ Two callers share it. A cell's train stage (:class:`CellRun`) reads its data fro
 groups and commits the learner and its evaluations into its own group; its checkpoint lives beside
 the store (:func:`checkpoint_path`). A learner-alone run (:class:`RequestRun`, ``flows.train``)
 reads a registry dataset and writes ``results.json`` / ``curve.csv`` / ``checkpoint.pt`` into a
-run folder (:func:`run_dir`). Both train with :mod:`cabi_core.training`'s one loop: one learner,
+run folder (:func:`run_dir`). Both train with :mod:`cabi_core.training.loop`'s one loop: one learner,
 or several seeds as one stacked computation, whose per-seed results are kept exactly as each
 seed's own run keeps them.
 """
@@ -24,20 +24,20 @@ import torch
 import zarr
 from pydantic import Field
 
-from cabi_core import store
+from cabi_core.pipeline import store
 from cabi_core.agents import Learner, LearnerConfig, choose_learner, make_learner
-from cabi_core.checkpoint import previous_generation
-from cabi_core.config import CellConfig
+from cabi_core.training.checkpoint import previous_generation
+from cabi_core.pipeline.config import CellConfig
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
 from cabi_core.hardware import choose_precision, detect
-from cabi_core.mixing import load_imagined
-from cabi_core.plan import StageRef, digest
-from cabi_core.stages import committed_group
-from cabi_core.train_settings import TrainConfig, TrainSettings
-from cabi_core.evaluation import evaluate
-from cabi_core.training import TrainResult, derive_seed, save_results, train_offline, train_offline_seeds
+from cabi_core.training.mixing import load_imagined
+from cabi_core.pipeline.layout import StageRef, digest
+from cabi_core.pipeline.stages import committed_group
+from cabi_core.training.settings import TrainConfig, TrainSettings
+from cabi_core.training.evaluation import evaluate
+from cabi_core.training.loop import TrainResult, derive_seed, save_results, train_offline, train_offline_seeds
 
 log = logging.getLogger("cabi.train")
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from cabi_core.datasets.registry import DatasetSpec
-from cabi_core.datasets.sac import SAC
+from cabi_core.datasets.rebuilding.sac import SAC
 
 # D4RL v0 medium-replay buffer sizes in env steps (its files hold 100,899 / 200,918 / 100,929 transitions).
 DEFAULT_STEPS = {"hopper": 200_000, "halfcheetah": 100_000, "walker2d": 100_000}
@@ -130,7 +130,7 @@ def rebuild_medium_replay(
     out = {k: v[:n] for k, v in rows.items() if k != "next_observations" and v is not None}
     policy = agent.to_policy({"task": spec.task, "env_id": spec.env_id})
     if policy_out:
-        from cabi_core.datasets.behaviour_policies import save_policy
+        from cabi_core.datasets.rebuilding.behaviour_policies import save_policy
 
         save_policy(policy_out, policy)
     meta = {

@@ -2,7 +2,7 @@
 library, write the stage's group, and return the attrs it is committed with.
 
 A stage task (``tasks/cell.py``) only keys, checks the store, calls one of these and commits.
-Inputs are named by :class:`~cabi_core.plan.StageRef` and read only once committed with their
+Inputs are named by :class:`~cabi_core.pipeline.layout.StageRef` and read only once committed with their
 key (:func:`committed_group`), so a stage never reads a half-written or recomputed input.
 ``progress(n, **postfix)`` reports a stage's position; ``log`` is the caller's logger.
 """
@@ -16,14 +16,14 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import zarr
 
-from cabi_core import store
-from cabi_core.cvae import CVAEConfig, RolloutPolicy, fit_rollout_policy
+from cabi_core.pipeline import store
+from cabi_core.models.cvae import CVAEConfig, RolloutPolicy, fit_rollout_policy
 from cabi_core.datasets import describe, load_dataset
 from cabi_core.datasets.locate import locate, sha256_file
 from cabi_core.datasets.registry import get_spec
-from cabi_core.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics, reselect_elites, split_holdout
+from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics, reselect_elites, split_holdout
 from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
-from cabi_core.plan import StageRef
+from cabi_core.pipeline.layout import StageRef
 
 log = logging.getLogger("cabi.stages")
 
@@ -53,14 +53,21 @@ def dataset_fingerprint(task: str, seed: int, dataset_dir: str | None, dataset_f
     return {"task": spec.name, "file": path.name, "size": path.stat().st_size, "sha256": sha256_file(path)}
 
 
-def load_dynamics(ref: Any, elites: Any | None = None) -> DynamicsModel:
-    """The fitted ensemble, with the elites of the select-elites stage when given."""
-    group = committed_group(ref)
+def load_dynamics(ref: StageRef | dict | zarr.Group, elites: StageRef | dict | zarr.Group | None = None
+                  ) -> DynamicsModel:
+    """The fitted ensemble, with the elites of the select-elites stage when given. Each is a ref
+    (read only once committed with its key) or a group its caller found committed (the reports,
+    which read a store by its commit tokens)."""
+    group = _input_group(ref)
     meta = dict(group.attrs["model"])
     if elites is not None:
-        chosen = committed_group(elites).attrs
+        chosen = _input_group(elites).attrs
         meta.update(elites=list(chosen["elites"]), holdout_mse=list(chosen["holdout_mse"]))
     return DynamicsModel.from_arrays(store.read_arrays(group), meta)
+
+
+def _input_group(ref: StageRef | dict | zarr.Group) -> zarr.Group:
+    return ref if isinstance(ref, zarr.Group) else committed_group(ref)
 
 
 def load_policy(ref: Any) -> RolloutPolicy:

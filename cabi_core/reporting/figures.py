@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cabi_core.envs import riskworld  # noqa: E402
-from cabi_core.metrics import generated_states  # noqa: E402
+from cabi_core.reporting.metrics import generated_states  # noqa: E402
 from cabi_core.transitions import Transitions  # noqa: E402
 
 PANEL_TITLES = {

@@ -14,8 +14,8 @@ Recipes:
   ignored (D4RL v0); ``terminals`` true at the last step of each episode (a v0 quirk, kept).
 * ``cloned``: a behaviour-cloning policy fitted to the human demos; its fixed-length rollouts
   mixed 50/50 with the human rows tiled to the same length.
-* ``medium-replay`` (SAC's replay buffer) lives in :mod:`cabi_core.datasets.sac_replay`
-  (the SAC learner in :mod:`cabi_core.datasets.sac`).
+* ``medium-replay`` (SAC's replay buffer) lives in :mod:`cabi_core.datasets.rebuilding.medium_replay`
+  (the SAC learner in :mod:`cabi_core.datasets.rebuilding.sac`).
 
 Human sets cannot be rebuilt: the teleoperated demos are needed (:func:`recipe_for` says so).
 """
@@ -33,7 +33,7 @@ import numpy as np
 
 from cabi_core.datasets.locate import rebuilt_dir, sha256_file
 from cabi_core.datasets.registry import DatasetSpec, get_spec
-from cabi_core.datasets.sac_replay import rebuild_medium_replay
+from cabi_core.datasets.rebuilding.medium_replay import rebuild_medium_replay
 
 ROW_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 RECIPE_VERSION = "1"
@@ -216,7 +216,7 @@ def rebuild_from_policy(
     progress: bool = False,
 ) -> tuple[Rows, dict]:
     """expert / medium (MuJoCo: obey env ends) and Adroit expert (fixed-length episodes)."""
-    from cabi_core.datasets.behaviour_policies import load_policy
+    from cabi_core.datasets.rebuilding.behaviour_policies import load_policy
 
     policy = load_policy(policy_path)
     _check_policy(spec, policy)
@@ -261,7 +261,7 @@ def clone_policy(
     """
     import torch
 
-    from cabi_core.datasets.behaviour_policies import MLPPolicy
+    from cabi_core.datasets.rebuilding.behaviour_policies import MLPPolicy
 
     torch.manual_seed(seed)
     obs = torch.as_tensor(observations, dtype=torch.float32)
@@ -322,7 +322,7 @@ def rebuild_cloned(
 ) -> tuple[Rows, dict]:
     """BC on the human demos, fixed-length rollouts for steps/2 rows, + human rows tiled."""
     from cabi_core.datasets.d4rl import read_d4rl_file
-    from cabi_core.datasets.behaviour_policies import save_policy
+    from cabi_core.datasets.rebuilding.behaviour_policies import save_policy
 
     human = read_d4rl_file(human_file, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
     policy = clone_policy(human.observations, human.actions, steps=bc_steps, seed=seed,
