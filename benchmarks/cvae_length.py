@@ -18,8 +18,8 @@ import h5py
 import numpy as np
 import torch
 
-from cabi_core.models.cvae import CVAEConfig, fit_rollout_policy
 from cabi_core.datasets.riskworld import collect_random_dataset
+from cabi_core.models.cvae import CVAEConfig, fit_rollout_policy
 from cabi_core.transitions import Transitions
 
 LADDER = [100, 200, 500, 1000, 2000, 5000, 10000, 20000, 50000]

@@ -29,8 +29,8 @@ import torch
 
 from cabi_core.datasets import load_file
 from cabi_core.datasets.registry import get_spec
-from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics, split_holdout
 from cabi_core.hardware import detect
+from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics, split_holdout
 from cabi_core.reporting.tables import true_step_for
 from cabi_core.transitions import Transitions
 

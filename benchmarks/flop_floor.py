@@ -54,11 +54,11 @@ def peak_gflops(dtype: torch.dtype, seconds: float = 1.5) -> float:
 
 def stage_flops(cfg, stack: int) -> dict[str, float]:
     """FLOPs per unit of each stage, with the units ``estimate.stage_seconds`` counts in."""
-    from cabi_core.models.cvae import fit_rollout_policy
     from cabi_core.datasets.registry import get_spec
+    from cabi_core.imagination import ImaginationModels, imagine
+    from cabi_core.models.cvae import fit_rollout_policy
     from cabi_core.models.dynamics import GaussianEnsemble, _make_optimiser, _train_step, fit_dynamics
     from cabi_core.pipeline.estimate import _one_step, _synthetic, probe_learners
-    from cabi_core.imagination import ImaginationModels, imagine
 
     spec = get_spec(cfg.task)
     o, a = spec.obs_dim, spec.act_dim
@@ -120,8 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
 
     torch.set_num_threads(a.threads)
-    from cabi_core.pipeline.estimate import dataset_rows
     from cabi_core.hardware import detect
+    from cabi_core.pipeline.estimate import dataset_rows
     from flows.grid import GridParams
 
     cfg = GridParams(datasets=[a.task], seeds=[0], preset=a.preset).cells()[0]

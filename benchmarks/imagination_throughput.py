@@ -24,10 +24,10 @@ import time
 import numpy as np
 import torch
 
-from cabi_core.models.cvae import ConditionalVAE, CVAEConfig, RolloutPolicy
-from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, GaussianEnsemble
 from cabi_core.hardware import detect
 from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
+from cabi_core.models.cvae import ConditionalVAE, CVAEConfig, RolloutPolicy
+from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, GaussianEnsemble
 from cabi_core.transitions import Transitions
 
 OBS, ACT = 11, 3

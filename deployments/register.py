@@ -30,8 +30,7 @@ ZOMBIE_AUTOMATION = "cabi-crash-zombie-flow-runs"
 
 def deployment_specs() -> list[dict[str, Any]]:
     """(flow entrypoint, name, parameters, description) of every deployment, validated."""
-    # the model imports torch: kept out of this module's import, which `python -m deployments.stack
-    # status` and `down` pay for
+    # why: the grid's model imports torch; `deployments.stack status` and `down` import this module without it
     from flows.grid.parameters import GridParams
 
     specs = []
@@ -50,6 +49,7 @@ def deployment_specs() -> list[dict[str, Any]]:
 
 def ensure_pool(name: str = POOL, concurrency: int | None = None) -> None:
     """Create the process work pool if it is missing."""
+    # why: prefect's client only when the pool is set up; `deployments.stack status` and `down` do without it
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.actions import WorkPoolCreate
     from prefect.exceptions import ObjectAlreadyExists
@@ -63,6 +63,7 @@ def ensure_pool(name: str = POOL, concurrency: int | None = None) -> None:
 
 def register(pool: str = POOL, source: Path = REPO) -> list[str]:
     """Create or update every deployment on ``pool``; returns 'flow/deployment' names."""
+    # why: prefect only when deployments are registered; `deployments.stack status` and `down` do without it
     from prefect import flow as prefect_flow
 
     names = []
@@ -80,6 +81,7 @@ def ensure_zombie_automation(after_seconds: int = 120) -> None:
 
     Needs heartbeats from the runs: workers run with PREFECT_FLOWS_HEARTBEAT_FREQUENCY=30.
     """
+    # why: prefect only when the automation is set up; `deployments.stack status` and `down` do without it
     from prefect.automations import Automation, ChangeFlowRunState, EventTrigger, Posture
     from prefect.client.schemas.objects import StateType
 

@@ -29,7 +29,9 @@ from pathlib import Path
 from typing import Any
 
 from cabi_core.pipeline.config import PRESETS
+from cabi_core.reporting import tables
 from deployments import stack
+from flows.grid import expand_datasets
 
 TERMINAL = {"Completed", "Failed", "Crashed", "Cancelled"}
 
@@ -64,8 +66,6 @@ def _client_states(api_url: str) -> dict[str, Any]:
 
 
 def _cells_in_store(root: Path) -> int:
-    from cabi_core.reporting import tables
-
     return len(tables.cell_results(root))
 
 
@@ -131,8 +131,6 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from flows.grid import expand_datasets
-
     p = argparse.ArgumentParser(prog="python -m deployments.soak", description=__doc__.split("\n\n")[0])
     p.add_argument("--datasets", nargs="+", default=["paper"])
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])

@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     except (recipes.RebuildError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    # why: torch after the arguments are checked: bad input exits without it
     import torch
 
     torch.set_num_threads(1)

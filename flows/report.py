@@ -28,6 +28,7 @@ from pathlib import Path
 import pandas as pd
 
 from cabi_core.reporting import beside_paper, tables
+from cabi_core.reporting.results_page import write_results
 
 
 def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, str]:
@@ -76,8 +77,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         written = build_report(a.root, a.out)
         if a.results:
-            from cabi_core.reporting.results_page import write_results
-
             command = f"python -m flows.report --root {a.root} --results {a.results}"
             written.update(write_results(a.root, a.results, command))
     except FileNotFoundError as err:

@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import torch
 from prefect import flow
 
 from cabi_core.agents import stackable, worth_stacking
@@ -115,7 +116,6 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 3
     overrides = parse_settings(a.set)
-    import torch
 
     torch.set_num_threads(a.threads)
     try:

@@ -20,14 +20,13 @@ import zarr
 from prefect import task
 from prefect.cache_policies import NONE
 
-from cabi_core.pipeline import stages, store
+from cabi_core.imagination import ImaginationConfig
 from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
-from cabi_core.imagination import ImaginationConfig
-from cabi_core.pipeline.lease import stage_lease
+from cabi_core.pipeline import stages, store
 from cabi_core.pipeline.layout import StageRef
-from cabi_core.pipeline.train_stage import (CellRun, drop_checkpoint, evaluate_cell,
-                                   train_cells_stacked)
+from cabi_core.pipeline.lease import stage_lease
+from cabi_core.pipeline.train_stage import CellRun, drop_checkpoint, evaluate_cell, train_cells_stacked
 from tasks.cache import CommittedStage
 from tasks.run_log import run_logger, stage_progress
 

@@ -14,18 +14,22 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import time
 from pathlib import Path
 from typing import Any
 
+import h5py
+import numpy as np
 from prefect import get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from cabi_core.datasets.rebuilding import recipes
+from cabi_core.datasets.d4rl import read_metadata
 from cabi_core.datasets.locate import sha256_file
-from cabi_core.datasets.registry import get_spec
+from cabi_core.datasets.rebuilding import recipes
 from cabi_core.datasets.rebuilding.medium_replay import rebuild_medium_replay
+from cabi_core.datasets.registry import get_spec
 
 STAGE_VERSIONS = {"collect": "1", "medium-expert": "1", "cloned": "1", "medium-replay": "1"}
 
@@ -43,8 +47,6 @@ def stage_key(stage: str, config: dict[str, Any], inputs: dict[str, str] | None 
 
 def committed_key(path: str | os.PathLike) -> str | None:
     """The stage key recorded in a finished output file, or None if absent/unreadable."""
-    import h5py
-
     p = Path(path)
     if not p.is_file():
         return None
@@ -63,15 +65,11 @@ def _logger():
     try:
         return get_run_logger()
     except Exception:  # called via .fn outside a run
-        import logging
-
         return logging.getLogger("cabi.rebuild")
 
 
 def _ref(path: Path, key: str, cached: bool, **extra) -> dict[str, Any]:
     if cached and not extra:  # report what the committed file says about itself
-        from cabi_core.datasets.d4rl import read_metadata
-
         md = read_metadata(path)
         mean = md.get("mean_episode_return")
         extra = {"rows": md.get("rows"), "mean_return": mean}
@@ -119,9 +117,6 @@ def collect_stage(
 
 
 def _read_rows(path: str) -> recipes.Rows:
-    import h5py
-    import numpy as np
-
     with h5py.File(path, "r") as h5:
         keys: list[str] = []
         h5.visititems(lambda n, o: keys.append(n) if isinstance(o, h5py.Dataset) else None)

@@ -10,13 +10,13 @@ import pandas as pd
 from prefect import task
 from prefect.cache_policies import NONE
 
-from cabi_core.pipeline import store
 from cabi_core.datasets.riskworld import collect_random_dataset
 from cabi_core.envs.riskworld import RiskWorldConfig
-from cabi_core.reporting.figures import riskworld_figure
-from cabi_core.reporting.metrics import riskworld_stats
+from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef
 from cabi_core.pipeline.stages import committed_group
+from cabi_core.reporting.figures import riskworld_figure
+from cabi_core.reporting.metrics import riskworld_stats
 from cabi_core.transitions import Transitions
 from tasks.cell import STAGE_TASK, run_stage
 

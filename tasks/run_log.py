@@ -13,14 +13,16 @@ from contextlib import contextmanager
 from typing import Iterator
 from uuid import UUID
 
+from prefect import get_run_logger
+from prefect.artifacts import create_progress_artifact, update_progress_artifact
+from prefect.context import TaskRunContext
+from prefect.exceptions import MissingContextError
+
 from cabi_core.progress import Bar, progress_bar
 
 
 def run_logger() -> logging.Logger | logging.LoggerAdapter:
     """Prefect's run logger inside a run; a plain logger otherwise."""
-    from prefect import get_run_logger
-    from prefect.exceptions import MissingContextError
-
     try:
         return get_run_logger()
     except MissingContextError:
@@ -42,9 +44,6 @@ class StageProgress:
         self.artifact: UUID | None = None
         self._last = 0.0
         try:
-            from prefect.artifacts import create_progress_artifact
-            from prefect.context import TaskRunContext
-
             if TaskRunContext.get() is not None:
                 self.artifact = create_progress_artifact(progress=0.0, description=description)
         except Exception:  # the dashboard is a convenience: never fail a stage over it
@@ -56,8 +55,6 @@ class StageProgress:
         if self.artifact is not None and (now - self._last >= self.every or n >= self.total):
             self._last = now
             try:
-                from prefect.artifacts import update_progress_artifact
-
                 update_progress_artifact(self.artifact, progress=100.0 * min(n, self.total) / self.total)
             except Exception:
                 self.artifact = None

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from cabi_core.pipeline.config import CellRequest
 from cabi_core.datasets.registry import get_spec
+from cabi_core.pipeline.config import CellRequest
 from cabi_core.pipeline.layout import Committed, StageRef, cell_store, data_store, digest, safe_name, stage_ref
 
 
@@ -125,8 +125,8 @@ def test_study_preset_keeps_the_paper_networks_and_cuts_budgets_only():
 
 
 def test_study_grid_gives_each_dataset_its_learner():
-    from flows.grid.catalog import GRID_DEPLOYMENTS
     from flows.grid import GridParams
+    from flows.grid.catalog import GRID_DEPLOYMENTS
 
     params = GridParams.model_validate(GRID_DEPLOYMENTS["study"][1])
     cells = params.cells()
@@ -141,8 +141,8 @@ def test_study_grid_gives_each_dataset_its_learner():
 def test_one_training_settings_model_serves_the_cell_the_loop_and_the_learner_alone():
     """The cell's train settings hash into stage keys: their fields stay exactly these; the loop's
     run (and a checkpoint's run id) holds the loop's fields and the seed only."""
-    from cabi_core.training.settings import TrainConfig, TrainSettings
     from cabi_core.pipeline.train_stage import TrainRequest
+    from cabi_core.training.settings import TrainConfig, TrainSettings
 
     cfg = CellRequest(task="riskworld-random", preset="quick").resolve()
     assert isinstance(cfg.train, TrainSettings) and issubclass(TrainConfig, TrainSettings)

@@ -287,8 +287,8 @@ def test_grids_keep_their_own_figures_and_artifacts(cell_root):
     """Two grids over one root, seed 0 and seed 1: each figure draws exactly its own cell (a
     figure picked by dataset would average both, and whatever else the root holds), and each
     grid's artifacts and figure files keep their own names, so the second replaces nothing."""
-    from cabi_core.reporting import tables
     from cabi_core.pipeline.layout import cell_id
+    from cabi_core.reporting import tables
 
     outs, runs = {}, {}
     for seed in (0, 1):  # both cells are cached by the tests above, or computed here

@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.training.checkpoint import MAGIC, UnreadableCheckpoint, load_checkpoint, previous_generation, save_checkpoint
+from cabi_core.training.checkpoint import (
+    MAGIC,
+    UnreadableCheckpoint,
+    load_checkpoint,
+    previous_generation,
+    save_checkpoint,
+)
 from cabi_core.training.loop import train_offline
 from cabi_core.training.settings import TrainConfig
 from tests.helpers import Bandit

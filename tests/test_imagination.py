@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.models.cvae import CVAEConfig, fit_rollout_policy
-from cabi_core.models.dynamics import DynamicsConfig, fit_dynamics
 from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
 from cabi_core.methods import method_label, names_own_k, parse_method, split_method, takes_k
+from cabi_core.models.cvae import CVAEConfig, fit_rollout_policy
+from cabi_core.models.dynamics import DynamicsConfig, fit_dynamics
 from cabi_core.reporting.metrics import true_one_step_errors
 from tests.helpers import linear_gaussian, linear_step
 

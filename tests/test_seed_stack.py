@@ -18,9 +18,8 @@ from cabi_core.agents.base import Batch
 from cabi_core.agents.bcq import BCQSeeds
 from cabi_core.agents.td3_bc import TD3BCSeeds
 from cabi_core.training.checkpoint import load_checkpoint
+from cabi_core.training.loop import train_offline, train_offline_seeds, train_seeds
 from cabi_core.training.mixing import MixedSampler
-from cabi_core.training.loop import train_offline_seeds, train_seeds
-from cabi_core.training.loop import train_offline
 from cabi_core.training.settings import TrainConfig
 from tests.helpers import Bandit
 from tests.test_resume import IMAGINED, REAL, weights

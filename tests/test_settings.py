@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core.reporting import settings_page
 from cabi_core.datasets.registry import TABLE7
+from cabi_core.reporting import settings_page
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "settings.md"
 

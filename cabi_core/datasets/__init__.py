@@ -8,18 +8,21 @@ id ``'hopper-medium-v0'``) → :class:`LoadedDataset` whose ``transitions`` foll
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cabi_core.datasets.d4rl import implied_timeouts, qlearning_transitions, read_d4rl_file
 from cabi_core.datasets.errors import (
     DatasetError,
     DatasetFormatError,
     DatasetNotFoundError,
     DownloadError,
 )
+from cabi_core.datasets.locate import locate
+from cabi_core.datasets.minari import read_minari_metadata, read_minari_transitions
 from cabi_core.datasets.registry import (
     PAPER_DATASETS,
     DatasetSpec,
@@ -83,7 +86,8 @@ def _is_rebuilt(metadata: dict) -> bool:
 
 
 def _load_generated(spec: DatasetSpec, seed: int) -> LoadedDataset:
-    from cabi_core.datasets import riskworld  # lazy: owned by the core module
+    # why: gymnasium (the RiskWorld env) only for the generated dataset
+    from cabi_core.datasets import riskworld
 
     tr = riskworld.collect_random_dataset(seed=seed)
     ep = np.asarray(tr.extras.get("episode", np.zeros(len(tr), dtype=np.int64)))
@@ -129,9 +133,6 @@ def load_file(spec: DatasetSpec, path: str | os.PathLike, *, kind: str | None = 
 
 
 def _read_file(spec: DatasetSpec, path: Path, kind: str | None, found_by: str) -> LoadedDataset:
-    from cabi_core.datasets.d4rl import qlearning_transitions, read_d4rl_file
-    from cabi_core.datasets.minari import read_minari_metadata, read_minari_transitions
-
     path = Path(path)
     if kind is None:
         kind = "minari" if path.name == "main_data.hdf5" else "hdf5"
@@ -141,10 +142,6 @@ def _read_file(spec: DatasetSpec, path: Path, kind: str | None, found_by: str) -
                                    metadata=read_minari_metadata(path), found_by=found_by)
     raw = read_d4rl_file(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim, load_infos=False)
     if not raw.has_timeouts:  # D4RL's fallback: a step counter against the env's limit
-        from dataclasses import replace
-
-        from cabi_core.datasets.d4rl import implied_timeouts
-
         raw = replace(raw, timeouts=implied_timeouts(raw.terminals, spec.horizon))
     tr = qlearning_transitions(raw)
     return LoadedDataset(
@@ -178,8 +175,6 @@ def load_dataset(
     generated sets (``riskworld-random``). Raises :class:`DatasetNotFoundError` (what was tried,
     what to do) or :class:`DatasetFormatError` (which file, what is wrong).
     """
-    from cabi_core.datasets.locate import locate
-
     spec = get_spec(name)
     if spec.domain == "toy" and file is None:
         return _load_generated(spec, seed)

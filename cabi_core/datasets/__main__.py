@@ -11,6 +11,11 @@ import argparse
 import json
 import sys
 
+from cabi_core.datasets import DatasetError, describe, get_spec, load_dataset
+from cabi_core.datasets.d4rl import read_d4rl_file
+from cabi_core.datasets.locate import locate
+from cabi_core.datasets.registry import all_specs
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m cabi_core.datasets")
@@ -30,9 +35,6 @@ def main(argv: list[str] | None = None) -> int:
     rwhere.add_argument("--file")
     rep.add_argument("--max-demos", type=int)
     args = parser.parse_args(argv)
-
-    from cabi_core.datasets import DatasetError, describe, load_dataset
-    from cabi_core.datasets.registry import all_specs
 
     if args.cmd == "list":
         for s in all_specs():
@@ -59,9 +61,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _replay(args) -> int:
-    from cabi_core.datasets import DatasetError, get_spec
-    from cabi_core.datasets.d4rl import read_d4rl_file
-    from cabi_core.datasets.locate import locate
+    # why: gymnasium-robotics and MuJoCo only for --replay
     from cabi_core.envs.adroit import replay_demos
 
     try:

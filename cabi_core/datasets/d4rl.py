@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping
 
+import h5py
 import numpy as np
 
 from cabi_core.datasets.errors import DatasetFormatError
@@ -131,8 +132,6 @@ def _decode(value: Any) -> Any:
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """Only the ``metadata/*`` entries (and file attrs) of a D4RL-layout file."""
-    import h5py
-
     path = str(path)
     try:
         with h5py.File(path, "r") as h5:
@@ -160,8 +159,6 @@ def read_d4rl_file(
     HDF5 or is truncated, missing keys, dims that differ from ``obs_dim``/``act_dim``, mismatched
     row counts, NaN/inf values and flags that are not bool/0-1.
     """
-    import h5py
-
     path = str(path)
     if not os.path.isfile(path):
         raise DatasetFormatError(path, "no such file")
@@ -329,8 +326,6 @@ def write_d4rl_file(
     ``metadata`` values become scalar datasets under ``metadata/`` (as D4RL does); dicts and
     lists are stored as JSON strings.
     """
-    import h5py
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from tqdm.auto import tqdm
+
 from cabi_core.datasets.errors import DatasetNotFoundError, DownloadError
 from cabi_core.datasets.registry import DatasetSpec
 
@@ -250,8 +252,6 @@ def download_file(
     against ``expected_sha256`` (if given), the part file is renamed to ``dest`` in one step and
     ``dest + '.json'`` records url, size and sha256.
     """
-    from tqdm.auto import tqdm
-
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
     part = dest.with_name(dest.name + ".part")

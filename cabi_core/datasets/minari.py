@@ -17,6 +17,7 @@ import os
 import re
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from cabi_core.datasets.d4rl import RawDataset, _check_finite
@@ -40,8 +41,6 @@ def read_minari_metadata(path: str | os.PathLike) -> dict:
 
 
 def _read_episodes(path: str, obs_dim: int | None, act_dim: int | None):
-    import h5py
-
     if not os.path.isfile(path):
         raise DatasetFormatError(path, "no such file")
     if not h5py.is_hdf5(path):

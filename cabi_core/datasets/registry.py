@@ -279,7 +279,8 @@ _TOY_CACHE: dict[str, DatasetSpec] = {}
 def _riskworld_spec() -> DatasetSpec:
     """Built on first use: the RiskWorld env module is imported lazily (it is optional here)."""
     if RISKWORLD_NAME not in _TOY_CACHE:
-        from cabi_core.envs import riskworld as rw  # lazy: owned by the core module
+        # why: gymnasium (the RiskWorld env) only when the RiskWorld spec is asked for; the registry is read by fast commands
+        from cabi_core.envs import riskworld as rw
 
         env = rw.RiskWorldEnv()
         try:

@@ -11,8 +11,10 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from cabi_core.datasets.registry import canonical_name, get_spec
 from cabi_core.envs.adroit import ADROIT_ENV_IDS, make_adroit_env
 from cabi_core.envs.mujoco import MUJOCO_ENV_IDS, make_mujoco_env
+from cabi_core.envs.riskworld import RiskWorldEnv
 
 __all__ = ["make_env", "resolve_task", "sim_state", "TASKS"]
 
@@ -27,7 +29,6 @@ def resolve_task(name_or_task: str) -> str:
         return _ENV_ID_TO_TASK[key]
     if key in TASKS:
         return key
-    from cabi_core.datasets.registry import canonical_name, get_spec
 
     key = canonical_name(key)
     if key in TASKS:
@@ -55,8 +56,6 @@ def make_env(name_or_task: str, seed: int | None = None, **kwargs) -> gym.Env:
     elif task in ADROIT_ENV_IDS:
         env = make_adroit_env(task, **kwargs)
     else:
-        from cabi_core.envs.riskworld import RiskWorldEnv  # lazy: owned by the core module
-
         env = RiskWorldEnv(**kwargs)
     if seed is not None:
         env.reset(seed=int(seed))

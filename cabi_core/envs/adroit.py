@@ -49,6 +49,7 @@ def _drop_reward_notice() -> None:
     comparison only), and training reads the dataset's rewards. Other notices are kept.
     """
     try:
+        # why: an optional package; absent, there is no notice to drop
         from farama_notifications import notifications
     except ImportError:
         return
@@ -68,6 +69,7 @@ def register_adroit() -> None:
         io.StringIO()
     ):
         warnings.simplefilter("ignore")
+        # why: gymnasium-robotics (MuJoCo's Adroit envs) only when an Adroit env is made, with its import-time chatter silenced
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)

@@ -25,6 +25,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
+from cabi_core.hardware import choose_precision
 from cabi_core.transitions import Transitions
 
 Direction = Literal["forward", "backward"]
@@ -310,8 +311,6 @@ BF16_MIN_WIDTH = 256
 
 def training_precision(config: DynamicsConfig) -> str:
     """The precision ``fit_dynamics`` trains in on this CPU (recorded in its report)."""
-    from cabi_core.hardware import choose_precision
-
     guard = config.hidden_units >= BF16_MIN_WIDTH
     return choose_precision(config.precision, guard_passed=guard)
 

@@ -20,10 +20,11 @@ from typing import Any, Literal, Mapping, get_args
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cabi_core.agents import default_preset, learner_overrides_for, resolve_config
-from cabi_core.models.cvae import CVAEConfig
-from cabi_core.models.dynamics import DynamicsConfig
+from cabi_core.datasets.registry import canonical_name, get_spec
 from cabi_core.imagination import ImaginationConfig
 from cabi_core.methods import METHOD_NAMES, names_own_k, parse_method
+from cabi_core.models.cvae import CVAEConfig
+from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.training.settings import TrainSettings
 
 Base = Literal["td3_bc", "bcq", "iql"]
@@ -50,8 +51,6 @@ class CellConfig(BaseModel):
     @field_validator("task")
     @classmethod
     def _known_task(cls, task: str) -> str:
-        from cabi_core.datasets.registry import canonical_name, get_spec
-
         return get_spec(canonical_name(task)).name
 
     @property
@@ -142,8 +141,6 @@ class CellRequest(BaseModel):
         return self
 
     def resolve(self) -> CellConfig:
-        from cabi_core.datasets.registry import canonical_name, get_spec
-
         spec = get_spec(canonical_name(self.task))
         base = self.base or default_base(spec.domain)
         parts = {"paper": lambda: _paper_parts(spec.domain), "study": lambda: _study_parts(spec.domain),

@@ -25,12 +25,21 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
+import h5py
 import numpy as np
 import torch
 
-from cabi_core.pipeline.config import CellConfig
+from cabi_core.agents import STACKED, make_learner, resolve_config
+from cabi_core.datasets.locate import locate
+from cabi_core.datasets.registry import get_spec
 from cabi_core.hardware import detect
+from cabi_core.imagination import ImaginationModels, imagine
+from cabi_core.models.cvae import fit_rollout_policy
+from cabi_core.models.dynamics import fit_dynamics, holdout_size
+from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import cell_id, digest
+from cabi_core.training.mixing import MixedSampler
+from cabi_core.transitions import Transitions
 
 # Transitions after D4RL's qlearning_dataset step (v0 files; timeout rows and the last row dropped);
 # human sets: demo rows.
@@ -75,16 +84,10 @@ class CellEstimate:
 
 def dataset_rows(task: str, dataset_dir: str | None = None) -> tuple[int, str]:
     """(transitions, where the number comes from) without loading the data."""
-    from cabi_core.datasets.registry import get_spec
-
     spec = get_spec(task)
     if spec.domain == "toy":
         return 10_000, "generated"
     try:  # the file a cell would read (a folder, $CABI_DATASET_DIR, a rebuilt copy, …), never a download
-        import h5py
-
-        from cabi_core.datasets.locate import locate
-
         path = locate(spec, dataset_dir=dataset_dir, download=False, progress=False).path
         with h5py.File(path, "r") as f:
             if "rewards" in f:
@@ -97,9 +100,6 @@ def dataset_rows(task: str, dataset_dir: str | None = None) -> tuple[int, str]:
 def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = False) -> dict[str, float]:
     """Each stage's budget divided by its measured rate; ``stacked``: this cell's share of a
     stacked-seed training (its updates at the stack's seed-updates/s)."""
-    from cabi_core.datasets.registry import get_spec
-    from cabi_core.models.dynamics import holdout_size
-
     spec = get_spec(cfg.task)
     out: dict[str, float] = {}
     if cfg.imagination is not None:
@@ -120,8 +120,6 @@ def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = Fals
 
 
 def _synthetic(obs_dim: int, act_dim: int, n: int, seed: int = 0):
-    from cabi_core.transitions import Transitions
-
     rng = np.random.default_rng(seed)
     obs = rng.standard_normal((n, obs_dim)).astype(np.float32)
     act = rng.uniform(-1, 1, (n, act_dim)).astype(np.float32)
@@ -132,11 +130,8 @@ def _synthetic(obs_dim: int, act_dim: int, n: int, seed: int = 0):
 def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates:
     """Run each stage's real code for a moment on synthetic rows of the task's shape (and, for
     ``stack`` > 1, ``stack`` seeds' learners trained together in ``precision``)."""
-    from cabi_core.models.cvae import fit_rollout_policy
-    from cabi_core.datasets.registry import get_spec
-    from cabi_core.models.dynamics import fit_dynamics
+    # why: gymnasium and MuJoCo only when rates are calibrated, not for a --plan from cached rates
     from cabi_core.envs import make_env
-    from cabi_core.imagination import ImaginationModels, imagine
 
     spec = get_spec(cfg.task)
     o, a = spec.obs_dim, spec.act_dim
@@ -178,9 +173,6 @@ def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates
 def probe_learners(cfg: CellConfig, data: Any, n: int) -> tuple[list[Any], list[Any]]:
     """``n`` of the cell's learners (seeds 0..n-1), prepared on ``data``, each with an η-mixed
     sampler over it: what a rate or work probe of the learner stage runs."""
-    from cabi_core.agents import make_learner, resolve_config
-    from cabi_core.training.mixing import MixedSampler
-
     lcfg = resolve_config(cfg.base, cfg.train.learner_preset, **cfg.train.learner_overrides)
     learners = [make_learner(cfg.base, data.obs_dim, data.act_dim, lcfg, seed=i) for i in range(n)]
     for learner in learners:
@@ -192,8 +184,6 @@ def probe_learners(cfg: CellConfig, data: Any, n: int) -> tuple[list[Any], list[
 
 def _stacked_rate(cfg: CellConfig, data: Any, stack: int, precision: str) -> float:
     """Seed-updates/s of ``stack`` seeds trained as one computation (``cabi_core.agents.stacked``)."""
-    from cabi_core.agents import STACKED
-
     learners, samplers = probe_learners(cfg, data, stack)
     gens = [torch.Generator().manual_seed(i) for i in range(stack)]
     stacked = STACKED[cfg.base](learners, gens, precision=precision)
@@ -211,8 +201,6 @@ def _one_step(im):
 
 def rates_key(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> str:
     """Cells with equal keys run at equal speed: shape, stage configs, threads, CPU, seed stack."""
-    from cabi_core.datasets.registry import get_spec
-
     spec = get_spec(cfg.task)
     hw = detect()
     parts = {"obs": spec.obs_dim, "act": spec.act_dim, "env": spec.env_id or spec.name, "base": cfg.base,

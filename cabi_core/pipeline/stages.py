@@ -16,13 +16,13 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import zarr
 
-from cabi_core.pipeline import store
-from cabi_core.models.cvae import CVAEConfig, RolloutPolicy, fit_rollout_policy
 from cabi_core.datasets import describe, load_dataset
 from cabi_core.datasets.locate import locate, sha256_file
 from cabi_core.datasets.registry import get_spec
-from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics, reselect_elites, split_holdout
 from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
+from cabi_core.models.cvae import CVAEConfig, RolloutPolicy, fit_rollout_policy
+from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics, reselect_elites, split_holdout
+from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef
 
 log = logging.getLogger("cabi.stages")

@@ -19,6 +19,7 @@ import json
 import logging
 import platform
 import socket
+import subprocess
 import time
 import uuid
 from pathlib import Path
@@ -31,6 +32,7 @@ from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore
 
+import cabi_core
 from cabi_core.pipeline.faults import fault_point
 from cabi_core.transitions import Transitions
 
@@ -253,9 +255,9 @@ def read_transitions(group: zarr.Group) -> Transitions:
 
 def provenance(**extra: Any) -> dict[str, Any]:
     """Who made an artefact and with what: code and library versions, host, time."""
+    # why: torch (also under cabi_core.hardware) only when an artefact is committed; the reports and the stack's commands read stores without it
     import torch
 
-    import cabi_core
     from cabi_core.hardware import detect
 
     info = {
@@ -274,8 +276,6 @@ def provenance(**extra: Any) -> dict[str, Any]:
 
 
 def _git_commit() -> str | None:
-    import subprocess
-
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"],

@@ -24,20 +24,20 @@ import torch
 import zarr
 from pydantic import Field
 
-from cabi_core.pipeline import store
 from cabi_core.agents import Learner, LearnerConfig, choose_learner, make_learner
-from cabi_core.training.checkpoint import previous_generation
-from cabi_core.pipeline.config import CellConfig
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
 from cabi_core.hardware import choose_precision, detect
-from cabi_core.training.mixing import load_imagined
+from cabi_core.pipeline import store
+from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import StageRef, digest
 from cabi_core.pipeline.stages import committed_group
-from cabi_core.training.settings import TrainConfig, TrainSettings
+from cabi_core.training.checkpoint import previous_generation
 from cabi_core.training.evaluation import evaluate
 from cabi_core.training.loop import TrainResult, derive_seed, save_results, train_offline, train_offline_seeds
+from cabi_core.training.mixing import load_imagined
+from cabi_core.training.settings import TrainConfig, TrainSettings
 
 log = logging.getLogger("cabi.train")
 

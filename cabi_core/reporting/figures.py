@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D
 
 from cabi_core.envs import riskworld  # noqa: E402
 from cabi_core.reporting.metrics import generated_states  # noqa: E402
@@ -64,8 +65,6 @@ def riskworld_figure(panels: Mapping[str, Transitions], path: str | Path, max_po
 
 def _direction_legend(ax) -> None:
     """Which colour is which direction, on panels that hold both (BOMI, CABI)."""
-    from matplotlib.lines import Line2D
-
     handles = [Line2D([], [], marker="o", ls="", color=colour, markersize=4, label=label)
                for colour, label in (("tab:blue", "forward"), ("tab:orange", "backward"))]
     ax.legend(handles=handles, loc="lower right", fontsize=7, framealpha=0.8, handletextpad=0.2)

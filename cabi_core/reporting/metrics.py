@@ -7,9 +7,9 @@ from typing import Callable
 import numpy as np
 import torch
 
-from cabi_core.models.dynamics import DynamicsModel
 from cabi_core.envs import riskworld
 from cabi_core.imagination import double_check_deviation, keep_smallest
+from cabi_core.models.dynamics import DynamicsModel
 from cabi_core.transitions import Transitions
 
 StepFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]

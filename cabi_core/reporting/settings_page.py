@@ -18,7 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cabi_core.agents import resolve_config
+from cabi_core.datasets.registry import PAPER_DATASETS, TABLE7, TABLE7_SOURCE, get_spec
+from cabi_core.models.dynamics import training_precision
 from cabi_core.pipeline.config import CellConfig, CellRequest
+from cabi_core.pipeline.layout import STAGE_VERSIONS
 
 _APPENDIX = "paper: appendix"
 _CODE = "authors' code"
@@ -29,11 +33,6 @@ CELL_OF = {"mujoco": ("hopper-medium", "td3_bc"), "bcq": ("door-human", "bcq"),
 
 def cell_settings(cfg: CellConfig) -> dict[str, Any]:
     """The fully resolved settings of one cell (nothing is run, no file is read)."""
-    from cabi_core.agents import resolve_config
-    from cabi_core.datasets.registry import TABLE7, TABLE7_SOURCE, get_spec
-    from cabi_core.models.dynamics import training_precision
-    from cabi_core.pipeline.layout import STAGE_VERSIONS
-
     spec = get_spec(cfg.task)
     table7 = spec.settings(cfg.base)
     learner = resolve_config(cfg.base, cfg.train.learner_preset, **cfg.train.learner_overrides)
@@ -206,8 +205,6 @@ def settings_rows() -> list[dict[str, str]]:
 
 def table7_rows() -> list[dict[str, str]]:
     """η and the horizon of every (dataset, learner) pair, with where each comes from."""
-    from cabi_core.datasets.registry import PAPER_DATASETS, get_spec
-
     rows = []
     for name in PAPER_DATASETS:
         spec = get_spec(name)

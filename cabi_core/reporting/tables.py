@@ -117,6 +117,7 @@ def imagined_stats(root: str | Path) -> pd.DataFrame:
 def true_step_for(task: str):
     """The true one-step function of a dataset's env, or None where an observation does not
     determine the simulator state (Adroit)."""
+    # why: the envs import gymnasium and MuJoCo; only the model-error table needs them
     from cabi_core.envs import resolve_task
 
     env_task = resolve_task(task)
@@ -135,6 +136,7 @@ def model_error_table(root: str | Path, max_samples: int = 5000, seed: int = 0) 
     ``max_samples`` kept samples per buffer. Backward samples are checked in forward time: the
     simulator is stepped from the imagined s with the sampled a and compared with the real s'
     they lead to. Datasets whose observation does not determine the state (Adroit) are skipped."""
+    # why: metrics imports torch; only the model-error table needs it
     from cabi_core.reporting.metrics import true_one_step_errors
 
     rows, steps = [], {}
@@ -280,6 +282,7 @@ def plot_learning_curves(curves: pd.DataFrame, out: str | Path, by: tuple[str, .
     value of ``by`` (e.g. learner, method and k)."""
     if curves.empty:
         return None
+    # why: matplotlib only when a figure is drawn
     import matplotlib
 
     matplotlib.use("Agg")

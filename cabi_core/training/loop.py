@@ -43,10 +43,18 @@ import torch
 from tqdm.auto import tqdm
 
 from cabi_core.agents import STACKED, Learner, LearnerConfig, make_learner, resolve_config
-from cabi_core.training.checkpoint import (UnreadableCheckpoint, global_rng_state, load_checkpoint, previous_generation,
-                                  save_checkpoint, seeded_rng_state, set_aside, set_global_rng_state)
-from cabi_core.training.evaluation import EnvFactory, EvaluationResult, Normalizer, evaluate
 from cabi_core.pipeline.faults import fault_point
+from cabi_core.training.checkpoint import (
+    UnreadableCheckpoint,
+    global_rng_state,
+    load_checkpoint,
+    previous_generation,
+    save_checkpoint,
+    seeded_rng_state,
+    set_aside,
+    set_global_rng_state,
+)
+from cabi_core.training.evaluation import EnvFactory, EvaluationResult, Normalizer, evaluate
 from cabi_core.training.mixing import MixedSampler
 from cabi_core.training.settings import TrainConfig, TrainSettings
 from cabi_core.transitions import Transitions

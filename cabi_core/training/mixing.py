@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import zarr
 
 from cabi_core.agents.base import Batch
 from cabi_core.transitions import FIELDS, Transitions
@@ -93,8 +94,6 @@ def load_imagined(path: str | Path) -> Transitions:
     """Read an imagined buffer: a Zarr group with arrays observations, actions, rewards,
     next_observations, terminals (any other arrays in the group are ignored). A group whose
     attrs say ``complete: false`` (a stage that never committed) is refused."""
-    import zarr
-
     group = zarr.open_group(str(path), mode="r")
     if group.attrs.get("complete") is False:
         raise ValueError(f"imagined buffer {path} is not committed (attrs complete: false)")

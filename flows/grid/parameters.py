@@ -19,10 +19,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from cabi_core.pipeline.config import Base, CellConfig, CellRequest, Preset
-from cabi_core.datasets.registry import PAPER_DATASETS, canonical_name, get_spec, valid_names
 from cabi_core.agents import worth_stacking
+from cabi_core.datasets.registry import PAPER_DATASETS, canonical_name, get_spec, valid_names
 from cabi_core.methods import split_method, takes_k
+from cabi_core.pipeline.config import Base, CellConfig, CellRequest, Preset
 from cabi_core.pipeline.train_stage import cell_learner_config
 
 DATASET_GROUPS = ("paper", "mujoco", "adroit")

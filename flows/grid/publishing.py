@@ -19,8 +19,8 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from cabi_core.methods import method_label
 from cabi_core.pipeline import store
 from cabi_core.reporting import tables
-from tasks.run_log import artifact_key, run_logger
 from tasks.riskworld import figure_and_table
+from tasks.run_log import artifact_key, run_logger
 
 
 @dataclass(frozen=True)

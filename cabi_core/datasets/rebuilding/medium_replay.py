@@ -17,15 +17,18 @@ import time
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
-from cabi_core.datasets.registry import DatasetSpec
+from cabi_core.datasets.rebuilding.behaviour_policies import save_policy
 from cabi_core.datasets.rebuilding.sac import SAC
+from cabi_core.datasets.registry import DatasetSpec
 
 # D4RL v0 medium-replay buffer sizes in env steps (its files hold 100,899 / 200,918 / 100,929 transitions).
 DEFAULT_STEPS = {"hopper": 200_000, "halfcheetah": 100_000, "walker2d": 100_000}
 
 
 def _evaluate(agent: SAC, spec: DatasetSpec, episodes: int, seed: int) -> float:
+    # why: gymnasium and MuJoCo only when a recipe runs; `flows.rebuild`'s start does without them
     from cabi_core.envs import make_env
 
     env = make_env(spec.task)
@@ -61,8 +64,7 @@ def rebuild_medium_replay(
     The first ``start_steps`` actions are uniform random; gradient updates (``update_every``
     per ``update_every`` env steps) begin once ``batch_size`` rows exist.
     """
-    from tqdm.auto import tqdm
-
+    # why: gymnasium and MuJoCo only when a recipe runs; `flows.rebuild`'s start does without them
     from cabi_core.envs import make_env, sim_state
 
     if spec.domain != "mujoco":
@@ -130,8 +132,6 @@ def rebuild_medium_replay(
     out = {k: v[:n] for k, v in rows.items() if k != "next_observations" and v is not None}
     policy = agent.to_policy({"task": spec.task, "env_id": spec.env_id})
     if policy_out:
-        from cabi_core.datasets.rebuilding.behaviour_policies import save_policy
-
         save_policy(policy_out, policy)
     meta = {
         "cabi_recipe": "medium-replay",

@@ -30,10 +30,14 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from cabi_core import __version__
+from cabi_core.datasets.d4rl import read_d4rl_file, write_d4rl_file
 from cabi_core.datasets.locate import rebuilt_dir, sha256_file
-from cabi_core.datasets.registry import DatasetSpec, get_spec
+from cabi_core.datasets.rebuilding.behaviour_policies import MLPPolicy, load_policy, save_policy
 from cabi_core.datasets.rebuilding.medium_replay import rebuild_medium_replay
+from cabi_core.datasets.registry import DatasetSpec, get_spec
 
 ROW_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 RECIPE_VERSION = "1"
@@ -93,8 +97,7 @@ def collect_rows(
     steps (D4RL's Adroit v0 expert/cloned scripts); with ``terminal_at_episode_end`` its last
     row is flagged terminal (as those files are), otherwise timeout.
     """
-    from tqdm.auto import tqdm
-
+    # why: gymnasium and MuJoCo only when a recipe runs; `flows.rebuild`'s start does without them
     from cabi_core.envs import sim_state
 
     obs_space, act_space = env.observation_space, env.action_space
@@ -174,6 +177,7 @@ def episode_returns(rows: Rows) -> np.ndarray:
 
 
 def _make_env(spec: DatasetSpec):
+    # why: gymnasium and MuJoCo only when a recipe runs; `flows.rebuild`'s start does without them
     from cabi_core.envs import make_env
 
     return make_env(spec.task)
@@ -216,8 +220,6 @@ def rebuild_from_policy(
     progress: bool = False,
 ) -> tuple[Rows, dict]:
     """expert / medium (MuJoCo: obey env ends) and Adroit expert (fixed-length episodes)."""
-    from cabi_core.datasets.rebuilding.behaviour_policies import load_policy
-
     policy = load_policy(policy_path)
     _check_policy(spec, policy)
     env = _make_env(spec)
@@ -259,9 +261,8 @@ def clone_policy(
     clone's stochastic rollouts are as noisy as its fit. (D4RL's cloned sets used a BC policy
     with added noise; its exact net and noise are not published.)
     """
+    # why: torch only when a policy is cloned; `flows.rebuild`'s start does without it
     import torch
-
-    from cabi_core.datasets.rebuilding.behaviour_policies import MLPPolicy
 
     torch.manual_seed(seed)
     obs = torch.as_tensor(observations, dtype=torch.float32)
@@ -321,9 +322,6 @@ def rebuild_cloned(
     policy_out: str | os.PathLike | None = None,
 ) -> tuple[Rows, dict]:
     """BC on the human demos, fixed-length rollouts for steps/2 rows, + human rows tiled."""
-    from cabi_core.datasets.d4rl import read_d4rl_file
-    from cabi_core.datasets.rebuilding.behaviour_policies import save_policy
-
     human = read_d4rl_file(human_file, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
     policy = clone_policy(human.observations, human.actions, steps=bc_steps, seed=seed,
                           meta={"task": spec.task, "env_id": spec.env_id})
@@ -363,9 +361,6 @@ class RebuildResult:
 
 
 def write_rebuilt(path: str | os.PathLike, spec: DatasetSpec, rows: Rows, meta: dict, *, seed: int, seconds: float = 0.0) -> RebuildResult:
-    from cabi_core import __version__
-    from cabi_core.datasets.d4rl import write_d4rl_file
-
     returns = episode_returns(rows)
     mean = float(returns.mean()) if len(returns) else float("nan")
     metadata = {

@@ -6,10 +6,15 @@ its final actor converts to an ``mlp-policy/1`` policy.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
+
+from cabi_core.datasets.rebuilding.behaviour_policies import MLPPolicy
 
 
 def _mlp(inp: int, out: int, hidden: int):
+    # why: torch only when SAC trains; `flows.rebuild`'s start and bad-input exits do without it
     import torch.nn as nn
 
     return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
@@ -21,8 +26,7 @@ class SAC:
 
     def __init__(self, obs_dim: int, act_dim: int, *, hidden: int = 256, lr: float = 3e-4, gamma: float = 0.99,
                  tau: float = 0.005, seed: int = 0):
-        import copy
-
+        # why: torch only when SAC trains; `flows.rebuild`'s start and bad-input exits do without it
         import torch
 
         torch.manual_seed(seed)
@@ -100,8 +104,6 @@ class SAC:
 
     def to_policy(self, meta: dict | None = None):
         """The actor as an mlp-policy/1 ``MLPPolicy`` (tanh squash, state-dependent std)."""
-        from cabi_core.datasets.rebuilding.behaviour_policies import MLPPolicy
-
         lin = [m for m in self.actor if hasattr(m, "weight")]
         f64 = lambda t: t.detach().double().numpy()  # noqa: E731
         w_out, b_out = f64(lin[-1].weight), f64(lin[-1].bias)
