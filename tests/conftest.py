@@ -1,23 +1,27 @@
-"""Shared test fixtures: one torch thread (CI has 2 cores), and the path to ../shared data."""
+"""Shared test fixtures: one torch thread (CI has 2 cores), the shared data folder, a throw-away
+Prefect server and its address, and a store with one committed group."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
+
+from cabi_core.pipeline import store
+from tests.helpers import REPO_ROOT
 
 torch.set_num_threads(1)
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")  # no telemetry from test servers
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("CABI_SHARED_DIR", REPO_ROOT.parent / "shared"))
 
 
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
-    """The read-only ../shared folder (real D4RL file, policies); skip where it is absent."""
+    """The read-only shared data folder (real D4RL file, policies; ``CABI_SHARED_DIR``); skip where it is absent."""
     if not SHARED.is_dir():
         pytest.skip(f"shared data folder not found at {SHARED}")
     return SHARED
@@ -30,3 +34,23 @@ def prefect_harness():
 
     with prefect_test_harness(server_startup_timeout=120):
         yield
+
+
+@pytest.fixture(scope="module")
+def api_url(prefect_harness) -> str:
+    """The throw-away server's API address, for command-line runs in a subprocess."""
+    from prefect.settings import PREFECT_API_URL
+
+    return PREFECT_API_URL.value()
+
+
+@pytest.fixture
+def committed(tmp_path):
+    """A store with one committed group ``stage/slot`` (key k1): arrays, a sub-group; (path, token)."""
+    root = store.open_root(tmp_path / "s.zarr")
+    group = store.begin_group(root, "stage/slot")
+    store.write_arrays(group, {"weights": np.arange(200_000, dtype=np.float32).reshape(1000, 200),
+                               "bias": np.ones(7, np.float64)})
+    store.write_arrays(group.require_group("episodes"), {"returns": np.linspace(0, 1, 11)})
+    token = store.commit_stage(group, "k1", {"summary": {}})
+    return tmp_path / "s.zarr", token

@@ -1,13 +1,29 @@
-"""Small synthetic systems with known answers, and shared fixtures, for the core tests."""
+"""Shared test helpers: small synthetic systems with known answers, tiny learner and cell
+settings, the trainers and command-line runs several test modules repeat, and store probes."""
 
 from __future__ import annotations
 
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
-import pytest
+import torch
 
 from cabi_core.pipeline import store
+from cabi_core.pipeline.config import CellRequest
+from cabi_core.training.loop import train_offline, train_offline_seeds
+from cabi_core.training.settings import TrainConfig
 from cabi_core.transitions import Transitions
+from deployments import stack
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 A = np.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.2], [-0.1, 0.0, 0.95]])
 B = np.array([[0.3, 0.0], [0.0, 0.3], [0.2, -0.2]])
@@ -47,14 +63,189 @@ class Bandit(gym.Env):
         return self.s, r, True, False, {}
 
 
-@pytest.fixture
-def committed(tmp_path):
-    """A store with one committed group ``stage/slot`` (key k1): arrays, a sub-group; (path, token)."""
-    root = store.open_root(tmp_path / "s.zarr")
-    group = store.begin_group(root, "stage/slot")
-    store.write_arrays(group, {"weights": np.arange(200_000, dtype=np.float32).reshape(1000, 200),
-                               "bias": np.ones(7, np.float64)})
-    store.write_arrays(group.require_group("episodes"), {"returns": np.linspace(0, 1, 11)})
-    token = store.commit_stage(group, "k1", {"summary": {}})
-    return tmp_path / "s.zarr", token
+TINY_LEARNERS = {
+    "td3_bc": {"hidden_dim": 16},
+    "bcq": {"vae_hidden": (16, 16), "actor_hidden": (16, 16), "critic_hidden": (16, 16)},
+    "iql": {"hidden_dim": 16, "actor_dropout": 0.1, "max_steps": 60, "reward_scaling": "return_range"},
+}
 
+
+def bandit_data(n: int, seed: int) -> Transitions:
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, (n, 1))
+    rew = -((act - 0.5 * obs[:, :1]) ** 2)[:, 0]
+    nxt = rng.uniform(-1, 1, (n, 2))
+    return Transitions(obs, act, rew, nxt, (rng.random(n) < 0.3).astype(np.float32))
+
+
+REAL, IMAGINED = bandit_data(500, 0), bandit_data(300, 1)
+
+
+def train_tiny(base: str, ckpt: Path | None, steps: int = 60, stop_after: int | None = None, seed: int = 3):
+    """A fresh process-like start: new learner and sampler objects each call."""
+    cfg = TrainConfig(steps=steps, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3,
+                      last_evals=2, seed=seed)
+    return train_offline(base, REAL, env_factory=Bandit, train_config=cfg, learner_config=TINY_LEARNERS[base],
+                         imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
+                         normalizer=lambda r: 100 * (r + 1), checkpoint_path=ckpt,
+                         stop_after=stop_after, progress=False)
+
+
+def weights(learner) -> dict[str, torch.Tensor]:
+    out = {}
+    for name, module in learner.modules().items():
+        for k, v in module.state_dict().items():
+            out[f"{name}.{k}"] = v
+    for name, opt in learner.optimizers().items():
+        for pid, st in opt.state_dict().get("state", {}).items():
+            for k, v in st.items():
+                out[f"{name}.{pid}.{k}"] = torch.as_tensor(v)
+    return out
+
+
+def assert_bitwise_equal(a, b):
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+SMALL = {"hidden_dim": 32}
+STACK_TRAIN = TrainConfig(steps=60, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3, last_evals=2)
+SEEDS = [3, 4, 5]
+
+
+def train_stacked(tmp_path, steps=60, stop_after=None, seeds=SEEDS, precision="fp32"):
+    paths = [tmp_path / f"seed{s}.pt" for s in seeds]
+    stack, results = train_offline_seeds(
+        "td3_bc", REAL, seeds, env_factory=Bandit, train_config=STACK_TRAIN.model_copy(update={"steps": steps}),
+        learner_config=SMALL, imagined=IMAGINED, normalizer=lambda r: 100 * (r + 1),
+        checkpoint_paths=paths, precision=precision, stop_after=stop_after, progress=False)
+    return stack, results, paths
+
+
+def train_one_seed(seed, ckpt=None, steps=60):
+    return train_offline("td3_bc", REAL, env_factory=Bandit,
+                         train_config=STACK_TRAIN.model_copy(update={"steps": steps, "seed": seed}), learner_config=SMALL, imagined=IMAGINED, normalizer=lambda r: 100 * (r + 1),
+                         checkpoint_path=ckpt, progress=False)
+
+
+def max_gap(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    """The largest absolute difference between two learners' tensors (exactness, distinctness)."""
+    assert a.keys() == b.keys()
+    return max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+
+
+def damage(path: Path, how: str, rng: random.Random) -> None:
+    """``truncate`` (to a random shorter length), ``garbage`` (random bytes, same length),
+    ``delete``, or ``tensor`` (16 bytes overwritten mid-file: inside a checkpoint's data, which
+    torch alone loads without noticing)."""
+    data = path.read_bytes()
+    if how == "truncate":
+        path.write_bytes(data[: rng.randrange(len(data))])
+    elif how == "garbage":
+        path.write_bytes(rng.randbytes(len(data)))
+    elif how == "delete":
+        path.unlink()
+    elif how == "tensor":
+        start = len(data) // 2
+        path.write_bytes(data[:start] + rng.randbytes(16) + data[start + 16:])
+    else:
+        raise ValueError(f"unknown damage {how!r}")
+
+
+CLI_TINY = ["--set", "dynamics.epochs=3", "--set", "cvae.max_steps=200", "--set", "train.steps=300",
+            "--set", "train.eval_every=150"]
+
+
+def cli_env(tmp_path: Path, api_url: str | None = None) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("CABI_DATASET_DIR", "D4RL_DATASET_DIR", "PREFECT_API_URL")}
+    env.update(HOME=str(tmp_path / "home"), CABI_DOWNLOAD="0", OMP_NUM_THREADS="1",
+               PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    if api_url:
+        env["PREFECT_API_URL"] = api_url
+    return env
+
+
+def last_json(stdout: str) -> dict:
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+QUICK_CELL_ARGS = ["--task", "riskworld-random", "--preset", "quick", *CLI_TINY]
+
+
+def run_quick_cell(root: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "flows.single", *QUICK_CELL_ARGS, "--root", str(root)], cwd=REPO_ROOT,
+                          env=env, capture_output=True, text=True, timeout=400)
+
+
+def committed_groups(root: Path) -> dict[str, dict]:
+    """group → (token, checksums) of every committed stage group under the root."""
+    out = {}
+    for path in sorted(root.glob("*/*.zarr")):
+        zroot = store.open_root(path, mode="r")
+        for stage in zroot.group_keys():
+            if stage == "results":
+                continue
+            for slot in zroot[stage].group_keys():
+                attrs = zroot[f"{stage}/{slot}"].attrs
+                if store.committed_token(zroot, f"{stage}/{slot}", attrs.get("key", ""), verify=True):
+                    out[f"{path.name}/{stage}"] = {"token": attrs["token"], "checksums": attrs["checksums"]}
+    return out
+
+
+CELL_OVERRIDES = {"dynamics": {"epochs": 3}, "cvae": {"max_steps": 200}, "train": {"steps": 300, "eval_every": 150}}
+STAGES = 10  # dataset, 2 x (dynamics, elites, cvae), imagine, train, evaluate
+
+
+def tiny_cell(seed: int = 0, **kwargs):
+    return CellRequest(task="riskworld-random", seed=seed, preset="quick", overrides=CELL_OVERRIDES, **kwargs).resolve()
+
+
+def task_states(flow_run_id, expected: int, timeout: float = 30.0) -> Counter:
+    """(task name prefix, state name) counts of a flow run; states arrive asynchronously."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    deadline = time.monotonic() + timeout
+    with get_client(sync_client=True) as client:
+        while True:
+            runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))
+            final = [r for r in runs if r.state is not None and r.state.is_final()]
+            if len(final) >= expected or time.monotonic() > deadline:
+                return Counter((r.name.rsplit("-", 1)[0], r.state.name) for r in final)
+            time.sleep(0.5)
+
+
+def run_cell(cfg, root):
+    from flows.single import cell_flow
+
+    state = cell_flow(cell=cfg, root=str(root), return_state=True)
+    assert state.is_completed(), state
+    return state.result(), state.state_details.flow_run_id
+
+
+def prefect_cli(state: Path, api_url: str, *args: str, timeout: float = 400) -> subprocess.CompletedProcess:
+    env = stack.prefect_env(state, api_url)
+    return subprocess.run([sys.executable, "-m", "prefect", *args], cwd=REPO_ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def client_for(api_url: str):
+    from prefect.client.orchestration import get_client
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    class _Client:
+        def __enter__(self):
+            self._settings = temporary_settings({PREFECT_API_URL: api_url})
+            self._settings.__enter__()
+            self._client = get_client(sync_client=True)
+            return self._client.__enter__()
+
+        def __exit__(self, *exc):
+            self._client.__exit__(*exc)
+            self._settings.__exit__(*exc)
+
+    return _Client()

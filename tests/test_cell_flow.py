@@ -12,38 +12,8 @@ import numpy as np
 import pytest
 
 from cabi_core.pipeline import store
-from cabi_core.pipeline.config import CellRequest
 from cabi_core.pipeline.layout import Committed, StageRef, stage_ref
-
-TINY = {"dynamics": {"epochs": 3}, "cvae": {"max_steps": 200}, "train": {"steps": 300, "eval_every": 150}}
-STAGES = 10  # dataset, 2 x (dynamics, elites, cvae), imagine, train, evaluate
-
-
-def tiny_cell(seed: int = 0, **kwargs):
-    return CellRequest(task="riskworld-random", seed=seed, preset="quick", overrides=TINY, **kwargs).resolve()
-
-
-def task_states(flow_run_id, expected: int, timeout: float = 30.0) -> Counter:
-    """(task name prefix, state name) counts of a flow run; states arrive asynchronously."""
-    from prefect.client.orchestration import get_client
-    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
-
-    deadline = time.monotonic() + timeout
-    with get_client(sync_client=True) as client:
-        while True:
-            runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id])))
-            final = [r for r in runs if r.state is not None and r.state.is_final()]
-            if len(final) >= expected or time.monotonic() > deadline:
-                return Counter((r.name.rsplit("-", 1)[0], r.state.name) for r in final)
-            time.sleep(0.5)
-
-
-def run_cell(cfg, root):
-    from flows.single import cell_flow
-
-    state = cell_flow(cell=cfg, root=str(root), return_state=True)
-    assert state.is_completed(), state
-    return state.result(), state.state_details.flow_run_id
+from tests.helpers import CELL_OVERRIDES, STAGES, run_cell, task_states, tiny_cell
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +143,7 @@ def test_grid_inline_publishes_scores_and_figures(cell_root):
     from flows.grid import grid_flow
 
     state = grid_flow(datasets=["riskworld-random"], seeds=[0], methods=["cabi", "bomi"], preset="quick",
-                      overrides=TINY, root=str(cell_root), parallelism=2, return_state=True)
+                      overrides=CELL_OVERRIDES, root=str(cell_root), parallelism=2, return_state=True)
     assert state.is_completed(), state
     out = state.result()
     assert out["cells"] == 2
@@ -265,7 +235,7 @@ def latest_artifact(key: str):
 def run_grid_state(**kwargs):
     from flows.grid import grid_flow
 
-    return grid_flow(preset="quick", overrides=TINY, parallelism=1, return_state=True, **kwargs)
+    return grid_flow(preset="quick", overrides=CELL_OVERRIDES, parallelism=1, return_state=True, **kwargs)
 
 
 def run_log(flow_run_id, must_hold: list[str], timeout: float = 30.0) -> str:

@@ -24,29 +24,24 @@ from cabi_core.training.checkpoint import (
 )
 from cabi_core.training.loop import train_offline
 from cabi_core.training.settings import TrainConfig
-from tests.helpers import Bandit
-from tests.test_resume import IMAGINED, REAL, TINY, assert_bitwise_equal, run
-from tests.test_seed_stack import CFG, SEEDS, SMALL, max_gap, single, stacked, weights
+from tests.helpers import (
+    IMAGINED,
+    REAL,
+    SEEDS,
+    SMALL,
+    STACK_TRAIN,
+    TINY_LEARNERS,
+    Bandit,
+    assert_bitwise_equal,
+    damage,
+    max_gap,
+    train_one_seed,
+    train_stacked,
+    train_tiny,
+    weights,
+)
 
 torch.set_num_threads(1)
-
-
-def damage(path: Path, how: str, rng: random.Random) -> None:
-    """``truncate`` (to a random shorter length), ``garbage`` (random bytes, same length),
-    ``delete``, or ``tensor`` (16 bytes overwritten mid-file: inside a checkpoint's data, which
-    torch alone loads without noticing)."""
-    data = path.read_bytes()
-    if how == "truncate":
-        path.write_bytes(data[: rng.randrange(len(data))])
-    elif how == "garbage":
-        path.write_bytes(rng.randbytes(len(data)))
-    elif how == "delete":
-        path.unlink()
-    elif how == "tensor":
-        start = len(data) // 2
-        path.write_bytes(data[:start] + rng.randbytes(16) + data[start + 16:])
-    else:
-        raise ValueError(f"unknown damage {how!r}")
 
 
 def warnings_of(caplog) -> str:
@@ -55,14 +50,14 @@ def warnings_of(caplog) -> str:
 
 @pytest.mark.parametrize("how", ["truncate", "garbage", "tensor"])
 def test_an_unreadable_checkpoint_is_set_aside_and_training_starts_over(tmp_path, how, caplog):
-    full, full_res = run("td3_bc", None)
+    full, full_res = train_tiny("td3_bc", None)
     ckpt = tmp_path / "c.pt"
-    run("td3_bc", ckpt, stop_after=40)
+    train_tiny("td3_bc", ckpt, stop_after=40)
     damage(ckpt, how, random.Random(how))
     with pytest.raises(UnreadableCheckpoint, match=str(ckpt)):
         load_checkpoint(ckpt)
     with caplog.at_level(logging.WARNING, logger="cabi.checkpoint"):
-        again, res = run("td3_bc", ckpt)
+        again, res = train_tiny("td3_bc", ckpt)
     assert f"checkpoint {ckpt}" in warnings_of(caplog) and f"set aside as {ckpt}.unreadable" in warnings_of(caplog)
     assert (tmp_path / "c.pt.unreadable").exists()
     assert res.resumed_from is None and res.evals == full_res.evals
@@ -70,11 +65,11 @@ def test_an_unreadable_checkpoint_is_set_aside_and_training_starts_over(tmp_path
 
 
 def test_a_stacked_seed_resumes_from_its_other_generation(tmp_path, caplog):
-    full, _, _ = stacked(tmp_path / "full")
-    _, _, paths = stacked(tmp_path / "part", stop_after=40)  # every seed: step 40, previous step 20
+    full, _, _ = train_stacked(tmp_path / "full")
+    _, _, paths = train_stacked(tmp_path / "part", stop_after=40)  # every seed: step 40, previous step 20
     paths[1].write_bytes(b"\0" * 100)  # seed 4's step 40 is lost
     with caplog.at_level(logging.WARNING, logger="cabi.checkpoint"):
-        resumed, res, _ = stacked(tmp_path / "part")
+        resumed, res, _ = train_stacked(tmp_path / "part")
     assert f"checkpoint {paths[1]} cannot be read" in warnings_of(caplog)
     assert res[0].resumed_from == 20  # the newest step every seed still has
     for i in range(len(SEEDS)):
@@ -83,25 +78,25 @@ def test_a_stacked_seed_resumes_from_its_other_generation(tmp_path, caplog):
 
 def test_a_single_run_continues_the_previous_generation(tmp_path):
     """A stacked seed killed between moving its file to ``.prev`` and writing the new one."""
-    _, _, paths = stacked(tmp_path, stop_after=20, seeds=[3, 4])
+    _, _, paths = train_stacked(tmp_path, stop_after=20, seeds=[3, 4])
     os.replace(paths[0], previous_generation(paths[0]))
-    _, res = single(3, ckpt=paths[0])
+    _, res = train_one_seed(3, ckpt=paths[0])
     assert res.resumed_from == 20
 
 
 def retrain(ckpt: Path, seed: int, restart_stale: bool):
     """``tests.test_resume.run``'s td3_bc run, with the stale-checkpoint policy chosen."""
     cfg = TrainConfig(steps=60, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3, last_evals=2, seed=seed)
-    return train_offline("td3_bc", REAL, env_factory=Bandit, train_config=cfg, learner_config=TINY["td3_bc"],
+    return train_offline("td3_bc", REAL, env_factory=Bandit, train_config=cfg, learner_config=TINY_LEARNERS["td3_bc"],
                          imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
                          normalizer=lambda r: 100 * (r + 1), checkpoint_path=ckpt, progress=False,
                          restart_stale=restart_stale)
 
 
 def test_a_stale_checkpoint_is_set_aside_where_the_caller_owns_the_path(tmp_path, caplog):
-    fresh, fresh_res = run("td3_bc", None, seed=3)
+    fresh, fresh_res = train_tiny("td3_bc", None, seed=3)
     ckpt = tmp_path / "c.pt"
-    run("td3_bc", ckpt, stop_after=20, seed=99)  # another run's checkpoint at this path
+    train_tiny("td3_bc", ckpt, stop_after=20, seed=99)  # another run's checkpoint at this path
     with pytest.raises(ValueError, match="another run"):
         retrain(ckpt, 3, restart_stale=False)
     with caplog.at_level(logging.WARNING, logger="cabi.checkpoint"):
@@ -115,13 +110,13 @@ def test_a_stale_checkpoint_is_set_aside_where_the_caller_owns_the_path(tmp_path
 def test_seeds_without_a_common_step_restart_together_when_asked(tmp_path, caplog):
     from cabi_core.training.loop import train_offline_seeds
 
-    full, _, _ = stacked(tmp_path / "full", seeds=[3, 4])
-    _, _, paths = stacked(tmp_path / "part", stop_after=20, seeds=[3, 4])
+    full, _, _ = train_stacked(tmp_path / "full", seeds=[3, 4])
+    _, _, paths = train_stacked(tmp_path / "part", stop_after=20, seeds=[3, 4])
     paths[1].unlink()  # seed 4 has nothing left: no step the two share
     with pytest.raises(ValueError, match="share no step"):
-        stacked(tmp_path / "part", seeds=[3, 4])
+        train_stacked(tmp_path / "part", seeds=[3, 4])
     with caplog.at_level(logging.WARNING, logger="cabi.training"):
-        again, res = train_offline_seeds("td3_bc", REAL, [3, 4], env_factory=Bandit, train_config=CFG,
+        again, res = train_offline_seeds("td3_bc", REAL, [3, 4], env_factory=Bandit, train_config=STACK_TRAIN,
                                          learner_config=SMALL, imagined=IMAGINED,
                                          normalizer=lambda r: 100 * (r + 1), checkpoint_paths=paths,
                                          progress=False, restart_stale=True)

@@ -27,9 +27,7 @@ from typing import NamedTuple
 import pytest
 
 from cabi_core.pipeline import store
-from tests.test_checkpoint_damage import damage
-from tests.test_kill_anywhere import api_url, committed, single  # noqa: F401  (api_url: a fixture)
-from tests.test_single_cli import cli_env, last_json
+from tests.helpers import cli_env, committed_groups, damage, last_json, run_quick_cell
 
 CELL = Path("riskworld-random")
 CHECKPOINTS = CELL / "checkpoints" / "seed0"
@@ -37,7 +35,7 @@ CHECKPOINTS = CELL / "checkpoints" / "seed0"
 
 class Prepared(NamedTuple):
     root: Path
-    groups: dict[str, dict]  # committed(): "seed0.zarr/train" → token and checksums
+    groups: dict[str, dict]  # committed_groups(): "seed0.zarr/train" → token and checksums
     summary: dict | None  # the finished cell's printed record (None for the killed one)
 
 
@@ -61,24 +59,24 @@ class Outcome:
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory, api_url) -> Prepared:
     tmp = tmp_path_factory.mktemp("finished")
-    out = single(tmp / "root", cli_env(tmp, api_url))
+    out = run_quick_cell(tmp / "root", cli_env(tmp, api_url))
     assert out.returncode == 0, out.stderr[-3000:]
-    return Prepared(tmp / "root", committed(tmp / "root"), last_json(out.stdout))
+    return Prepared(tmp / "root", committed_groups(tmp / "root"), last_json(out.stdout))
 
 
 @pytest.fixture(scope="module")
 def killed(tmp_path_factory, api_url) -> Prepared:
     """Killed at update 200 of 300: the step-150 checkpoint written, the train group not committed."""
     tmp = tmp_path_factory.mktemp("killed")
-    out = single(tmp / "root", {**cli_env(tmp, api_url), "CABI_FAULT_AT": "update:200"})
+    out = run_quick_cell(tmp / "root", {**cli_env(tmp, api_url), "CABI_FAULT_AT": "update:200"})
     assert out.returncode == -9, out.stderr[-3000:]
     assert len(list((tmp / "root" / CHECKPOINTS).glob("*.pt"))) == 1
-    return Prepared(tmp / "root", committed(tmp / "root"), None)
+    return Prepared(tmp / "root", committed_groups(tmp / "root"), None)
 
 
 def dependents(root: Path) -> dict[str, set[str]]:
     """stage → the stages fed by it, directly or not (from the input tokens each commit records)."""
-    groups = committed(root)
+    groups = committed_groups(root)
     by_token = {g["token"]: name for name, g in groups.items()}
     feeds: dict[str, set[str]] = {name: set() for name in groups}
     for name in groups:
@@ -128,10 +126,10 @@ def check(case: Case, prepared: Prepared, reference: Prepared, tmp_path: Path, a
     """Copy the prepared root, damage it, rerun the cell and judge the rerun."""
     root = tmp_path / "root"
     shutil.copytree(prepared.root, root)
-    before = committed(root)
+    before = committed_groups(root)
     file = apply(case, root, rng)
     name, must_recompute = expected(case, file, root, dependents(reference.root))
-    run = single(root, cli_env(tmp_path, api_url))
+    run = run_quick_cell(root, cli_env(tmp_path, api_url))
     outcome = Outcome(case, file, run.returncode)
     if run.returncode != 0 or "Traceback" in run.stderr:
         outcome.problems.append(f"rc {run.returncode}, stderr:\n{run.stderr[-3000:]}")
@@ -139,7 +137,7 @@ def check(case: Case, prepared: Prepared, reference: Prepared, tmp_path: Path, a
     warnings = [line for line in run.stderr.splitlines() if "WARNING" in line]
     if name is not None and not any(name in line for line in warnings):
         outcome.problems.append(f"no warning names {name}; warnings: {warnings}")
-    judge(outcome, before, committed(root), must_recompute, reference, last_json(run.stdout)["score"])
+    judge(outcome, before, committed_groups(root), must_recompute, reference, last_json(run.stdout)["score"])
     if case.source == "killed" and train_summary(root)["resumed_from"] is not None:
         outcome.problems.append("training resumed from a checkpoint that should have been set aside")
     return outcome

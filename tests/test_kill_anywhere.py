@@ -9,41 +9,17 @@ The default run kills at 4 moments; ``-m slow`` runs all 21.
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from cabi_core.pipeline import store
-from tests.conftest import REPO_ROOT
-from tests.test_single_cli import TINY, cli_env, last_json
+from tests.helpers import cli_env, committed_groups, last_json, run_quick_cell
 
-ARGS = ["--task", "riskworld-random", "--preset", "quick", *TINY]
 QUICK = ["commit:5", "checkpoint:1", "update:200", "array:40"]
 ALL = ["begin:1", "begin:2", "begin:4", "begin:8", "begin:9", "begin:10", "array:1", "array:12", "array:40",
        "array:70", "commit:1", "commit:3", "commit:5", "commit:8", "commit:9", "commit:10",
        "checkpoint:1", "checkpoint:2", "update:50", "update:200", "update:299"]
-
-
-def single(root: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flows.single", *ARGS, "--root", str(root)], cwd=REPO_ROOT,
-                          env=env, capture_output=True, text=True, timeout=400)
-
-
-def committed(root: Path) -> dict[str, dict]:
-    """group → (token, checksums) of every committed stage group under the root."""
-    out = {}
-    for path in sorted(root.glob("*/*.zarr")):
-        zroot = store.open_root(path, mode="r")
-        for stage in zroot.group_keys():
-            if stage == "results":
-                continue
-            for slot in zroot[stage].group_keys():
-                attrs = zroot[f"{stage}/{slot}"].attrs
-                if store.committed_token(zroot, f"{stage}/{slot}", attrs.get("key", ""), verify=True):
-                    out[f"{path.name}/{stage}"] = {"token": attrs["token"], "checksums": attrs["checksums"]}
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -56,20 +32,20 @@ def api_url(prefect_harness) -> str:
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory, api_url):
     tmp = tmp_path_factory.mktemp("reference")
-    out = single(tmp / "root", cli_env(tmp, api_url))
+    out = run_quick_cell(tmp / "root", cli_env(tmp, api_url))
     assert out.returncode == 0, out.stderr[-3000:]
-    return last_json(out.stdout), committed(tmp / "root")
+    return last_json(out.stdout), committed_groups(tmp / "root")
 
 
 def check_kill_and_rerun(point: str, tmp_path: Path, api_url: str, reference) -> None:
     expected_summary, expected_groups = reference
     root = tmp_path / "root"
-    killed = single(root, {**cli_env(tmp_path, api_url), "CABI_FAULT_AT": point})
+    killed = run_quick_cell(root, {**cli_env(tmp_path, api_url), "CABI_FAULT_AT": point})
     assert killed.returncode == -9, f"{point} was never reached (rc {killed.returncode})"
-    before = committed(root)
-    rerun = single(root, cli_env(tmp_path, api_url))
+    before = committed_groups(root)
+    rerun = run_quick_cell(root, cli_env(tmp_path, api_url))
     assert rerun.returncode == 0, f"rerun after {point} failed:\n{rerun.stderr[-3000:]}"
-    after = committed(root)
+    after = committed_groups(root)
     for group, state in before.items():  # nothing committed before the kill was recomputed
         assert after[group]["token"] == state["token"], (point, group)
     assert set(after) == set(expected_groups)

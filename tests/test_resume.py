@@ -20,71 +20,22 @@ import torch
 from cabi_core.training.checkpoint import load_checkpoint, save_checkpoint
 from cabi_core.training.loop import train_offline
 from cabi_core.training.settings import TrainConfig
-from cabi_core.transitions import Transitions
-from tests.helpers import Bandit
+from tests.helpers import IMAGINED, REAL, Bandit, assert_bitwise_equal, train_tiny, weights
 
 torch.set_num_threads(1)
-
-TINY = {
-    "td3_bc": {"hidden_dim": 16},
-    "bcq": {"vae_hidden": (16, 16), "actor_hidden": (16, 16), "critic_hidden": (16, 16)},
-    "iql": {"hidden_dim": 16, "actor_dropout": 0.1, "max_steps": 60, "reward_scaling": "return_range"},
-}
-
-
-
-def data(n: int, seed: int) -> Transitions:
-    rng = np.random.default_rng(seed)
-    obs = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
-    act = rng.uniform(-1, 1, (n, 1))
-    rew = -((act - 0.5 * obs[:, :1]) ** 2)[:, 0]
-    nxt = rng.uniform(-1, 1, (n, 2))
-    return Transitions(obs, act, rew, nxt, (rng.random(n) < 0.3).astype(np.float32))
-
-
-REAL, IMAGINED = data(500, 0), data(300, 1)
-
-
-def run(base: str, ckpt: Path | None, steps: int = 60, stop_after: int | None = None, seed: int = 3):
-    """A fresh process-like start: new learner and sampler objects each call."""
-    cfg = TrainConfig(steps=steps, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3,
-                      last_evals=2, seed=seed)
-    return train_offline(base, REAL, env_factory=Bandit, train_config=cfg, learner_config=TINY[base],
-                         imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
-                         normalizer=lambda r: 100 * (r + 1), checkpoint_path=ckpt,
-                         stop_after=stop_after, progress=False)
-
-
-def weights(learner) -> dict[str, torch.Tensor]:
-    out = {}
-    for name, module in learner.modules().items():
-        for k, v in module.state_dict().items():
-            out[f"{name}.{k}"] = v
-    for name, opt in learner.optimizers().items():
-        for pid, st in opt.state_dict().get("state", {}).items():
-            for k, v in st.items():
-                out[f"{name}.{pid}.{k}"] = torch.as_tensor(v)
-    return out
-
-
-def assert_bitwise_equal(a, b):
-    wa, wb = weights(a), weights(b)
-    assert wa.keys() == wb.keys()
-    for k in wa:
-        assert torch.equal(wa[k], wb[k]), k
 
 
 @pytest.mark.parametrize("base", ["td3_bc", "bcq", "iql"])
 def test_stop_and_resume_is_bitwise_identical(base, tmp_path):
-    full, full_res = run(base, tmp_path / "full.pt")
+    full, full_res = train_tiny(base, tmp_path / "full.pt")
     assert full_res.completed and [e["step"] for e in full_res.evals] == [20, 40, 60]
 
     ckpt = tmp_path / "resumed.pt"
-    _, part = run(base, ckpt, stop_after=20)
+    _, part = train_tiny(base, ckpt, stop_after=20)
     assert not part.completed and part.steps == 20
-    _, part = run(base, ckpt, stop_after=40)  # resumed once, stopped again
+    _, part = train_tiny(base, ckpt, stop_after=40)  # resumed once, stopped again
     assert part.resumed_from == 20 and part.steps == 40
-    resumed, res = run(base, ckpt)
+    resumed, res = train_tiny(base, ckpt)
     assert res.completed and res.resumed_from == 40
 
     assert_bitwise_equal(full, resumed)
@@ -92,20 +43,20 @@ def test_stop_and_resume_is_bitwise_identical(base, tmp_path):
     assert res.final_score == full_res.final_score == full_res.evals[-1]["score"]
     assert res.last_mean_score == pytest.approx(np.mean([e["score"] for e in full_res.evals[-2:]]))
     # a different seed really is a different run
-    other, _ = run(base, None, seed=4)
+    other, _ = train_tiny(base, None, seed=4)
     assert not all(torch.equal(x, y) for x, y in zip(weights(full).values(), weights(other).values()))
 
 
 def test_checkpoint_of_another_run_is_refused(tmp_path):
     ckpt = tmp_path / "c.pt"
-    run("td3_bc", ckpt, stop_after=20)
+    train_tiny("td3_bc", ckpt, stop_after=20)
     with pytest.raises(ValueError, match="another run"):
-        run("td3_bc", ckpt, seed=99)
+        train_tiny("td3_bc", ckpt, seed=99)
 
 
 def test_checkpoint_holds_every_state(tmp_path):
     ckpt = tmp_path / "c.pt"
-    run("iql", ckpt, stop_after=20)
+    train_tiny("iql", ckpt, stop_after=20)
     state = load_checkpoint(ckpt)  # weights_only=True
     assert state["step"] == 20 and len(state["evals"]) == 1
     learner = state["learner"]

@@ -12,7 +12,7 @@ import torch
 
 from cabi_core.pipeline import store
 from flows.grid import GridParams, can_stack
-from tests.test_cell_flow import STAGES, TINY, run_cell, task_states, tiny_cell
+from tests.helpers import CELL_OVERRIDES, STAGES, run_cell, task_states, tiny_cell
 
 
 def train_group(root: Path, seed: int):
@@ -44,7 +44,7 @@ def test_stacked_seeds_commit_each_cells_own_groups_and_equal_single_training(tm
     from flows.grid import grid_flow
 
     stacked_root, single_root = tmp_path / "stacked", tmp_path / "single"
-    state = grid_flow(datasets=["riskworld-random"], seeds=[0, 1], preset="quick", overrides=TINY,
+    state = grid_flow(datasets=["riskworld-random"], seeds=[0, 1], preset="quick", overrides=CELL_OVERRIDES,
                       root=str(stacked_root), parallelism=1, seed_layout="stacked", return_state=True)
     assert state.is_completed(), state
     assert len(state.result()["scores"]) == 2

@@ -20,36 +20,20 @@ from cabi_core.agents.td3_bc import TD3BCSeeds
 from cabi_core.training.checkpoint import load_checkpoint
 from cabi_core.training.loop import train_offline, train_offline_seeds, train_seeds
 from cabi_core.training.mixing import MixedSampler
-from cabi_core.training.settings import TrainConfig
-from tests.helpers import Bandit
-from tests.test_resume import IMAGINED, REAL, weights
+from tests.helpers import (
+    IMAGINED,
+    REAL,
+    SEEDS,
+    SMALL,
+    STACK_TRAIN,
+    Bandit,
+    max_gap,
+    train_one_seed,
+    train_stacked,
+    weights,
+)
 
 torch.set_num_threads(1)
-
-SMALL = {"hidden_dim": 32}
-CFG = TrainConfig(steps=60, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3, last_evals=2)
-SEEDS = [3, 4, 5]
-
-
-def stacked(tmp_path, steps=60, stop_after=None, seeds=SEEDS, precision="fp32"):
-    paths = [tmp_path / f"seed{s}.pt" for s in seeds]
-    stack, results = train_offline_seeds(
-        "td3_bc", REAL, seeds, env_factory=Bandit, train_config=CFG.model_copy(update={"steps": steps}),
-        learner_config=SMALL, imagined=IMAGINED, normalizer=lambda r: 100 * (r + 1),
-        checkpoint_paths=paths, precision=precision, stop_after=stop_after, progress=False)
-    return stack, results, paths
-
-
-def single(seed, ckpt=None, steps=60):
-    return train_offline("td3_bc", REAL, env_factory=Bandit, train_config=CFG.model_copy(update={"steps": steps, "seed": seed}),
-                         learner_config=SMALL, imagined=IMAGINED, normalizer=lambda r: 100 * (r + 1),
-                         checkpoint_path=ckpt, progress=False)
-
-
-def max_gap(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
-    """The largest absolute difference between two learners' tensors (exactness, distinctness)."""
-    assert a.keys() == b.keys()
-    return max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
 
 
 def rounding_gap(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
@@ -94,9 +78,9 @@ def test_stacked_update_matches_separate_learners():
 
 
 def test_stacked_seeds_match_single_runs_and_checkpoint_in_their_format(tmp_path):
-    stack, results, paths = stacked(tmp_path)
+    stack, results, paths = train_stacked(tmp_path)
     for i, seed in enumerate(SEEDS):
-        alone, alone_res = single(seed)
+        alone, alone_res = train_one_seed(seed)
         assert rounding_gap(weights(stack.member(i)), weights(alone)) < 1e-4
         assert [e["step"] for e in results[i].evals] == [e["step"] for e in alone_res.evals] == [20, 40, 60]
         assert np.allclose([e["score"] for e in results[i].evals], [e["score"] for e in alone_res.evals], atol=1e-3)
@@ -106,19 +90,19 @@ def test_stacked_seeds_match_single_runs_and_checkpoint_in_their_format(tmp_path
 
 
 def test_single_run_continues_a_stacked_seed(tmp_path):
-    _, _, paths = stacked(tmp_path, stop_after=20)
+    _, _, paths = train_stacked(tmp_path, stop_after=20)
     assert load_checkpoint(paths[1])["step"] == 20
-    continued, res = single(SEEDS[1], ckpt=paths[1])
+    continued, res = train_one_seed(SEEDS[1], ckpt=paths[1])
     assert res.resumed_from == 20 and res.completed
-    alone, _ = single(SEEDS[1])
+    alone, _ = train_one_seed(SEEDS[1])
     assert rounding_gap(weights(continued), weights(alone)) < 1e-4
 
 
 def test_stop_and_resume_is_bitwise_identical(tmp_path):
-    full, full_res, _ = stacked(tmp_path / "full")
-    part, part_res, _ = stacked(tmp_path / "part", stop_after=20)
+    full, full_res, _ = train_stacked(tmp_path / "full")
+    part, part_res, _ = train_stacked(tmp_path / "part", stop_after=20)
     assert not part_res[0].completed and part_res[0].steps == 20
-    resumed, res, _ = stacked(tmp_path / "part")
+    resumed, res, _ = train_stacked(tmp_path / "part")
     assert res[0].resumed_from == 20
     for i in range(len(SEEDS)):
         assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0
@@ -127,20 +111,20 @@ def test_stop_and_resume_is_bitwise_identical(tmp_path):
 
 def test_kill_between_seed_writes_resumes_from_the_common_step(tmp_path):
     """Seed 0 has step 40 written, the others still 20: all restart from 20 and end equal."""
-    full, full_res, _ = stacked(tmp_path / "full")
-    _, _, paths = stacked(tmp_path / "part", stop_after=40)
+    full, full_res, _ = train_stacked(tmp_path / "full")
+    _, _, paths = train_stacked(tmp_path / "part", stop_after=40)
     for p in paths[1:]:  # undo the later seeds' step-40 write, as a kill before them would
         p.with_name(p.name + ".prev").replace(p)
     assert load_checkpoint(paths[0])["step"] == 40 and load_checkpoint(paths[1])["step"] == 20
-    resumed, res, _ = stacked(tmp_path / "part")
+    resumed, res, _ = train_stacked(tmp_path / "part")
     assert res[0].resumed_from == 20
     for i in range(len(SEEDS)):
         assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0
 
 
 def test_bf16_is_a_different_but_sane_computation(tmp_path):
-    stack, results, _ = stacked(tmp_path, precision="bf16")
-    ref, _, _ = stacked(tmp_path / "fp32")
+    stack, results, _ = train_stacked(tmp_path, precision="bf16")
+    ref, _, _ = train_stacked(tmp_path / "fp32")
     gap = max_gap(weights(stack.member(0)), weights(ref.member(0)))
     assert 0.0 < gap < 0.5
     assert all(np.isfinite(e["score"]) for r in results for e in r.evals)
@@ -152,9 +136,9 @@ class _Unstackable:
 
 def test_refuses_what_cannot_be_stacked(tmp_path):
     with pytest.raises(ValueError, match="must differ"):
-        stacked(tmp_path, seeds=[1, 1])
+        train_stacked(tmp_path, seeds=[1, 1])
     with pytest.raises(ValueError, match="no stacked implementation"):
-        train_seeds([_Unstackable()], [None], None, [CFG])
+        train_seeds([_Unstackable()], [None], None, [STACK_TRAIN])
     learners = [make_learner("td3_bc", 2, 1, SMALL, seed=0), make_learner("td3_bc", 2, 1, {"hidden_dim": 16}, seed=1)]
     with pytest.raises(ValueError, match="same config"):
         TD3BCSeeds(learners, [torch.Generator(), torch.Generator()])
@@ -164,7 +148,7 @@ def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
     cfg = {"hidden_dim": 16, "max_steps": 40, "reward_scaling": "return_range"}
     common = dict(env_factory=Bandit, learner_config=cfg, imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
                   normalizer=lambda r: 100 * (r + 1), progress=False)
-    tc = CFG.model_copy(update={"steps": 40})
+    tc = STACK_TRAIN.model_copy(update={"steps": 40})
     paths = [tmp_path / f"iql{s}.pt" for s in SEEDS]
     full, full_res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, **common)
     for i, seed in enumerate(SEEDS):
@@ -201,7 +185,7 @@ def test_stacked_bcq_matches_separate_learners_and_resumes_exactly(tmp_path, ext
     the stack computes each seed's single run (also with the single learner's bf16 target path)."""
     common = dict(env_factory=Bandit, learner_config={**BCQ_SMALL, **extra}, imagined=IMAGINED,
                   normalizer=lambda r: 100 * (r + 1), progress=False)
-    tc = CFG.model_copy(update={"steps": 40})
+    tc = STACK_TRAIN.model_copy(update={"steps": 40})
     full, full_res = train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, **common)
     for i, seed in enumerate(SEEDS):
         alone, alone_res = train_offline("bcq", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)

@@ -3,7 +3,6 @@ and a SIGKILL at a random moment followed by a rerun that ends with the same res
 
 from __future__ import annotations
 
-import json
 import os
 import random
 import signal
@@ -15,20 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import REPO_ROOT
-
-TINY = ["--set", "dynamics.epochs=3", "--set", "cvae.max_steps=200", "--set", "train.steps=300",
-        "--set", "train.eval_every=150"]
-
-
-def cli_env(tmp_path: Path, api_url: str | None = None) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("CABI_DATASET_DIR", "D4RL_DATASET_DIR", "PREFECT_API_URL")}
-    env.update(HOME=str(tmp_path / "home"), CABI_DOWNLOAD="0", OMP_NUM_THREADS="1",
-               PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ANALYTICS_ENABLED="false")
-    if api_url:
-        env["PREFECT_API_URL"] = api_url
-    return env
+from tests.helpers import CLI_TINY, REPO_ROOT, cli_env, last_json
 
 
 def run_single(args: list[str], env: dict[str, str], timeout: float = 300) -> subprocess.CompletedProcess:
@@ -99,14 +85,10 @@ def api_url(prefect_harness) -> str:
     return PREFECT_API_URL.value()
 
 
-def last_json(stdout: str) -> dict:
-    return json.loads(stdout.strip().splitlines()[-1])
-
-
 def test_door_human_end_to_end(tmp_path, shared_dir, api_url):
     data = shared_dir / "data" / "d4rl"
     out = run_single(["--task", "door-human", "--preset", "quick", "--dataset-dir", str(data),
-                      "--root", str(tmp_path / "root"), *TINY], cli_env(tmp_path, api_url))
+                      "--root", str(tmp_path / "root"), *CLI_TINY], cli_env(tmp_path, api_url))
     assert out.returncode == 0, out.stderr[-3000:]
     result = last_json(out.stdout)
     assert result["task"] == "door-human" and result["base"] == "bcq" and result["method"] == "cabi"
@@ -115,7 +97,7 @@ def test_door_human_end_to_end(tmp_path, shared_dir, api_url):
 
 
 def test_kill_9_at_a_random_moment_then_rerun_gives_the_same_result(tmp_path, api_url):
-    args = ["--task", "riskworld-random", "--preset", "quick", *TINY]
+    args = ["--task", "riskworld-random", "--preset", "quick", *CLI_TINY]
     env = cli_env(tmp_path, api_url)
     reference = run_single(args + ["--root", str(tmp_path / "clean")], env)
     assert reference.returncode == 0, reference.stderr[-3000:]
@@ -134,7 +116,7 @@ def test_kill_9_at_a_random_moment_then_rerun_gives_the_same_result(tmp_path, ap
 
 def test_two_runs_of_the_same_cell_at_once_compute_each_stage_once(tmp_path, api_url):
     """Started together on one root: one computes each stage, the other waits and reuses it."""
-    args = ["--task", "riskworld-random", "--preset", "quick", *TINY, "--root", str(tmp_path / "root")]
+    args = ["--task", "riskworld-random", "--preset", "quick", *CLI_TINY, "--root", str(tmp_path / "root")]
     env = cli_env(tmp_path, api_url)
     procs = [subprocess.Popen([sys.executable, "-m", "flows.single", *args], cwd=REPO_ROOT, env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]

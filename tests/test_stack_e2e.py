@@ -10,12 +10,11 @@ import re
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from deployments import stack
-from tests.conftest import REPO_ROOT
+from tests.helpers import REPO_ROOT, client_for, prefect_cli
 
 OVERRIDES = {"dynamics": {"epochs": 3}, "cvae": {"max_steps": 200}, "train": {"steps": 300, "eval_every": 150}}
 
@@ -30,30 +29,6 @@ def local_stack(tmp_path_factory):
         stopped = stack.down(state)
         for pid in stopped:
             assert not stack.pid_alive(pid), f"process {pid} survived `down`"
-
-
-def cli(state: Path, api_url: str, *args: str, timeout: float = 400) -> subprocess.CompletedProcess:
-    env = stack.prefect_env(state, api_url)
-    return subprocess.run([sys.executable, "-m", "prefect", *args], cwd=REPO_ROOT, env=env,
-                          capture_output=True, text=True, timeout=timeout)
-
-
-def client_for(api_url: str):
-    from prefect.client.orchestration import get_client
-    from prefect.settings import PREFECT_API_URL, temporary_settings
-
-    class _Client:
-        def __enter__(self):
-            self._settings = temporary_settings({PREFECT_API_URL: api_url})
-            self._settings.__enter__()
-            self._client = get_client(sync_client=True)
-            return self._client.__enter__()
-
-        def __exit__(self, *exc):
-            self._client.__exit__(*exc)
-            self._settings.__exit__(*exc)
-
-    return _Client()
 
 
 def latest_cell_task_states(api_url: str, name: str, expected: int = 10, timeout: float = 60) -> list[str]:
@@ -76,13 +51,13 @@ def test_smoke_deployment_through_server_and_worker(local_stack, tmp_path):
     state, record = local_stack
     api_url = record["api_url"]
     assert api_url.startswith("http://127.0.0.1:")
-    deployments = cli(state, api_url, "deployment", "ls").stdout
+    deployments = prefect_cli(state, api_url, "deployment", "ls").stdout
     for name in ("full-grid", "smoke", "k-sweep", "eta-grid", "ablation", "riskworld", "cell", "seeds"):
         assert name in deployments
     root = tmp_path / "root"
     params = ["--param", 'datasets=["riskworld-random"]', "--param", f"root={root}",
               "--param", f"overrides={json.dumps(OVERRIDES)}"]
-    first = cli(state, api_url, "deployment", "run", "cabi/smoke", *params, "--watch", "--watch-timeout", "360")
+    first = prefect_cli(state, api_url, "deployment", "run", "cabi/smoke", *params, "--watch", "--watch-timeout", "360")
     assert first.returncode == 0 and "Completed" in first.stdout, first.stdout[-3000:] + first.stderr[-3000:]
 
     with client_for(api_url) as client:
@@ -95,7 +70,7 @@ def test_smoke_deployment_through_server_and_worker(local_stack, tmp_path):
     assert rows[0]["dataset"] == "riskworld-random" and "±" in rows[0]["td3_bc/cabi"]
     assert rows[-1]["dataset"] == "Total"
 
-    second = cli(state, api_url, "deployment", "run", "cabi/smoke", *params, "--watch", "--watch-timeout", "240")
+    second = prefect_cli(state, api_url, "deployment", "run", "cabi/smoke", *params, "--watch", "--watch-timeout", "240")
     assert second.returncode == 0 and "Completed" in second.stdout, second.stdout[-3000:]
     states = latest_cell_task_states(api_url, "riskworld-random-seed0-td3_bc-cabi")
     assert len(states) == 10 and set(states) == {"Cached"}, states
@@ -118,7 +93,7 @@ def smoke_runs(api_url: str) -> list:
 def test_bad_parameters_are_refused_when_the_run_is_created(local_stack, param, field):
     state, record = local_stack
     before = len(smoke_runs(record["api_url"]))
-    out = cli(state, record["api_url"], "deployment", "run", "cabi/smoke", "--param", param, timeout=120)
+    out = prefect_cli(state, record["api_url"], "deployment", "run", "cabi/smoke", "--param", param, timeout=120)
     assert out.returncode != 0, out.stdout[-2000:]
     assert f"Validation failed for field '{field}" in out.stdout + out.stderr
     assert len(smoke_runs(record["api_url"])) == before  # no run was created
@@ -130,7 +105,7 @@ def test_a_user_error_in_the_grid_is_one_line_not_a_traceback(local_stack):
     from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
 
     state, record = local_stack
-    out = cli(state, record["api_url"], "deployment", "run", "cabi/smoke", "--param", 'methods=["none"]',
+    out = prefect_cli(state, record["api_url"], "deployment", "run", "cabi/smoke", "--param", 'methods=["none"]',
               "--param", "eta=[0.5]", "--watch", "--watch-timeout", "180")
     assert out.returncode != 0 and "Failed" in out.stdout, out.stdout[-2000:]
     run = max(smoke_runs(record["api_url"]), key=lambda r: r.created)

@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import time
 from pathlib import Path
@@ -19,7 +18,7 @@ import pytest
 
 from cabi_core.pipeline import store
 from deployments import stack
-from tests.test_stack_e2e import cli, client_for
+from tests.helpers import client_for, prefect_cli
 
 pytestmark = pytest.mark.slow
 
@@ -34,7 +33,7 @@ def params(root: Path, seeds: str) -> list[str]:
 
 def trigger(state: Path, api_url: str, args: list[str], watch: bool) -> str:
     extra = ["--watch", "--watch-timeout", "600"] if watch else []
-    out = cli(state, api_url, "deployment", "run", "cabi/smoke", *args, *extra, timeout=700)
+    out = prefect_cli(state, api_url, "deployment", "run", "cabi/smoke", *args, *extra, timeout=700)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     return out.stdout
 

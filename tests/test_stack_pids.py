@@ -14,7 +14,7 @@ import pytest
 
 from cabi_core.pipeline.lease import pid_alive
 from deployments import stack
-from tests.conftest import REPO_ROOT
+from tests.helpers import REPO_ROOT
 
 SLEEP = "import time; time.sleep(300)"
 

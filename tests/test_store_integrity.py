@@ -8,7 +8,6 @@ import logging
 import pytest
 
 from cabi_core.pipeline import store
-from tests.helpers import committed  # noqa: F401  (the fixture: stage/slot committed with key k1)
 
 
 def reopen(path):

@@ -15,7 +15,6 @@ import pytest
 from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef
 from tasks.cache import stage_is_committed
-from tests.helpers import committed  # noqa: F401  (the fixture: stage/slot committed with key k1)
 
 
 def reopen(path: Path, mode: str = "a"):

@@ -77,7 +77,7 @@ def test_a_cell_whose_stage_call_hits_a_busy_api_still_completes(tmp_path, monke
     """One 503 on creating the evaluate stage's task run: the stage is called again and the cell
     completes, with each of its stages run once."""
     from flows import single
-    from tests.test_cell_flow import STAGES, run_cell, task_states, tiny_cell
+    from tests.helpers import STAGES, run_cell, task_states, tiny_cell
 
     real = single.evaluate_task
     calls = []
