@@ -109,7 +109,7 @@ def test_presets_and_schedule():
     mj, ad = resolve_config("iql", "mujoco"), resolve_config("iql", "adroit")
     assert (mj.expectile, mj.beta, mj.actor_dropout, mj.reward_scaling) == (0.7, 3.0, 0.0, "return_range")
     assert (ad.expectile, ad.beta, ad.actor_dropout, ad.reward_scaling) == (0.7, 0.5, 0.1, "none")
-    assert mj.normalize_states and not ad.normalize_states  # MuJoCo: our measured deviation (issue 4)
+    assert mj.normalize_states and not ad.normalize_states  # MuJoCo: our measured deviation (README, IQL)
     assert any(isinstance(m, torch.nn.Dropout) for m in make_learner("iql", 3, 2, "adroit").actor.modules())
     assert not any(isinstance(m, torch.nn.Dropout) for m in make_learner("iql", 3, 2, "mujoco").actor.modules())
     agent = make_learner("iql", 2, 1, {"hidden_dim": 16, "max_steps": 10, "reward_scaling": "none"}, seed=0)
@@ -134,7 +134,7 @@ def test_dropout_off_when_acting():
 def test_mujoco_preset_learns_the_same_in_any_observation_units(tmp_path, shared_dir):
     """Real hopper-expert rows (rebuilt from the TQC policy). Hopper's posture features (height,
     torso and joint angles, std 0.06–0.56) sit beside joint velocities (std up to ~6); on raw
-    states IQL's networks under-used the posture features and the policy collapsed (issue 4:
+    states IQL's networks under-used the posture features and the policy collapsed (measured:
     score 1.7 at 60k steps, 114 with normalised states at 100k). The MuJoCo preset learns on
     normalised states, so re-expressing each observation dimension in other units
     (s ↦ k·s + c per dimension) must leave the trained policy unchanged; on raw states the
