@@ -31,8 +31,16 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-SHRUNK = ["dynamics.epochs=1", "dynamics.hidden_units=64", "cvae.max_steps=200", "cvae.hidden_units=64",
-          "train.steps=2000", "train.eval_every=1000", "train.eval_episodes=1", "train.final_eval_episodes=1"]
+SHRUNK = [
+    "dynamics.epochs=1",
+    "dynamics.hidden_units=64",
+    "cvae.max_steps=200",
+    "cvae.hidden_units=64",
+    "train.steps=2000",
+    "train.eval_every=1000",
+    "train.eval_episodes=1",
+    "train.final_eval_episodes=1",
+]
 
 
 def synthetic_file(path: Path, rows: int, obs_dim: int, act_dim: int, horizon: int) -> None:
@@ -40,14 +48,18 @@ def synthetic_file(path: Path, rows: int, obs_dim: int, act_dim: int, horizon: i
 
     rng = np.random.default_rng(0)
     timeouts = np.zeros(rows, bool)
-    timeouts[horizon - 1::horizon] = True
-    write_d4rl_file(path, {
-        "observations": rng.standard_normal((rows, obs_dim), dtype=np.float32),
-        "actions": rng.uniform(-1, 1, (rows, act_dim)).astype(np.float32),
-        "rewards": rng.standard_normal(rows, dtype=np.float32),
-        "terminals": np.zeros(rows, bool),
-        "timeouts": timeouts,
-    }, compression=None)
+    timeouts[horizon - 1 :: horizon] = True
+    write_d4rl_file(
+        path,
+        {
+            "observations": rng.standard_normal((rows, obs_dim), dtype=np.float32),
+            "actions": rng.uniform(-1, 1, (rows, act_dim)).astype(np.float32),
+            "rewards": rng.standard_normal(rows, dtype=np.float32),
+            "terminals": np.zeros(rows, bool),
+            "timeouts": timeouts,
+        },
+        compression=None,
+    )
 
 
 def stacked_train_peak(args: argparse.Namespace, spec) -> None:
@@ -66,8 +78,10 @@ def stacked_train_peak(args: argparse.Namespace, spec) -> None:
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     real = _synthetic(spec.obs_dim, spec.act_dim, args.rows)
     imagined = [_synthetic(spec.obs_dim, spec.act_dim, args.imagined, seed=1 + s) for s in range(args.stacked)]
-    learners = [make_learner(base, spec.obs_dim, spec.act_dim, default_preset(base, spec.domain), seed=s)
-                for s in range(args.stacked)]
+    learners = [
+        make_learner(base, spec.obs_dim, spec.act_dim, default_preset(base, spec.domain), seed=s)
+        for s in range(args.stacked)
+    ]
     for learner in learners:
         learner.prepare(real, episode_returns=np.array([0.0, 1.0]))
     samplers = [MixedSampler(real, im, eta=0.5, batch_size=256, seed=s) for s, im in enumerate(imagined)]
@@ -77,12 +91,27 @@ def stacked_train_peak(args: argparse.Namespace, spec) -> None:
         stack.update([s.sample() for s in samplers])
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     row_bytes = 4 * (2 * spec.obs_dim + spec.act_dim + 2)
-    print(f"{spec.name} {base}: {args.stacked} seeds stacked, {args.rows:,} real rows shared, "
-          f"{args.imagined:,} imagined rows per seed ({row_bytes} B/row); 20 updates in {time.monotonic() - t0:.0f} s")
-    print(f"peak resident set {peak:.2f} GiB ({peak / args.stacked:.2f} GiB per cell, "
-          f"{peak / args.stacked / 4:.2f} of the 4 GiB per-cell target); interpreter + torch {before:.2f} GiB")
-    print(json.dumps({"task": spec.name, "base": base, "seeds": args.stacked, "rows": args.rows,
-                      "imagined_per_seed": args.imagined, "peak_gib": peak, "per_cell_gib": peak / args.stacked}))
+    print(
+        f"{spec.name} {base}: {args.stacked} seeds stacked, {args.rows:,} real rows shared, "
+        f"{args.imagined:,} imagined rows per seed ({row_bytes} B/row); 20 updates in {time.monotonic() - t0:.0f} s"
+    )
+    print(
+        f"peak resident set {peak:.2f} GiB ({peak / args.stacked:.2f} GiB per cell, "
+        f"{peak / args.stacked / 4:.2f} of the 4 GiB per-cell target); interpreter + torch {before:.2f} GiB"
+    )
+    print(
+        json.dumps(
+            {
+                "task": spec.name,
+                "base": base,
+                "seeds": args.stacked,
+                "rows": args.rows,
+                "imagined_per_seed": args.imagined,
+                "peak_gib": peak,
+                "per_cell_gib": peak / args.stacked,
+            }
+        )
+    )
 
 
 def main() -> None:
@@ -90,8 +119,13 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=2_000_000)
     ap.add_argument("--task", default="halfcheetah-medium-expert")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--stacked", type=int, default=0, metavar="S",
-                    help="measure instead the train stage of S seeds stacked (seed_layout=stacked)")
+    ap.add_argument(
+        "--stacked",
+        type=int,
+        default=0,
+        metavar="S",
+        help="measure instead the train stage of S seeds stacked (seed_layout=stacked)",
+    )
     ap.add_argument("--imagined", type=int, default=2_000_000, help="imagined rows per seed (--stacked)")
     ap.add_argument("--base", help="learner for --stacked (default: the task's)")
     ap.add_argument("--stacked-worker", action="store_true", help=argparse.SUPPRESS)
@@ -112,8 +146,19 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="cabi-mem-") as tmp:
         data = Path(tmp) / f"{spec.name}.hdf5"
         synthetic_file(data, args.rows, spec.obs_dim, spec.act_dim, spec.horizon)
-        cmd = [sys.executable, "-m", "flows.single", "--task", spec.name, "--dataset-file", str(data),
-               "--root", str(Path(tmp) / "root"), "--threads", str(args.threads)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "flows.single",
+            "--task",
+            spec.name,
+            "--dataset-file",
+            str(data),
+            "--root",
+            str(Path(tmp) / "root"),
+            "--threads",
+            str(args.threads),
+        ]
         for item in SHRUNK:
             cmd += ["--set", item]
         t0 = time.monotonic()

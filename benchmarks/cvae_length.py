@@ -38,8 +38,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--max-steps", type=int, default=20_000)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--door", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared/data/d4rl/door-v0_demos_clipped.hdf5")
+    parser.add_argument(
+        "--door", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/d4rl/door-v0_demos_clipped.hdf5"
+    )
     parser.add_argument("--sets", default="riskworld-random,door-human", help="comma-separated")
     parser.add_argument("--directions", default="forward,backward", help="comma-separated")
     args = parser.parse_args()
@@ -56,8 +57,10 @@ def main() -> None:
             cfg = CVAEConfig(max_steps=args.max_steps, eval_every=100, patience=None)
             _, report = fit_rollout_policy(data, direction, max_action, cfg, seed=0)
             by_step = dict(zip(report.eval_steps, zip(report.holdout_recon, report.holdout_loss)))
-            print(f"\n{name} {direction} ({len(data)} transitions, act dim {data.act_dim}); "
-                  f"best held-out loss at step {report.best_step}; {report.seconds:.0f} s")
+            print(
+                f"\n{name} {direction} ({len(data)} transitions, act dim {data.act_dim}); "
+                f"best held-out loss at step {report.best_step}; {report.seconds:.0f} s"
+            )
             print(f"{'steps':>8}{'recon MSE':>12}{'loss':>10}{'recon / best':>14}")
             best_recon = min(report.holdout_recon)
             for s in ladder:
@@ -66,8 +69,10 @@ def main() -> None:
             # Where would early stopping with the default patience have stopped?
             default = CVAEConfig()
             stop = _early_stop_step(report.eval_steps, report.holdout_loss, default)
-            print(f"default early stopping (eval every {default.eval_every}, patience {default.patience}, "
-                  f"min improvement {default.min_rel_improvement:.1%}) stops at step {stop}")
+            print(
+                f"default early stopping (eval every {default.eval_every}, patience {default.patience}, "
+                f"min improvement {default.min_rel_improvement:.1%}) stops at step {stop}"
+            )
 
 
 def _early_stop_step(steps: list[int], losses: list[float], cfg: CVAEConfig) -> int:

@@ -69,16 +69,22 @@ def measure(data: Transitions, direction: str, form: str, epochs: int, step, see
     model, report = fit_dynamics(data, direction, cfg, seed=seed)
     _, hold = split_holdout(data, cfg, seed)  # the split fit_dynamics held out (same seed)
     elites = report.elites
-    x = torch.as_tensor(np.concatenate([hold.observations if direction == "forward" else hold.next_observations,
-                                        hold.actions], -1))
+    x = torch.as_tensor(
+        np.concatenate([hold.observations if direction == "forward" else hold.next_observations, hold.actions], -1)
+    )
     with torch.no_grad():
         logstd = torch.stack([model.network.forward_member(x, m)[1] for m in elites])
-    row = {"seed": seed, "direction": direction, "loss_form": form,
-           "elite_holdout_mse": float(np.mean([report.best_holdout_mse[m] for m in elites])),
-           "max_logstd": float(model.network.max_logstd.detach().mean()),
-           "min_logstd": float(model.network.min_logstd.detach().mean()),
-           "predicted_logstd": float(logstd.mean()), "seconds": round(report.seconds, 1),
-           "precision": report.precision}
+    row = {
+        "seed": seed,
+        "direction": direction,
+        "loss_form": form,
+        "elite_holdout_mse": float(np.mean([report.best_holdout_mse[m] for m in elites])),
+        "max_logstd": float(model.network.max_logstd.detach().mean()),
+        "min_logstd": float(model.network.min_logstd.detach().mean()),
+        "predicted_logstd": float(logstd.mean()),
+        "seconds": round(report.seconds, 1),
+        "precision": report.precision,
+    }
     if step is not None:
         row.update(true_errors(model, hold, step, seed=seed + 1))
     return row
@@ -96,8 +102,10 @@ def main() -> None:
     spec = get_spec(a.task)
     data = load_file(spec, a.data).transitions
     step = true_step_for(spec.name)
-    print(f"{spec.name}: {len(data):,} transitions, 7 x (4 x 400) ensembles, {a.epochs} epochs; {detect().summary()}",
-          flush=True)
+    print(
+        f"{spec.name}: {len(data):,} transitions, 7 x (4 x 400) ensembles, {a.epochs} epochs; {detect().summary()}",
+        flush=True,
+    )
     rows = []
     for seed in a.seeds:
         for direction in ("forward", "backward"):
@@ -107,8 +115,11 @@ def main() -> None:
     frame = pd.DataFrame(rows).drop(columns=["precision"])
     table = frame.groupby(["direction", "loss_form"], sort=False).mean(numeric_only=True).drop(columns=["seed"])
     print(f"\nmeans over seeds {a.seeds}:\n" + table.to_string(float_format=lambda v: f"{v:.4g}"))
-    print(json.dumps({"task": spec.name, "rows": len(data), "epochs": a.epochs, "hardware": detect().summary(),
-                      "results": rows}))
+    print(
+        json.dumps(
+            {"task": spec.name, "rows": len(data), "epochs": a.epochs, "hardware": detect().summary(), "results": rows}
+        )
+    )
 
 
 if __name__ == "__main__":

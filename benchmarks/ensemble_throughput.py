@@ -133,18 +133,23 @@ def main() -> None:
         with torch.no_grad():
             mean, _ = net(x_hold.expand(e, -1, -1))
             mse = float(((mean - y_hold) ** 2).mean())
-        results[name] = {"samples_per_s": statistics.median(rates), "holdout_mse": mse,
-                                            "rates": rates}
+        results[name] = {"samples_per_s": statistics.median(rates), "holdout_mse": mse, "rates": rates}
     base, plain = results["loop/fp32"], results["batched/fp32"]
-    print(f"ensemble {e} x ({cfg.hidden_layers} x {cfg.hidden_units}) Swish, batch {b}/member, "
-          f"inputs {OBS + ACT}, threads {args.threads}, torch {torch.__version__}, bf16 hardware: {bf16_ok}")
-    print(f"{'variant':<22}{'samples/s':>12}{'steps/s':>9}{'x loop/fp32':>13}{'x batched/fp32':>16}"
-          f"{'hold-out MSE @' + str(args.steps):>20}{'vs fp32':>9}")
+    print(
+        f"ensemble {e} x ({cfg.hidden_layers} x {cfg.hidden_units}) Swish, batch {b}/member, "
+        f"inputs {OBS + ACT}, threads {args.threads}, torch {torch.__version__}, bf16 hardware: {bf16_ok}"
+    )
+    print(
+        f"{'variant':<22}{'samples/s':>12}{'steps/s':>9}{'x loop/fp32':>13}{'x batched/fp32':>16}"
+        f"{'hold-out MSE @' + str(args.steps):>20}{'vs fp32':>9}"
+    )
     for name, r in results.items():
         fp32_ref = results[name.split("/")[0] + "/fp32"]["holdout_mse"]
-        print(f"{name:<22}{r['samples_per_s']:>12.0f}{r['samples_per_s'] / (e * b):>9.1f}"
-              f"{r['samples_per_s'] / base['samples_per_s']:>13.2f}{r['samples_per_s'] / plain['samples_per_s']:>16.2f}"
-              f"{r['holdout_mse']:>20.5f}{(r['holdout_mse'] / fp32_ref - 1) * 100:>+8.1f}%")
+        print(
+            f"{name:<22}{r['samples_per_s']:>12.0f}{r['samples_per_s'] / (e * b):>9.1f}"
+            f"{r['samples_per_s'] / base['samples_per_s']:>13.2f}{r['samples_per_s'] / plain['samples_per_s']:>16.2f}"
+            f"{r['holdout_mse']:>20.5f}{(r['holdout_mse'] / fp32_ref - 1) * 100:>+8.1f}%"
+        )
     print(json.dumps({"threads": args.threads, "results": results}))
 
 
@@ -159,17 +164,25 @@ def real_data_guard(path: str, epochs: int) -> None:
         cfg = DynamicsConfig(epochs=epochs, precision=precision, fused_adam=fused)
         _, report = fit_dynamics(data, "forward", cfg, seed=0)
         elite_mse = sum(report.best_holdout_mse[m] for m in report.elites) / len(report.elites)
-        out[name] = {"elite_holdout_mse": elite_mse, "seconds": report.seconds,
-                     "samples_per_s": report.samples_per_second}
-        print(f"{name}: {len(data):,} rows, {epochs} epochs, elites' hold-out MSE {elite_mse:.5f}, "
-              f"{report.seconds:.0f} s ({report.samples_per_second:,.0f} samples/s)", flush=True)
+        out[name] = {
+            "elite_holdout_mse": elite_mse,
+            "seconds": report.seconds,
+            "samples_per_s": report.samples_per_second,
+        }
+        print(
+            f"{name}: {len(data):,} rows, {epochs} epochs, elites' hold-out MSE {elite_mse:.5f}, "
+            f"{report.seconds:.0f} s ({report.samples_per_second:,.0f} samples/s)",
+            flush=True,
+        )
     summary = {}
     for name in ("bf16", "bf16+fused"):
         gap = out[name]["elite_holdout_mse"] / out["fp32"]["elite_holdout_mse"] - 1
         speed = out[name]["samples_per_s"] / out["fp32"]["samples_per_s"]
         summary[name] = {"mse_gap": gap, "speedup": speed}
-        print(f"{name} vs fp32: hold-out MSE {gap * 100:+.2f} % "
-              f"(guard: within 2 %: {'pass' if abs(gap) <= 0.02 else 'FAIL'}), speed {speed:.2f}x")
+        print(
+            f"{name} vs fp32: hold-out MSE {gap * 100:+.2f} % "
+            f"(guard: within 2 %: {'pass' if abs(gap) <= 0.02 else 'FAIL'}), speed {speed:.2f}x"
+        )
     print(json.dumps({"guard_data": path, "epochs": epochs, "results": out, "vs_fp32": summary}))
 
 

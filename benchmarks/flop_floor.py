@@ -91,7 +91,8 @@ def stage_flops(cfg, stack: int) -> dict[str, float]:
             learners, samplers = probe_learners(cfg, data, stack)
             seeds = STACKED[cfg.base](learners, [torch.Generator().manual_seed(i) for i in range(stack)])
             out["stacked_seed_update"] = counted(
-                lambda: [seeds.update([s.sample() for s in samplers]) for _ in range(2)]) / (2 * stack)
+                lambda: [seeds.update([s.sample() for s in samplers]) for _ in range(2)]
+            ) / (2 * stack)
     return out
 
 
@@ -104,9 +105,13 @@ def floor_seconds(cfg, rows: int, flops: dict[str, float], gflops: float) -> dic
     def rate(key: str) -> float:
         return peak / flops[key] if flops.get(key) else float("inf")
 
-    rates = Rates(ensemble_steps=rate("ensemble_step"), cvae_steps=rate("cvae_step"),
-                  imagination_step_s=flops.get("imagination_step", 0.0) / peak,
-                  learner_updates=rate("learner_update"), env_steps=float("inf"))
+    rates = Rates(
+        ensemble_steps=rate("ensemble_step"),
+        cvae_steps=rate("cvae_step"),
+        imagination_step_s=flops.get("imagination_step", 0.0) / peak,
+        learner_updates=rate("learner_update"),
+        env_steps=float("inf"),
+    )
     return stage_seconds(cfg, rows, rates)
 
 
@@ -130,19 +135,35 @@ def main(argv: list[str] | None = None) -> int:
     peaks = {"fp32": peak_gflops(torch.float32), "bf16": peak_gflops(torch.bfloat16)}
     floors = {p: floor_seconds(cfg, rows, flops, g) for p, g in peaks.items()}
 
-    print(f"{cfg.task} ({rows:,} rows), preset {a.preset}, base {cfg.base}; {detect().summary()}; "
-          f"{a.threads} thread(s)")
+    print(
+        f"{cfg.task} ({rows:,} rows), preset {a.preset}, base {cfg.base}; {detect().summary()}; {a.threads} thread(s)"
+    )
     print("work per unit (matmul GFLOP): " + ", ".join(f"{k} {v / 1e9:.3f}" for k, v in flops.items()))
-    print(f"peak mm on {a.threads} thread(s): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s "
-          f"({peaks['bf16'] / peaks['fp32']:.2f}x)")
+    print(
+        f"peak mm on {a.threads} thread(s): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s "
+        f"({peaks['bf16'] / peaks['fp32']:.2f}x)"
+    )
     print(f"{'stage':<20} {'floor at fp32 peak':>20} {'floor at bf16 peak':>20}")
     for stage in floors["fp32"]:
         print(f"{stage:<20} {floors['fp32'][stage] / 3600:18.2f} h {floors['bf16'][stage] / 3600:18.2f} h")
     totals = {p: sum(f.values()) for p, f in floors.items()}
-    print(f"{'cell':<20} {totals['fp32'] / 3600:18.2f} h {totals['bf16'] / 3600:18.2f} h   "
-          f"(target 4 h: {totals['bf16'] / 14400:.2f}x of it at the bf16 peak)")
-    print(json.dumps({"task": cfg.task, "rows": rows, "threads": a.threads, "flops_per_unit": flops,
-                      "peak_gflops": peaks, "floor_seconds": floors, "total_seconds": totals}))
+    print(
+        f"{'cell':<20} {totals['fp32'] / 3600:18.2f} h {totals['bf16'] / 3600:18.2f} h   "
+        f"(target 4 h: {totals['bf16'] / 14400:.2f}x of it at the bf16 peak)"
+    )
+    print(
+        json.dumps(
+            {
+                "task": cfg.task,
+                "rows": rows,
+                "threads": a.threads,
+                "flops_per_unit": flops,
+                "peak_gflops": peaks,
+                "floor_seconds": floors,
+                "total_seconds": totals,
+            }
+        )
+    )
     return 0
 
 

@@ -52,9 +52,13 @@ def models(seed: int = 0) -> ImaginationModels:
 def dataset(rows: int) -> Transitions:
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((rows, OBS), dtype=np.float32)
-    return Transitions(obs, rng.uniform(-1, 1, (rows, ACT)).astype(np.float32),
-                       rng.standard_normal(rows, dtype=np.float32),
-                       obs + 0.05 * rng.standard_normal((rows, OBS), dtype=np.float32), np.zeros(rows, np.float32))
+    return Transitions(
+        obs,
+        rng.uniform(-1, 1, (rows, ACT)).astype(np.float32),
+        rng.standard_normal(rows, dtype=np.float32),
+        obs + 0.05 * rng.standard_normal((rows, OBS), dtype=np.float32),
+        np.zeros(rows, np.float32),
+    )
 
 
 def timed(data: Transitions, m: ImaginationModels, config: ImaginationConfig) -> tuple[float, int, list[float]]:
@@ -77,8 +81,11 @@ def main() -> None:
     ours_rounds = paper.effective_rounds()
     timed_rounds = min(args.rounds or ours_rounds, ours_rounds)
     # ours: the rounds the FIFO keeps (capacity shrunk with the rounds when only some are timed)
-    ours_cfg = paper.model_copy(update={"capacity": paper.yield_per_round() * timed_rounds}) \
-        if timed_rounds < ours_rounds else paper
+    ours_cfg = (
+        paper.model_copy(update={"capacity": paper.yield_per_round() * timed_rounds})
+        if timed_rounds < ours_rounds
+        else paper
+    )
     ours_s, kept, ours_per_round = timed(data, m, ours_cfg)
     ours_total = statistics.median(ours_per_round) * ours_rounds if timed_rounds < ours_rounds else ours_s
     # baseline: every round runs; timed on a few and extrapolated to all 200
@@ -86,17 +93,32 @@ def main() -> None:
     _, _, base_per_round = timed(data, m, base_cfg)
     base_total = statistics.median(base_per_round) * paper.rounds
     print(f"hardware: {detect().summary()}; torch threads {args.threads}; dataset {args.rows:,} rows")
-    print(f"paper amounts: {paper.rollout_batch:,} starts x {len(paper.directions)} directions x horizon "
-          f"{paper.forward_horizon}+{paper.backward_horizon}, k {paper.keep_percent:g} %, FIFO {paper.capacity:,}")
-    print(f"ours:     {ours_rounds} rounds (the ones the FIFO keeps), {statistics.median(ours_per_round):.1f} s/round "
-          f"-> {ours_total / 60:.1f} min ({'measured' if timed_rounds == ours_rounds else 'extrapolated'}), "
-          f"{kept:,} samples kept in the timed part")
-    print(f"baseline: {paper.rounds} rounds, {statistics.median(base_per_round):.1f} s/round -> "
-          f"{base_total / 60:.1f} min (extrapolated from {args.baseline_rounds})")
+    print(
+        f"paper amounts: {paper.rollout_batch:,} starts x {len(paper.directions)} directions x horizon "
+        f"{paper.forward_horizon}+{paper.backward_horizon}, k {paper.keep_percent:g} %, FIFO {paper.capacity:,}"
+    )
+    print(
+        f"ours:     {ours_rounds} rounds (the ones the FIFO keeps), {statistics.median(ours_per_round):.1f} s/round "
+        f"-> {ours_total / 60:.1f} min ({'measured' if timed_rounds == ours_rounds else 'extrapolated'}), "
+        f"{kept:,} samples kept in the timed part"
+    )
+    print(
+        f"baseline: {paper.rounds} rounds, {statistics.median(base_per_round):.1f} s/round -> "
+        f"{base_total / 60:.1f} min (extrapolated from {args.baseline_rounds})"
+    )
     print(f"speed-up {base_total / ours_total:.1f}x; target <= 10 min: {'met' if ours_total <= 600 else 'NOT met'}")
-    print(json.dumps({"ours_s": ours_total, "baseline_s": base_total, "rounds": ours_rounds,
-                      "s_per_round": statistics.median(ours_per_round), "threads": args.threads,
-                      "hardware": detect().to_dict()}))
+    print(
+        json.dumps(
+            {
+                "ours_s": ours_total,
+                "baseline_s": base_total,
+                "rounds": ours_rounds,
+                "s_per_round": statistics.median(ours_per_round),
+                "threads": args.threads,
+                "hardware": detect().to_dict(),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

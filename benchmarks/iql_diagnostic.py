@@ -51,10 +51,15 @@ def weight_stats(agent, obs: torch.Tensor, act: torch.Tensor) -> dict[str, float
         w = torch.exp(adv * agent.config.beta).clamp(max=100.0)
         mse = (agent.actor(o).mean - act).pow(2).mean()
     return {
-        "q": float(q.mean()), "v": float(v.mean()), "adv_mean": float(adv.mean()), "adv_std": float(adv.std()),
-        "adv_p99": float(torch.quantile(adv, 0.99)), "w_mean": float(w.mean()),
+        "q": float(q.mean()),
+        "v": float(v.mean()),
+        "adv_mean": float(adv.mean()),
+        "adv_std": float(adv.std()),
+        "adv_p99": float(torch.quantile(adv, 0.99)),
+        "w_mean": float(w.mean()),
         "w_saturated": float((w >= 100.0).float().mean()),
-        "ess_share": float(w.sum() ** 2 / (w.pow(2).sum() * len(w))), "bc_mse": float(mse),
+        "ess_share": float(w.sum() ** 2 / (w.pow(2).sum() * len(w))),
+        "bc_mse": float(mse),
         "_w": w,
     }
 
@@ -103,17 +108,32 @@ def main(argv: list[str] | None = None) -> int:
             s = weight_stats(agent, batch.observations, batch.actions)
             s.pop("_w")
             log_std = [round(float(x), 2) for x in agent.actor.log_std.detach()]
-            print(f"{step:7d} {time.time() - t0:6.0f}s " + " ".join(f"{k}={v:.4g}" for k, v in s.items())
-                  + f" log_std={log_std} actor_lr={agent.actor_opt.param_groups[0]['lr']:.2e}", flush=True)
+            print(
+                f"{step:7d} {time.time() - t0:6.0f}s "
+                + " ".join(f"{k}={v:.4g}" for k, v in s.items())
+                + f" log_std={log_std} actor_lr={agent.actor_opt.param_groups[0]['lr']:.2e}",
+                flush=True,
+            )
         if step % a.eval_every == 0 or step == a.steps:
-            r = evaluate(agent.act, lambda: make_env(a.task), episodes=a.episodes, seed=1000 + step,
-                         normalizer=ds.spec.normalized_score)
+            r = evaluate(
+                agent.act,
+                lambda: make_env(a.task),
+                episodes=a.episodes,
+                seed=1000 + step,
+                normalizer=ds.spec.normalized_score,
+            )
             s = weight_stats(agent, sub_obs, sub_act)
             w = s.pop("_w")
             share = float(w[fall].sum() / w.sum()) if fall.any() else 0.0
-            rec = {"step": step, "score": r.score, "mean_length": float(r.lengths.mean()),
-                   "near_fall_weight_share": share, "near_fall_data_share": float(fall.float().mean()),
-                   "ess_share": s["ess_share"], "bc_mse": s["bc_mse"]}
+            rec = {
+                "step": step,
+                "score": r.score,
+                "mean_length": float(r.lengths.mean()),
+                "near_fall_weight_share": share,
+                "near_fall_data_share": float(fall.float().mean()),
+                "ess_share": s["ess_share"],
+                "bc_mse": s["bc_mse"],
+            }
             evals.append(rec)
             print("EVAL " + " ".join(f"{k}={v:.4g}" for k, v in rec.items()), flush=True)
     print(json.dumps({"config": cfg.model_dump(mode="json"), "evals": evals}))

@@ -21,8 +21,18 @@ import sys
 import time
 
 
-def worker(learner: str, threads: int, seconds: float, start_at: float, obs_dim: int, act_dim: int,
-           batch: int, preset: str | None, stack: int = 0, precision: str = "fp32") -> None:
+def worker(
+    learner: str,
+    threads: int,
+    seconds: float,
+    start_at: float,
+    obs_dim: int,
+    act_dim: int,
+    batch: int,
+    preset: str | None,
+    stack: int = 0,
+    precision: str = "fp32",
+) -> None:
     import numpy as np
     import torch
 
@@ -34,9 +44,13 @@ def worker(learner: str, threads: int, seconds: float, start_at: float, obs_dim:
     rng = np.random.default_rng(0)
 
     def buf(n):
-        return Transitions(rng.standard_normal((n, obs_dim)), rng.uniform(-1, 1, (n, act_dim)),
-                           rng.standard_normal(n), rng.standard_normal((n, obs_dim)),
-                           (rng.random(n) < 0.01).astype(np.float32))
+        return Transitions(
+            rng.standard_normal((n, obs_dim)),
+            rng.uniform(-1, 1, (n, act_dim)),
+            rng.standard_normal(n),
+            rng.standard_normal((n, obs_dim)),
+            (rng.random(n) < 0.01).astype(np.float32),
+        )
 
     real, imagined = buf(100_000), buf(50_000)
     seeds = range(max(stack, 1))
@@ -52,8 +66,10 @@ def worker(learner: str, threads: int, seconds: float, start_at: float, obs_dim:
         def step() -> None:
             stacked.update([s.sample() for s in samplers])
     else:
+
         def step() -> None:
             agents[0].update(samplers[0].sample())
+
     for _ in range(3):  # warm-up
         step()
     while time.time() < start_at:
@@ -63,15 +79,41 @@ def worker(learner: str, threads: int, seconds: float, start_at: float, obs_dim:
         step()
         n += 1
     dt = time.perf_counter() - t0
-    print(json.dumps({"learner": learner, "threads": threads, "updates": n, "seconds": dt,
-                      "updates_per_s": n * max(stack, 1) / dt}))
+    print(
+        json.dumps(
+            {
+                "learner": learner,
+                "threads": threads,
+                "updates": n,
+                "seconds": dt,
+                "updates_per_s": n * max(stack, 1) / dt,
+            }
+        )
+    )
 
 
-def launch(args, learner: str, threads: int, start_at: float, stack: int = 0,
-           precision: str = "fp32") -> subprocess.Popen:
-    cmd = [sys.executable, __file__, "--worker", learner, str(threads), str(args.seconds), str(start_at),
-           "--obs-dim", str(args.obs_dim), "--act-dim", str(args.act_dim), "--batch", str(args.batch),
-           "--as-stack", str(stack), "--precision", precision]
+def launch(
+    args, learner: str, threads: int, start_at: float, stack: int = 0, precision: str = "fp32"
+) -> subprocess.Popen:
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        learner,
+        str(threads),
+        str(args.seconds),
+        str(start_at),
+        "--obs-dim",
+        str(args.obs_dim),
+        "--act-dim",
+        str(args.act_dim),
+        "--batch",
+        str(args.batch),
+        "--as-stack",
+        str(stack),
+        "--precision",
+        precision,
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
 
@@ -102,15 +144,27 @@ def main() -> None:
     args = ap.parse_args()
     if args.worker:
         name, threads, seconds, start_at = args.worker
-        worker(name, int(threads), float(seconds), float(start_at), args.obs_dim, args.act_dim,
-               args.batch, args.preset, args.as_stack, args.precision)
+        worker(
+            name,
+            int(threads),
+            float(seconds),
+            float(start_at),
+            args.obs_dim,
+            args.act_dim,
+            args.batch,
+            args.preset,
+            args.as_stack,
+            args.precision,
+        )
         return
     from cabi_core.hardware import detect
 
     print(f"hardware: {detect().summary()}")
 
-    print(f"batch {args.batch}, obs {args.obs_dim}, act {args.act_dim}, eta 0.7, {args.seconds:g}s each; "
-          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    print(
+        f"batch {args.batch}, obs {args.obs_dim}, act {args.act_dim}, eta 0.7, {args.seconds:g}s each; "
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"
+    )
     print(f"{'learner':8s} {'1 thread':>10s} {'2 threads':>10s} {'2 procs x 1 thread (each; total)':>34s}")
     results = []
     for learner in args.learners:
@@ -123,8 +177,9 @@ def main() -> None:
         row["side_by_side_total"] = sum(pair)
         results.append(row)
         each = " / ".join(f"{r:.1f}" for r in pair)
-        print(f"{learner:8s} {row['threads_1']:10.1f} {row['threads_2']:10.1f} {each:>24s}; {sum(pair):7.1f}",
-              flush=True)
+        print(
+            f"{learner:8s} {row['threads_1']:10.1f} {row['threads_2']:10.1f} {each:>24s}; {sum(pair):7.1f}", flush=True
+        )
     from cabi_core.agents import stackable
 
     best_plain = {r["learner"]: max(r["threads_1"], r["threads_2"], r["side_by_side_total"]) for r in results}
@@ -136,15 +191,27 @@ def main() -> None:
         for precision in ("fp32", "bf16"):
             rate = collect([launch(args, learner, 2, time.time() + args.startup, args.stack, precision)])[0]
             start = time.time() + args.startup
-            pair = sum(collect([launch(args, learner, 1, start, args.stack, precision),
-                                launch(args, learner, 1, start, args.stack, precision)]))
+            pair = sum(
+                collect(
+                    [
+                        launch(args, learner, 1, start, args.stack, precision),
+                        launch(args, learner, 1, start, args.stack, precision),
+                    ]
+                )
+            )
             row[precision], row[f"{precision}_pair"] = rate, pair
-            row[f"{precision}_ratio"], row[f"{precision}_pair_ratio"] = rate / best_plain[learner], pair / best_plain[learner]
+            row[f"{precision}_ratio"], row[f"{precision}_pair_ratio"] = (
+                rate / best_plain[learner],
+                pair / best_plain[learner],
+            )
         next(r for r in results if r["learner"] == learner)["stacked"] = row
         for precision in ("fp32", "bf16"):
-            print(f"{learner:8s} {precision}: one process x 2 threads {row[precision]:7.1f} "
-                  f"({row[precision + '_ratio']:.2f}x); two processes x 1 thread {row[precision + '_pair']:7.1f} "
-                  f"({row[precision + '_pair_ratio']:.2f}x)", flush=True)
+            print(
+                f"{learner:8s} {precision}: one process x 2 threads {row[precision]:7.1f} "
+                f"({row[precision + '_ratio']:.2f}x); two processes x 1 thread {row[precision + '_pair']:7.1f} "
+                f"({row[precision + '_pair_ratio']:.2f}x)",
+                flush=True,
+            )
     print(json.dumps({"updates_per_s": results}))
 
 

@@ -35,12 +35,26 @@ def one(workers: int, args: argparse.Namespace) -> dict:
     record = stack.up(state, port=None, workers=0)
     try:
         for i in range(workers):
-            stack.record_process(record, f"worker-{i}", stack.start_worker(state, record["api_url"], record["pool"], i,
-                                                                        limit=1))
+            stack.record_process(
+                record, f"worker-{i}", stack.start_worker(state, record["api_url"], record["pool"], i, limit=1)
+            )
             stack._write_stack(state, record)
         env = stack.prefect_env(state, record["api_url"])
-        cmd = [sys.executable, "-m", "flows.grid", "--mode", "dispatch", "--preset", args.preset,
-               "--datasets", *args.datasets, "--seeds", *map(str, args.seeds), "--root", str(root)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "flows.grid",
+            "--mode",
+            "dispatch",
+            "--preset",
+            args.preset,
+            "--datasets",
+            *args.datasets,
+            "--seeds",
+            *map(str, args.seeds),
+            "--root",
+            str(root),
+        ]
         t0 = time.monotonic()
         out = subprocess.run(cmd, env=env, cwd=stack.REPO, capture_output=True, text=True, timeout=args.timeout)
         wall = time.monotonic() - t0
@@ -62,15 +76,21 @@ def main() -> None:
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--timeout", type=float, default=1800)
     args = ap.parse_args()
-    print(f"{len(args.datasets) * len(args.seeds)} cells ({args.preset}); {os.cpu_count()} CPUs; "
-          f"load average {os.getloadavg()[0]:.2f}", flush=True)
+    print(
+        f"{len(args.datasets) * len(args.seeds)} cells ({args.preset}); {os.cpu_count()} CPUs; "
+        f"load average {os.getloadavg()[0]:.2f}",
+        flush=True,
+    )
     rows = []
     for k in args.workers:
         rows.append(one(k, args))
         base = rows[0]["wall_seconds"]
         r = rows[-1]
-        print(f"{k} worker(s): {r['wall_seconds']:.0f} s wall, {r['cells']} cells in the store, "
-              f"speed-up {base / r['wall_seconds']:.2f}x (ideal {k / rows[0]['workers']:.0f}x)", flush=True)
+        print(
+            f"{k} worker(s): {r['wall_seconds']:.0f} s wall, {r['cells']} cells in the store, "
+            f"speed-up {base / r['wall_seconds']:.2f}x (ideal {k / rows[0]['workers']:.0f}x)",
+            flush=True,
+        )
     print(json.dumps({"scale_out": rows}))
 
 

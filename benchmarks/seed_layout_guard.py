@@ -54,19 +54,33 @@ def _train_layout(a: argparse.Namespace, layout: str) -> dict:
 
     data = load_dataset(a.task, file=a.dataset_file, dataset_dir=a.dataset_dir, progress=False)
     spec = data.spec
-    config = TrainConfig(steps=a.steps, eval_every=a.eval_every, eval_episodes=a.eval_episodes,
-                         last_evals=a.last_evals, seed=a.seeds[0])
-    common = dict(env_factory=lambda: make_env(spec.name), learner_config=default_preset(a.base, spec.domain),
-                  episode_returns=data.episode_returns, normalizer=spec.normalized_score, progress=False)
+    config = TrainConfig(
+        steps=a.steps, eval_every=a.eval_every, eval_episodes=a.eval_episodes, last_evals=a.last_evals, seed=a.seeds[0]
+    )
+    common = dict(
+        env_factory=lambda: make_env(spec.name),
+        learner_config=default_preset(a.base, spec.domain),
+        episode_returns=data.episode_returns,
+        normalizer=spec.normalized_score,
+        progress=False,
+    )
     started = time.perf_counter()
     if layout == "single":
-        results = [train_offline(a.base, data.transitions, train_config=config.model_copy(update={"seed": s}),
-                                 **common)[1] for s in a.seeds]
+        results = [
+            train_offline(a.base, data.transitions, train_config=config.model_copy(update={"seed": s}), **common)[1]
+            for s in a.seeds
+        ]
     else:
-        _, results = train_offline_seeds(a.base, data.transitions, a.seeds, train_config=config,
-                                         precision=layout.removeprefix("stacked-"), **common)
-    return {"seconds": time.perf_counter() - started, "rows": len(data.transitions), "task": spec.name,
-            "final": [r.final_score for r in results], "last_mean": [r.last_mean_score for r in results]}
+        _, results = train_offline_seeds(
+            a.base, data.transitions, a.seeds, train_config=config, precision=layout.removeprefix("stacked-"), **common
+        )
+    return {
+        "seconds": time.perf_counter() - started,
+        "rows": len(data.transitions),
+        "task": spec.name,
+        "final": [r.final_score for r in results],
+        "last_mean": [r.last_mean_score for r in results],
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,21 +114,34 @@ def main(argv: list[str] | None = None) -> int:
     first = layouts["single"]
 
     base_final, base_last = first["final"], first["last_mean"]
-    print(f"{a.base} on {first['task']} ({first['rows']} rows), seeds {a.seeds}, {a.steps} steps, "
-          f"{a.threads} thread(s) x {a.jobs} job(s), {detect().summary()}")
-    print(f"{'layout':<14} {'final (per seed)':<44} {'mean ± std':>14} {'last-mean':>14} {'p final':>8} "
-          f"{'p last':>7} {'wall s':>7}")
+    print(
+        f"{a.base} on {first['task']} ({first['rows']} rows), seeds {a.seeds}, {a.steps} steps, "
+        f"{a.threads} thread(s) x {a.jobs} job(s), {detect().summary()}"
+    )
+    print(
+        f"{'layout':<14} {'final (per seed)':<44} {'mean ± std':>14} {'last-mean':>14} {'p final':>8} "
+        f"{'p last':>7} {'wall s':>7}"
+    )
     report = {"task": first["task"], "base": a.base, "seeds": a.seeds, "steps": a.steps, "layouts": {}}
     for name, layout in layouts.items():
         final, last = layout["final"], layout["last_mean"]
         p_final = 1.0 if name == "single" else permutation_p(final, base_final)
         p_last = 1.0 if name == "single" else permutation_p(last, base_last)
-        print(f"{name:<14} {' '.join(f'{x:6.1f}' for x in final):<44} "
-              f"{np.mean(final):6.1f} ± {np.std(final):5.1f} {np.mean(last):6.1f} ± {np.std(last):5.1f} "
-              f"{p_final:8.3f} {p_last:7.3f} {layout['seconds']:7.0f}")
-        report["layouts"][name] = {"final": final, "last_mean": last, "p_final": float(p_final), "p_last": float(p_last),
-                                   "seconds": round(layout["seconds"], 1)}
-    passed = {n: bool(v["p_final"] > 0.05 and v["p_last"] > 0.05) for n, v in report["layouts"].items() if n != "single"}
+        print(
+            f"{name:<14} {' '.join(f'{x:6.1f}' for x in final):<44} "
+            f"{np.mean(final):6.1f} ± {np.std(final):5.1f} {np.mean(last):6.1f} ± {np.std(last):5.1f} "
+            f"{p_final:8.3f} {p_last:7.3f} {layout['seconds']:7.0f}"
+        )
+        report["layouts"][name] = {
+            "final": final,
+            "last_mean": last,
+            "p_final": float(p_final),
+            "p_last": float(p_last),
+            "seconds": round(layout["seconds"], 1),
+        }
+    passed = {
+        n: bool(v["p_final"] > 0.05 and v["p_last"] > 0.05) for n, v in report["layouts"].items() if n != "single"
+    }
     report["guard_passed"] = passed
     print("guard (p > 0.05 on both):", passed)
     print(json.dumps(report))

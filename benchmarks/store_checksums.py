@@ -27,21 +27,45 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = ["--set", "dynamics.epochs=3", "--set", "cvae.max_steps=200", "--set", "train.steps=300",
-        "--set", "train.eval_every=150"]
+TINY = [
+    "--set",
+    "dynamics.epochs=3",
+    "--set",
+    "cvae.max_steps=200",
+    "--set",
+    "train.steps=300",
+    "--set",
+    "train.eval_every=150",
+]
 SINGLE_CELLS = [
     ["--task", "riskworld-random", "--base", "td3_bc", "--method", "cabi", "--seed", "0"],
     ["--task", "riskworld-random", "--base", "iql", "--method", "bomi", "--seed", "0"],
     ["--task", "riskworld-random", "--base", "bcq", "--method", "none", "--seed", "1"],
 ]
-GRID = ["--datasets", "riskworld-random", "--seeds", "2", "3", "--methods", "cabi", "--base", "td3_bc",
-        "--seed-layout", "stacked"]
+GRID = [
+    "--datasets",
+    "riskworld-random",
+    "--seeds",
+    "2",
+    "3",
+    "--methods",
+    "cabi",
+    "--base",
+    "td3_bc",
+    "--seed-layout",
+    "stacked",
+]
 
 
 def _env(home: Path) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "CABI_ROOT")}
-    env.update(HOME=str(home), CABI_DOWNLOAD="0", OMP_NUM_THREADS="1", PREFECT_HOME=str(home / "prefect"),
-               PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    env.update(
+        HOME=str(home),
+        CABI_DOWNLOAD="0",
+        OMP_NUM_THREADS="1",
+        PREFECT_HOME=str(home / "prefect"),
+        PREFECT_SERVER_ANALYTICS_ENABLED="false",
+    )
     return env
 
 
@@ -64,8 +88,12 @@ def committed_groups(root: Path) -> dict[str, dict[str, Any]]:
         if "checksums" not in attrs or "key" not in attrs:
             continue
         rel = str(attrs_file.parent.relative_to(root))
-        found[rel] = {"stage": attrs.get("stage"), "token": attrs.get("token"),
-                      "inputs": dict(attrs.get("inputs") or {}), "checksums": attrs["checksums"]}
+        found[rel] = {
+            "stage": attrs.get("stage"),
+            "token": attrs.get("token"),
+            "inputs": dict(attrs.get("inputs") or {}),
+            "checksums": attrs["checksums"],
+        }
     return _resolve_inputs(found)
 
 
@@ -105,8 +133,9 @@ def compare(a: Path, b: Path) -> int:
         elif x["inputs"] != y["inputs"]:
             problems.append(f"{name}: fed by other groups ({x['inputs']} vs {y['inputs']})")
         elif x["checksums"] != y["checksums"]:
-            names = sorted(k for k in set(x["checksums"]) | set(y["checksums"])
-                           if x["checksums"].get(k) != y["checksums"].get(k))
+            names = sorted(
+                k for k in set(x["checksums"]) | set(y["checksums"]) if x["checksums"].get(k) != y["checksums"].get(k)
+            )
             problems.append(f"{name}: arrays differ: {', '.join(names)}")
     for line in problems:
         print(line)

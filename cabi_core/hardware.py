@@ -42,8 +42,10 @@ class Hardware:
 
     def summary(self) -> str:
         units = "AMX-BF16" if self.amx_bf16 else "AVX512-BF16" if self.avx512_bf16 else "no bf16 units"
-        return (f"{self.cpu}, {self.cores} cores, torch threads {self.torch_threads}, {units}, "
-                f"torch CPU capability {self.torch_capability}")
+        return (
+            f"{self.cpu}, {self.cores} cores, torch threads {self.torch_threads}, {units}, "
+            f"torch CPU capability {self.torch_capability}"
+        )
 
     def to_dict(self) -> dict:
         return {**asdict(self), "bf16": self.bf16}
@@ -89,8 +91,9 @@ def choose_precision(setting: PrecisionSetting, *, guard_passed: bool, hardware:
         return "fp32"
     if setting == "bf16":
         if not hw.bf16:
-            raise ValueError(f"precision bf16 was asked for, but this CPU has no bf16 units ({hw.summary()}); "
-                             "use fp32 or auto")
+            raise ValueError(
+                f"precision bf16 was asked for, but this CPU has no bf16 units ({hw.summary()}); use fp32 or auto"
+            )
         return "bf16"
     if setting == "auto":
         return "bf16" if hw.bf16 and guard_passed else "fp32"

@@ -87,9 +87,7 @@ class ImaginationConfig(BaseModel):
 
     @property
     def directions(self) -> tuple[str, ...]:
-        return {"forward": ("forward",), "reverse": ("backward",)}.get(
-            self.method, ("forward", "backward")
-        )
+        return {"forward": ("forward",), "reverse": ("backward",)}.get(self.method, ("forward", "backward"))
 
     @property
     def model_directions(self) -> tuple[str, ...]:
@@ -241,9 +239,7 @@ def double_check_deviation(
     return ((anchor - reconstructed) ** 2).mean(-1)
 
 
-def _spread(
-    model: DynamicsModel, anchor: torch.Tensor, actions: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def _spread(model: DynamicsModel, anchor: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(variance across elites of the mean state, max distance of an elite mean from the average)."""
     states = model.elite_means(anchor, actions)[..., :-1]
     average = states.mean(0, keepdim=True)
@@ -265,7 +261,11 @@ def keep_smallest(score: torch.Tensor | None, keep: int, n: int) -> torch.Tensor
 def _empty(data: Transitions) -> Transitions:
     z = lambda *shape: np.zeros(shape, np.float32)  # noqa: E731
     return Transitions(
-        z(0, data.obs_dim), z(0, data.act_dim), z(0), z(0, data.obs_dim), z(0),
+        z(0, data.obs_dim),
+        z(0, data.act_dim),
+        z(0),
+        z(0, data.obs_dim),
+        z(0),
         extras={
             "direction": np.zeros(0, np.int8),
             "step": np.zeros(0, np.int16),

@@ -20,8 +20,16 @@ from typing import Any
 
 from flows.grid.catalog import GRID_DEPLOYMENTS
 
-__all__ = ["POOL", "REPO", "ZOMBIE_AUTOMATION", "deployment_specs", "ensure_pool",
-           "ensure_zombie_automation", "register", "setup"]
+__all__ = [
+    "POOL",
+    "REPO",
+    "ZOMBIE_AUTOMATION",
+    "deployment_specs",
+    "ensure_pool",
+    "ensure_zombie_automation",
+    "register",
+    "setup",
+]
 
 REPO = Path(__file__).resolve().parent.parent
 POOL = "cabi"
@@ -36,14 +44,33 @@ def deployment_specs() -> list[dict[str, Any]]:
     specs = []
     for name, (description, params) in GRID_DEPLOYMENTS.items():
         GridParams.model_validate(params)
-        specs.append({"entrypoint": "flows/grid/flow.py:grid_flow", "name": name, "description": description,
-                      "parameters": params, "tags": ["cabi", "grid"]})
-    specs.append({"entrypoint": "flows/single.py:cell_flow", "name": "cell", "parameters": {},
-                  "description": "One cell; the unit that dispatch mode runs on any worker.",
-                  "tags": ["cabi", "cell"]})
-    specs.append({"entrypoint": "flows/single.py:seeds_flow", "name": "seeds", "parameters": {},
-                  "description": "Cells that differ only in their seed, agents trained together (seed_layout=stacked).",
-                  "tags": ["cabi", "cell"]})
+        specs.append(
+            {
+                "entrypoint": "flows/grid/flow.py:grid_flow",
+                "name": name,
+                "description": description,
+                "parameters": params,
+                "tags": ["cabi", "grid"],
+            }
+        )
+    specs.append(
+        {
+            "entrypoint": "flows/single.py:cell_flow",
+            "name": "cell",
+            "parameters": {},
+            "description": "One cell; the unit that dispatch mode runs on any worker.",
+            "tags": ["cabi", "cell"],
+        }
+    )
+    specs.append(
+        {
+            "entrypoint": "flows/single.py:seeds_flow",
+            "name": "seeds",
+            "parameters": {},
+            "description": "Cells that differ only in their seed, agents trained together (seed_layout=stacked).",
+            "tags": ["cabi", "cell"],
+        }
+    )
     return specs
 
 
@@ -69,9 +96,16 @@ def register(pool: str = POOL, source: Path = REPO) -> list[str]:
     names = []
     for spec in deployment_specs():
         loaded = prefect_flow.from_source(source=str(source), entrypoint=spec["entrypoint"])
-        loaded.deploy(name=spec["name"], work_pool_name=pool, parameters=spec["parameters"],
-                      description=spec["description"], tags=spec["tags"], build=False, push=False,
-                      print_next_steps=False)
+        loaded.deploy(
+            name=spec["name"],
+            work_pool_name=pool,
+            parameters=spec["parameters"],
+            description=spec["description"],
+            tags=spec["tags"],
+            build=False,
+            push=False,
+            print_next_steps=False,
+        )
         names.append(f"{loaded.name}/{spec['name']}")
     return names
 
@@ -96,15 +130,23 @@ def ensure_zombie_automation(after_seconds: int = 120) -> None:
         trigger=EventTrigger(
             match={"prefect.resource.id": "prefect.flow-run.*"},
             after={"prefect.flow-run.heartbeat"},
-            expect={"prefect.flow-run.heartbeat", "prefect.flow-run.Completed", "prefect.flow-run.Failed",
-                    "prefect.flow-run.Cancelled", "prefect.flow-run.Crashed"},
+            expect={
+                "prefect.flow-run.heartbeat",
+                "prefect.flow-run.Completed",
+                "prefect.flow-run.Failed",
+                "prefect.flow-run.Cancelled",
+                "prefect.flow-run.Crashed",
+            },
             for_each={"prefect.resource.id"},
             posture=Posture.Proactive,
             threshold=1,
             within=timedelta(seconds=after_seconds),
         ),
-        actions=[ChangeFlowRunState(state=StateType.CRASHED,
-                                    message=f"no heartbeat for {after_seconds} s: the run's process is gone")],
+        actions=[
+            ChangeFlowRunState(
+                state=StateType.CRASHED, message=f"no heartbeat for {after_seconds} s: the run's process is gone"
+            )
+        ],
     ).create()
 
 

@@ -37,8 +37,14 @@ TERMINAL = {"Completed", "Failed", "Crashed", "Cancelled"}
 
 
 def _prefect(state: Path, api_url: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "prefect", *args], env=stack.prefect_env(state, api_url),
-                          cwd=stack.REPO, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "prefect", *args],
+        env=stack.prefect_env(state, api_url),
+        cwd=stack.REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def _flow_run_id(stdout: str) -> str:
@@ -50,16 +56,23 @@ def _flow_run_id(stdout: str) -> str:
 
 def _client_states(api_url: str) -> dict[str, Any]:
     out = subprocess.run(
-        [sys.executable, "-c",
-         "import json; from prefect.client.orchestration import get_client\n"
-         "runs, offset = [], 0\n"
-         "with get_client(sync_client=True) as c:\n"
-         "    while True:\n"
-         "        page = c.read_flow_runs(limit=200, offset=offset)\n"
-         "        runs += page; offset += len(page)\n"
-         "        if len(page) < 200: break\n"
-         "print(json.dumps({str(r.id): [r.name, r.state.name if r.state else None] for r in runs}))"],
-        env={**os.environ, "PREFECT_API_URL": api_url}, capture_output=True, text=True, timeout=120)
+        [
+            sys.executable,
+            "-c",
+            "import json; from prefect.client.orchestration import get_client\n"
+            "runs, offset = [], 0\n"
+            "with get_client(sync_client=True) as c:\n"
+            "    while True:\n"
+            "        page = c.read_flow_runs(limit=200, offset=offset)\n"
+            "        runs += page; offset += len(page)\n"
+            "        if len(page) < 200: break\n"
+            "print(json.dumps({str(r.id): [r.name, r.state.name if r.state else None] for r in runs}))",
+        ],
+        env={**os.environ, "PREFECT_API_URL": api_url},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if out.returncode != 0:
         raise RuntimeError(f"reading flow runs failed:\n{out.stderr[-2000:]}")
     return json.loads(out.stdout)
@@ -77,8 +90,18 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
     started = time.monotonic()
     kills = attempts = 0
     final = None
-    params = ["--param", f"datasets={json.dumps(args.datasets)}", "--param", f"seeds={json.dumps(args.seeds)}",
-              "--param", f"preset={args.preset}", "--param", f"root={root}", "--param", "mode=dispatch"]
+    params = [
+        "--param",
+        f"datasets={json.dumps(args.datasets)}",
+        "--param",
+        f"seeds={json.dumps(args.seeds)}",
+        "--param",
+        f"preset={args.preset}",
+        "--param",
+        f"root={root}",
+        "--param",
+        "mode=dispatch",
+    ]
     if args.dataset_dir:
         params += ["--param", f"dataset_dir={args.dataset_dir}"]
     interrupted = False
@@ -95,8 +118,12 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
                 time.sleep(5)
                 if time.monotonic() - last_report > 60:  # a soak stopped early still leaves its figures
                     last_report = time.monotonic()
-                    print(f"soak: {last_report - started:.0f} s, grid attempt {attempts}, {kills} kills, "
-                          f"{_cells_in_store(root)} cells in the store", file=sys.stderr, flush=True)
+                    print(
+                        f"soak: {last_report - started:.0f} s, grid attempt {attempts}, {kills} kills, "
+                        f"{_cells_in_store(root)} cells in the store",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                 try:
                     final = _client_states(api_url).get(grid_id, [None, None])[1]
                 except RuntimeError:  # the server busy for a moment: ask again at the next poll
@@ -122,12 +149,21 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
     expected = len(args.datasets_expanded) * len(args.seeds)
     done = _cells_in_store(root)
     cell_runs = Counter(n for n, _ in states.values() if n and not n.startswith("grid-"))
-    return {"cells_expected": expected, "cells_completed": done, "cells_not_completed": expected - done,
-            "grid_attempts": attempts, "grid_final_state": final, "worker_kills_survived": kills,
-            "flow_runs_crashed": sum(1 for _, s in states.values() if s == "Crashed"),
-            "flow_runs_total": len(states), "flow_runs_failed": sum(1 for _, s in states.values() if s == "Failed"),
-            "cell_runs_beyond_the_first": sum(n - 1 for n in cell_runs.values()), "wall_seconds": round(time.monotonic() - started, 1),
-            "interrupted": interrupted, "root": str(root)}
+    return {
+        "cells_expected": expected,
+        "cells_completed": done,
+        "cells_not_completed": expected - done,
+        "grid_attempts": attempts,
+        "grid_final_state": final,
+        "worker_kills_survived": kills,
+        "flow_runs_crashed": sum(1 for _, s in states.values() if s == "Crashed"),
+        "flow_runs_total": len(states),
+        "flow_runs_failed": sum(1 for _, s in states.values() if s == "Failed"),
+        "cell_runs_beyond_the_first": sum(n - 1 for n in cell_runs.values()),
+        "wall_seconds": round(time.monotonic() - started, 1),
+        "interrupted": interrupted,
+        "root": str(root),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -48,8 +48,12 @@ def free_port() -> int:
 def prefect_env(state: Path, api_url: str | None = None, **extra: str) -> dict[str, str]:
     """The environment of every process of the stack: its own PREFECT_HOME, no analytics."""
     env = dict(os.environ)
-    env.update(PREFECT_HOME=str(state / "prefect-home"), PREFECT_SERVER_ANALYTICS_ENABLED="false",
-               PREFECT_CLI_PROMPT="false", PYTHONUNBUFFERED="1")
+    env.update(
+        PREFECT_HOME=str(state / "prefect-home"),
+        PREFECT_SERVER_ANALYTICS_ENABLED="false",
+        PREFECT_CLI_PROMPT="false",
+        PYTHONUNBUFFERED="1",
+    )
     if api_url:
         env["PREFECT_API_URL"] = api_url
     env.update(extra)
@@ -60,8 +64,15 @@ def _spawn(args: list[str], env: dict[str, str], log: Path) -> int:
     """A detached child (own session, so ``down`` can stop its whole process group)."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "ab") as out:
-        proc = subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True, cwd=REPO)
+        proc = subprocess.Popen(
+            args,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            cwd=REPO,
+        )
     return proc.pid
 
 
@@ -86,35 +97,71 @@ def worker_limit() -> int:
     return (os.cpu_count() or 1) + 1
 
 
-def start_worker(state: Path, api_url: str, pool: str, index: int, extra_env: dict[str, str] | None = None,
-                 limit: int | None = None) -> int:
-    env = prefect_env(state, api_url, PREFECT_FLOWS_HEARTBEAT_FREQUENCY=str(HEARTBEAT_SECONDS),
-                      OMP_NUM_THREADS="1", **(extra_env or {}))
-    return _spawn([sys.executable, "-m", "prefect", "worker", "start", "--pool", pool, "--type", "process",
-                   "--name", f"cabi-worker-{index}",
-                   "--limit", str(limit or worker_limit())], env, state / "logs" / f"worker-{index}.log")
+def start_worker(
+    state: Path, api_url: str, pool: str, index: int, extra_env: dict[str, str] | None = None, limit: int | None = None
+) -> int:
+    env = prefect_env(
+        state,
+        api_url,
+        PREFECT_FLOWS_HEARTBEAT_FREQUENCY=str(HEARTBEAT_SECONDS),
+        OMP_NUM_THREADS="1",
+        **(extra_env or {}),
+    )
+    return _spawn(
+        [
+            sys.executable,
+            "-m",
+            "prefect",
+            "worker",
+            "start",
+            "--pool",
+            pool,
+            "--type",
+            "process",
+            "--name",
+            f"cabi-worker-{index}",
+            "--limit",
+            str(limit or worker_limit()),
+        ],
+        env,
+        state / "logs" / f"worker-{index}.log",
+    )
 
 
 class StackError(RuntimeError):
     """A stack that cannot start as asked (port taken, already running): one line for the user."""
 
 
-def up(state: Path = DEFAULT_STATE, port: int | None = 4200, workers: int = 1, pool: str = POOL,
-       worker_env: dict[str, str] | None = None) -> dict[str, Any]:
+def up(
+    state: Path = DEFAULT_STATE,
+    port: int | None = 4200,
+    workers: int = 1,
+    pool: str = POOL,
+    worker_env: dict[str, str] | None = None,
+) -> dict[str, Any]:
     """Start server, pool, deployments, automation and workers; returns the recorded stack."""
     state = state.resolve()
     previous = read_stack(state)
     running = [name for name in previous.get("pids", {}) if owned(state, previous, name)]
     if running:
-        raise StackError(f"a stack is already running from {state} ({', '.join(running)}; "
-                         "stop it with: python -m deployments.stack down)")
+        raise StackError(
+            f"a stack is already running from {state} ({', '.join(running)}; "
+            "stop it with: python -m deployments.stack down)"
+        )
     port = port or free_port()
     holder = port_holder(port)
     if holder is not None:
         raise StackError(f"port {port} is already in use by {holder}: stop it, or pick another port with --port")
     api_url = f"http://127.0.0.1:{port}/api"
-    record: dict[str, Any] = {"api_url": api_url, "ui_url": f"http://127.0.0.1:{port}", "pool": pool,
-                              "port": port, "pids": {}, "processes": {}, "started_at": time.time()}
+    record: dict[str, Any] = {
+        "api_url": api_url,
+        "ui_url": f"http://127.0.0.1:{port}",
+        "pool": pool,
+        "port": port,
+        "pids": {},
+        "processes": {},
+        "started_at": time.time(),
+    }
     record_process(record, "server", start_server(state, port))
     _write_stack(state, record)
     try:
@@ -152,8 +199,11 @@ def start_server(state: Path, port: int) -> int:
     restarted server has the same history."""
     api_url = f"http://127.0.0.1:{port}/api"
     env = prefect_env(state, None, PREFECT_UI_API_URL=api_url)
-    return _spawn([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port)],
-                  env, state / "logs" / "server.log")
+    return _spawn(
+        [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port)],
+        env,
+        state / "logs" / "server.log",
+    )
 
 
 def restart(state: Path, name: str, worker_env: dict[str, str] | None = None) -> int:
@@ -178,8 +228,14 @@ def restart(state: Path, name: str, worker_env: dict[str, str] | None = None) ->
 
 def _setup_in_subprocess(state: Path, api_url: str, pool: str) -> None:
     """Register in a child process so this process's Prefect settings stay untouched."""
-    out = subprocess.run([sys.executable, "-m", "deployments.register", "--pool", pool],
-                         env=prefect_env(state, api_url), cwd=REPO, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-m", "deployments.register", "--pool", pool],
+        env=prefect_env(state, api_url),
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     if out.returncode != 0:
         raise RuntimeError(f"registering the deployments failed:\n{out.stdout}\n{out.stderr}")
 
@@ -301,8 +357,12 @@ def process_identity(pid: int) -> dict[str, Any] | None:
         return None
     if fields[0] == "Z":
         return None
-    return {"pid": pid, "cmdline": [part.decode(errors="replace") for part in cmdline.split(b"\0") if part],
-            "start_ticks": int(fields[19]), "boot_id": _boot_id()}  # stat field 22 is starttime
+    return {
+        "pid": pid,
+        "cmdline": [part.decode(errors="replace") for part in cmdline.split(b"\0") if part],
+        "start_ticks": int(fields[19]),
+        "boot_id": _boot_id(),
+    }  # stat field 22 is starttime
 
 
 def owned(state: Path, record: dict[str, Any], name: str) -> bool:
@@ -404,8 +464,10 @@ def dataset_dir_note() -> str:
     where = os.environ.get("CABI_DATASET_DIR")
     if where:
         return f"datasets: CABI_DATASET_DIR={where} (the workers inherit it)"
-    return ("note: CABI_DATASET_DIR is not set, so the workers find D4RL files only through $D4RL_DATASET_DIR, "
-            "~/.d4rl/datasets, Minari or a download (cabi/smoke's door-human needs it); set it before `up`")
+    return (
+        "note: CABI_DATASET_DIR is not set, so the workers find D4RL files only through $D4RL_DATASET_DIR, "
+        "~/.d4rl/datasets, Minari or a download (cabi/smoke's door-human needs it); set it before `up`"
+    )
 
 
 def _command(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:

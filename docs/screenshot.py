@@ -22,17 +22,21 @@ from pathlib import Path
 from typing import Any
 
 #: artifact key prefix (the grid adds its own name after it) → screenshot file
-ARTIFACT_SHOTS = {"grid-progress": "dashboard-progress.png", "grid-scores": "dashboard-scores.png",
-                  "grid-figures": "dashboard-figures.png", "riskworld-study": "dashboard-riskworld.png"}
+ARTIFACT_SHOTS = {
+    "grid-progress": "dashboard-progress.png",
+    "grid-scores": "dashboard-scores.png",
+    "grid-figures": "dashboard-figures.png",
+    "riskworld-study": "dashboard-riskworld.png",
+}
 FIRST_VISIT_BUTTONS = ("Skip", "Not now", "Close", "Dismiss", "No thanks")
 
 
 def run_artifacts(ui: str, run_id: str) -> list[dict[str, Any]]:
     """The run's artifacts (newest first) from the REST API the dashboard itself reads."""
-    body = json.dumps({"artifacts": {"flow_run_id": {"any_": [run_id]}}, "sort": "CREATED_DESC",
-                       "limit": 200}).encode()
-    request = urllib.request.Request(f"{ui}/api/artifacts/filter", data=body,
-                                     headers={"Content-Type": "application/json"})
+    body = json.dumps({"artifacts": {"flow_run_id": {"any_": [run_id]}}, "sort": "CREATED_DESC", "limit": 200}).encode()
+    request = urllib.request.Request(
+        f"{ui}/api/artifacts/filter", data=body, headers={"Content-Type": "application/json"}
+    )
     with urllib.request.urlopen(request, timeout=30) as response:
         return json.load(response)
 
@@ -41,8 +45,13 @@ def _driver(width: int, height: int) -> Any:
     from selenium import webdriver
 
     options = webdriver.ChromeOptions()
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-                f"--window-size={width},{height}"):
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+        f"--window-size={width},{height}",
+    ):
         options.add_argument(arg)
     options.binary_location = "/usr/bin/chromium"
     # the Debian driver: without it Selenium Manager would try to download one

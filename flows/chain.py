@@ -52,32 +52,57 @@ def run_committed(stage_task: Callable[..., Any], ref: StageRef, *args: Any) -> 
     return Committed(ref, token)
 
 
-def fit_models(data: Committed, store_path: str, directions: Iterable[str], dynamics: BaseModel,
-               cvae: BaseModel, max_action: list[float], seed: int) -> dict[str, Committed]:
+def fit_models(
+    data: Committed,
+    store_path: str,
+    directions: Iterable[str],
+    dynamics: BaseModel,
+    cvae: BaseModel,
+    max_action: list[float],
+    seed: int,
+) -> dict[str, Committed]:
     """Per direction: the dynamics ensemble, its elites and the rollout CVAE, committed in
     ``store_path``; returns them by stage name (``dynamics-forward``, ``elites-forward``, …)."""
     models: dict[str, Committed] = {}
     for i, d in enumerate(directions):
         dyn_seed, cvae_seed = model_seeds(seed, i)
-        dyn = run_committed(fit_dynamics_task,
-                            stage_ref(f"dynamics-{d}", store_path, {"config": dynamics, "seed": dyn_seed},
-                                      {"data": data}),
-                            data.ref, d, dynamics.model_dump(), dyn_seed)
-        elites = run_committed(select_elites_task,
-                               stage_ref(f"elites-{d}", store_path, {"seed": dyn_seed},
-                                         {"data": data, "dynamics": dyn}),
-                               data.ref, dyn.ref, dyn_seed)
-        model = run_committed(fit_cvae_task,
-                              stage_ref(f"cvae-{d}", store_path, {"config": cvae, "seed": cvae_seed},
-                                        {"data": data}),
-                              data.ref, d, max_action, cvae.model_dump(), cvae_seed)
+        dyn = run_committed(
+            fit_dynamics_task,
+            stage_ref(f"dynamics-{d}", store_path, {"config": dynamics, "seed": dyn_seed}, {"data": data}),
+            data.ref,
+            d,
+            dynamics.model_dump(),
+            dyn_seed,
+        )
+        elites = run_committed(
+            select_elites_task,
+            stage_ref(f"elites-{d}", store_path, {"seed": dyn_seed}, {"data": data, "dynamics": dyn}),
+            data.ref,
+            dyn.ref,
+            dyn_seed,
+        )
+        model = run_committed(
+            fit_cvae_task,
+            stage_ref(f"cvae-{d}", store_path, {"config": cvae, "seed": cvae_seed}, {"data": data}),
+            data.ref,
+            d,
+            max_action,
+            cvae.model_dump(),
+            cvae_seed,
+        )
         models.update({f"dynamics-{d}": dyn, f"elites-{d}": elites, f"cvae-{d}": model})
     return models
 
 
-def imagine(data: Committed, models: dict[str, Committed], store_path: str, config: ImaginationConfig,
-            seed: int) -> Committed:
+def imagine(
+    data: Committed, models: dict[str, Committed], store_path: str, config: ImaginationConfig, seed: int
+) -> Committed:
     """The imagined buffer of ``config`` from the fitted ``models``, committed in ``store_path``."""
-    return run_committed(imagine_task,
-                         stage_ref("imagine", store_path, {"config": config, "seed": seed}, {"data": data, **models}),
-                         data.ref, {k: v.ref for k, v in models.items()}, config.model_dump(mode="json"), seed)
+    return run_committed(
+        imagine_task,
+        stage_ref("imagine", store_path, {"config": config, "seed": seed}, {"data": data, **models}),
+        data.ref,
+        {k: v.ref for k, v in models.items()},
+        config.model_dump(mode="json"),
+        seed,
+    )

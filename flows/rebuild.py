@@ -48,10 +48,22 @@ def rebuild_flow(
     elif recipe == "medium-expert":
         if not policy or not expert_policy:
             raise recipes.RebuildError(f"{spec.name} needs --policy MEDIUM.npz and --expert-policy EXPERT.npz")
-        med = collect_stage(f"{spec.task}-medium", str(stages / f"{spec.task}-medium.hdf5"),
-                            policy=policy, steps=steps, seed=seed, progress=progress)
-        exp = collect_stage(f"{spec.task}-expert", str(stages / f"{spec.task}-expert.hdf5"),
-                            policy=expert_policy, steps=steps, seed=seed + 1000, progress=progress)
+        med = collect_stage(
+            f"{spec.task}-medium",
+            str(stages / f"{spec.task}-medium.hdf5"),
+            policy=policy,
+            steps=steps,
+            seed=seed,
+            progress=progress,
+        )
+        exp = collect_stage(
+            f"{spec.task}-expert",
+            str(stages / f"{spec.task}-expert.hdf5"),
+            policy=expert_policy,
+            steps=steps,
+            seed=seed + 1000,
+            progress=progress,
+        )
         ref = medium_expert_stage(spec.name, med, exp, str(out_path), seed=seed)
     elif recipe == "cloned":
         if not human_file:
@@ -74,11 +86,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="output directory")
     p.add_argument("--sac-steps", type=int, help="medium-replay: SAC environment steps (default: D4RL's size)")
-    p.add_argument("--sac-target-score", type=float,
-                   help="medium-replay: stop at the first evaluation with this normalised score")
-    p.add_argument("--sac-eval-every", type=int,
-                   help="medium-replay: environment steps between evaluations (default 10000); a finer grid "
-                        "stops closer to --sac-target-score")
+    p.add_argument(
+        "--sac-target-score", type=float, help="medium-replay: stop at the first evaluation with this normalised score"
+    )
+    p.add_argument(
+        "--sac-eval-every",
+        type=int,
+        help="medium-replay: environment steps between evaluations (default 10000); a finer grid "
+        "stops closer to --sac-target-score",
+    )
     p.add_argument("--progress", action="store_true")
     a = p.parse_args(argv)
     try:
@@ -90,11 +106,27 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    sac = {k: v for k, v in (("total_steps", a.sac_steps), ("target_score", a.sac_target_score),
-                             ("eval_every", a.sac_eval_every)) if v is not None}
+    sac = {
+        k: v
+        for k, v in (
+            ("total_steps", a.sac_steps),
+            ("target_score", a.sac_target_score),
+            ("eval_every", a.sac_eval_every),
+        )
+        if v is not None
+    }
     try:
-        ref = rebuild_flow(task=a.task, policy=a.policy, expert_policy=a.expert_policy, human_file=a.human_file,
-                           steps=a.steps, seed=a.seed, out=a.out, progress=a.progress, sac_kwargs=sac)
+        ref = rebuild_flow(
+            task=a.task,
+            policy=a.policy,
+            expert_policy=a.expert_policy,
+            human_file=a.human_file,
+            steps=a.steps,
+            seed=a.seed,
+            out=a.out,
+            progress=a.progress,
+            sac_kwargs=sac,
+        )
     except recipes.RebuildError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -43,14 +43,15 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
     written["cells"] = str(out / "cells.csv")
     sources = tables.data_sources(root)
     sources.to_csv(out / "data_sources.csv")
-    named = {"scores": tables.score_table(results),
-              "comparison": beside_paper.method_comparison(results, sources),
-              "k_sweep": beside_paper.k_sweep_beside_paper(tables.k_sweep_table(results), sources),
-              "eta_grid": tables.eta_table(results),
-              "disagreement": beside_paper.disagreement_beside_paper(tables.disagreement_table(root), sources),
-              "prediction_error": beside_paper.prediction_error_beside_paper(tables.prediction_error_table(root),
-                                                                             sources),
-              "model_error": tables.model_error_table(root)}
+    named = {
+        "scores": tables.score_table(results),
+        "comparison": beside_paper.method_comparison(results, sources),
+        "k_sweep": beside_paper.k_sweep_beside_paper(tables.k_sweep_table(results), sources),
+        "eta_grid": tables.eta_table(results),
+        "disagreement": beside_paper.disagreement_beside_paper(tables.disagreement_table(root), sources),
+        "prediction_error": beside_paper.prediction_error_beside_paper(tables.prediction_error_table(root), sources),
+        "model_error": tables.model_error_table(root),
+    }
     for name, table in named.items():
         _write(table, out, name)
         written[name] = str(out / f"{name}.md")

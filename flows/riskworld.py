@@ -68,8 +68,14 @@ class RiskWorldStudy(BaseModel):
         spec = parse_method(label)
         if spec["method"] == "cabi":
             spec["keep_percent"] = self.keep_percent
-        base = ImaginationConfig(**spec, forward_horizon=self.horizon, backward_horizon=self.horizon,
-                                 rollout_batch=self.rollout_batch, capacity=self.samples, rounds=1)
+        base = ImaginationConfig(
+            **spec,
+            forward_horizon=self.horizon,
+            backward_horizon=self.horizon,
+            rollout_batch=self.rollout_batch,
+            capacity=self.samples,
+            rounds=1,
+        )
         rounds = math.ceil(self.samples / max(base.yield_per_round(), 1))
         return base.model_copy(update={"rounds": rounds})
 
@@ -77,7 +83,9 @@ class RiskWorldStudy(BaseModel):
 def quick_preset(**overrides) -> RiskWorldStudy:
     """Small networks and budgets: the whole study in well under a minute (tests, demos)."""
     values = dict(
-        dataset_steps=2000, samples=2000, rollout_batch=500,
+        dataset_steps=2000,
+        samples=2000,
+        rollout_batch=500,
         dynamics=DynamicsConfig(ensemble_size=4, num_elites=3, hidden_layers=2, hidden_units=64, epochs=8),
         cvae=CVAEConfig(hidden_units=64, max_steps=400, eval_every=100),
     )
@@ -92,9 +100,13 @@ def riskworld_flow(study: RiskWorldStudy) -> dict:
     study.out.mkdir(parents=True, exist_ok=True)
     store_path = str(study.out / "artefacts.zarr")
     seed = study.seed
-    data = run_committed(collect_dataset_task,
-                         stage_ref("dataset", store_path, {"steps": study.dataset_steps, "seed": seed, "env": study.env}),
-                         study.dataset_steps, seed, study.env)
+    data = run_committed(
+        collect_dataset_task,
+        stage_ref("dataset", store_path, {"steps": study.dataset_steps, "seed": seed, "env": study.env}),
+        study.dataset_steps,
+        seed,
+        study.env,
+    )
     models = fit_models(data, store_path, DIRECTIONS, study.dynamics, study.cvae, [MAX_ACTION, MAX_ACTION], seed)
     groups = {"dataset": data.ref}
     for label in study.methods:
@@ -115,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reward-on", choices=["next", "current"], help="RiskWorld reward rule")
     args = parser.parse_args(argv)
     try:
-        env = RiskWorldConfig(**{k: v for k, v in {"boundary": args.boundary, "reward_on": args.reward_on}.items() if v})
+        env = RiskWorldConfig(
+            **{k: v for k, v in {"boundary": args.boundary, "reward_on": args.reward_on}.items() if v}
+        )
         extra = {"threads": args.threads} if args.threads else {}
         study = (quick_preset if args.preset == "quick" else RiskWorldStudy)(
             out=args.out, seed=args.seed, env=env, **extra

@@ -48,8 +48,10 @@ def which_server() -> str:
     url = configured_api_url()
     if url:
         if not answers(url):
-            raise ServerUnreachable(f"PREFECT_API_URL={url} does not answer; start the stack "
-                                    "(python -m deployments.stack up) or unset PREFECT_API_URL")
+            raise ServerUnreachable(
+                f"PREFECT_API_URL={url} does not answer; start the stack "
+                "(python -m deployments.stack up) or unset PREFECT_API_URL"
+            )
         return f"Prefect server: {url} (PREFECT_API_URL)"
     line = "PREFECT_API_URL is not set: starting a temporary Prefect server for this command (10-80 s)"
     stack_url = _local_stack_url()

@@ -99,8 +99,9 @@ def _max_action(task: str) -> list[float]:
 
 
 @flow(name="cabi-cell", flow_run_name=_cell_run_name, log_prints=True)
-def cell_flow(cell: CellConfig, root: str, dataset_dir: str | None = None,
-              dataset_file: str | None = None) -> dict[str, Any]:
+def cell_flow(
+    cell: CellConfig, root: str, dataset_dir: str | None = None, dataset_file: str | None = None
+) -> dict[str, Any]:
     """Every stage of one cell; returns the evaluate stage's summary plus the store location."""
     cfg = CellConfig.model_validate(cell)
     return finish_cell(cfg, prepare_cell(cfg, root, dataset_dir, dataset_file))
@@ -114,32 +115,48 @@ class Prepared(NamedTuple):
     train: StageRef
 
 
-def prepare_cell(cfg: CellConfig, root: str, dataset_dir: str | None = None,
-                 dataset_file: str | None = None) -> Prepared:
+def prepare_cell(
+    cfg: CellConfig, root: str, dataset_dir: str | None = None, dataset_file: str | None = None
+) -> Prepared:
     """The stages before the agent: dataset, models and imagination (none for a plain learner)."""
     seed, cell_path = cfg.seed, cell_store(root, cfg.task, cfg.seed)
     fingerprint = dataset_fingerprint(cfg.task, seed, dataset_dir, dataset_file)
-    data = run_committed(import_dataset_task, stage_ref("dataset", data_store(root, cfg.task), fingerprint),
-                         cfg.task, seed, dataset_dir, dataset_file)
+    data = run_committed(
+        import_dataset_task,
+        stage_ref("dataset", data_store(root, cfg.task), fingerprint),
+        cfg.task,
+        seed,
+        dataset_dir,
+        dataset_file,
+    )
     imagined = None
     if cfg.imagination is not None:
         models = fit_models(data, cell_path, _directions(cfg), cfg.dynamics, cfg.cvae, _max_action(cfg.task), seed)
         imagined = imagine(data, models, cell_path, cfg.imagination, seed)
     train_inputs = {"data": data, **({"imagined": imagined} if imagined else {})}
-    train = stage_ref("train", cell_path, {"base": cfg.base, "train": cfg.train, "seed": seed, "task": cfg.task},
-                      train_inputs)
+    train = stage_ref(
+        "train", cell_path, {"base": cfg.base, "train": cfg.train, "seed": seed, "task": cfg.task}, train_inputs
+    )
     return Prepared(data, imagined, train)
 
 
 def finish_cell(cfg: CellConfig, prepared: Prepared) -> dict[str, Any]:
     """The agent (reused when a stacked-seed stage has trained it), the evaluation and the record."""
     data, imagined = prepared.data, prepared.imagined
-    trained = run_committed(train_agent_task, prepared.train, data.ref, imagined.ref if imagined else None,
-                            cfg.model_dump(mode="json"))
-    scored = run_committed(evaluate_task,
-                  stage_ref("evaluate", prepared.train.store,
-                            {"episodes": cfg.train.final_eval_episodes, "seed": cfg.seed}, {"train": trained}),
-                  trained.ref, cfg.model_dump(mode="json"))
+    trained = run_committed(
+        train_agent_task, prepared.train, data.ref, imagined.ref if imagined else None, cfg.model_dump(mode="json")
+    )
+    scored = run_committed(
+        evaluate_task,
+        stage_ref(
+            "evaluate",
+            prepared.train.store,
+            {"episodes": cfg.train.final_eval_episodes, "seed": cfg.seed},
+            {"train": trained},
+        ),
+        trained.ref,
+        cfg.model_dump(mode="json"),
+    )
     summary = _record_cell(cfg, scored.ref, imagined.ref.group if imagined else None)
     _score_artifact(cfg, summary)
     return summary
@@ -150,8 +167,9 @@ def _seeds_run_name() -> str:
 
 
 @flow(name="cabi-seeds", flow_run_name=_seeds_run_name, log_prints=True)
-def seeds_flow(cells: list[CellConfig], root: str, dataset_dir: str | None = None,
-               precision: str = "fp32") -> list[dict[str, Any]]:
+def seeds_flow(
+    cells: list[CellConfig], root: str, dataset_dir: str | None = None, precision: str = "fp32"
+) -> list[dict[str, Any]]:
     """Cells that differ only in their seed, their agents trained together (one stacked
     computation, ``cabi_core.agents.stacked``). Each cell keeps its own stages and groups, so the
     unit of caching is still the cell: a cell run alone afterwards finds everything Cached, and a
@@ -160,20 +178,33 @@ def seeds_flow(cells: list[CellConfig], root: str, dataset_dir: str | None = Non
     if len({c.model_copy(update={"seed": 0}).model_dump_json() for c in cfgs}) != 1:
         raise ValueError("seeds_flow takes cells that differ only in their seed")
     prepared = [prepare_cell(c, root, dataset_dir) for c in cfgs]
-    with_retries(lambda: train_agents_task(
-        [p.train for p in prepared], [p.data.ref for p in prepared],
-        [p.imagined.ref if p.imagined else None for p in prepared],
-        [c.model_dump(mode="json") for c in cfgs], precision), what="stage train-agents-stacked",
-        log=run_logger())
+    with_retries(
+        lambda: train_agents_task(
+            [p.train for p in prepared],
+            [p.data.ref for p in prepared],
+            [p.imagined.ref if p.imagined else None for p in prepared],
+            [c.model_dump(mode="json") for c in cfgs],
+            precision,
+        ),
+        what="stage train-agents-stacked",
+        log=run_logger(),
+    )
     return [finish_cell(c, p) for c, p in zip(cfgs, prepared)]
 
 
 def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -> dict[str, Any]:
     """The cell's result as a committed group ``results/<cell id>`` in its store (for reports)."""
     group_attrs = store.open_root(scored.store, mode="r")[scored.group].attrs
-    summary = {**dict(group_attrs["summary"]), "cell_id": cell_id(cfg), "store": scored.store,
-               "k": cfg.imagination.keep_percent if cfg.imagination else None, "eta": cfg.train.eta,
-               "evaluate_group": scored.group, "imagine_group": imagine_group, "label": cfg.label}
+    summary = {
+        **dict(group_attrs["summary"]),
+        "cell_id": cell_id(cfg),
+        "store": scored.store,
+        "k": cfg.imagination.keep_percent if cfg.imagination else None,
+        "eta": cfg.train.eta,
+        "evaluate_group": scored.group,
+        "imagine_group": imagine_group,
+        "label": cfg.label,
+    }
     name = f"results/{cell_id(cfg)}"
     with stage_lease(scored.store, name):
         group = store.begin_group(store.open_root(scored.store), name)
@@ -182,11 +213,13 @@ def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -
 
 
 def _score_artifact(cfg: CellConfig, summary: dict[str, Any]) -> None:
-    row = {k: summary[k] for k in ("task", "seed", "base", "method", "score", "last_mean_score",
-                                   "final_train_score")}
+    row = {k: summary[k] for k in ("task", "seed", "base", "method", "score", "last_mean_score", "final_train_score")}
     # the cell id tells apart cells that differ only in k, η, preset or a setting
-    create_table_artifact(key=artifact_key("cell", cfg.task, cfg.base, cfg.method, f"seed{cfg.seed}", cell_id(cfg)[:8]),
-                          table=[row], description=f"normalised score of {cfg.label} ({cfg.preset} preset)")
+    create_table_artifact(
+        key=artifact_key("cell", cfg.task, cfg.base, cfg.method, f"seed{cfg.seed}", cell_id(cfg)[:8]),
+        table=[row],
+        description=f"normalised score of {cfg.label} ({cfg.preset} preset)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -199,14 +232,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=float, help="double-check keep percentage (default 20)")
     p.add_argument("--eta", type=float, help="real data ratio (default: Table 7)")
     p.add_argument("--horizon", type=int, help="forward and backward horizon (default: Table 7)")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
-                   help="override a setting, e.g. --set dynamics.epochs=20 --set train.steps=50000")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=JSON",
+        help="override a setting, e.g. --set dynamics.epochs=20 --set train.steps=50000",
+    )
     p.add_argument("--root", default=None, help="artefact root (default: $CABI_ROOT or ~/.local/share/cabi)")
     p.add_argument("--dataset-dir", help="folder with D4RL files")
     p.add_argument("--dataset-file", help="an explicit dataset file")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
-    p.add_argument("--show-settings", action="store_true",
-                   help="print the cell's fully resolved settings as one JSON object and exit (runs nothing)")
+    p.add_argument(
+        "--show-settings",
+        action="store_true",
+        help="print the cell's fully resolved settings as one JSON object and exit (runs nothing)",
+    )
     return p
 
 
@@ -234,9 +275,17 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        request = CellRequest(task=args.task, seed=args.seed, base=args.base, method=args.method,
-                              preset=args.preset, k=args.k, eta=args.eta, horizon=args.horizon,
-                              overrides=parse_overrides(args.set))
+        request = CellRequest(
+            task=args.task,
+            seed=args.seed,
+            base=args.base,
+            method=args.method,
+            preset=args.preset,
+            k=args.k,
+            eta=args.eta,
+            horizon=args.horizon,
+            overrides=parse_overrides(args.set),
+        )
         cfg = request.resolve()
     except (ValidationError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
@@ -263,9 +312,19 @@ def main(argv: list[str] | None = None) -> int:
     except ServerUnreachable as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(json.dumps({"task": summary["task"], "seed": summary["seed"], "base": summary["base"],
-                      "method": summary["method"], "score": summary["score"],
-                      "last_mean_score": summary["last_mean_score"], "store": summary["store"]}))
+    print(
+        json.dumps(
+            {
+                "task": summary["task"],
+                "seed": summary["seed"],
+                "base": summary["base"],
+                "method": summary["method"],
+                "score": summary["score"],
+                "last_mean_score": summary["last_mean_score"],
+                "store": summary["store"],
+            }
+        )
+    )
     return 0
 
 

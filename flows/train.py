@@ -58,10 +58,21 @@ def train_flow(
     layout: str = "auto",
     precision: str = "auto",
 ) -> dict[str, Any] | list[dict[str, Any]]:
-    request = TrainRequest(task=task, base=base, steps=steps, eta=eta, imagined=imagined, learner_preset=preset,
-                           learner_overrides=learner_overrides or {}, eval_every=eval_every,
-                           eval_episodes=eval_episodes, last_evals=last_evals, out=out,
-                           dataset_dir=dataset_dir, dataset_file=dataset_file)
+    request = TrainRequest(
+        task=task,
+        base=base,
+        steps=steps,
+        eta=eta,
+        imagined=imagined,
+        learner_preset=preset,
+        learner_overrides=learner_overrides or {},
+        eval_every=eval_every,
+        eval_episodes=eval_episodes,
+        last_evals=last_evals,
+        out=out,
+        dataset_dir=dataset_dir,
+        dataset_file=dataset_file,
+    )
     seeds = [seed] if isinstance(seed, int) else list(seed)
     if layout not in ("auto", "single", "stacked"):
         raise ValueError(f"layout must be auto, single or stacked, not {layout!r}")
@@ -91,17 +102,32 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert or door-human")
     p.add_argument("--base", required=True, choices=BASES)
-    p.add_argument("--seed", type=non_negative_int, nargs="+", required=True, help="one seed, or several to train together")
-    p.add_argument("--layout", choices=("auto", "single", "stacked"), default="auto",
-                   help="several seeds: stacked in one computation (auto: where that is faster) or one by one")
-    p.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
-                   help="stacked seeds' arithmetic (auto: fp32 until the bf16 guard passes)")
+    p.add_argument(
+        "--seed", type=non_negative_int, nargs="+", required=True, help="one seed, or several to train together"
+    )
+    p.add_argument(
+        "--layout",
+        choices=("auto", "single", "stacked"),
+        default="auto",
+        help="several seeds: stacked in one computation (auto: where that is faster) or one by one",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16"),
+        default="auto",
+        help="stacked seeds' arithmetic (auto: fp32 until the bf16 guard passes)",
+    )
     p.add_argument("--steps", type=positive_int, default=1_000_000)
     p.add_argument("--eta", type=float, help="real fraction of each batch (default: 1, or Table 7 with --imagined)")
     p.add_argument("--imagined", help="Zarr group of imagined transitions")
     p.add_argument("--preset", help="learner preset (td3_bc/bcq: paper|cabi_code; iql: mujoco|adroit)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one learner setting (JSON value), e.g. --set alpha=5 --set n_hidden=3")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one learner setting (JSON value), e.g. --set alpha=5 --set n_hidden=3",
+    )
     p.add_argument("--eval-every", type=positive_int, default=5000)
     p.add_argument("--eval-episodes", type=positive_int, default=10)
     p.add_argument("--last-evals", type=positive_int, default=10)
@@ -112,8 +138,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if a.imagined and "://" not in a.imagined and not Path(a.imagined).exists():
-        print(f"error: --imagined {a.imagined}: no such Zarr group (expected ROOT/DATASET/seedS.zarr/imagine/SLOT)",
-              file=sys.stderr)
+        print(
+            f"error: --imagined {a.imagined}: no such Zarr group (expected ROOT/DATASET/seedS.zarr/imagine/SLOT)",
+            file=sys.stderr,
+        )
         return 3
     overrides = parse_settings(a.set)
 
@@ -124,10 +152,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     result = train_flow(
-        task=a.task, base=a.base, seed=a.seed[0] if len(a.seed) == 1 else a.seed, steps=a.steps, eta=a.eta, imagined=a.imagined,
-        preset=a.preset, learner_overrides=overrides or None, eval_every=a.eval_every,
-        eval_episodes=a.eval_episodes, last_evals=a.last_evals, out=a.out, dataset_dir=a.dataset_dir,
-        dataset_file=a.dataset_file, progress=not a.no_progress, layout=a.layout, precision=a.precision,
+        task=a.task,
+        base=a.base,
+        seed=a.seed[0] if len(a.seed) == 1 else a.seed,
+        steps=a.steps,
+        eta=a.eta,
+        imagined=a.imagined,
+        preset=a.preset,
+        learner_overrides=overrides or None,
+        eval_every=a.eval_every,
+        eval_episodes=a.eval_episodes,
+        last_evals=a.last_evals,
+        out=a.out,
+        dataset_dir=a.dataset_dir,
+        dataset_file=a.dataset_file,
+        progress=not a.no_progress,
+        layout=a.layout,
+        precision=a.precision,
     )
     print(json.dumps(result, indent=2, default=str))
     return 0

@@ -22,8 +22,17 @@ T = TypeVar("T")
 
 TRANSIENT_STATUS = frozenset({408, 429, 500, 502, 503, 504})
 # what such failures look like once they are only a state's message (a dispatched cell's run)
-_TRANSIENT_TEXT = ("503 Service Unavailable", "502 Bad Gateway", "504 Gateway Timeout", "429 Too Many Requests",
-                   "database is locked", "ConnectError", "ConnectTimeout", "ReadTimeout", "RemoteProtocolError")
+_TRANSIENT_TEXT = (
+    "503 Service Unavailable",
+    "502 Bad Gateway",
+    "504 Gateway Timeout",
+    "429 Too Many Requests",
+    "database is locked",
+    "ConnectError",
+    "ConnectTimeout",
+    "ReadTimeout",
+    "RemoteProtocolError",
+)
 
 
 def is_transient_error(err: BaseException) -> bool:
@@ -45,9 +54,15 @@ def is_transient_state(state: Any) -> bool:
 _sleep = time.sleep  # tests replace it
 
 
-def with_retries(call: Callable[[], T], *, what: str, attempts: int = 5, first_wait: float = 5.0,
-                 log: logging.Logger | logging.LoggerAdapter | None = None,
-                 on_retry: Callable[[], None] | None = None) -> T:
+def with_retries(
+    call: Callable[[], T],
+    *,
+    what: str,
+    attempts: int = 5,
+    first_wait: float = 5.0,
+    log: logging.Logger | logging.LoggerAdapter | None = None,
+    on_retry: Callable[[], None] | None = None,
+) -> T:
     """``call()``, again after a transient error, waiting ``first_wait`` × 2ⁱ (5 tries: 2.5 min);
     ``on_retry`` is told of each new try (the grid counts them)."""
     for attempt in range(attempts):
@@ -58,8 +73,15 @@ def with_retries(call: Callable[[], T], *, what: str, attempts: int = 5, first_w
                 raise
             wait = first_wait * 2**attempt
             if log is not None:
-                log.warning("%s: %s: %s; trying again in %.0f s (%d of %d)", what, type(err).__name__,
-                            str(err).split(" - ")[0], wait, attempt + 2, attempts)
+                log.warning(
+                    "%s: %s: %s; trying again in %.0f s (%d of %d)",
+                    what,
+                    type(err).__name__,
+                    str(err).split(" - ")[0],
+                    wait,
+                    attempt + 2,
+                    attempts,
+                )
             if on_retry is not None:
                 on_retry()
             _sleep(wait)

@@ -42,8 +42,9 @@ def stage_is_committed(ref: StageRef) -> bool:
 class CommittedStage(CachePolicy):
     """Key = (store, group, stage key) of the task's ``ref`` argument; the commit is the truth."""
 
-    def compute_key(self, task_ctx: Any, inputs: dict[str, Any], flow_parameters: dict[str, Any],
-                    **kwargs: Any) -> str | None:
+    def compute_key(
+        self, task_ctx: Any, inputs: dict[str, Any], flow_parameters: dict[str, Any], **kwargs: Any
+    ) -> str | None:
         ref = inputs.get("ref")
         if ref is None:
             return None

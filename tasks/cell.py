@@ -59,9 +59,14 @@ def _compute_stage(ref: StageRef, root: zarr.Group, compute: Callable[[zarr.Grou
 
 def _commit_computed(ref: StageRef, group: zarr.Group, attrs: dict[str, Any], started: float) -> dict[str, Any]:
     """Commit a computed group with the stage's bookkeeping (inputs, timings, provenance)."""
-    attrs.update(stage=ref.stage, inputs=ref.inputs, started_at=started, ended_at=time.time(),
-                 seconds=time.time() - started,
-                 provenance=store.provenance(torch_threads=torch.get_num_threads()))
+    attrs.update(
+        stage=ref.stage,
+        inputs=ref.inputs,
+        started_at=started,
+        ended_at=time.time(),
+        seconds=time.time() - started,
+        provenance=store.provenance(torch_threads=torch.get_num_threads()),
+    )
     token = store.commit_stage(group, ref.key, attrs)
     return _summary(ref, group.attrs, token)
 
@@ -70,10 +75,10 @@ def _summary(ref: StageRef, attrs: Any, token: str) -> dict[str, Any]:
     return {"ref": ref.model_dump(), "token": token, "summary": dict(attrs.get("summary", {}))}
 
 
-
 @task(name="import-dataset", **STAGE_TASK)
-def import_dataset_task(ref: StageRef, task: str, seed: int, dataset_dir: str | None = None,
-                        dataset_file: str | None = None) -> dict[str, Any]:
+def import_dataset_task(
+    ref: StageRef, task: str, seed: int, dataset_dir: str | None = None, dataset_file: str | None = None
+) -> dict[str, Any]:
     """Copy the dataset (D4RL file, Minari, rebuilt, or generated) into the store."""
     return run_stage(ref, lambda group: stages.import_dataset(group, task, seed, dataset_dir, dataset_file))
 
@@ -96,8 +101,9 @@ def select_elites_task(ref: StageRef, data: StageRef, dynamics: StageRef, seed: 
 
 
 @task(name="fit-cvae", **STAGE_TASK)
-def fit_cvae_task(ref: StageRef, data: StageRef, direction: str, max_action: list[float],
-                  config: dict, seed: int) -> dict:
+def fit_cvae_task(
+    ref: StageRef, data: StageRef, direction: str, max_action: list[float], config: dict, seed: int
+) -> dict:
     cfg = CVAEConfig.model_validate(config)
 
     def compute(group: zarr.Group) -> dict[str, Any]:
@@ -108,8 +114,7 @@ def fit_cvae_task(ref: StageRef, data: StageRef, direction: str, max_action: lis
 
 
 @task(name="imagine", **STAGE_TASK)
-def imagine_task(ref: StageRef, data: StageRef, models: dict[str, StageRef], config: dict,
-                 seed: int) -> dict:
+def imagine_task(ref: StageRef, data: StageRef, models: dict[str, StageRef], config: dict, seed: int) -> dict:
     """Roll out with the method's directions and filter; ``models`` maps 'dynamics-forward',
     'elites-forward', 'cvae-forward' (and the backward ones) to their refs."""
     cfg = ImaginationConfig.model_validate(config)
@@ -128,8 +133,7 @@ def train_agent_task(ref: StageRef, data: StageRef, imagined: StageRef | None, c
 
     def compute(group: zarr.Group) -> dict[str, Any]:
         with stage_progress(run.cfg.train.steps, f"{run.cfg.base} {run.cfg.task}", unit="step") as bar:
-            return run.train(group, lambda rec: bar.update_to(rec["step"], score=f"{rec['score']:.1f}"),
-                             run_logger())
+            return run.train(group, lambda rec: bar.update_to(rec["step"], score=f"{rec['score']:.1f}"), run_logger())
 
     out = run_stage(ref, compute)
     drop_checkpoint(run.checkpoint)  # the group holds the final state
@@ -137,8 +141,13 @@ def train_agent_task(ref: StageRef, data: StageRef, imagined: StageRef | None, c
 
 
 @task(name="train-agents-stacked", cache_policy=NONE, persist_result=False)
-def train_agents_task(refs: list[StageRef], datas: list[StageRef], imagined: list[StageRef | None],
-                      cells: list[dict], precision: str = "fp32") -> list[dict]:
+def train_agents_task(
+    refs: list[StageRef],
+    datas: list[StageRef],
+    imagined: list[StageRef | None],
+    cells: list[dict],
+    precision: str = "fp32",
+) -> list[dict]:
     """The train stages of several cells that differ only in their seed, computed as one stacked
     computation; each cell's group is committed exactly as its own ``train-agent`` stage would
     commit it (plus the layout), so the cells' own stages then find it done. Holds every cell's

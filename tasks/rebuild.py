@@ -96,8 +96,7 @@ def collect_stage(
     """Rows of one policy (or random) on one dataset's env, written to ``out_path``."""
     spec = get_spec(name)
     steps = int(steps or recipes.default_steps(spec))
-    config = {"name": spec.name, "steps": steps, "seed": seed, "stochastic": stochastic,
-              "random": policy is None}
+    config = {"name": spec.name, "steps": steps, "seed": seed, "stochastic": stochastic, "random": policy is None}
     key = stage_key("collect", config, {"policy": _sha(policy)})
     out = Path(out_path)
     if committed_key(out) == key:
@@ -110,10 +109,15 @@ def collect_stage(
         rows, meta = recipes.rebuild_from_policy(spec, policy, steps, seed, stochastic=stochastic, progress=progress)
     meta["cabi_stage_key"] = key
     res = recipes.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
-    _logger().info("collect %s: %d rows, mean return %.1f (%.1f normalised) in %.0f s",
-                   spec.name, res.rows, res.mean_return, res.normalized_mean_return, res.seconds)
-    return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return,
-                normalized=res.normalized_mean_return)
+    _logger().info(
+        "collect %s: %d rows, mean return %.1f (%.1f normalised) in %.0f s",
+        spec.name,
+        res.rows,
+        res.mean_return,
+        res.normalized_mean_return,
+        res.seconds,
+    )
+    return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return, normalized=res.normalized_mean_return)
 
 
 def _read_rows(path: str) -> recipes.Rows:
@@ -133,33 +137,54 @@ def medium_expert_stage(name: str, medium: dict, expert: dict, out_path: str, se
         _logger().info("medium-expert %s: cached at %s", spec.name, out)
         return _ref(out, key, True)
     rows = recipes.rebuild_medium_expert(_read_rows(medium["path"]), _read_rows(expert["path"]))
-    meta = {"cabi_recipe": "medium-expert", "medium_file": medium["path"], "expert_file": expert["path"],
-            "cabi_stage_key": key}
+    meta = {
+        "cabi_recipe": "medium-expert",
+        "medium_file": medium["path"],
+        "expert_file": expert["path"],
+        "cabi_stage_key": key,
+    }
     res = recipes.write_rebuilt(out, spec, rows, meta, seed=seed)
     return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return, normalized=res.normalized_mean_return)
 
 
 @task(name="rebuild-cloned", cache_policy=NO_CACHE)
-def cloned_stage(name: str, human_file: str, out_path: str, *, steps: int | None = None, seed: int = 0,
-                 bc_steps: int = 20_000, progress: bool = False) -> dict[str, Any]:
+def cloned_stage(
+    name: str,
+    human_file: str,
+    out_path: str,
+    *,
+    steps: int | None = None,
+    seed: int = 0,
+    bc_steps: int = 20_000,
+    progress: bool = False,
+) -> dict[str, Any]:
     spec = get_spec(name)
     steps = int(steps or recipes.default_steps(spec))
-    key = stage_key("cloned", {"name": spec.name, "steps": steps, "seed": seed, "bc_steps": bc_steps},
-                    {"human": _sha(human_file)})
+    key = stage_key(
+        "cloned", {"name": spec.name, "steps": steps, "seed": seed, "bc_steps": bc_steps}, {"human": _sha(human_file)}
+    )
     out = Path(out_path)
     if committed_key(out) == key:
         return _ref(out, key, True)
     t0 = time.time()
-    rows, meta = recipes.rebuild_cloned(spec, human_file, steps, seed, bc_steps=bc_steps, progress=progress,
-                                   policy_out=out.with_suffix(".bc-policy.npz"))
+    rows, meta = recipes.rebuild_cloned(
+        spec,
+        human_file,
+        steps,
+        seed,
+        bc_steps=bc_steps,
+        progress=progress,
+        policy_out=out.with_suffix(".bc-policy.npz"),
+    )
     meta["cabi_stage_key"] = key
     res = recipes.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
     return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return, normalized=res.normalized_mean_return)
 
 
 @task(name="rebuild-medium-replay", cache_policy=NO_CACHE)
-def medium_replay_stage(name: str, out_path: str, *, seed: int = 0, sac_kwargs: dict | None = None,
-                        progress: bool = False) -> dict[str, Any]:
+def medium_replay_stage(
+    name: str, out_path: str, *, seed: int = 0, sac_kwargs: dict | None = None, progress: bool = False
+) -> dict[str, Any]:
     """SAC's replay buffer; the final actor goes next to it as ``<name>.sac-policy.npz``."""
 
     spec = get_spec(name)
@@ -170,8 +195,9 @@ def medium_replay_stage(name: str, out_path: str, *, seed: int = 0, sac_kwargs: 
     if committed_key(out) == key:
         return _ref(out, key, True)
     t0 = time.time()
-    rows, meta = rebuild_medium_replay(spec, seed=seed, progress=progress,
-                                       policy_out=str(policy_out or out.with_suffix(".sac-policy.npz")), **sac)
+    rows, meta = rebuild_medium_replay(
+        spec, seed=seed, progress=progress, policy_out=str(policy_out or out.with_suffix(".sac-policy.npz")), **sac
+    )
     meta["cabi_stage_key"] = key
     res = recipes.write_rebuilt(out, spec, rows, meta, seed=seed, seconds=time.time() - t0)
     return _ref(out, key, False, rows=res.rows, mean_return=res.mean_return, normalized=res.normalized_mean_return)

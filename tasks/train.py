@@ -18,7 +18,8 @@ from tasks.run_log import run_logger
 
 
 @task(name="train-learner", cache_policy=NONE, persist_result=False)
-def train_learner_task(request: TrainRequest | dict, seeds: list[int], precision: str = "auto",
-                       progress: bool = True) -> list[dict[str, Any]]:
+def train_learner_task(
+    request: TrainRequest | dict, seeds: list[int], precision: str = "auto", progress: bool = True
+) -> list[dict[str, Any]]:
     """Each seed's summary; several seeds train stacked, each kept where its own run keeps it."""
     return train_request(request, seeds, precision=precision, progress=progress, log=run_logger())

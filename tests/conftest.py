@@ -49,8 +49,9 @@ def committed(tmp_path):
     """A store with one committed group ``stage/slot`` (key k1): arrays, a sub-group; (path, token)."""
     root = store.open_root(tmp_path / "s.zarr")
     group = store.begin_group(root, "stage/slot")
-    store.write_arrays(group, {"weights": np.arange(200_000, dtype=np.float32).reshape(1000, 200),
-                               "bias": np.ones(7, np.float64)})
+    store.write_arrays(
+        group, {"weights": np.arange(200_000, dtype=np.float32).reshape(1000, 200), "bias": np.ones(7, np.float64)}
+    )
     store.write_arrays(group.require_group("episodes"), {"returns": np.linspace(0, 1, 11)})
     token = store.commit_stage(group, "k1", {"summary": {}})
     return tmp_path / "s.zarr", token

@@ -76,8 +76,17 @@ def adroit_human_arrays(obs_dim=39, act_dim=28, lengths=(7, 6), timeout_step=4, 
     }
 
 
-def write_minari(root: Path, task="door", kind="human", version=2, episodes=(5, 3), obs_dim=39, act_dim=28,
-                 truncate_last=True, seed=0) -> Path:
+def write_minari(
+    root: Path,
+    task="door",
+    kind="human",
+    version=2,
+    episodes=(5, 3),
+    obs_dim=39,
+    act_dim=28,
+    truncate_last=True,
+    seed=0,
+) -> Path:
     rng = np.random.default_rng(seed)
     d = root / "D4RL" / task / f"{kind}-v{version}" / "data"
     d.mkdir(parents=True, exist_ok=True)

@@ -84,12 +84,20 @@ REAL, IMAGINED = bandit_data(500, 0), bandit_data(300, 1)
 
 def train_tiny(base: str, ckpt: Path | None, steps: int = 60, stop_after: int | None = None, seed: int = 3):
     """A fresh process-like start: new learner and sampler objects each call."""
-    cfg = TrainConfig(steps=steps, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3,
-                      last_evals=2, seed=seed)
-    return train_offline(base, REAL, env_factory=Bandit, train_config=cfg, learner_config=TINY_LEARNERS[base],
-                         imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
-                         normalizer=lambda r: 100 * (r + 1), checkpoint_path=ckpt,
-                         stop_after=stop_after, progress=False)
+    cfg = TrainConfig(steps=steps, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3, last_evals=2, seed=seed)
+    return train_offline(
+        base,
+        REAL,
+        env_factory=Bandit,
+        train_config=cfg,
+        learner_config=TINY_LEARNERS[base],
+        imagined=IMAGINED,
+        episode_returns=np.array([-3.0, -1.0]),
+        normalizer=lambda r: 100 * (r + 1),
+        checkpoint_path=ckpt,
+        stop_after=stop_after,
+        progress=False,
+    )
 
 
 def weights(learner) -> dict[str, torch.Tensor]:
@@ -119,16 +127,34 @@ SEEDS = [3, 4, 5]
 def train_stacked(tmp_path, steps=60, stop_after=None, seeds=SEEDS, precision="fp32"):
     paths = [tmp_path / f"seed{s}.pt" for s in seeds]
     stack, results = train_offline_seeds(
-        "td3_bc", REAL, seeds, env_factory=Bandit, train_config=STACK_TRAIN.model_copy(update={"steps": steps}),
-        learner_config=SMALL, imagined=IMAGINED, normalizer=lambda r: 100 * (r + 1),
-        checkpoint_paths=paths, precision=precision, stop_after=stop_after, progress=False)
+        "td3_bc",
+        REAL,
+        seeds,
+        env_factory=Bandit,
+        train_config=STACK_TRAIN.model_copy(update={"steps": steps}),
+        learner_config=SMALL,
+        imagined=IMAGINED,
+        normalizer=lambda r: 100 * (r + 1),
+        checkpoint_paths=paths,
+        precision=precision,
+        stop_after=stop_after,
+        progress=False,
+    )
     return stack, results, paths
 
 
 def train_one_seed(seed, ckpt=None, steps=60):
-    return train_offline("td3_bc", REAL, env_factory=Bandit,
-                         train_config=STACK_TRAIN.model_copy(update={"steps": steps, "seed": seed}), learner_config=SMALL, imagined=IMAGINED, normalizer=lambda r: 100 * (r + 1),
-                         checkpoint_path=ckpt, progress=False)
+    return train_offline(
+        "td3_bc",
+        REAL,
+        env_factory=Bandit,
+        train_config=STACK_TRAIN.model_copy(update={"steps": steps, "seed": seed}),
+        learner_config=SMALL,
+        imagined=IMAGINED,
+        normalizer=lambda r: 100 * (r + 1),
+        checkpoint_path=ckpt,
+        progress=False,
+    )
 
 
 def max_gap(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
@@ -150,20 +176,32 @@ def damage(path: Path, how: str, rng: random.Random) -> None:
         path.unlink()
     elif how == "tensor":
         start = len(data) // 2
-        path.write_bytes(data[:start] + rng.randbytes(16) + data[start + 16:])
+        path.write_bytes(data[:start] + rng.randbytes(16) + data[start + 16 :])
     else:
         raise ValueError(f"unknown damage {how!r}")
 
 
-CLI_TINY = ["--set", "dynamics.epochs=3", "--set", "cvae.max_steps=200", "--set", "train.steps=300",
-            "--set", "train.eval_every=150"]
+CLI_TINY = [
+    "--set",
+    "dynamics.epochs=3",
+    "--set",
+    "cvae.max_steps=200",
+    "--set",
+    "train.steps=300",
+    "--set",
+    "train.eval_every=150",
+]
 
 
 def cli_env(tmp_path: Path, api_url: str | None = None) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("CABI_DATASET_DIR", "D4RL_DATASET_DIR", "PREFECT_API_URL")}
-    env.update(HOME=str(tmp_path / "home"), CABI_DOWNLOAD="0", OMP_NUM_THREADS="1",
-               PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    env = {k: v for k, v in os.environ.items() if k not in ("CABI_DATASET_DIR", "D4RL_DATASET_DIR", "PREFECT_API_URL")}
+    env.update(
+        HOME=str(tmp_path / "home"),
+        CABI_DOWNLOAD="0",
+        OMP_NUM_THREADS="1",
+        PREFECT_HOME=str(tmp_path / "prefect"),
+        PREFECT_SERVER_ANALYTICS_ENABLED="false",
+    )
     if api_url:
         env["PREFECT_API_URL"] = api_url
     return env
@@ -177,8 +215,14 @@ QUICK_CELL_ARGS = ["--task", "riskworld-random", "--preset", "quick", *CLI_TINY]
 
 
 def run_quick_cell(root: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flows.single", *QUICK_CELL_ARGS, "--root", str(root)], cwd=REPO_ROOT,
-                          env=env, capture_output=True, text=True, timeout=400)
+    return subprocess.run(
+        [sys.executable, "-m", "flows.single", *QUICK_CELL_ARGS, "--root", str(root)],
+        cwd=REPO_ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
 
 
 def committed_groups(root: Path) -> dict[str, dict]:
@@ -229,8 +273,14 @@ def run_cell(cfg, root):
 
 def prefect_cli(state: Path, api_url: str, *args: str, timeout: float = 400) -> subprocess.CompletedProcess:
     env = stack.prefect_env(state, api_url)
-    return subprocess.run([sys.executable, "-m", "prefect", *args], cwd=REPO_ROOT, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "prefect", *args],
+        cwd=REPO_ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def client_for(api_url: str):

@@ -151,13 +151,31 @@ def test_replay_cli(shared_dir):
     d = shared_dir / "data" / "d4rl"
     if not (d / "door-v0_demos_clipped.hdf5").is_file():
         pytest.skip("door-human missing")
-    res = subprocess.run([sys.executable, "-m", "cabi_core.datasets", "replay", "door-human", "--dataset-dir",
-                          str(d), "--max-demos", "1"], capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cabi_core.datasets",
+            "replay",
+            "door-human",
+            "--dataset-dir",
+            str(d),
+            "--max-demos",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     assert out["demos"] == 1 and out["one_step_returns"][0] == pytest.approx(out["file_returns"][0], rel=1e-3)
-    bad = subprocess.run([sys.executable, "-m", "cabi_core.datasets", "replay", "hopper-medium"],
-                         capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "cabi_core.datasets", "replay", "hopper-medium"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "Adroit" in bad.stderr
 
 

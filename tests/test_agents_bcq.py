@@ -119,8 +119,13 @@ def test_vae_loss_reductions():
 
 def test_bf16_target_close_to_float32():
     """The opt-in bfloat16 target path: same networks, targets within bf16 rounding of fp32."""
-    agent = make_learner("bcq", 4, 2, {"vae_hidden": (128, 128), "actor_hidden": (64, 64),
-                                       "critic_hidden": (64, 64), "bf16_target": True}, seed=0)
+    agent = make_learner(
+        "bcq",
+        4,
+        2,
+        {"vae_hidden": (128, 128), "actor_hidden": (64, 64), "critic_hidden": (64, 64), "bf16_target": True},
+        seed=0,
+    )
     obs = torch.randn(512, 4)
     z = torch.randn(512, 4).clamp(-0.5, 0.5)
     with torch.no_grad():
@@ -133,7 +138,15 @@ def test_bf16_target_close_to_float32():
     data = bandit(256, -1, 1, best=0.0)
     from cabi_core.agents import Batch
 
-    metrics = agent.update(Batch.from_transitions(Transitions(
-        np.c_[data.observations, data.observations], np.c_[data.actions, data.actions], data.rewards,
-        np.c_[data.observations, data.observations], data.terminals)))
+    metrics = agent.update(
+        Batch.from_transitions(
+            Transitions(
+                np.c_[data.observations, data.observations],
+                np.c_[data.actions, data.actions],
+                data.rewards,
+                np.c_[data.observations, data.observations],
+                data.terminals,
+            )
+        )
+    )
     assert all(torch.isfinite(v) for v in metrics.values())

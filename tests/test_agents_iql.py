@@ -60,8 +60,20 @@ def test_value_learns_expectile_of_known_q():
     obs = np.zeros((n, 1), np.float32)
     act = rng.uniform(-1, 1, (n, 1))
     data = Transitions(obs, act, act[:, 0], obs, np.ones(n))
-    agent = make_learner("iql", 1, 1, {"hidden_dim": 64, "reward_scaling": "none", "critic_lr": 1e-3,
-                                       "value_lr": 1e-3, "tau": 0.05, "max_steps": 1500}, seed=0)
+    agent = make_learner(
+        "iql",
+        1,
+        1,
+        {
+            "hidden_dim": 64,
+            "reward_scaling": "none",
+            "critic_lr": 1e-3,
+            "value_lr": 1e-3,
+            "tau": 0.05,
+            "max_steps": 1500,
+        },
+        seed=0,
+    )
     sampler = MixedSampler(data, None, eta=1.0, batch_size=256, seed=0)
     for _ in range(1500):
         agent.update(sampler.sample())
@@ -78,9 +90,21 @@ def test_finds_known_optimal_action():
     obs = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
     act = rng.uniform(-1, 1, (n, 1))
     data = Transitions(obs, act, -((act - 0.5 * obs[:, :1]) ** 2)[:, 0], obs, np.ones(n))
-    agent = make_learner("iql", 2, 1, {"hidden_dim": 64, "beta": 10.0, "reward_scaling": "none",
-                                       "actor_lr": 1e-3, "critic_lr": 1e-3, "value_lr": 1e-3,
-                                       "actor_lr_schedule": "constant"}, seed=0)
+    agent = make_learner(
+        "iql",
+        2,
+        1,
+        {
+            "hidden_dim": 64,
+            "beta": 10.0,
+            "reward_scaling": "none",
+            "actor_lr": 1e-3,
+            "critic_lr": 1e-3,
+            "value_lr": 1e-3,
+            "actor_lr_schedule": "constant",
+        },
+        seed=0,
+    )
     sampler = MixedSampler(data, None, eta=1.0, batch_size=256, seed=0)
     for _ in range(1500):
         agent.update(sampler.sample())
@@ -113,8 +137,9 @@ def test_presets_and_schedule():
     assert any(isinstance(m, torch.nn.Dropout) for m in make_learner("iql", 3, 2, "adroit").actor.modules())
     assert not any(isinstance(m, torch.nn.Dropout) for m in make_learner("iql", 3, 2, "mujoco").actor.modules())
     agent = make_learner("iql", 2, 1, {"hidden_dim": 16, "max_steps": 10, "reward_scaling": "none"}, seed=0)
-    batch = Batch.from_transitions(Transitions(np.zeros((8, 2)), np.zeros((8, 1)), np.zeros(8),
-                                               np.zeros((8, 2)), np.zeros(8)))
+    batch = Batch.from_transitions(
+        Transitions(np.zeros((8, 2)), np.zeros((8, 1)), np.zeros(8), np.zeros((8, 2)), np.zeros(8))
+    )
     lrs = []
     for _ in range(10):
         agent.update(batch)
@@ -150,8 +175,9 @@ def test_mujoco_preset_learns_the_same_in_any_observation_units(tmp_path, shared
     rng = np.random.default_rng(0)
     k = (10.0 ** rng.uniform(-0.5, 1.5, real.obs_dim)).astype(np.float32)
     c = rng.uniform(-5, 5, real.obs_dim).astype(np.float32)
-    moved = Transitions(real.observations * k + c, real.actions, real.rewards,
-                        real.next_observations * k + c, real.terminals)
+    moved = Transitions(
+        real.observations * k + c, real.actions, real.rewards, real.next_observations * k + c, real.terminals
+    )
 
     def trained(data: Transitions):
         agent = make_learner("iql", real.obs_dim, real.act_dim, "mujoco", seed=0)

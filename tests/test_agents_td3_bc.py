@@ -66,8 +66,9 @@ def test_bc_dominates_at_large_inverse_alpha():
 
 def test_states_normalised_with_real_statistics():
     data = bandit(1000, "uniform")
-    shifted = Transitions(data.observations * 10 + 5, data.actions, data.rewards,
-                          data.next_observations * 10 + 5, data.terminals)
+    shifted = Transitions(
+        data.observations * 10 + 5, data.actions, data.rewards, data.next_observations * 10 + 5, data.terminals
+    )
     agent = make_learner("td3_bc", 2, 1, None, seed=0)
     agent.prepare(shifted)
     np.testing.assert_allclose(agent.obs_mean.numpy(), shifted.observations.mean(0), rtol=1e-4)

@@ -19,15 +19,23 @@ def test_permutation_p_value_is_exact():
 
 
 def results(task: str, base: str, alone: list[float], cabi: list[float]) -> pd.DataFrame:
-    rows = [{"task": task, "base": base, "method": "none", "k": None, "seed": i, "score": v} for i, v in enumerate(alone)]
-    rows += [{"task": task, "base": base, "method": "cabi", "k": 20.0, "seed": i, "score": v} for i, v in enumerate(cabi)]
+    rows = [
+        {"task": task, "base": base, "method": "none", "k": None, "seed": i, "score": v} for i, v in enumerate(alone)
+    ]
+    rows += [
+        {"task": task, "base": base, "method": "cabi", "k": 20.0, "seed": i, "score": v} for i, v in enumerate(cabi)
+    ]
     rows += [{"task": task, "base": base, "method": "bomi", "k": 100.0, "seed": 0, "score": 99.0}]
     return pd.DataFrame(rows)
 
 
 def test_method_comparison_puts_the_paper_beside_ours():
-    frame = pd.concat([results("door-human", "iql", [2.0, 3.0, 4.0, 3.0, 3.0], [10.0, 12.0, 11.0, 13.0, 9.0]),
-                       results("hopper-random", "bcq", [1.0, 2.0], [1.0, 2.0])])
+    frame = pd.concat(
+        [
+            results("door-human", "iql", [2.0, 3.0, 4.0, 3.0, 3.0], [10.0, 12.0, 11.0, 13.0, 9.0]),
+            results("hopper-random", "bcq", [1.0, 2.0], [1.0, 2.0]),
+        ]
+    )
     sources = pd.DataFrame({"source": ["d4rl-file"], "transitions": [6703]}, index=["door-human"])
     table = method_comparison(frame, sources)
     door = table.loc["door-human"]
@@ -39,13 +47,16 @@ def test_method_comparison_puts_the_paper_beside_ours():
     hopper = table.loc["hopper-random"]
     assert hopper["paper X"] == "—" and hopper["data"].startswith("?")
     # k = 0 counts as the learner alone
-    k0 = frame.assign(method=np.where(frame["method"] == "none", "cabi", frame["method"]),
-                      k=np.where(frame["method"] == "none", 0.0, frame["k"]))
+    k0 = frame.assign(
+        method=np.where(frame["method"] == "none", "cabi", frame["method"]),
+        k=np.where(frame["method"] == "none", 0.0, frame["k"]),
+    )
     assert method_comparison(k0, sources).loc["door-human", "ours X"] == "3.0 ± 0.7"
 
 
 def test_prediction_error_beside_paper():
-    ours = pd.DataFrame({"fwd_model": [5.0], "bwd_model": [6.0], "fwd_admitted": [1.0], "bwd_admitted": [2.0]},
-                        index=["door-human"])
+    ours = pd.DataFrame(
+        {"fwd_model": [5.0], "bwd_model": [6.0], "fwd_admitted": [1.0], "bwd_admitted": [2.0]}, index=["door-human"]
+    )
     table = prediction_error_beside_paper(ours)
     assert table.loc["door-human", "paper fwd_model"] == 18.2 and table.loc["door-human", "paper bwd_admitted"] == 6.0

@@ -30,8 +30,14 @@ def test_two_spellings_resolve_to_the_same_config():
 
 
 def test_named_arguments_and_overrides_land_in_the_config():
-    cfg = CellRequest(task="riskworld-random", preset="quick", k=50, eta=0.5, horizon=2,
-                      overrides={"dynamics": {"epochs": 3}, "train": {"steps": 77}}).resolve()
+    cfg = CellRequest(
+        task="riskworld-random",
+        preset="quick",
+        k=50,
+        eta=0.5,
+        horizon=2,
+        overrides={"dynamics": {"epochs": 3}, "train": {"steps": 77}},
+    ).resolve()
     assert cfg.imagination.keep_percent == 50 and cfg.train.eta == 0.5
     assert cfg.imagination.forward_horizon == cfg.imagination.backward_horizon == 2
     assert cfg.dynamics.epochs == 3 and cfg.train.steps == 77
@@ -45,24 +51,27 @@ def test_k_zero_is_the_plain_learner_and_none_has_no_imagination():
     assert CellRequest(task="hopper-random", method="ev20").resolve().imagination.keep_percent == 20
 
 
-@pytest.mark.parametrize("kwargs, needle", [
-    ({"task": "hopper-mediocre"}, "hopper-mediocre"),
-    ({"task": "hopper-medium", "k": 150}, "less than or equal to 100"),
-    ({"task": "hopper-medium", "k": -1}, "greater than or equal to 0"),
-    ({"task": "hopper-medium", "eta": 0}, "greater than 0"),
-    ({"task": "hopper-medium", "eta": 1.5}, "less than or equal to 1"),
-    ({"task": "hopper-medium", "horizon": 0}, "greater than or equal to 1"),
-    ({"task": "hopper-medium", "method": "dreamer"}, "unknown imagination method"),
-    ({"task": "hopper-medium", "base": "sac"}, "td3_bc"),
-    ({"task": "hopper-medium", "method": "bomi", "k": 20}, "keeps every sample"),
-    ({"task": "hopper-medium", "method": "ev20", "k": 10}, "names its own k"),
-    ({"task": "hopper-medium", "method": "none", "eta": 0.5}, "eta must be 1"),
-    ({"task": "hopper-medium", "k": 0, "eta": 0.5}, "eta must be 1"),
-    ({"task": "hopper-medium", "overrides": {"dynamic": {"epochs": 3}}}, "unknown override"),
-    ({"task": "hopper-medium", "overrides": {"dynamics": {"epoch": 3}}}, "epoch"),
-    ({"task": "hopper-medium", "seed": -1}, "greater than or equal to 0"),
-    ({"task": "hopper-medium", "preset": "huge"}, "paper"),
-])
+@pytest.mark.parametrize(
+    "kwargs, needle",
+    [
+        ({"task": "hopper-mediocre"}, "hopper-mediocre"),
+        ({"task": "hopper-medium", "k": 150}, "less than or equal to 100"),
+        ({"task": "hopper-medium", "k": -1}, "greater than or equal to 0"),
+        ({"task": "hopper-medium", "eta": 0}, "greater than 0"),
+        ({"task": "hopper-medium", "eta": 1.5}, "less than or equal to 1"),
+        ({"task": "hopper-medium", "horizon": 0}, "greater than or equal to 1"),
+        ({"task": "hopper-medium", "method": "dreamer"}, "unknown imagination method"),
+        ({"task": "hopper-medium", "base": "sac"}, "td3_bc"),
+        ({"task": "hopper-medium", "method": "bomi", "k": 20}, "keeps every sample"),
+        ({"task": "hopper-medium", "method": "ev20", "k": 10}, "names its own k"),
+        ({"task": "hopper-medium", "method": "none", "eta": 0.5}, "eta must be 1"),
+        ({"task": "hopper-medium", "k": 0, "eta": 0.5}, "eta must be 1"),
+        ({"task": "hopper-medium", "overrides": {"dynamic": {"epochs": 3}}}, "unknown override"),
+        ({"task": "hopper-medium", "overrides": {"dynamics": {"epoch": 3}}}, "epoch"),
+        ({"task": "hopper-medium", "seed": -1}, "greater than or equal to 0"),
+        ({"task": "hopper-medium", "preset": "huge"}, "paper"),
+    ],
+)
 def test_bad_cell_requests_are_refused_with_a_message(kwargs, needle):
     with pytest.raises((ValidationError, ValueError)) as err:
         CellRequest(**kwargs).resolve()
@@ -114,8 +123,12 @@ def test_study_preset_keeps_the_paper_networks_and_cuts_budgets_only():
     paper = CellRequest(task="walker2d-random").resolve()
     study = CellRequest(task="walker2d-random", preset="study").resolve()
     door = CellRequest(task="door-human", base="iql", preset="study").resolve()
-    same = lambda a, b, skip: {k: v for k, v in a.model_dump().items() if k not in skip} == {  # noqa: E731
-        k: v for k, v in b.model_dump().items() if k not in skip}
+    same = lambda a, b, skip: (
+        {k: v for k, v in a.model_dump().items() if k not in skip}
+        == {  # noqa: E731
+            k: v for k, v in b.model_dump().items() if k not in skip
+        }
+    )
     assert same(paper.dynamics, study.dynamics, {"epochs"}) and study.dynamics.epochs == 10
     assert door.dynamics.epochs == STUDY_BUDGETS["dynamics_epochs"]["adroit"]
     assert same(paper.cvae, study.cvae, {"max_steps", "eval_every"})
@@ -147,11 +160,26 @@ def test_one_training_settings_model_serves_the_cell_the_loop_and_the_learner_al
     cfg = CellRequest(task="riskworld-random", preset="quick").resolve()
     assert isinstance(cfg.train, TrainSettings) and issubclass(TrainConfig, TrainSettings)
     assert issubclass(TrainRequest, TrainSettings)
-    assert list(cfg.train.model_dump()) == ["steps", "batch_size", "eta", "eval_every", "eval_episodes",
-                                            "last_evals", "final_eval_episodes", "learner_preset",
-                                            "learner_overrides"]
+    assert list(cfg.train.model_dump()) == [
+        "steps",
+        "batch_size",
+        "eta",
+        "eval_every",
+        "eval_episodes",
+        "last_evals",
+        "final_eval_episodes",
+        "learner_preset",
+        "learner_overrides",
+    ]
     run = cfg.train.for_seed(3)
-    assert run.seed == 3 and run.run_fields() == {"steps": 1000, "batch_size": 256, "eta": cfg.train.eta,
-                                                  "eval_every": 500, "eval_episodes": 2, "last_evals": 2, "seed": 3}
+    assert run.seed == 3 and run.run_fields() == {
+        "steps": 1000,
+        "batch_size": 256,
+        "eta": cfg.train.eta,
+        "eval_every": 500,
+        "eval_episodes": 2,
+        "last_evals": 2,
+        "seed": 3,
+    }
     request = TrainRequest(task="riskworld-random", base="td3_bc", steps=40)
     assert request.eta is None and request.for_seed(1, eta=1.0).run_fields()["steps"] == 40

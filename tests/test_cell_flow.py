@@ -30,10 +30,17 @@ def test_first_run_computes_second_is_cached_and_a_deleted_stage_reruns_with_its
 
     second, run2 = run_cell(cfg, cell_root)
     states = task_states(run2, STAGES)
-    assert states == Counter({("import-dataset", "Cached"): 1, ("fit-dynamics", "Cached"): 2,
-                              ("select-elites", "Cached"): 2, ("fit-cvae", "Cached"): 2,
-                              ("imagine", "Cached"): 1, ("train-agent", "Cached"): 1,
-                              ("evaluate", "Cached"): 1}), states
+    assert states == Counter(
+        {
+            ("import-dataset", "Cached"): 1,
+            ("fit-dynamics", "Cached"): 2,
+            ("select-elites", "Cached"): 2,
+            ("fit-cvae", "Cached"): 2,
+            ("imagine", "Cached"): 1,
+            ("train-agent", "Cached"): 1,
+            ("evaluate", "Cached"): 1,
+        }
+    ), states
     assert second["score"] == first["score"]
 
     cell_store = Path(first["store"])
@@ -41,10 +48,18 @@ def test_first_run_computes_second_is_cached_and_a_deleted_stage_reruns_with_its
     shutil.rmtree(backward_cvae)
     third, run3 = run_cell(cfg, cell_root)
     states = task_states(run3, STAGES)
-    assert states == Counter({("import-dataset", "Cached"): 1, ("fit-dynamics", "Cached"): 2,
-                              ("select-elites", "Cached"): 2, ("fit-cvae", "Cached"): 1,
-                              ("fit-cvae", "Completed"): 1, ("imagine", "Completed"): 1,
-                              ("train-agent", "Completed"): 1, ("evaluate", "Completed"): 1}), states
+    assert states == Counter(
+        {
+            ("import-dataset", "Cached"): 1,
+            ("fit-dynamics", "Cached"): 2,
+            ("select-elites", "Cached"): 2,
+            ("fit-cvae", "Cached"): 1,
+            ("fit-cvae", "Completed"): 1,
+            ("imagine", "Completed"): 1,
+            ("train-agent", "Completed"): 1,
+            ("evaluate", "Completed"): 1,
+        }
+    ), states
     assert third["score"] == pytest.approx(first["score"])  # deterministic on one thread
 
 
@@ -84,8 +99,15 @@ def test_a_stage_task_reuses_a_committed_group_without_a_prefect_record(cell_roo
     data_root = store.open_root(str(Path(summary["store"]).parent / "data.zarr"), mode="r")
     (data_slot,) = list(data_root["dataset"].group_keys())
     data_attrs = data_root[f"dataset/{data_slot}"].attrs
-    data = Committed(StageRef(stage="dataset", store=str(Path(summary["store"]).parent / "data.zarr"),
-                              group=f"dataset/{data_slot}", key=data_attrs["key"]), data_attrs["token"])
+    data = Committed(
+        StageRef(
+            stage="dataset",
+            store=str(Path(summary["store"]).parent / "data.zarr"),
+            group=f"dataset/{data_slot}",
+            key=data_attrs["key"],
+        ),
+        data_attrs["token"],
+    )
     ref = stage_ref("dynamics-forward", summary["store"], {"config": cfg.dynamics, "seed": 0}, {"data": data})
     assert ref.key == group.attrs["key"]
     out = fit_dynamics_task.fn(ref, None, "forward", cfg.dynamics.model_dump(), 0)  # data is never read
@@ -142,8 +164,16 @@ def test_grid_inline_publishes_scores_and_figures(cell_root):
 
     from flows.grid import grid_flow
 
-    state = grid_flow(datasets=["riskworld-random"], seeds=[0], methods=["cabi", "bomi"], preset="quick",
-                      overrides=CELL_OVERRIDES, root=str(cell_root), parallelism=2, return_state=True)
+    state = grid_flow(
+        datasets=["riskworld-random"],
+        seeds=[0],
+        methods=["cabi", "bomi"],
+        preset="quick",
+        overrides=CELL_OVERRIDES,
+        root=str(cell_root),
+        parallelism=2,
+        return_state=True,
+    )
     assert state.is_completed(), state
     out = state.result()
     assert out["cells"] == 2
@@ -159,8 +189,10 @@ def test_grid_inline_publishes_scores_and_figures(cell_root):
     assert (figures / "learning_curves.png").stat().st_size > 1000
     with get_client(sync_client=True) as client:
         keys = {a.key for a in client.read_latest_artifacts()}
-    assert {f"{kind}-{out['grid']}" for kind in ("grid-scores", "grid-report", "grid-figures", "riskworld-study",
-                                                 "grid-progress")} <= keys
+    assert {
+        f"{kind}-{out['grid']}"
+        for kind in ("grid-scores", "grid-report", "grid-figures", "riskworld-study", "grid-progress")
+    } <= keys
 
 
 def test_grid_params_are_validated_before_any_cell(cell_root):
@@ -171,9 +203,18 @@ def test_grid_params_are_validated_before_any_cell(cell_root):
     assert len(GridParams(datasets=["paper"], seeds=[0]).cells()) == 27
     assert len(GridParams(datasets=["adroit"], seeds=[0, 1]).cells()) == 24
     assert len(GridParams(datasets=["hopper-medium"], seeds=[0], k=[0, 10, 20, 50, 100]).cells()) == 5
-    for bad in ({"datasets": ["hopper-mediocre"]}, {"seeds": [-1]}, {"k": [120]}, {"eta": [0.0]},
-                {"methods": ["dreamer"]}, {"mode": "everywhere"}, {"parallelism": 0}, {"datasets": []},
-                {"horizon": 0}, {"unknown": 1}):
+    for bad in (
+        {"datasets": ["hopper-mediocre"]},
+        {"seeds": [-1]},
+        {"k": [120]},
+        {"eta": [0.0]},
+        {"methods": ["dreamer"]},
+        {"mode": "everywhere"},
+        {"parallelism": 0},
+        {"datasets": []},
+        {"horizon": 0},
+        {"unknown": 1},
+    ):
         with pytest.raises((ValidationError, ValueError)):
             GridParams(**bad)
 
@@ -211,7 +252,9 @@ def test_results_page_from_the_store(cell_root, tmp_path):
     assert "![learning curves](results-curves.png)" in text
     row = next(line for line in text.splitlines() if line.startswith("| riskworld-random | td3_bc |"))
     # seeds per arm: at least our two (other tests of this module add CABI cells of other seeds)
-    counts = re.search(r"\| (\d+) / (\d+) \| -?\d+\.\d ± \d+\.\d \| -?\d+\.\d ± \d+\.\d \| [+-]\d+\.\d \| [01]\.\d{3} \|", row)
+    counts = re.search(
+        r"\| (\d+) / (\d+) \| -?\d+\.\d ± \d+\.\d \| -?\d+\.\d ± \d+\.\d \| [+-]\d+\.\d \| [01]\.\d{3} \|", row
+    )
     assert counts and int(counts.group(1)) >= 2 and int(counts.group(2)) >= 2, row
     assert "generated, " in row  # RiskWorld's data is generated, and the page says so
     assert "Wall time of each stage" in text and "fit-dynamics" not in text.split("Wall time")[0]
@@ -277,8 +320,11 @@ def test_grids_keep_their_own_figures_and_artifacts(cell_root):
         _, markdown = latest_artifact(f"grid-figures-{out['grid']}")
         assert str(cell_root / "figures" / out["grid"] / "learning_curves.png") in markdown
         # the log says each cell's result and progress as it ends, and the table at the end
-        lines = [f"cell {tiny_cell(seed=seed).label} done: score {score:.1f} (mean of the last evaluations",
-                 "; 1 / 1 cells done, ETA 0 s", f"grid {out['grid']}: normalised scores (mean ± std over seeds)"]
+        lines = [
+            f"cell {tiny_cell(seed=seed).label} done: score {score:.1f} (mean of the last evaluations",
+            "; 1 / 1 cells done, ETA 0 s",
+            f"grid {out['grid']}: normalised scores (mean ± std over seeds)",
+        ]
         log = run_log(runs[seed], lines)
         assert all(line in log for line in lines), log[-3000:]
 
@@ -310,8 +356,12 @@ def test_a_failed_grid_does_not_replace_the_last_complete_table(cell_root, share
     good = run_grid_state(**grid)
     assert good.is_completed(), good
     name = good.result()["grid"]
-    for var, value in (("CABI_DATASET_DIR", tmp_path / "nothing"), ("D4RL_DATASET_DIR", tmp_path / "nothing"),
-                       ("MINARI_DATASETS_PATH", tmp_path / "nothing"), ("CABI_REBUILT_DIR", tmp_path / "nothing")):
+    for var, value in (
+        ("CABI_DATASET_DIR", tmp_path / "nothing"),
+        ("D4RL_DATASET_DIR", tmp_path / "nothing"),
+        ("MINARI_DATASETS_PATH", tmp_path / "nothing"),
+        ("CABI_REBUILT_DIR", tmp_path / "nothing"),
+    ):
         monkeypatch.setenv(var, str(value))
     failed = run_grid_state(**grid)
     assert failed.is_failed()
@@ -320,7 +370,8 @@ def test_a_failed_grid_does_not_replace_the_last_complete_table(cell_root, share
     _, rows = latest_artifact(f"grid-scores-{name}")
     assert rows[0]["dataset"] == "door-human" and "±" in rows[0]["bcq/none"]
     with get_client(sync_client=True) as client:
-        attached = client.read_artifacts(artifact_filter=ArtifactFilter(
-            flow_run_id=ArtifactFilterFlowRunId(any_=[failed.state_details.flow_run_id])))
+        attached = client.read_artifacts(
+            artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=[failed.state_details.flow_run_id]))
+        )
     table_artifacts = [a for a in attached if a.type == "table"]
     assert table_artifacts and all(a.key is None and "INCOMPLETE" in (a.description or "") for a in table_artifacts)

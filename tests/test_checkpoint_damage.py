@@ -87,10 +87,19 @@ def test_a_single_run_continues_the_previous_generation(tmp_path):
 def retrain(ckpt: Path, seed: int, restart_stale: bool):
     """``tests.test_resume.run``'s td3_bc run, with the stale-checkpoint policy chosen."""
     cfg = TrainConfig(steps=60, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3, last_evals=2, seed=seed)
-    return train_offline("td3_bc", REAL, env_factory=Bandit, train_config=cfg, learner_config=TINY_LEARNERS["td3_bc"],
-                         imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
-                         normalizer=lambda r: 100 * (r + 1), checkpoint_path=ckpt, progress=False,
-                         restart_stale=restart_stale)
+    return train_offline(
+        "td3_bc",
+        REAL,
+        env_factory=Bandit,
+        train_config=cfg,
+        learner_config=TINY_LEARNERS["td3_bc"],
+        imagined=IMAGINED,
+        episode_returns=np.array([-3.0, -1.0]),
+        normalizer=lambda r: 100 * (r + 1),
+        checkpoint_path=ckpt,
+        progress=False,
+        restart_stale=restart_stale,
+    )
 
 
 def test_a_stale_checkpoint_is_set_aside_where_the_caller_owns_the_path(tmp_path, caplog):
@@ -116,10 +125,19 @@ def test_seeds_without_a_common_step_restart_together_when_asked(tmp_path, caplo
     with pytest.raises(ValueError, match="share no step"):
         train_stacked(tmp_path / "part", seeds=[3, 4])
     with caplog.at_level(logging.WARNING, logger="cabi.training"):
-        again, res = train_offline_seeds("td3_bc", REAL, [3, 4], env_factory=Bandit, train_config=STACK_TRAIN,
-                                         learner_config=SMALL, imagined=IMAGINED,
-                                         normalizer=lambda r: 100 * (r + 1), checkpoint_paths=paths,
-                                         progress=False, restart_stale=True)
+        again, res = train_offline_seeds(
+            "td3_bc",
+            REAL,
+            [3, 4],
+            env_factory=Bandit,
+            train_config=STACK_TRAIN,
+            learner_config=SMALL,
+            imagined=IMAGINED,
+            normalizer=lambda r: 100 * (r + 1),
+            checkpoint_paths=paths,
+            progress=False,
+            restart_stale=True,
+        )
     assert "share no step" in warnings_of(caplog) and res[0].resumed_from is None
     for i in range(2):
         assert max_gap(weights(again.member(i)), weights(full.member(i))) == 0.0
@@ -128,7 +146,7 @@ def test_seeds_without_a_common_step_restart_together_when_asked(tmp_path, caplo
 def test_checkpoints_carry_a_checksum_and_older_files_still_load(tmp_path):
     path = save_checkpoint({"step": 3, "w": torch.arange(5.0)}, tmp_path / "c.pt")
     data = path.read_bytes()
-    assert data[-32 - len(MAGIC):-32] == MAGIC
+    assert data[-32 - len(MAGIC) : -32] == MAGIC
     assert torch.load(path, weights_only=True)["step"] == 3  # torch's own loader reads past the trailer
     path.write_bytes(data[: -32 - len(MAGIC)])  # a file from before the trailer existed
     assert load_checkpoint(path)["step"] == 3

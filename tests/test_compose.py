@@ -61,16 +61,18 @@ def test_ports_bind_loopback_only_and_state_lives_in_volumes(compose):
 def test_the_services_commands_exist(compose):
     deploy = compose["services"]["deploy"]["command"]
     assert deploy[:3] == ["python", "-m", "deployments.stack"] and deploy[3] == "setup"
-    out = subprocess.run([sys.executable, "-m", "deployments.stack", "--help"], cwd=REPO_ROOT,
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "deployments.stack", "--help"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 0 and "setup" in out.stdout
     worker = compose["services"]["worker"]["command"]
     assert worker[:3] == ["prefect", "worker", "start"] and worker[worker.index("--pool") + 1] == "cabi"
     server = compose["services"]["server"]["command"]
     assert server[:3] == ["prefect", "server", "start"]
     for args in (server[1:] + ["--help"], worker[1:] + ["--help"]):
-        help_out = subprocess.run([sys.executable, "-m", "prefect", args[0], args[1], "--help"],
-                                  capture_output=True, text=True, timeout=60)
+        help_out = subprocess.run(
+            [sys.executable, "-m", "prefect", args[0], args[1], "--help"], capture_output=True, text=True, timeout=60
+        )
         assert help_out.returncode == 0
         for flag in (a for a in args[2:] if a.startswith("--") and a != "--help"):
             assert flag in help_out.stdout, (args[:2], flag)

@@ -153,18 +153,21 @@ def test_wrong_obs_dims(tmp_path):
 def test_wrong_act_dims(tmp_path):
     def m(a):
         a["actions"] = np.zeros((12, 5), np.float32)
+
     assert "actions have 5 dims, the task expects 3" in _bad(tmp_path, m)
 
 
 def test_mismatched_lengths(tmp_path):
     def m(a):
         a["rewards"] = a["rewards"][:-2]
+
     assert "different row counts" in _bad(tmp_path, m)
 
 
 def test_nan_values(tmp_path):
     def m(a):
         a["observations"][5, 2] = np.nan
+
     msg = _bad(tmp_path, m)
     assert "NaN/inf" in msg and "'observations'" in msg and "[5]" in msg
 
@@ -173,6 +176,7 @@ def test_inf_reward(tmp_path):
     def m(a):
         a["rewards"] = a["rewards"].copy()
         a["rewards"][1] = np.inf
+
     assert "'rewards' holds 1 NaN/inf" in _bad(tmp_path, m)
 
 
@@ -181,12 +185,14 @@ def test_bad_flag_values(tmp_path):
         t = a["terminals"].astype(np.float32)
         t[2] = 2.0
         a["terminals"] = t
+
     assert "'terminals' must hold only 0/1" in _bad(tmp_path, m)
 
 
 def test_bad_reward_shape(tmp_path):
     def m(a):
         a["rewards"] = np.zeros((12, 2), np.float32)
+
     assert "'rewards' has shape (12, 2)" in _bad(tmp_path, m)
 
 
@@ -256,8 +262,9 @@ def test_minari_layout(tmp_path, monkeypatch):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "cabi_core.datasets", *args], capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "cabi_core.datasets", *args], capture_output=True, text=True, timeout=120
+    )
 
 
 def test_cli_info_synthetic_and_bad(tmp_path):

@@ -121,8 +121,9 @@ def apply(case: Case, root: Path, rng: random.Random) -> str:
     return str(path.relative_to(root))
 
 
-def check(case: Case, prepared: Prepared, reference: Prepared, tmp_path: Path, api_url: str,
-          rng: random.Random) -> Outcome:
+def check(
+    case: Case, prepared: Prepared, reference: Prepared, tmp_path: Path, api_url: str, rng: random.Random
+) -> Outcome:
     """Copy the prepared root, damage it, rerun the cell and judge the rerun."""
     root = tmp_path / "root"
     shutil.copytree(prepared.root, root)
@@ -143,14 +144,16 @@ def check(case: Case, prepared: Prepared, reference: Prepared, tmp_path: Path, a
     return outcome
 
 
-def judge(outcome: Outcome, before: dict, after: dict, must_recompute: set[str], reference: Prepared,
-          score: float) -> None:
+def judge(
+    outcome: Outcome, before: dict, after: dict, must_recompute: set[str], reference: Prepared, score: float
+) -> None:
     """Only the expected stages recomputed, and the artefacts and score of the undamaged run."""
     outcome.recomputed = {g for g in after if before.get(g, {}).get("token") != after[g]["token"]}
     if outcome.recomputed != must_recompute:
         outcome.problems.append(f"recomputed {sorted(outcome.recomputed)}, expected {sorted(must_recompute)}")
-    outcome.identical = ({g: s["checksums"] for g, s in after.items()}
-                         == {g: s["checksums"] for g, s in reference.groups.items()})
+    outcome.identical = {g: s["checksums"] for g, s in after.items()} == {
+        g: s["checksums"] for g, s in reference.groups.items()
+    }
     if not outcome.identical or score != reference.summary["score"]:
         outcome.problems.append("the artefacts or the score differ from the undamaged run's")
 
@@ -164,10 +167,10 @@ def train_summary(root: Path) -> dict:
 FAST = [
     pytest.param(Case("finished", "riskworld-random/seed0.zarr/imagine/*/zarr.json", "garbage"), id="group-meta"),
     pytest.param(Case("finished", "riskworld-random/seed0.zarr/train/zarr.json", "delete"), id="family-meta"),
-    pytest.param(Case("finished", "riskworld-random/seed0.zarr/elites-forward/*/zarr.json", "delete"),
-                 id="slot-meta"),
-    pytest.param(Case("finished", "riskworld-random/data.zarr/dataset/*/observations/c/0/0", "truncate"),
-                 id="dataset-chunk"),
+    pytest.param(Case("finished", "riskworld-random/seed0.zarr/elites-forward/*/zarr.json", "delete"), id="slot-meta"),
+    pytest.param(
+        Case("finished", "riskworld-random/data.zarr/dataset/*/observations/c/0/0", "truncate"), id="dataset-chunk"
+    ),
     pytest.param(Case("killed", "riskworld-random/checkpoints/seed0/*.pt", "garbage"), id="checkpoint"),
     pytest.param(Case("killed", "riskworld-random/checkpoints/seed0/*.pt", "stale"), id="stale-checkpoint"),
 ]
@@ -200,16 +203,22 @@ def random_cases(root: Path, rng: random.Random) -> list[Case]:
 
 
 def table(outcomes: list[Outcome]) -> str:
-    rows = ["| file | damage | rerun exit 0 | checksums identical | stages recomputed | problems |",
-            "|---|---|---|---|---|---|"]
+    rows = [
+        "| file | damage | rerun exit 0 | checksums identical | stages recomputed | problems |",
+        "|---|---|---|---|---|---|",
+    ]
     for o in outcomes:
         recomputed = ", ".join(sorted(g.split("/")[1] for g in o.recomputed)) or "none"
-        rows.append(f"| {re.sub(r'[0-9a-f]{16}', '<slot>', o.file)} | {o.case.how} | {o.rc == 0} | {o.identical} "
-                    f"| {recomputed} | {len(o.problems)} |")
+        rows.append(
+            f"| {re.sub(r'[0-9a-f]{16}', '<slot>', o.file)} | {o.case.how} | {o.rc == 0} | {o.identical} "
+            f"| {recomputed} | {len(o.problems)} |"
+        )
     kinds = Counter(o.case.how for o in outcomes)
-    rows.append(f"\n{len(outcomes)} files damaged ({dict(kinds)}); reruns completed "
-                f"{sum(o.rc == 0 for o in outcomes)}; identical checksums {sum(o.identical for o in outcomes)}; "
-                f"cases with a problem {sum(bool(o.problems) for o in outcomes)}")
+    rows.append(
+        f"\n{len(outcomes)} files damaged ({dict(kinds)}); reruns completed "
+        f"{sum(o.rc == 0 for o in outcomes)}; identical checksums {sum(o.identical for o in outcomes)}; "
+        f"cases with a problem {sum(bool(o.problems) for o in outcomes)}"
+    )
     return "\n".join(rows)
 
 

@@ -18,8 +18,9 @@ DOOR = Path(__file__).resolve().parents[2] / "shared" / "data" / "d4rl"
 
 def test_stage_budgets_follow_the_config():
     cfg = CellRequest(task="hopper-medium", seed=0).resolve()
-    rates = Rates(ensemble_steps=10.0, cvae_steps=100.0, imagination_step_s=5.0, learner_updates=200.0,
-                  env_steps=5000.0)
+    rates = Rates(
+        ensemble_steps=10.0, cvae_steps=100.0, imagination_step_s=5.0, learner_updates=200.0, env_steps=5000.0
+    )
     s = stage_seconds(cfg, 1_000_000, rates)
     steps_per_epoch = math.ceil((1_000_000 - 1000) / 256)  # hold-out: min(20 % + 1, 1000)
     assert s["fit-dynamics-forward"] == pytest.approx(100 * steps_per_epoch / 10.0)
@@ -81,8 +82,10 @@ def test_plan_measures_rates_once_and_caches_them(tmp_path):
 def test_grid_plan_cli_runs_without_a_server(tmp_path, capsys):
     from flows.grid import main
 
-    assert main(["--plan", "--datasets", "riskworld-random", "--seeds", "0", "--preset", "quick",
-                 "--root", str(tmp_path)]) == 0
+    assert (
+        main(["--plan", "--datasets", "riskworld-random", "--seeds", "0", "--preset", "quick", "--root", str(tmp_path)])
+        == 0
+    )
     out = capsys.readouterr().out
     assert "riskworld-random/td3_bc/cabi/seed0" in out and "to run" in out
     summary = json.loads(out.strip().splitlines()[-1])
@@ -94,8 +97,22 @@ def test_grid_cli_starts_from_a_deployment_and_takes_per_dataset_learners(tmp_pa
     from flows.grid import main
 
     # the smoke deployment's datasets, narrowed by a flag; a dataset's own learner
-    assert main(["--plan", "--deployment", "smoke", "--datasets", "riskworld-random", "--learner",
-                 "riskworld-random=iql", "--root", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "--plan",
+                "--deployment",
+                "smoke",
+                "--datasets",
+                "riskworld-random",
+                "--learner",
+                "riskworld-random=iql",
+                "--root",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "riskworld-random/iql/cabi/seed0" in out and "door-human" not in out
     assert main(["--plan", "--deployment", "smoke", "--learner", "door-human", "--root", str(tmp_path)]) == 2

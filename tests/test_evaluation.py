@@ -13,7 +13,6 @@ from tests.helpers import Bandit
 torch.set_num_threads(1)
 
 
-
 class Walk(gym.Env):
     """Reward = action each step; terminates when the position passes 3, else a time limit."""
 

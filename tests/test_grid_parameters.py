@@ -43,15 +43,50 @@ def test_every_field_has_a_flag_and_the_flags_give_the_same_params():
     parser = build_parser()
     dests = {a.dest for a in parser._actions}
     assert set(GridParams.model_fields) <= dests
-    a = parser.parse_args(["--datasets", "riskworld-random", "--seeds", "2", "3", "--methods", "cabi", "bomi",
-                           "--base", "td3_bc", "--k", "10", "20", "--cell-retries", "4", "--lost-seconds", "300",
-                           "--seed-layout", "stacked", "--learner", "riskworld-random=iql",
-                           "--set", "dynamics.epochs=3", "--set", "train.steps=300", "--set", "train.eta=0.5"])
+    a = parser.parse_args(
+        [
+            "--datasets",
+            "riskworld-random",
+            "--seeds",
+            "2",
+            "3",
+            "--methods",
+            "cabi",
+            "bomi",
+            "--base",
+            "td3_bc",
+            "--k",
+            "10",
+            "20",
+            "--cell-retries",
+            "4",
+            "--lost-seconds",
+            "300",
+            "--seed-layout",
+            "stacked",
+            "--learner",
+            "riskworld-random=iql",
+            "--set",
+            "dynamics.epochs=3",
+            "--set",
+            "train.steps=300",
+            "--set",
+            "train.eta=0.5",
+        ]
+    )
     params = params_from_args(a)
-    assert params == GridParams(datasets=["riskworld-random"], seeds=[2, 3], methods=["cabi", "bomi"], base="td3_bc",
-                                k=[10, 20], cell_retries=4, lost_seconds=300, seed_layout="stacked",
-                                learners={"riskworld-random": "iql"},
-                                overrides={"dynamics": {"epochs": 3}, "train": {"steps": 300, "eta": 0.5}})
+    assert params == GridParams(
+        datasets=["riskworld-random"],
+        seeds=[2, 3],
+        methods=["cabi", "bomi"],
+        base="td3_bc",
+        k=[10, 20],
+        cell_retries=4,
+        lost_seconds=300,
+        seed_layout="stacked",
+        learners={"riskworld-random": "iql"},
+        overrides={"dynamics": {"epochs": 3}, "train": {"steps": 300, "eta": 0.5}},
+    )
     assert all(c.dynamics.epochs == 3 and c.train.steps == 300 for c in params.cells())
 
 

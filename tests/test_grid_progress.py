@@ -9,8 +9,7 @@ from cabi_core.pipeline.estimate import Rates, cached_unit_seconds, rates_key
 from cabi_core.pipeline.layout import cell_id
 from flows.grid import GridParams, GridProgress
 
-RATES = Rates(ensemble_steps=100.0, cvae_steps=100.0, imagination_step_s=0.01, learner_updates=100.0,
-              env_steps=1000.0)
+RATES = Rates(ensemble_steps=100.0, cvae_steps=100.0, imagination_step_s=0.01, learner_updates=100.0, env_steps=1000.0)
 
 
 def three_units():

@@ -20,13 +20,16 @@ def test_detect_reads_this_machine():
     assert d["bf16"] == hw.bf16 and f"{hw.cores} cores" in hw.summary()
 
 
-@pytest.mark.parametrize("setting, guard, hw, expected", [
-    ("fp32", True, WITH, "fp32"),
-    ("auto", False, WITH, "fp32"),
-    ("auto", True, WITH, "bf16"),
-    ("auto", True, WITHOUT, "fp32"),
-    ("bf16", False, WITH, "bf16"),
-])
+@pytest.mark.parametrize(
+    "setting, guard, hw, expected",
+    [
+        ("fp32", True, WITH, "fp32"),
+        ("auto", False, WITH, "fp32"),
+        ("auto", True, WITH, "bf16"),
+        ("auto", True, WITHOUT, "fp32"),
+        ("bf16", False, WITH, "bf16"),
+    ],
+)
 def test_precision_rule(setting, guard, hw, expected):
     assert choose_precision(setting, guard_passed=guard, hardware=hw) == expected
 

@@ -99,7 +99,9 @@ def test_backward_rollouts_are_forward_time_tuples(setup):
 
 def test_forward_only_and_done_flags(setup):
     data, models = setup
-    buf = imagine(data, ImaginationModels(models.forward_model, None, models.forward_policy, None), cfg("forward"), seed=0)
+    buf = imagine(
+        data, ImaginationModels(models.forward_model, None, models.forward_policy, None), cfg("forward"), seed=0
+    )
     assert len(buf) == 3 * 500
     assert set(np.unique(buf.extras["direction"])) == {0}
     assert (buf.terminals == 0).all()
@@ -185,9 +187,15 @@ def test_the_method_rule_parses_labels_and_says_which_take_k():
     assert split_method(" EV20 ") == ("ev", 20.0) and split_method("cabi") == ("cabi", None)
     assert parse_method("ev12.5") == {"method": "ev", "keep_percent": 12.5}
     assert parse_method("cabi", 30) == {"method": "cabi", "keep_percent": 30}
-    assert [takes_k(m) for m in ("cabi", "ev", "ev20", "bomi", "forward", "reverse")] == [True, True, False, False, False, False]
+    assert [takes_k(m) for m in ("cabi", "ev", "ev20", "bomi", "forward", "reverse")] == [
+        True,
+        True,
+        False,
+        False,
+        False,
+        False,
+    ]
     assert names_own_k("ev20") and not names_own_k("ev")
     assert method_label("ev", 20.0) == "ev20" and method_label("ev5") == "ev5" and method_label("cabi", 20.0) == "cabi"
     assert ImaginationConfig(**parse_method("ev20")).label == "ev20"
     assert ImaginationConfig(method="bomi").label == "bomi"
-

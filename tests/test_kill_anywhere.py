@@ -17,9 +17,29 @@ from cabi_core.pipeline import store
 from tests.helpers import cli_env, committed_groups, last_json, run_quick_cell
 
 QUICK = ["commit:5", "checkpoint:1", "update:200", "array:40"]
-ALL = ["begin:1", "begin:2", "begin:4", "begin:8", "begin:9", "begin:10", "array:1", "array:12", "array:40",
-       "array:70", "commit:1", "commit:3", "commit:5", "commit:8", "commit:9", "commit:10",
-       "checkpoint:1", "checkpoint:2", "update:50", "update:200", "update:299"]
+ALL = [
+    "begin:1",
+    "begin:2",
+    "begin:4",
+    "begin:8",
+    "begin:9",
+    "begin:10",
+    "array:1",
+    "array:12",
+    "array:40",
+    "array:70",
+    "commit:1",
+    "commit:3",
+    "commit:5",
+    "commit:8",
+    "commit:9",
+    "commit:10",
+    "checkpoint:1",
+    "checkpoint:2",
+    "update:50",
+    "update:200",
+    "update:299",
+]
 
 
 @pytest.fixture(scope="module")

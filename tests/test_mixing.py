@@ -18,11 +18,21 @@ def make(n: int, tag: float, obs_dim: int = 3, act_dim: int = 2, terminal: float
     return Transitions(obs, np.zeros((n, act_dim)), np.full(n, tag), obs + 1, np.full(n, terminal))
 
 
-@pytest.mark.parametrize("eta,n,expected", [
-    (1.0, 256, (256, 0)), (0.0, 256, (0, 256)), (0.5, 256, (128, 128)), (0.7, 256, (179, 77)),
-    (0.1, 256, (26, 230)), (0.9, 256, (230, 26)), (0.5, 257, (129, 128)),  # half rounds up
-    (0.3, 10, (3, 7)), (0.05, 10, (1, 9)), (0.04, 10, (0, 10)),
-])
+@pytest.mark.parametrize(
+    "eta,n,expected",
+    [
+        (1.0, 256, (256, 0)),
+        (0.0, 256, (0, 256)),
+        (0.5, 256, (128, 128)),
+        (0.7, 256, (179, 77)),
+        (0.1, 256, (26, 230)),
+        (0.9, 256, (230, 26)),
+        (0.5, 257, (129, 128)),  # half rounds up
+        (0.3, 10, (3, 7)),
+        (0.05, 10, (1, 9)),
+        (0.04, 10, (0, 10)),
+    ],
+)
 def test_split_counts(eta, n, expected):
     assert split_counts(eta, n) == expected
 

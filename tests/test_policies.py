@@ -40,8 +40,14 @@ def _arrays(rng, obs=4, hid=5, act=2, head=False, out=False):
 def test_mean_action_formula(tmp_path, activation, squash, obs_clip, out):
     rng = np.random.default_rng(0)
     a = _arrays(rng, out=out)
-    meta = {"format": "mlp-policy/1", "task": "x", "env_id": "X-v0", "activation": activation,
-            "squash": squash, "obs_clip": obs_clip}
+    meta = {
+        "format": "mlp-policy/1",
+        "task": "x",
+        "env_id": "X-v0",
+        "activation": activation,
+        "squash": squash,
+        "obs_clip": obs_clip,
+    }
     p = load_policy(_write(tmp_path / "p.npz", meta, a))
     obs = rng.standard_normal(4) * 3
     f = (lambda v: np.maximum(v, 0)) if activation == "relu" else np.tanh

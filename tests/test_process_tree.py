@@ -22,8 +22,7 @@ time.sleep(600)
 
 
 def start_tree() -> tuple[subprocess.Popen, int]:
-    parent = subprocess.Popen([sys.executable, "-c", TREE], stdout=subprocess.PIPE, text=True,
-                              start_new_session=True)
+    parent = subprocess.Popen([sys.executable, "-c", TREE], stdout=subprocess.PIPE, text=True, start_new_session=True)
     child = int(parent.stdout.readline())
     return parent, child
 

@@ -155,10 +155,12 @@ def test_flow_medium_expert_end_to_end(tmp_path, shared_dir):
 
     med, exp = _policy(shared_dir, "hopper-a2c.npz"), _policy(shared_dir, "hopper-tqc.npz")
     with prefect_test_harness():
-        ref = rebuild_flow(task="hopper-medium-expert", policy=str(med), expert_policy=str(exp),
-                           steps=300, out=str(tmp_path))
-        again = rebuild_flow(task="hopper-medium-expert", policy=str(med), expert_policy=str(exp),
-                             steps=300, out=str(tmp_path))
+        ref = rebuild_flow(
+            task="hopper-medium-expert", policy=str(med), expert_policy=str(exp), steps=300, out=str(tmp_path)
+        )
+        again = rebuild_flow(
+            task="hopper-medium-expert", policy=str(med), expert_policy=str(exp), steps=300, out=str(tmp_path)
+        )
     assert not ref["cached"] and again["cached"]
     assert (tmp_path / ".stages" / "hopper-medium.hdf5").is_file()
     ds = load_dataset("hopper-medium-expert", dataset_dir=tmp_path, download=False)
@@ -166,9 +168,20 @@ def test_flow_medium_expert_end_to_end(tmp_path, shared_dir):
 
 
 def test_medium_replay_sac_tiny_budget(tmp_path):
-    res = rebuild("hopper-medium-replay", out=tmp_path, seed=0,
-                  sac_kwargs={"total_steps": 300, "start_steps": 100, "batch_size": 32, "hidden": 32,
-                              "eval_every": 300, "eval_episodes": 1, "policy_out": str(tmp_path / "sac.npz")})
+    res = rebuild(
+        "hopper-medium-replay",
+        out=tmp_path,
+        seed=0,
+        sac_kwargs={
+            "total_steps": 300,
+            "start_steps": 100,
+            "batch_size": 32,
+            "hidden": 32,
+            "eval_every": 300,
+            "eval_episodes": 1,
+            "policy_out": str(tmp_path / "sac.npz"),
+        },
+    )
     raw = read_d4rl_file(res.path, obs_dim=11, act_dim=3)
     assert len(raw) == 300 and raw.metadata["cabi_recipe"] == "medium-replay"
     assert raw.metadata["sac_env_steps"] == 300
@@ -183,14 +196,25 @@ def test_medium_replay_sac_tiny_budget(tmp_path):
 
 def test_medium_replay_stops_at_target_score(tmp_path):
     # any score reaches -1e9: the run must stop at the first evaluation and keep only those rows
-    res = rebuild("hopper-medium-replay", out=tmp_path, seed=0,
-                  sac_kwargs={"total_steps": 600, "target_score": -1e9, "start_steps": 100, "batch_size": 32,
-                              "hidden": 32, "eval_every": 200, "eval_episodes": 1})
+    res = rebuild(
+        "hopper-medium-replay",
+        out=tmp_path,
+        seed=0,
+        sac_kwargs={
+            "total_steps": 600,
+            "target_score": -1e9,
+            "start_steps": 100,
+            "batch_size": 32,
+            "hidden": 32,
+            "eval_every": 200,
+            "eval_episodes": 1,
+        },
+    )
     raw = read_d4rl_file(res.path, obs_dim=11, act_dim=3)
     assert res.rows == 200 and raw.metadata["sac_env_steps"] == 200
     assert raw.metadata["sac_target_score"] == -1e9
-    (step, score), = json.loads(raw.metadata["sac_evaluations"])  # lists are stored as JSON
-    (step_r, ret), = json.loads(raw.metadata["sac_evaluation_returns"])
+    ((step, score),) = json.loads(raw.metadata["sac_evaluations"])  # lists are stored as JSON
+    ((step_r, ret),) = json.loads(raw.metadata["sac_evaluation_returns"])
     assert step == step_r == 200
     assert score == pytest.approx(normalized_score("hopper", ret), abs=0.1)
 
@@ -199,15 +223,22 @@ def test_medium_replay_stage_writes_policy_and_caches(tmp_path):
     from cabi_core.datasets.rebuilding.behaviour_policies import load_policy
     from tasks.rebuild import medium_replay_stage
 
-    sac = {"total_steps": 200, "start_steps": 100, "batch_size": 32, "hidden": 16, "eval_every": 200,
-           "eval_episodes": 1}
+    sac = {
+        "total_steps": 200,
+        "start_steps": 100,
+        "batch_size": 32,
+        "hidden": 16,
+        "eval_every": 200,
+        "eval_episodes": 1,
+    }
     out = tmp_path / "hopper-medium-replay.hdf5"
     ref = medium_replay_stage.fn("hopper-medium-replay", str(out), sac_kwargs=sac)
     assert not ref["cached"] and ref["rows"] == 200
     assert load_policy(tmp_path / "hopper-medium-replay.sac-policy.npz").act_dim == 3
     # where the policy goes is not part of the stage key
-    again = medium_replay_stage.fn("hopper-medium-replay", str(out),
-                                   sac_kwargs={**sac, "policy_out": str(tmp_path / "elsewhere.npz")})
+    again = medium_replay_stage.fn(
+        "hopper-medium-replay", str(out), sac_kwargs={**sac, "policy_out": str(tmp_path / "elsewhere.npz")}
+    )
     assert again["cached"] and again["key"] == ref["key"]
 
 
@@ -219,9 +250,13 @@ def test_sac_update_keeps_critics_trainable():
     torch.set_num_threads(1)
     agent = SAC(11, 3, hidden=16, seed=0)
     rng = np.random.default_rng(0)
-    batch = {"obs": rng.normal(size=(8, 11)).astype(np.float32), "act": rng.uniform(-1, 1, (8, 3)).astype(np.float32),
-             "rew": rng.normal(size=8).astype(np.float32), "obs2": rng.normal(size=(8, 11)).astype(np.float32),
-             "done": np.zeros(8, np.float32)}
+    batch = {
+        "obs": rng.normal(size=(8, 11)).astype(np.float32),
+        "act": rng.uniform(-1, 1, (8, 3)).astype(np.float32),
+        "rew": rng.normal(size=8).astype(np.float32),
+        "obs2": rng.normal(size=(8, 11)).astype(np.float32),
+        "done": np.zeros(8, np.float32),
+    }
     before = [p.detach().clone() for p in agent.q1.parameters()]
     for _ in range(2):
         agent.update(batch)

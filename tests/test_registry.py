@@ -11,9 +11,11 @@ from cabi_core.datasets.registry import (
     ref_scores,
 )
 
-EXPECTED = {f"{t}-{k}" for t in ("halfcheetah", "hopper", "walker2d")
-            for k in ("random", "medium", "medium-replay", "medium-expert", "expert")} | {
-    f"{t}-{k}" for t in ("pen", "door", "relocate", "hammer") for k in ("human", "cloned", "expert")}
+EXPECTED = {
+    f"{t}-{k}"
+    for t in ("halfcheetah", "hopper", "walker2d")
+    for k in ("random", "medium", "medium-replay", "medium-expert", "expert")
+} | {f"{t}-{k}" for t in ("pen", "door", "relocate", "hammer") for k in ("human", "cloned", "expert")}
 
 
 def test_the_27_paper_datasets():

@@ -114,9 +114,16 @@ def test_sigkill_and_restart(tmp_path):
 def _worker(ckpt: str, out: str) -> None:
     torch.set_num_threads(1)
     cfg = TrainConfig(steps=600, batch_size=32, eta=0.5, eval_every=25, eval_episodes=2, seed=11)
-    learner, res = train_offline("td3_bc", REAL, env_factory=Bandit, train_config=cfg,
-                                 learner_config={"hidden_dim": 32}, imagined=IMAGINED,
-                                 checkpoint_path=ckpt, progress=False)
+    learner, res = train_offline(
+        "td3_bc",
+        REAL,
+        env_factory=Bandit,
+        train_config=cfg,
+        learner_config={"hidden_dim": 32},
+        imagined=IMAGINED,
+        checkpoint_path=ckpt,
+        progress=False,
+    )
     torch.save({"weights": weights(learner), "evals": res.evals, "resumed_from": res.resumed_from}, out)
 
 
@@ -137,12 +144,19 @@ def test_train_task_on_toy_dataset_writes_results_and_resumes(tmp_path):
 
     from tasks.train import train_learner_task
 
-    kw = dict(task="riskworld-random", base="td3_bc", steps=40, eval_every=20, eval_episodes=1,
-              out=str(tmp_path), learner_overrides={"hidden_dim": 16})
-    first, = train_learner_task.fn(kw, [0], progress=False)
+    kw = dict(
+        task="riskworld-random",
+        base="td3_bc",
+        steps=40,
+        eval_every=20,
+        eval_episodes=1,
+        out=str(tmp_path),
+        learner_overrides={"hidden_dim": 16},
+    )
+    (first,) = train_learner_task.fn(kw, [0], progress=False)
     assert first["resumed_from"] is None and first["evals"] == 2 and first["eta"] == 1.0
     saved = json.loads((Path(first["out"]) / "results.json").read_text())
     assert saved["final_score"] == first["final_score"] and len(saved["evals"]) == 2
     assert (Path(first["out"]) / "curve.csv").read_text().count("\n") == 3
-    again, = train_learner_task.fn(kw, [0], progress=False)
+    (again,) = train_learner_task.fn(kw, [0], progress=False)
     assert again["resumed_from"] == 40 and again["final_score"] == first["final_score"]

@@ -48,8 +48,15 @@ def only_group(root, stage):
 def test_every_artefact_committed_with_provenance(study_out):
     out, _ = study_out
     root = store.open_root(out / "artefacts.zarr", mode="r")
-    stages = ["dataset", "dynamics-forward", "dynamics-backward", "elites-forward", "elites-backward",
-              "cvae-forward", "cvae-backward"]
+    stages = [
+        "dataset",
+        "dynamics-forward",
+        "dynamics-backward",
+        "elites-forward",
+        "elites-backward",
+        "cvae-forward",
+        "cvae-backward",
+    ]
     for stage in stages:
         group = only_group(root, stage)
         assert group.attrs["complete"] is True, stage
@@ -75,9 +82,11 @@ def test_a_rerun_reuses_every_stage(study_out):
     root = store.open_root(out / "artefacts.zarr", mode="r")
 
     def tokens():
-        return {f"{stage}/{slot}": root[f"{stage}/{slot}"].attrs["token"]
-                for stage in ("dataset", "dynamics-forward", "cvae-backward", "imagine")
-                for slot in root[stage].group_keys()}
+        return {
+            f"{stage}/{slot}": root[f"{stage}/{slot}"].attrs["token"]
+            for stage in ("dataset", "dynamics-forward", "cvae-backward", "imagine")
+            for slot in root[stage].group_keys()
+        }
 
     before = tokens()
     again = riskworld_flow(quick_preset(out=out, seed=3))

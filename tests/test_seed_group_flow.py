@@ -27,8 +27,9 @@ def weights(group) -> dict[str, torch.Tensor]:
 
 
 def test_units_group_seeds_only_where_the_learner_stacks():
-    stacked = GridParams(datasets=["hopper-medium", "door-human"], seeds=[0, 1, 2], preset="quick",
-                         seed_layout="stacked")
+    stacked = GridParams(
+        datasets=["hopper-medium", "door-human"], seeds=[0, 1, 2], preset="quick", seed_layout="stacked"
+    )
     units = stacked.units()
     by_task = {u[0].task: [c.seed for c in u] for u in units if len(u) > 1}
     assert by_task == {"hopper-medium": [0, 1, 2]}  # door-human's BCQ trains alone in fp32 (slower stacked)
@@ -44,8 +45,16 @@ def test_stacked_seeds_commit_each_cells_own_groups_and_equal_single_training(tm
     from flows.grid import grid_flow
 
     stacked_root, single_root = tmp_path / "stacked", tmp_path / "single"
-    state = grid_flow(datasets=["riskworld-random"], seeds=[0, 1], preset="quick", overrides=CELL_OVERRIDES,
-                      root=str(stacked_root), parallelism=1, seed_layout="stacked", return_state=True)
+    state = grid_flow(
+        datasets=["riskworld-random"],
+        seeds=[0, 1],
+        preset="quick",
+        overrides=CELL_OVERRIDES,
+        root=str(stacked_root),
+        parallelism=1,
+        seed_layout="stacked",
+        return_state=True,
+    )
     assert state.is_completed(), state
     assert len(state.result()["scores"]) == 2
     for seed in (0, 1):

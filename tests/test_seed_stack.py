@@ -54,8 +54,7 @@ def rounding_gap(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> floa
     other batches, gave 0.025-0.09 on this measure (40 updates of each learner, same settings).
     """
     assert a.keys() == b.keys()
-    return max(float((a[k].float() - b[k].float()).abs().max()) / max(1.0, float(b[k].float().abs().max()))
-               for k in a)
+    return max(float((a[k].float() - b[k].float()).abs().max()) / max(1.0, float(b[k].float().abs().max())) for k in a)
 
 
 def test_stacked_update_matches_separate_learners():
@@ -146,8 +145,14 @@ def test_refuses_what_cannot_be_stacked(tmp_path):
 
 def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
     cfg = {"hidden_dim": 16, "max_steps": 40, "reward_scaling": "return_range"}
-    common = dict(env_factory=Bandit, learner_config=cfg, imagined=IMAGINED, episode_returns=np.array([-3.0, -1.0]),
-                  normalizer=lambda r: 100 * (r + 1), progress=False)
+    common = dict(
+        env_factory=Bandit,
+        learner_config=cfg,
+        imagined=IMAGINED,
+        episode_returns=np.array([-3.0, -1.0]),
+        normalizer=lambda r: 100 * (r + 1),
+        progress=False,
+    )
     tc = STACK_TRAIN.model_copy(update={"steps": 40})
     paths = [tmp_path / f"iql{s}.pt" for s in SEEDS]
     full, full_res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, **common)
@@ -167,11 +172,18 @@ def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
 def test_stacked_task_writes_each_seed_where_its_single_run_looks(tmp_path):
     from tasks.train import train_learner_task
 
-    request = dict(task="riskworld-random", base="td3_bc", steps=40, eval_every=20, eval_episodes=1,
-                   out=str(tmp_path), learner_overrides={"hidden_dim": 16})
+    request = dict(
+        task="riskworld-random",
+        base="td3_bc",
+        steps=40,
+        eval_every=20,
+        eval_episodes=1,
+        out=str(tmp_path),
+        learner_overrides={"hidden_dim": 16},
+    )
     together = train_learner_task.fn(request, [0, 1], precision="fp32", progress=False)
     assert [r["seed"] for r in together] == [0, 1] and together[0]["layout"] == "stacked"
-    alone, = train_learner_task.fn(request, [1], progress=False)
+    (alone,) = train_learner_task.fn(request, [1], progress=False)
     assert alone["out"] == together[1]["out"] and alone["resumed_from"] == 40
     assert alone["final_score"] == together[1]["final_score"]
 
@@ -183,8 +195,13 @@ BCQ_SMALL = {"vae_hidden": (24, 24), "actor_hidden": (16, 16), "critic_hidden": 
 def test_stacked_bcq_matches_separate_learners_and_resumes_exactly(tmp_path, extra):
     """BCQ draws three noises per update; with each seed's generator in place of the global RNG
     the stack computes each seed's single run (also with the single learner's bf16 target path)."""
-    common = dict(env_factory=Bandit, learner_config={**BCQ_SMALL, **extra}, imagined=IMAGINED,
-                  normalizer=lambda r: 100 * (r + 1), progress=False)
+    common = dict(
+        env_factory=Bandit,
+        learner_config={**BCQ_SMALL, **extra},
+        imagined=IMAGINED,
+        normalizer=lambda r: 100 * (r + 1),
+        progress=False,
+    )
     tc = STACK_TRAIN.model_copy(update={"steps": 40})
     full, full_res = train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, **common)
     for i, seed in enumerate(SEEDS):
@@ -195,8 +212,9 @@ def test_stacked_bcq_matches_separate_learners_and_resumes_exactly(tmp_path, ext
     assert max_gap(weights(full.member(0)), weights(full.member(1))) > 0.05
     paths = [tmp_path / f"bcq{s}.pt" for s in SEEDS]
     train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, stop_after=20, **common)
-    continued, res = train_offline("bcq", REAL, train_config=tc.model_copy(update={"seed": SEEDS[2]}),
-                                   checkpoint_path=paths[2], **common)  # one seed goes on alone
+    continued, res = train_offline(
+        "bcq", REAL, train_config=tc.model_copy(update={"seed": SEEDS[2]}), checkpoint_path=paths[2], **common
+    )  # one seed goes on alone
     assert res.resumed_from == 20 and rounding_gap(weights(continued), weights(full.member(2))) < 1e-5
     resumed, res = train_offline_seeds("bcq", REAL, SEEDS[:2], train_config=tc, checkpoint_paths=paths[:2], **common)
     assert res[0].resumed_from == 20
@@ -226,8 +244,17 @@ def test_auto_layout_stacks_bcq_only_where_that_is_faster(tmp_path, prefect_harn
     them one by one; asked for explicitly, the stack runs (and lands where single runs look)."""
     from flows.train import train_flow
 
-    common = dict(task="riskworld-random", base="bcq", seed=[0, 1], steps=20, eval_every=10, eval_episodes=1,
-                  last_evals=1, learner_overrides=BCQ_SMALL, progress=False)
+    common = dict(
+        task="riskworld-random",
+        base="bcq",
+        seed=[0, 1],
+        steps=20,
+        eval_every=10,
+        eval_episodes=1,
+        last_evals=1,
+        learner_overrides=BCQ_SMALL,
+        progress=False,
+    )
     alone = train_flow(**common, out=str(tmp_path / "auto"), precision="fp32")
     assert [r.get("layout") for r in alone] == [None, None]
     together = train_flow(**common, out=str(tmp_path / "stacked"), layout="stacked", precision="fp32")

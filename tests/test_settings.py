@@ -15,7 +15,8 @@ DOCS = Path(__file__).resolve().parents[1] / "docs" / "settings.md"
 
 def test_docs_settings_table_is_not_stale():
     assert DOCS.read_text() == settings_page.settings_markdown(), (
-        "docs/settings.md is stale: run python -m cabi_core.reporting.settings_page --write docs/settings.md")
+        "docs/settings.md is stale: run python -m cabi_core.reporting.settings_page --write docs/settings.md"
+    )
 
 
 def show(capsys, *argv: str) -> dict:

@@ -18,21 +18,30 @@ from tests.helpers import CLI_TINY, REPO_ROOT, cli_env, last_json
 
 
 def run_single(args: list[str], env: dict[str, str], timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "flows.single", *args], cwd=REPO_ROOT, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "flows.single", *args],
+        cwd=REPO_ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--task", "hopper-mediocre"], "hopper-mediocre"),
-    (["--task", "hopper-medium", "--k", "101"], "less than or equal to 100"),
-    (["--task", "hopper-medium", "--eta", "0"], "greater than 0"),
-    (["--task", "hopper-medium", "--eta", "1.2"], "less than or equal to 1"),
-    (["--task", "hopper-medium", "--horizon", "0"], "greater than or equal to 1"),
-    (["--task", "hopper-medium", "--method", "dreamer"], "unknown imagination method"),
-    (["--task", "hopper-medium", "--set", "dynamics.epochs"], "SECTION.KEY=VALUE"),
-    (["--task", "hopper-medium", "--set", "dynamics.epochs=-3"], "greater than or equal to 1"),
-    (["--task", "../../etc"], "../../etc"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--task", "hopper-mediocre"], "hopper-mediocre"),
+        (["--task", "hopper-medium", "--k", "101"], "less than or equal to 100"),
+        (["--task", "hopper-medium", "--eta", "0"], "greater than 0"),
+        (["--task", "hopper-medium", "--eta", "1.2"], "less than or equal to 1"),
+        (["--task", "hopper-medium", "--horizon", "0"], "greater than or equal to 1"),
+        (["--task", "hopper-medium", "--method", "dreamer"], "unknown imagination method"),
+        (["--task", "hopper-medium", "--set", "dynamics.epochs"], "SECTION.KEY=VALUE"),
+        (["--task", "hopper-medium", "--set", "dynamics.epochs=-3"], "greater than or equal to 1"),
+        (["--task", "../../etc"], "../../etc"),
+    ],
+)
 def test_bad_input_exits_2_with_the_problem_named(tmp_path, args, needle):
     out = run_single(args + ["--root", str(tmp_path / "root")], cli_env(tmp_path), timeout=60)
     assert out.returncode == 2, out.stderr
@@ -44,15 +53,19 @@ def test_bad_input_exits_2_with_the_problem_named(tmp_path, args, needle):
 def test_an_unwritable_root_is_refused_before_anything_runs(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
-    out = run_single(["--task", "riskworld-random", "--preset", "quick", "--root", str(blocker / "root")],
-                     cli_env(tmp_path), timeout=60)
+    out = run_single(
+        ["--task", "riskworld-random", "--preset", "quick", "--root", str(blocker / "root")],
+        cli_env(tmp_path),
+        timeout=60,
+    )
     assert out.returncode == 2 and "is not a writable folder" in out.stderr
     assert blocker.read_text() == "not a folder"
 
 
 def test_missing_dataset_gives_the_data_layers_error(tmp_path):
-    out = run_single(["--task", "pen-human", "--preset", "quick", "--root", str(tmp_path / "root")],
-                     cli_env(tmp_path), timeout=60)
+    out = run_single(
+        ["--task", "pen-human", "--preset", "quick", "--root", str(tmp_path / "root")], cli_env(tmp_path), timeout=60
+    )
     assert out.returncode == 3
     assert "pen-human" in out.stderr and "not found" in out.stderr and "Tried" in out.stderr
     assert "cannot be rebuilt" in out.stderr
@@ -65,16 +78,25 @@ def test_an_unreachable_prefect_server_is_one_line_not_a_minute_of_retries(tmp_p
     with socket.socket() as s:  # a port that nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    out = run_single(["--task", "riskworld-random", "--preset", "quick", "--root", str(tmp_path / "root")],
-                     cli_env(tmp_path, f"http://127.0.0.1:{port}/api"), timeout=60)
+    out = run_single(
+        ["--task", "riskworld-random", "--preset", "quick", "--root", str(tmp_path / "root")],
+        cli_env(tmp_path, f"http://127.0.0.1:{port}/api"),
+        timeout=60,
+    )
     assert out.returncode == 2
     assert f"error: PREFECT_API_URL=http://127.0.0.1:{port}/api does not answer" in out.stderr
     assert "Traceback" not in out.stderr
 
 
 def test_without_prefect_api_url_the_cli_says_a_temporary_server_starts(tmp_path):
-    out = subprocess.run([sys.executable, "-c", "from flows.server import which_server; print(which_server())"],
-                         cwd=REPO_ROOT, env=cli_env(tmp_path), capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-c", "from flows.server import which_server; print(which_server())"],
+        cwd=REPO_ROOT,
+        env=cli_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.stdout.startswith("PREFECT_API_URL is not set: starting a temporary Prefect server"), out.stderr
 
 
@@ -87,8 +109,20 @@ def api_url(prefect_harness) -> str:
 
 def test_door_human_end_to_end(tmp_path, shared_dir, api_url):
     data = shared_dir / "data" / "d4rl"
-    out = run_single(["--task", "door-human", "--preset", "quick", "--dataset-dir", str(data),
-                      "--root", str(tmp_path / "root"), *CLI_TINY], cli_env(tmp_path, api_url))
+    out = run_single(
+        [
+            "--task",
+            "door-human",
+            "--preset",
+            "quick",
+            "--dataset-dir",
+            str(data),
+            "--root",
+            str(tmp_path / "root"),
+            *CLI_TINY,
+        ],
+        cli_env(tmp_path, api_url),
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     result = last_json(out.stdout)
     assert result["task"] == "door-human" and result["base"] == "bcq" and result["method"] == "cabi"
@@ -102,9 +136,14 @@ def test_kill_9_at_a_random_moment_then_rerun_gives_the_same_result(tmp_path, ap
     reference = run_single(args + ["--root", str(tmp_path / "clean")], env)
     assert reference.returncode == 0, reference.stderr[-3000:]
     started = time.monotonic()
-    victim = subprocess.Popen([sys.executable, "-m", "flows.single", *args, "--root", str(tmp_path / "killed")],
-                              cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              start_new_session=True)
+    victim = subprocess.Popen(
+        [sys.executable, "-m", "flows.single", *args, "--root", str(tmp_path / "killed")],
+        cwd=REPO_ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     time.sleep(random.Random(os.getpid()).uniform(3.0, 15.0))
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait(timeout=30)
@@ -118,8 +157,17 @@ def test_two_runs_of_the_same_cell_at_once_compute_each_stage_once(tmp_path, api
     """Started together on one root: one computes each stage, the other waits and reuses it."""
     args = ["--task", "riskworld-random", "--preset", "quick", *CLI_TINY, "--root", str(tmp_path / "root")]
     env = cli_env(tmp_path, api_url)
-    procs = [subprocess.Popen([sys.executable, "-m", "flows.single", *args], cwd=REPO_ROOT, env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "flows.single", *args],
+            cwd=REPO_ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(2)
+    ]
     outs = [p.communicate(timeout=400) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
     scores = [last_json(o[0])["score"] for o in outs]
@@ -135,10 +183,16 @@ def test_two_runs_of_the_same_cell_at_once_compute_each_stage_once(tmp_path, api
         assert len([k for k in root[stage].group_keys()]) == 1
 
 
-@pytest.mark.parametrize("damage, needle", [
-    ("nan", "NaN/inf"), ("truncated", "truncated"), ("empty", "hdf5"), ("shape", "dim"),
-    ("timeouts", "0 usable transitions"),
-])
+@pytest.mark.parametrize(
+    "damage, needle",
+    [
+        ("nan", "NaN/inf"),
+        ("truncated", "truncated"),
+        ("empty", "hdf5"),
+        ("shape", "dim"),
+        ("timeouts", "0 usable transitions"),
+    ],
+)
 def test_a_bad_dataset_file_exits_3_naming_the_file_and_leaves_artefacts_alone(tmp_path, api_url, damage, needle):
     from tests.data_helpers import mujoco_v0_arrays, write_h5
 
@@ -158,23 +212,51 @@ def test_a_bad_dataset_file_exits_3_naming_the_file_and_leaves_artefacts_alone(t
     keep = root / "hopper-medium" / "precious.txt"
     keep.parent.mkdir(parents=True)
     keep.write_text("an earlier artefact")
-    out = run_single(["--task", "hopper-medium", "--preset", "quick", "--dataset-file", str(path),
-                      "--root", str(root)], cli_env(tmp_path, api_url))
+    out = run_single(
+        ["--task", "hopper-medium", "--preset", "quick", "--dataset-file", str(path), "--root", str(root)],
+        cli_env(tmp_path, api_url),
+    )
     assert out.returncode == 3, out.stderr[-2000:]
-    assert "error: " in out.stderr and str(path) in out.stderr and needle.lower() in out.stderr.lower(), out.stderr[-2000:]
+    assert "error: " in out.stderr and str(path) in out.stderr and needle.lower() in out.stderr.lower(), out.stderr[
+        -2000:
+    ]
     assert "Traceback" not in out.stderr and "temporary server" not in out.stderr  # refused before any server
     assert keep.read_text() == "an earlier artefact"
     assert not (root / "hopper-medium" / "data.zarr").exists()  # no half-written dataset group
 
 
-@pytest.mark.parametrize("argv, code, words", [
-    (["-m", "flows.single", "--task", "riskworld-random", "--threads", "0"], 2, "--threads: must be a positive integer"),
-    (["-m", "flows.single", "--task", "riskworld-random", "--seed", "-1"], 2, "--seed: must be 0 or more"),
-    (["-m", "flows.train", "--task", "hopper-expert", "--base", "td3_bc", "--seed", "0", "--threads", "x"], 2,
-     "--threads: must be an integer"),
-    (["-m", "flows.train", "--task", "hopper-expert", "--base", "td3_bc", "--seed", "0", "--imagined", "no/such.zarr"],
-     3, "--imagined no/such.zarr: no such Zarr group"),
-])
+@pytest.mark.parametrize(
+    "argv, code, words",
+    [
+        (
+            ["-m", "flows.single", "--task", "riskworld-random", "--threads", "0"],
+            2,
+            "--threads: must be a positive integer",
+        ),
+        (["-m", "flows.single", "--task", "riskworld-random", "--seed", "-1"], 2, "--seed: must be 0 or more"),
+        (
+            ["-m", "flows.train", "--task", "hopper-expert", "--base", "td3_bc", "--seed", "0", "--threads", "x"],
+            2,
+            "--threads: must be an integer",
+        ),
+        (
+            [
+                "-m",
+                "flows.train",
+                "--task",
+                "hopper-expert",
+                "--base",
+                "td3_bc",
+                "--seed",
+                "0",
+                "--imagined",
+                "no/such.zarr",
+            ],
+            3,
+            "--imagined no/such.zarr: no such Zarr group",
+        ),
+    ],
+)
 def test_bad_command_lines_are_one_line_before_anything_starts(argv, code, words, tmp_path):
     import subprocess
     import sys

@@ -37,8 +37,11 @@ def latest_cell_task_states(api_url: str, name: str, expected: int = 10, timeout
 
     deadline = time.monotonic() + timeout
     with client_for(api_url) as client:
-        (run,) = client.read_flow_runs(flow_run_filter=FlowRunFilter(name=FlowRunFilterName(any_=[name])),
-                                       sort=FlowRunSort.START_TIME_DESC, limit=1)
+        (run,) = client.read_flow_runs(
+            flow_run_filter=FlowRunFilter(name=FlowRunFilterName(any_=[name])),
+            sort=FlowRunSort.START_TIME_DESC,
+            limit=1,
+        )
         while True:
             tasks = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[run.id])))
             states = [t.state.name for t in tasks if t.state is not None and t.state.is_final()]
@@ -55,8 +58,14 @@ def test_smoke_deployment_through_server_and_worker(local_stack, tmp_path):
     for name in ("full-grid", "smoke", "k-sweep", "eta-grid", "ablation", "riskworld", "cell", "seeds"):
         assert name in deployments
     root = tmp_path / "root"
-    params = ["--param", 'datasets=["riskworld-random"]', "--param", f"root={root}",
-              "--param", f"overrides={json.dumps(OVERRIDES)}"]
+    params = [
+        "--param",
+        'datasets=["riskworld-random"]',
+        "--param",
+        f"root={root}",
+        "--param",
+        f"overrides={json.dumps(OVERRIDES)}",
+    ]
     first = prefect_cli(state, api_url, "deployment", "run", "cabi/smoke", *params, "--watch", "--watch-timeout", "360")
     assert first.returncode == 0 and "Completed" in first.stdout, first.stdout[-3000:] + first.stderr[-3000:]
 
@@ -70,7 +79,9 @@ def test_smoke_deployment_through_server_and_worker(local_stack, tmp_path):
     assert rows[0]["dataset"] == "riskworld-random" and "±" in rows[0]["td3_bc/cabi"]
     assert rows[-1]["dataset"] == "Total"
 
-    second = prefect_cli(state, api_url, "deployment", "run", "cabi/smoke", *params, "--watch", "--watch-timeout", "240")
+    second = prefect_cli(
+        state, api_url, "deployment", "run", "cabi/smoke", *params, "--watch", "--watch-timeout", "240"
+    )
     assert second.returncode == 0 and "Completed" in second.stdout, second.stdout[-3000:]
     states = latest_cell_task_states(api_url, "riskworld-random-seed0-td3_bc-cabi")
     assert len(states) == 10 and set(states) == {"Cached"}, states
@@ -83,13 +94,16 @@ def smoke_runs(api_url: str) -> list:
         return client.read_flow_runs(deployment_filter=DeploymentFilter(name=DeploymentFilterName(any_=["smoke"])))
 
 
-@pytest.mark.parametrize("param, field", [
-    ("seeds=-1", "seeds"),                       # not a list
-    ('datasets=["no-such-dataset"]', "datasets"),  # not a dataset name or group
-    ("seeds=[-1]", "seeds"),                     # a negative seed
-    ("k=[120]", "k"),                            # k is a percentage
-    ("eta=[0]", "eta"),                          # η in (0, 1]
-])
+@pytest.mark.parametrize(
+    "param, field",
+    [
+        ("seeds=-1", "seeds"),  # not a list
+        ('datasets=["no-such-dataset"]', "datasets"),  # not a dataset name or group
+        ("seeds=[-1]", "seeds"),  # a negative seed
+        ("k=[120]", "k"),  # k is a percentage
+        ("eta=[0]", "eta"),  # η in (0, 1]
+    ],
+)
 def test_bad_parameters_are_refused_when_the_run_is_created(local_stack, param, field):
     state, record = local_stack
     before = len(smoke_runs(record["api_url"]))
@@ -105,8 +119,20 @@ def test_a_user_error_in_the_grid_is_one_line_not_a_traceback(local_stack):
     from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
 
     state, record = local_stack
-    out = prefect_cli(state, record["api_url"], "deployment", "run", "cabi/smoke", "--param", 'methods=["none"]',
-              "--param", "eta=[0.5]", "--watch", "--watch-timeout", "180")
+    out = prefect_cli(
+        state,
+        record["api_url"],
+        "deployment",
+        "run",
+        "cabi/smoke",
+        "--param",
+        'methods=["none"]',
+        "--param",
+        "eta=[0.5]",
+        "--watch",
+        "--watch-timeout",
+        "180",
+    )
     assert out.returncode != 0 and "Failed" in out.stdout, out.stdout[-2000:]
     run = max(smoke_runs(record["api_url"]), key=lambda r: r.created)
     assert run.state.message == "grid parameters: method 'none' trains on real data only: eta must be 1"
@@ -121,8 +147,13 @@ def test_up_on_a_port_in_use_names_the_port_and_its_holder(local_stack, tmp_path
     holds the port, instead of registering on the other server."""
     _, record = local_stack
     other = tmp_path / "other-stack"
-    out = subprocess.run([sys.executable, "-m", "deployments.stack", "up", "--port", str(record["port"]),
-                          "--state-dir", str(other)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "deployments.stack", "up", "--port", str(record["port"]), "--state-dir", str(other)],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode != 0
     named = re.search(rf"port {record['port']} is already in use by pid (\d+) \(", out.stderr)
     assert named, out.stderr

@@ -22,13 +22,22 @@ from tests.helpers import client_for, prefect_cli
 
 pytestmark = pytest.mark.slow
 
-LONG_TRAIN = {"dynamics": {"epochs": 3}, "cvae": {"max_steps": 200},
-              "train": {"steps": 4000, "eval_every": 500}}
+LONG_TRAIN = {"dynamics": {"epochs": 3}, "cvae": {"max_steps": 200}, "train": {"steps": 4000, "eval_every": 500}}
 
 
 def params(root: Path, seeds: str) -> list[str]:
-    return ["--param", 'datasets=["riskworld-random"]', "--param", f"seeds={seeds}", "--param", "mode=dispatch",
-            "--param", f"root={root}", "--param", f"overrides={json.dumps(LONG_TRAIN)}"]
+    return [
+        "--param",
+        'datasets=["riskworld-random"]',
+        "--param",
+        f"seeds={seeds}",
+        "--param",
+        "mode=dispatch",
+        "--param",
+        f"root={root}",
+        "--param",
+        f"overrides={json.dumps(LONG_TRAIN)}",
+    ]
 
 
 def trigger(state: Path, api_url: str, args: list[str], watch: bool) -> str:

@@ -51,8 +51,13 @@ def test_a_recorded_pid_now_held_by_another_process_is_left_alone(tmp_path, slee
     write_record(tmp_path, {"worker-0": other.pid}, {"worker-0": earlier})
     status = stack.status(tmp_path)
     assert status["alive"] == {"worker-0": False} and status["not_ours"] == ["worker-0"]
-    out = subprocess.run([sys.executable, "-m", "deployments.stack", "down", "--state-dir", str(tmp_path)],
-                         cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "deployments.stack", "down", "--state-dir", str(tmp_path)],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0 and "stopped: []" in out.stdout and "left alone" in out.stdout, out.stdout
     assert pid_alive(other.pid)
 
@@ -87,9 +92,22 @@ def test_up_on_a_busy_port_exits_non_zero_naming_port_and_holder(tmp_path):
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        out = subprocess.run([sys.executable, "-m", "deployments.stack", "up", "--port", str(port),
-                              "--state-dir", str(tmp_path / "state")], cwd=REPO_ROOT, capture_output=True,
-                             text=True, timeout=60)
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "deployments.stack",
+                "up",
+                "--port",
+                str(port),
+                "--state-dir",
+                str(tmp_path / "state"),
+            ],
+            cwd=REPO_ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     assert out.returncode == 1
     assert f"error: port {port} is already in use by pid {os.getpid()} (" in out.stderr, out.stderr
     assert "Traceback" not in out.stderr and not (tmp_path / "state" / "stack.json").exists()

@@ -137,16 +137,27 @@ def summary(cell) -> dict:
 def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_failure(monkeypatch, no_server):
     from flows.grid import GridParams, Outcome, dispatch
 
-    params = GridParams(datasets=["hopper-medium", "door-human", "pen-human"], seeds=[0], preset="quick",
-                        mode="dispatch", poll_seconds=0.01, cell_retries=2)
+    params = GridParams(
+        datasets=["hopper-medium", "door-human", "pen-human"],
+        seeds=[0],
+        preset="quick",
+        mode="dispatch",
+        poll_seconds=0.01,
+        cell_retries=2,
+    )
     cells = params.cells()
     labels = {c.task: c.label for c in cells}
-    fake = FakeDispatch({
-        "hopper-medium": [Crashed(message="worker killed"), Completed()],
-        "door-human": [Failed(message=str(api_error(503))), Failed(message=str(api_error(503))),
-                       Failed(message=str(api_error(503)))],
-        "pen-human": [Failed(message="DatasetNotFoundError: pen-human")],
-    })
+    fake = FakeDispatch(
+        {
+            "hopper-medium": [Crashed(message="worker killed"), Completed()],
+            "door-human": [
+                Failed(message=str(api_error(503))),
+                Failed(message=str(api_error(503))),
+                Failed(message=str(api_error(503))),
+            ],
+            "pen-human": [Failed(message="DatasetNotFoundError: pen-human")],
+        }
+    )
     monkeypatch.setattr(dispatch, "run_deployment", fake.run_deployment)
     monkeypatch.setattr(dispatch, "_read_runs", fake.read_runs)
     monkeypatch.setattr(dispatch, "adoptable_runs", lambda client, names, lost, log: {})
@@ -160,7 +171,11 @@ def test_dispatch_creates_a_crashed_or_api_failed_cell_again_but_not_a_real_fail
     keys = [k for label, k in fake.created if label == "door-human"]
     assert len(keys) == 3 and len(set(keys)) == 3  # a new idempotency key per attempt
     # each run is created under its cell's name, not a random one
-    assert set(fake.names) == {"hopper-medium-seed0-td3_bc-cabi", "door-human-seed0-bcq-cabi", "pen-human-seed0-bcq-cabi"}
+    assert set(fake.names) == {
+        "hopper-medium-seed0-td3_bc-cabi",
+        "door-human-seed0-bcq-cabi",
+        "pen-human-seed0-bcq-cabi",
+    }
 
 
 def test_a_retriggered_grid_waits_on_the_runs_an_earlier_grid_left_queued(monkeypatch, no_server):
@@ -168,14 +183,17 @@ def test_a_retriggered_grid_waits_on_the_runs_an_earlier_grid_left_queued(monkey
     grid adopts the run of the cell whose parameters match instead of creating a second one."""
     from flows.grid import GridParams, Outcome, dispatch
 
-    params = GridParams(datasets=["hopper-medium", "door-human"], seeds=[0], preset="quick", mode="dispatch",
-                        poll_seconds=0.01)
+    params = GridParams(
+        datasets=["hopper-medium", "door-human"], seeds=[0], preset="quick", mode="dispatch", poll_seconds=0.01
+    )
     cells = params.cells()
     fake = FakeDispatch({"door-human": [Completed()]})
     queued = SimpleNamespace(id=uuid.uuid4(), name="left-by-an-earlier-grid", state=Completed())
     fake.runs[queued.id] = queued
     hopper = next(c for c in cells if c.task == "hopper-medium")
-    left = {dispatch.parameters_key({"cell": hopper.model_dump(mode="json"), "root": "/r", "dataset_dir": None}): queued}
+    left = {
+        dispatch.parameters_key({"cell": hopper.model_dump(mode="json"), "root": "/r", "dataset_dir": None}): queued
+    }
     monkeypatch.setattr(dispatch, "run_deployment", fake.run_deployment)
     monkeypatch.setattr(dispatch, "_read_runs", fake.read_runs)
     monkeypatch.setattr(dispatch, "adoptable_runs", lambda client, names, lost, log: dict(left))
@@ -232,13 +250,20 @@ def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(mo
     from flows.grid import GridParams, Outcome, dispatch
 
     lost_seconds = 8.0
-    params = GridParams(datasets=["hopper-medium", "door-human", "pen-human"], seeds=[0], preset="quick",
-                        mode="dispatch", poll_seconds=0.01, lost_seconds=lost_seconds,
-                        cell_deployment="cabi-cell/cell-zombie-test")
+    params = GridParams(
+        datasets=["hopper-medium", "door-human", "pen-human"],
+        seeds=[0],
+        preset="quick",
+        mode="dispatch",
+        poll_seconds=0.01,
+        lost_seconds=lost_seconds,
+        cell_deployment="cabi-cell/cell-zombie-test",
+    )
     cells = {c.task: c for c in params.cells()}
     with get_client(sync_client=True) as client:
-        deployment_id = client.create_deployment(flow_id=client.create_flow_from_name("cabi-cell"),
-                                                 name="cell-zombie-test")
+        deployment_id = client.create_deployment(
+            flow_id=client.create_flow_from_name("cabi-cell"), name="cell-zombie-test"
+        )
 
         def running(task: str):
             parameters = {"cell": cells[task].model_dump(mode="json"), "root": "/r", "dataset_dir": None}
@@ -252,8 +277,9 @@ def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(mo
         beat = f"prefect.flow-run.{beating.id}"
         emit_event(event=dispatch.HEARTBEAT_EVENT, resource={"prefect.resource.id": beat})
         for _ in range(100):  # the server stores events a moment after they arrive
-            heard = EventFilter(event=EventNameFilter(name=[dispatch.HEARTBEAT_EVENT]),
-                                resource=EventResourceFilter(id=[beat]))  # `until` defaults to now
+            heard = EventFilter(
+                event=EventNameFilter(name=[dispatch.HEARTBEAT_EVENT]), resource=EventResourceFilter(id=[beat])
+            )  # `until` defaults to now
             if client.read_events(filter=heard, limit=1).events:
                 break
             time.sleep(0.1)

@@ -28,7 +28,7 @@ def test_setting_the_state_from_an_observation_reproduces_a_step(task):
     buffer = Transitions(o, a, r, n, np.zeros(len(r), np.float32))
     state_err, reward_err = true_one_step_errors(buffer, true_step_fn(task))
     nq = env.unwrapped.model.nq
-    exact = np.abs(o[:, nq - 1:]).max(axis=1) < 9.99  # Hopper/Walker2d clip velocities at ±10 in obs
+    exact = np.abs(o[:, nq - 1 :]).max(axis=1) < 9.99  # Hopper/Walker2d clip velocities at ±10 in obs
     assert exact.sum() >= 5
     assert state_err[exact].max() < 1e-3 and reward_err[exact].max() < 1e-3
     wrong = Transitions(o, a, r, n + 0.5, np.zeros(len(r), np.float32))

@@ -77,14 +77,16 @@ def dataset_overrides(base: str, preset: str, task: str) -> dict[str, Any]:
     return dict(per_task.get(task, {}))
 
 
-def learner_overrides_for(base: str, preset: str, task: str, overrides: Mapping[str, Any] | None = None
-                          ) -> dict[str, Any]:
+def learner_overrides_for(
+    base: str, preset: str, task: str, overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """The preset's per-dataset settings under the user's ``overrides`` (the user's win)."""
     return {**dataset_overrides(base, preset, task), **dict(overrides or {})}
 
 
-def choose_learner(base: str, domain: str, task: str, preset: str | None = None,
-                   overrides: Mapping[str, Any] | None = None) -> tuple[str, LearnerConfig]:
+def choose_learner(
+    base: str, domain: str, task: str, preset: str | None = None, overrides: Mapping[str, Any] | None = None
+) -> tuple[str, LearnerConfig]:
     """The preset (``preset`` or the domain's default) and the learner config a run trains with
     on dataset ``task``: the preset, its source's settings for the dataset, the user's overrides.
     Overrides that already hold the dataset's settings (a resolved cell's) give the same config."""

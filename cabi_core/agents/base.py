@@ -134,8 +134,9 @@ class Reduction:
 ONE_SEED, PER_SEED = Reduction(per_seed=False), Reduction(per_seed=True)
 
 
-def bellman_target(rewards: torch.Tensor, terminals: torch.Tensor, discount: float,
-                   next_value: torch.Tensor) -> torch.Tensor:
+def bellman_target(
+    rewards: torch.Tensor, terminals: torch.Tensor, discount: float, next_value: torch.Tensor
+) -> torch.Tensor:
     """r + γ (1 − d) · next_value."""
     return rewards + discount * (1.0 - terminals) * next_value
 
@@ -156,9 +157,16 @@ def return_range_scale(episode_returns: np.ndarray) -> float:
     return 1000.0 / spread
 
 
-def learner_state(name: str, config: "LearnerConfig", total_updates: int, obs_mean: torch.Tensor,
-                  obs_std: torch.Tensor, reward_scale: float, modules: dict[str, Any],
-                  optimizers: dict[str, Any]) -> dict[str, Any]:
+def learner_state(
+    name: str,
+    config: "LearnerConfig",
+    total_updates: int,
+    obs_mean: torch.Tensor,
+    obs_std: torch.Tensor,
+    reward_scale: float,
+    modules: dict[str, Any],
+    optimizers: dict[str, Any],
+) -> dict[str, Any]:
     """The one format of a learner's state (a single learner's, or one seed's of a stack):
     everything :meth:`Learner.load_state_dict` needs to continue exactly."""
     return {
@@ -257,9 +265,16 @@ class Learner(ABC):
             m.train(flag)
 
     def state_dict(self) -> dict[str, Any]:
-        return learner_state(self.name, self.config, self.total_updates, self.obs_mean, self.obs_std,
-                             self.reward_scale, {k: m.state_dict() for k, m in self.modules().items()},
-                             {k: o.state_dict() for k, o in self.optimizers().items()})
+        return learner_state(
+            self.name,
+            self.config,
+            self.total_updates,
+            self.obs_mean,
+            self.obs_std,
+            self.reward_scale,
+            {k: m.state_dict() for k, m in self.modules().items()},
+            {k: o.state_dict() for k, o in self.optimizers().items()},
+        )
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["name"] != self.name:

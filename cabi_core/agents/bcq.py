@@ -36,8 +36,19 @@ from typing import ClassVar, Literal, Sequence
 import torch
 from torch import nn
 
-from cabi_core.agents.base import (ONE_SEED, PER_SEED, Batch, Learner, LearnerConfig, Reduction, bellman_target, mlp,
-                                   mlp_forward, soft_update, twin_critic_loss)
+from cabi_core.agents.base import (
+    ONE_SEED,
+    PER_SEED,
+    Batch,
+    Learner,
+    LearnerConfig,
+    Reduction,
+    bellman_target,
+    mlp,
+    mlp_forward,
+    soft_update,
+    twin_critic_loss,
+)
 from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
 
 
@@ -82,8 +93,9 @@ DATASET_OVERRIDES: dict[str, dict[str, dict[str, float]]] = {
 }
 
 
-def vae_loss_terms(recon: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, act: torch.Tensor, c: BCQConfig,
-                   red: Reduction) -> tuple[torch.Tensor, torch.Tensor]:
+def vae_loss_terms(
+    recon: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, act: torch.Tensor, c: BCQConfig, red: Reduction
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(reconstruction + kl_weight · KL, reconstruction), reduced as ``vae_loss_reduction`` says."""
     kl = -0.5 * (1 + torch.log(std.pow(2)) - mean.pow(2) - std.pow(2))
     sq = (recon - act).pow(2)
@@ -94,8 +106,9 @@ def vae_loss_terms(recon: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, a
     return recon_loss + c.kl_weight * kl_loss, recon_loss
 
 
-def soft_clipped_target(tq1: torch.Tensor, tq2: torch.Tensor, rewards: torch.Tensor, terminals: torch.Tensor,
-                        c: BCQConfig) -> torch.Tensor:
+def soft_clipped_target(
+    tq1: torch.Tensor, tq2: torch.Tensor, rewards: torch.Tensor, terminals: torch.Tensor, c: BCQConfig
+) -> torch.Tensor:
     """BCQ's target from the target critics over n candidates per state (row i·n + k is state
     i's k-th): λ min + (1 − λ) max of the twins, the best candidate, bootstrapped."""
     tq = c.lmbda * torch.min(tq1, tq2) + (1.0 - c.lmbda) * torch.max(tq1, tq2)
@@ -104,8 +117,9 @@ def soft_clipped_target(tq1: torch.Tensor, tq2: torch.Tensor, rewards: torch.Ten
 
 
 class VAE(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], max_action: float,
-                 latent_clip: float) -> None:
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], max_action: float, latent_clip: float
+    ) -> None:
         super().__init__()
         self.latent_dim = 2 * act_dim
         self.encoder = mlp(obs_dim + act_dim, 2 * self.latent_dim, hidden)
@@ -129,8 +143,7 @@ class VAE(nn.Module):
 class Perturbation(nn.Module):
     """ξ_φ(s, a): a bounded correction of a VAE sample."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], max_action: float,
-                 phi: float) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], max_action: float, phi: float) -> None:
         super().__init__()
         self.net = mlp(obs_dim + act_dim, act_dim, hidden)
         self.max_action = max_action
@@ -166,9 +179,7 @@ class BCQ(Learner):
         self.critic2_target = copy.deepcopy(self.critic2)
         self.vae_opt = torch.optim.Adam(self.vae.parameters(), lr=c.vae_lr)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
-        self.critic_opt = torch.optim.Adam(
-            [*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr
-        )
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
 
     def vae_loss(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         recon, mean, std = self.vae(obs, act)
@@ -243,8 +254,7 @@ class BCQSeeds(SeedStack):
     name: ClassVar[str] = "bcq"
     single: ClassVar[type] = BCQ
 
-    def __init__(self, learners: Sequence[BCQ], generators: Sequence[torch.Generator],
-                 precision: str = "fp32") -> None:
+    def __init__(self, learners: Sequence[BCQ], generators: Sequence[torch.Generator], precision: str = "fp32") -> None:
         self._adopt(learners, generators, precision)
         c = self.config
         self.latent_dim = learners[0].vae.latent_dim
@@ -260,8 +270,7 @@ class BCQSeeds(SeedStack):
         # the single learner's parameter orders: vae = encoder then decoder; critics 1 then 2
         self.vae_opt = torch.optim.Adam([*self.encoder.parameters(), *self.decoder.parameters()], lr=c.vae_lr)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
-        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()],
-                                           lr=c.critic_lr)
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
         for name in ("vae_opt", "actor_opt", "critic_opt"):
             stack_adam_states(getattr(self, name), [getattr(l, name).state_dict() for l in learners])
 
@@ -321,26 +330,38 @@ class BCQSeeds(SeedStack):
 
         with torch.no_grad():
             sampled = self._decode(b.observations)
-        actor_loss = -PER_SEED.mean(self._q(self.critic1, b.observations,
-                                            self._perturb(self.actor, b.observations, sampled)))
+        actor_loss = -PER_SEED.mean(
+            self._q(self.critic1, b.observations, self._perturb(self.actor, b.observations, sampled))
+        )
         actor_params = list(self.actor.parameters())
         # gradients for the perturbation model only: the critic's would be thrown away
         for p, g in zip(actor_params, torch.autograd.grad(PER_SEED.total(actor_loss), actor_params)):
             p.grad = g
         self.actor_opt.step()
 
-        for target, source in ((self.critic1_target, self.critic1), (self.critic2_target, self.critic2),
-                               (self.actor_target, self.actor)):
+        for target, source in (
+            (self.critic1_target, self.critic1),
+            (self.critic2_target, self.critic2),
+            (self.actor_target, self.actor),
+        ):
             soft_update(target, source, c.tau)
-        return {"vae_loss": vae_loss.detach(), "recon_loss": recon_loss.detach(),
-                "critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
-                "q1": PER_SEED.mean(q1.detach())}
+        return {
+            "vae_loss": vae_loss.detach(),
+            "recon_loss": recon_loss.detach(),
+            "critic_loss": critic_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+            "q1": PER_SEED.mean(q1.detach()),
+        }
 
     def _member_modules(self, i: int) -> dict:
         vae = {**self.encoder.member_state(i, prefix="encoder."), **self.decoder.member_state(i, prefix="decoder.")}
-        return {"vae": vae, **{name: getattr(self, name).member_state(i, prefix="net.")
-                               for name in ("actor", "actor_target", "critic1", "critic2",
-                                            "critic1_target", "critic2_target")}}
+        return {
+            "vae": vae,
+            **{
+                name: getattr(self, name).member_state(i, prefix="net.")
+                for name in ("actor", "actor_target", "critic1", "critic2", "critic1_target", "critic2_target")
+            },
+        }
 
     def _member_optimizers(self, i: int) -> dict:
         return {name: member_adam_state(getattr(self, name), i) for name in ("vae_opt", "actor_opt", "critic_opt")}

@@ -39,9 +39,25 @@ from typing import ClassVar, Literal, Sequence
 import torch
 from torch import nn
 
-from cabi_core.agents.base import (ONE_SEED, PER_SEED, Batch, Learner, LearnerConfig, Reduction, bellman_target, mlp,
-                                   soft_update)
-from cabi_core.agents.stacked import SeedStack, StackedMLP, from_members, member_adam_state, stack_adam_states, to_member
+from cabi_core.agents.base import (
+    ONE_SEED,
+    PER_SEED,
+    Batch,
+    Learner,
+    LearnerConfig,
+    Reduction,
+    bellman_target,
+    mlp,
+    soft_update,
+)
+from cabi_core.agents.stacked import (
+    SeedStack,
+    StackedMLP,
+    from_members,
+    member_adam_state,
+    stack_adam_states,
+    to_member,
+)
 
 EXP_ADV_MAX = 100.0
 
@@ -94,8 +110,9 @@ def td_critic_loss(q1: torch.Tensor, q2: torch.Tensor, td_target: torch.Tensor, 
 
 
 class GaussianActor(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int], dropout: float,
-                 log_std_min: float, log_std_max: float) -> None:
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden: list[int], dropout: float, log_std_min: float, log_std_max: float
+    ) -> None:
         super().__init__()
         self.net = mlp(obs_dim, act_dim, hidden, dropout=dropout)
         self.log_std = nn.Parameter(torch.zeros(act_dim))
@@ -141,9 +158,7 @@ class IQL(Learner):
         self.critic2_target = copy.deepcopy(self.critic2)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
         self.value_opt = torch.optim.Adam(self.value.parameters(), lr=c.value_lr)
-        self.critic_opt = torch.optim.Adam(
-            [*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr
-        )
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
         t_max = c.max_steps if c.actor_lr_schedule == "cosine" else 10**12
         self.actor_sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, T_max=max(1, t_max))
 
@@ -201,7 +216,6 @@ class IQL(Learner):
         return self.actor(obs).mean
 
 
-
 class IQLSeeds(SeedStack):
     """S IQL seeds trained together (the contract is :class:`SeedStack`'s). IQL draws no random
     numbers in its update, so the generators only travel with the seeds."""
@@ -209,8 +223,7 @@ class IQLSeeds(SeedStack):
     name: ClassVar[str] = "iql"
     single: ClassVar[type] = IQL
 
-    def __init__(self, learners: Sequence[IQL], generators: Sequence[torch.Generator],
-                 precision: str = "fp32") -> None:
+    def __init__(self, learners: Sequence[IQL], generators: Sequence[torch.Generator], precision: str = "fp32") -> None:
         self._adopt(learners, generators, precision)
         c = self.config
         if c.actor_dropout > 0:
@@ -220,15 +233,15 @@ class IQLSeeds(SeedStack):
             return StackedMLP.from_mlps([getattr(l, attr).net for l in learners])
 
         self.actor, self.value = stack("actor"), stack("value")
-        self.log_std = nn.Parameter(from_members([l.actor.log_std.detach() for l in learners],
-                                                 torch.empty(len(learners), 1, 1)))  # (S, 1, act)
+        self.log_std = nn.Parameter(
+            from_members([l.actor.log_std.detach() for l in learners], torch.empty(len(learners), 1, 1))
+        )  # (S, 1, act)
         self.critic1, self.critic2 = stack("critic1"), stack("critic2")
         self.critic1_target, self.critic2_target = stack("critic1_target"), stack("critic2_target")
         # the single actor's parameter order: its own log_std first, then the network's
         self.actor_opt = torch.optim.Adam([self.log_std, *self.actor.parameters()], lr=c.actor_lr)
         self.value_opt = torch.optim.Adam(self.value.parameters(), lr=c.value_lr)
-        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()],
-                                           lr=c.critic_lr)
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
         t_max = c.max_steps if c.actor_lr_schedule == "cosine" else 10**12
         self.actor_sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, T_max=max(1, t_max))
         for name in ("actor_opt", "value_opt", "critic_opt"):
@@ -254,8 +267,10 @@ class IQLSeeds(SeedStack):
         b = self._stack(batches)
         self.total_updates += 1
         with torch.no_grad():
-            target_q = torch.min(self._q(self.critic1_target, b.observations, b.actions),
-                                 self._q(self.critic2_target, b.observations, b.actions))
+            target_q = torch.min(
+                self._q(self.critic1_target, b.observations, b.actions),
+                self._q(self.critic2_target, b.observations, b.actions),
+            )
 
         v = self._net(self.value, b.observations).squeeze(-1)
         value_loss = expectile_loss(target_q - v, c.expectile, PER_SEED)
@@ -284,14 +299,26 @@ class IQLSeeds(SeedStack):
         self.critic_opt.step()
         soft_update(self.critic1_target, self.critic1, c.tau)
         soft_update(self.critic2_target, self.critic2, c.tau)
-        return {"value_loss": value_loss.detach(), "actor_loss": actor_loss.detach(),
-                "critic_loss": critic_loss.detach(), "adv_mean": PER_SEED.mean(adv), "q1": PER_SEED.mean(q1.detach())}
+        return {
+            "value_loss": value_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+            "critic_loss": critic_loss.detach(),
+            "adv_mean": PER_SEED.mean(adv),
+            "q1": PER_SEED.mean(q1.detach()),
+        }
 
     def _member_modules(self, i: int) -> dict:
         actor = {**self.actor.member_state(i, prefix="net."), "log_std": to_member(self.log_std.detach(), i)}
-        return {"actor": actor, **{name: getattr(self, name).member_state(i, prefix="net.")
-                                   for name in ("value", "critic1", "critic2", "critic1_target", "critic2_target")}}
+        return {
+            "actor": actor,
+            **{
+                name: getattr(self, name).member_state(i, prefix="net.")
+                for name in ("value", "critic1", "critic2", "critic1_target", "critic2_target")
+            },
+        }
 
     def _member_optimizers(self, i: int) -> dict:
-        return {**{name: member_adam_state(getattr(self, name), i) for name in ("actor_opt", "value_opt", "critic_opt")},
-                "actor_sched": self.actor_sched.state_dict()}
+        return {
+            **{name: member_adam_state(getattr(self, name), i) for name in ("actor_opt", "value_opt", "critic_opt")},
+            "actor_sched": self.actor_sched.state_dict(),
+        }

@@ -120,15 +120,19 @@ def stack_adam_states(opt: torch.optim.Optimizer, states: Sequence[dict[str, Any
     for idx in first["state"]:
         like = params[int(idx)]
         merged[int(idx)] = {
-            k: (first["state"][idx][k].clone() if k == "step"
-                else from_members([s["state"][idx][k] for s in states], like))
+            k: (
+                first["state"][idx][k].clone()
+                if k == "step"
+                else from_members([s["state"][idx][k] for s in states], like)
+            )
             for k in first["state"][idx]
         }
     opt.load_state_dict({"state": merged, "param_groups": first["param_groups"]})
 
 
-def stack_batches(batches: Sequence[Batch], obs_mean: torch.Tensor, obs_std: torch.Tensor,
-                  reward_scale: torch.Tensor, normalize: bool) -> Batch:
+def stack_batches(
+    batches: Sequence[Batch], obs_mean: torch.Tensor, obs_std: torch.Tensor, reward_scale: torch.Tensor, normalize: bool
+) -> Batch:
     """Seed s's raw batch is ``batches[s]``; the (S, B, ·) batch as the networks see it, with each
     seed's own state statistics (S, 1, obs) and reward scale (S, 1), as ``Learner.preprocess``."""
     obs = torch.stack([b.observations for b in batches])
@@ -136,8 +140,9 @@ def stack_batches(batches: Sequence[Batch], obs_mean: torch.Tensor, obs_std: tor
     if normalize:
         obs, next_obs = (obs - obs_mean) / obs_std, (next_obs - obs_mean) / obs_std
     rewards = torch.stack([b.rewards for b in batches]) * reward_scale
-    return Batch(obs, torch.stack([b.actions for b in batches]), rewards, next_obs,
-                 torch.stack([b.terminals for b in batches]))
+    return Batch(
+        obs, torch.stack([b.actions for b in batches]), rewards, next_obs, torch.stack([b.terminals for b in batches])
+    )
 
 
 class SeedStack:
@@ -185,8 +190,16 @@ class SeedStack:
 
     def member_state(self, i: int) -> dict:
         """Seed i's complete state in the single learner's ``state_dict`` format."""
-        return learner_state(self.name, self.config, self.total_updates, self.obs_mean[i, 0], self.obs_std[i, 0],
-                             float(self.reward_scale[i, 0]), self._member_modules(i), self._member_optimizers(i))
+        return learner_state(
+            self.name,
+            self.config,
+            self.total_updates,
+            self.obs_mean[i, 0],
+            self.obs_std[i, 0],
+            float(self.reward_scale[i, 0]),
+            self._member_modules(i),
+            self._member_optimizers(i),
+        )
 
     def member(self, i: int) -> Any:
         """Seed i as a stand-alone single learner (a copy: updating it does not touch the stack)."""

@@ -26,8 +26,18 @@ from typing import Callable, ClassVar, Literal, Sequence
 import torch
 from torch import nn
 
-from cabi_core.agents.base import (ONE_SEED, PER_SEED, Batch, Learner, LearnerConfig, Reduction, bellman_target, mlp,
-                                   soft_update, twin_critic_loss)
+from cabi_core.agents.base import (
+    ONE_SEED,
+    PER_SEED,
+    Batch,
+    Learner,
+    LearnerConfig,
+    Reduction,
+    bellman_target,
+    mlp,
+    soft_update,
+    twin_critic_loss,
+)
 from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
 
 
@@ -53,8 +63,14 @@ Policy = Callable[[torch.Tensor], torch.Tensor]
 QFunction = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
-def smoothed_target(b: Batch, raw_noise: torch.Tensor, actor_target: Policy, critic1_target: QFunction,
-                    critic2_target: QFunction, c: TD3BCConfig) -> torch.Tensor:
+def smoothed_target(
+    b: Batch,
+    raw_noise: torch.Tensor,
+    actor_target: Policy,
+    critic1_target: QFunction,
+    critic2_target: QFunction,
+    c: TD3BCConfig,
+) -> torch.Tensor:
     """The clipped double-Q target with target-policy smoothing (``raw_noise`` ~ N(0, 1))."""
     noise = (raw_noise * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
     next_act = (actor_target(b.next_observations) + noise).clamp(-c.max_action, c.max_action)
@@ -62,8 +78,9 @@ def smoothed_target(b: Batch, raw_noise: torch.Tensor, actor_target: Policy, cri
     return bellman_target(b.rewards, b.terminals, c.discount, target_q)
 
 
-def actor_loss(pi: torch.Tensor, q: torch.Tensor, actions: torch.Tensor, c: TD3BCConfig,
-               red: Reduction) -> tuple[torch.Tensor, torch.Tensor]:
+def actor_loss(
+    pi: torch.Tensor, q: torch.Tensor, actions: torch.Tensor, c: TD3BCConfig, red: Reduction
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(−λ · mean Q + BC, BC) with λ = α / mean |Q| (no gradient through λ)."""
     lmbda = c.alpha / red.mean(q.abs()).detach()
     bc_loss = red.mse(pi, actions)
@@ -106,9 +123,7 @@ class TD3BC(Learner):
         self.critic1_target = copy.deepcopy(self.critic1)
         self.critic2_target = copy.deepcopy(self.critic2)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
-        self.critic_opt = torch.optim.Adam(
-            [*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr
-        )
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         c = self.config
@@ -117,8 +132,9 @@ class TD3BC(Learner):
 
         # Critic: clipped double-Q target with target-policy smoothing.
         with torch.no_grad():
-            target_q = smoothed_target(b, torch.randn_like(b.actions), self.actor_target, self.critic1_target,
-                                       self.critic2_target, c)
+            target_q = smoothed_target(
+                b, torch.randn_like(b.actions), self.actor_target, self.critic1_target, self.critic2_target, c
+            )
         q1 = self.critic1(b.observations, b.actions)
         q2 = self.critic2(b.observations, b.actions)
         critic_loss = twin_critic_loss(q1, q2, target_q, ONE_SEED)
@@ -154,8 +170,9 @@ class TD3BCSeeds(SeedStack):
     name: ClassVar[str] = "td3_bc"
     single: ClassVar[type] = TD3BC
 
-    def __init__(self, learners: Sequence[TD3BC], generators: Sequence[torch.Generator],
-                 precision: Precision = "fp32") -> None:
+    def __init__(
+        self, learners: Sequence[TD3BC], generators: Sequence[torch.Generator], precision: Precision = "fp32"
+    ) -> None:
         self._adopt(learners, generators, precision)
         c = self.config
 
@@ -166,8 +183,7 @@ class TD3BCSeeds(SeedStack):
         self.critic1, self.critic2 = stack("critic1"), stack("critic2")
         self.critic1_target, self.critic2_target = stack("critic1_target"), stack("critic2_target")
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
-        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()],
-                                           lr=c.critic_lr)
+        self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
         stack_adam_states(self.actor_opt, [l.actor_opt.state_dict() for l in learners])
         stack_adam_states(self.critic_opt, [l.critic_opt.state_dict() for l in learners])
 
@@ -194,9 +210,14 @@ class TD3BCSeeds(SeedStack):
         with torch.no_grad():
             shape = b.actions.shape[1:]
             raw_noise = torch.stack([torch.randn(shape, generator=g) for g in self.generators])
-            target_q = smoothed_target(b, raw_noise, lambda o: self._pi(self.actor_target, o),
-                                       lambda o, a: self._q(self.critic1_target, o, a),
-                                       lambda o, a: self._q(self.critic2_target, o, a), c)
+            target_q = smoothed_target(
+                b,
+                raw_noise,
+                lambda o: self._pi(self.actor_target, o),
+                lambda o, a: self._q(self.critic1_target, o, a),
+                lambda o, a: self._q(self.critic2_target, o, a),
+                c,
+            )
         q1 = self._q(self.critic1, b.observations, b.actions)
         q2 = self._q(self.critic2, b.observations, b.actions)
         critic_loss = twin_critic_loss(q1, q2, target_q, PER_SEED)  # (S,)
@@ -214,15 +235,20 @@ class TD3BCSeeds(SeedStack):
             for p, g in zip(actor_params, grads):
                 p.grad = g
             self.actor_opt.step()
-            for target, source in ((self.critic1_target, self.critic1), (self.critic2_target, self.critic2),
-                                   (self.actor_target, self.actor)):
+            for target, source in (
+                (self.critic1_target, self.critic1),
+                (self.critic2_target, self.critic2),
+                (self.actor_target, self.actor),
+            ):
                 soft_update(target, source, c.tau)
             metrics.update(actor_loss=loss.detach(), bc_loss=bc_loss.detach())
         return metrics
 
     def _member_modules(self, i: int) -> dict:
-        return {name: getattr(self, name).member_state(i, prefix="net.")
-                for name in ("actor", "actor_target", "critic1", "critic2", "critic1_target", "critic2_target")}
+        return {
+            name: getattr(self, name).member_state(i, prefix="net.")
+            for name in ("actor", "actor_target", "critic1", "critic2", "critic1_target", "critic2_target")
+        }
 
     def _member_optimizers(self, i: int) -> dict:
         return {"actor_opt": member_adam_state(self.actor_opt, i), "critic_opt": member_adam_state(self.critic_opt, i)}

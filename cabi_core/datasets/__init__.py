@@ -93,12 +93,29 @@ def _load_generated(spec: DatasetSpec, seed: int) -> LoadedDataset:
     ep = np.asarray(tr.extras.get("episode", np.zeros(len(tr), dtype=np.int64)))
     _, inverse = np.unique(ep, return_inverse=True)
     returns = np.bincount(inverse, weights=tr.rewards.astype(np.float64))
-    return _loaded_transitions(spec, tr, returns, np.bincount(inverse), source="generated", path=None,
-                               metadata={"cabi_recipe": "riskworld-random", "seed": seed}, found_by="generated")
+    return _loaded_transitions(
+        spec,
+        tr,
+        returns,
+        np.bincount(inverse),
+        source="generated",
+        path=None,
+        metadata={"cabi_recipe": "riskworld-random", "seed": seed},
+        found_by="generated",
+    )
 
 
-def _loaded_transitions(spec: DatasetSpec, tr: Transitions, returns: np.ndarray, lengths: np.ndarray, *,
-                        source: str, path: Path | None, metadata: dict, found_by: str) -> LoadedDataset:
+def _loaded_transitions(
+    spec: DatasetSpec,
+    tr: Transitions,
+    returns: np.ndarray,
+    lengths: np.ndarray,
+    *,
+    source: str,
+    path: Path | None,
+    metadata: dict,
+    found_by: str,
+) -> LoadedDataset:
     """A dataset read straight as transitions (generated, Minari), with its episodes' returns and
     lengths; the same returns stand for the terminal-split ones (these readers split only one way)."""
     return LoadedDataset(
@@ -121,14 +138,18 @@ def _loaded_transitions(spec: DatasetSpec, tr: Transitions, returns: np.ndarray,
 MIN_TRANSITIONS = 2
 
 
-def load_file(spec: DatasetSpec, path: str | os.PathLike, *, kind: str | None = None, found_by: str = "file") -> LoadedDataset:
+def load_file(
+    spec: DatasetSpec, path: str | os.PathLike, *, kind: str | None = None, found_by: str = "file"
+) -> LoadedDataset:
     """Read one file (D4RL layout, or Minari ``main_data.hdf5``) as the dataset ``spec``; a file
     with fewer usable transitions than a cell needs is refused with the count."""
     loaded = _read_file(spec, Path(path), kind, found_by)
     if len(loaded.transitions) < MIN_TRANSITIONS:
         raise DatasetFormatError(
-            loaded.path, f"{len(loaded.transitions)} usable transitions from {loaded.rows} rows (timeout rows and "
-            f"each episode's last row have no next observation); a cell needs at least {MIN_TRANSITIONS}")
+            loaded.path,
+            f"{len(loaded.transitions)} usable transitions from {loaded.rows} rows (timeout rows and "
+            f"each episode's last row have no next observation); a cell needs at least {MIN_TRANSITIONS}",
+        )
     return loaded
 
 
@@ -138,8 +159,16 @@ def _read_file(spec: DatasetSpec, path: Path, kind: str | None, found_by: str) -
         kind = "minari" if path.name == "main_data.hdf5" else "hdf5"
     if kind == "minari":
         tr, returns = read_minari_transitions(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
-        return _loaded_transitions(spec, tr, returns, np.bincount(tr.extras["episode"]), source="minari", path=path,
-                                   metadata=read_minari_metadata(path), found_by=found_by)
+        return _loaded_transitions(
+            spec,
+            tr,
+            returns,
+            np.bincount(tr.extras["episode"]),
+            source="minari",
+            path=path,
+            metadata=read_minari_metadata(path),
+            found_by=found_by,
+        )
     raw = read_d4rl_file(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim, load_infos=False)
     if not raw.has_timeouts:  # D4RL's fallback: a step counter against the env's limit
         raw = replace(raw, timeouts=implied_timeouts(raw.terminals, spec.horizon))

@@ -38,11 +38,22 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.cmd == "list":
         for s in all_specs():
-            print(json.dumps({
-                "name": s.name, "d4rl_id": s.d4rl_id, "file_name": s.file_name, "env_id": s.env_id,
-                "obs_dim": s.obs_dim, "act_dim": s.act_dim, "horizon": s.horizon,
-                "ref_min": s.ref_min, "ref_max": s.ref_max, "rebuild": s.rebuild,
-            }))
+            print(
+                json.dumps(
+                    {
+                        "name": s.name,
+                        "d4rl_id": s.d4rl_id,
+                        "file_name": s.file_name,
+                        "env_id": s.env_id,
+                        "obs_dim": s.obs_dim,
+                        "act_dim": s.act_dim,
+                        "horizon": s.horizon,
+                        "ref_min": s.ref_min,
+                        "ref_max": s.ref_max,
+                        "rebuild": s.rebuild,
+                    }
+                )
+            )
         return 0
     if args.cmd == "replay":
         return _replay(args)
@@ -73,15 +84,23 @@ def _replay(args) -> int:
     except (DatasetError, ValueError, NotImplementedError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps({
-        "id": spec.d4rl_id, "path": str(hit.path), "demos": len(res.file_returns),
-        "file_returns": [round(float(x), 2) for x in res.file_returns],
-        "open_loop_returns": [round(float(x), 2) for x in res.replay_returns],
-        "one_step_returns": [round(float(x), 2) for x in res.onestep_returns],
-        "mean_file": float(res.file_returns.mean()), "mean_open_loop": float(res.replay_returns.mean()),
-        "mean_one_step": float(res.onestep_returns.mean()),
-        "one_step_max_abs_reward_error": res.onestep_max_abs_error,
-    }, indent=1))
+    print(
+        json.dumps(
+            {
+                "id": spec.d4rl_id,
+                "path": str(hit.path),
+                "demos": len(res.file_returns),
+                "file_returns": [round(float(x), 2) for x in res.file_returns],
+                "open_loop_returns": [round(float(x), 2) for x in res.replay_returns],
+                "one_step_returns": [round(float(x), 2) for x in res.onestep_returns],
+                "mean_file": float(res.file_returns.mean()),
+                "mean_open_loop": float(res.replay_returns.mean()),
+                "mean_one_step": float(res.onestep_returns.mean()),
+                "one_step_max_abs_reward_error": res.onestep_max_abs_error,
+            },
+            indent=1,
+        )
+    )
     return 0
 
 

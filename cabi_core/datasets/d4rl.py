@@ -98,9 +98,7 @@ def _read_flags(path: str, key: str, arr: np.ndarray, n: int) -> np.ndarray:
     bad = ~np.isin(arr, (0, 1))
     if bad.any():
         i = int(np.argmax(bad))
-        raise DatasetFormatError(
-            path, f"'{key}' must hold only 0/1 (or bool); row {i} holds {arr[i]!r}"
-        )
+        raise DatasetFormatError(path, f"'{key}' must hold only 0/1 (or bool); row {i} holds {arr[i]!r}")
     return arr.astype(bool)
 
 
@@ -186,18 +184,14 @@ def read_d4rl_file(
             data = {k: h5[k][()] for k in (*REQUIRED_KEYS, "timeouts") if k in keys}
             infos = {}
             if load_infos:
-                infos = {k[len("infos/"):]: h5[k][()] for k in keys if k.startswith("infos/")}
+                infos = {k[len("infos/") :]: h5[k][()] for k in keys if k.startswith("infos/")}
             metadata: dict[str, Any] = {}
             for k in keys:
                 if k.startswith("metadata/"):
-                    metadata[k[len("metadata/"):]] = _decode(h5[k][()])
+                    metadata[k[len("metadata/") :]] = _decode(h5[k][()])
             for k, v in h5.attrs.items():
                 metadata.setdefault(k, _decode(v))
-            extra = [
-                k
-                for k in keys
-                if k not in data and not k.startswith(("infos/", "metadata/"))
-            ]
+            extra = [k for k in keys if k not in data and not k.startswith(("infos/", "metadata/"))]
     except DatasetFormatError:
         raise
     except (OSError, KeyError, RuntimeError, ValueError) as exc:
@@ -209,13 +203,9 @@ def read_d4rl_file(
     act = np.asarray(data["actions"])
     n = len(obs)
     if obs.ndim != 2:
-        raise DatasetFormatError(
-            path, f"'observations' has shape {_fmt_shape(obs.shape)}, expected (N, obs_dim)"
-        )
+        raise DatasetFormatError(path, f"'observations' has shape {_fmt_shape(obs.shape)}, expected (N, obs_dim)")
     if act.ndim != 2:
-        raise DatasetFormatError(
-            path, f"'actions' has shape {_fmt_shape(act.shape)}, expected (N, act_dim)"
-        )
+        raise DatasetFormatError(path, f"'actions' has shape {_fmt_shape(act.shape)}, expected (N, act_dim)")
     rew = np.asarray(data["rewards"])
     if rew.ndim == 2 and rew.shape[1] == 1:
         rew = rew[:, 0]
@@ -243,9 +233,7 @@ def read_d4rl_file(
     terminals = _read_flags(path, "terminals", np.asarray(data["terminals"]), n)
     has_timeouts = "timeouts" in data
     timeouts = (
-        _read_flags(path, "timeouts", np.asarray(data["timeouts"]), n)
-        if has_timeouts
-        else np.zeros(n, dtype=bool)
+        _read_flags(path, "timeouts", np.asarray(data["timeouts"]), n) if has_timeouts else np.zeros(n, dtype=bool)
     )
     for k, v in infos.items():
         if len(v) != n:

@@ -198,9 +198,7 @@ def _not_found_message(spec: DatasetSpec, tried: list[str]) -> str:
             f"${ENV_CABI_DIR}, ${ENV_D4RL_DIR} or ~/.d4rl/datasets as {spec.file_name}"
         )
     if spec.minari_id:
-        lines.append(
-            f"  - or `minari download {spec.minari_id}` (Minari's copy; not byte-identical to v0)"
-        )
+        lines.append(f"  - or `minari download {spec.minari_id}` (Minari's copy; not byte-identical to v0)")
     if spec.rebuild:
         lines.append(f"  - or rebuild it offline: {spec.rebuild} --out {rebuilt_dir()}")
     elif spec.kind == "human":
@@ -279,8 +277,13 @@ def download_file(
                     total = _total_from_headers(resp, have) or total
                     if bar is None and progress:
                         bar = tqdm(
-                            total=total, initial=have, unit="B", unit_scale=True,
-                            unit_divisor=1024, desc=dest.name, leave=False,
+                            total=total,
+                            initial=have,
+                            unit="B",
+                            unit_scale=True,
+                            unit_divisor=1024,
+                            desc=dest.name,
+                            leave=False,
                         )
                     elif bar is not None:
                         bar.reset(total=total)
@@ -326,15 +329,18 @@ def download_file(
     if expected_sha256 and digest != expected_sha256.lower():
         bad = part.with_name(part.name + ".bad")
         os.replace(part, bad)
-        raise DownloadError(
-            f"{url}: sha256 {digest} does not match the expected {expected_sha256} (kept as {bad})"
-        )
+        raise DownloadError(f"{url}: sha256 {digest} does not match the expected {expected_sha256} (kept as {bad})")
     os.replace(part, dest)
     sidecar = dest.with_name(dest.name + ".json")
     tmp = sidecar.with_name(sidecar.name + ".tmp")
     tmp.write_text(
         json.dumps(
-            {"url": url, "size": size, "sha256": digest, "downloaded_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+            {
+                "url": url,
+                "size": size,
+                "sha256": digest,
+                "downloaded_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            },
             indent=1,
         )
     )

@@ -60,9 +60,7 @@ def _read_episodes(path: str, obs_dim: int | None, act_dim: int | None):
                 if missing:
                     raise DatasetFormatError(path, f"group {k} lacks {missing}")
                 if not isinstance(g["observations"], h5py.Dataset):
-                    raise DatasetFormatError(
-                        path, f"{k}/observations is a group (dict observations are not supported)"
-                    )
+                    raise DatasetFormatError(path, f"{k}/observations is a group (dict observations are not supported)")
                 ep = {n: g[n][()] for n in need}
                 t = len(ep["actions"])
                 if len(ep["observations"]) != t + 1:

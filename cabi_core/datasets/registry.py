@@ -184,8 +184,7 @@ class DatasetSpec:
         key = learner.lower().replace("-", "_").replace("+", "_")
         if key not in self.learner_settings:
             raise ValueError(
-                f"unknown base learner {learner!r} for {self.name}; "
-                f"valid: {sorted(self.learner_settings)}"
+                f"unknown base learner {learner!r} for {self.name}; valid: {sorted(self.learner_settings)}"
             )
         return self.learner_settings[key]
 
@@ -215,9 +214,7 @@ def _rebuild_hint(task: str, kind: str) -> str:
     if kind in ("expert", "medium"):
         return f"python -m flows.rebuild --task {name} --policy POLICY.npz"
     if kind == "medium-expert":
-        return (
-            f"python -m flows.rebuild --task {name} --policy MEDIUM.npz --expert-policy EXPERT.npz"
-        )
+        return f"python -m flows.rebuild --task {name} --policy MEDIUM.npz --expert-policy EXPERT.npz"
     if kind == "medium-replay":
         return f"python -m flows.rebuild --task {name}  (trains SAC; hours)"
     if kind == "cloned":
@@ -252,9 +249,7 @@ def _make_spec(task: str, kind: str) -> DatasetSpec:
 
 
 _SPECS: dict[str, DatasetSpec] = {
-    f"{t}-{k}": _make_spec(t, k)
-    for t, kinds in ((t, MUJOCO_KINDS) for t in MUJOCO_TASKS)
-    for k in kinds
+    f"{t}-{k}": _make_spec(t, k) for t, kinds in ((t, MUJOCO_KINDS) for t in MUJOCO_TASKS) for k in kinds
 }
 _SPECS.update({f"{t}-{k}": _make_spec(t, k) for t in ADROIT_TASKS for k in ADROIT_KINDS})
 
@@ -265,9 +260,20 @@ PAPER_DATASETS: tuple[str, ...] = tuple(_SPECS)
 # covers all 7 tasks. Reachable by name (get_spec), absent from PAPER_DATASETS / all_specs().
 for _t in ADROIT_TASKS:
     _SPECS[f"{_t}-random"] = DatasetSpec(
-        name=f"{_t}-random", task=_t, kind="random", domain="adroit", d4rl_id=None, file_name=None,
-        url=None, env_id=ENV_IDS[_t], obs_dim=DIMS[_t][0], act_dim=DIMS[_t][1], horizon=HORIZONS[_t],
-        ref_min=REF_SCORES[_t][0], ref_max=REF_SCORES[_t][1], learner_settings=_table7(f"{_t}-random"),
+        name=f"{_t}-random",
+        task=_t,
+        kind="random",
+        domain="adroit",
+        d4rl_id=None,
+        file_name=None,
+        url=None,
+        env_id=ENV_IDS[_t],
+        obs_dim=DIMS[_t][0],
+        act_dim=DIMS[_t][1],
+        horizon=HORIZONS[_t],
+        ref_min=REF_SCORES[_t][0],
+        ref_max=REF_SCORES[_t][1],
+        learner_settings=_table7(f"{_t}-random"),
         rebuild=f"python -m flows.rebuild --task {_t}-random",
     )
 EXTRA_DATASETS: tuple[str, ...] = tuple(n for n in _SPECS if n not in PAPER_DATASETS)

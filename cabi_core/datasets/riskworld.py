@@ -8,9 +8,7 @@ from cabi_core.envs.riskworld import MAX_ACTION, RiskWorldConfig, RiskWorldEnv
 from cabi_core.transitions import Transitions
 
 
-def collect_random_dataset(
-    steps: int = 10_000, seed: int = 0, config: RiskWorldConfig | None = None
-) -> Transitions:
+def collect_random_dataset(steps: int = 10_000, seed: int = 0, config: RiskWorldConfig | None = None) -> Transitions:
     """Roll a uniform random policy for ``steps`` environment steps, resetting at episode ends.
 
     Extras: ``timeouts`` (1 where the 300-step limit cut the episode) and ``episode`` (an id per

@@ -71,6 +71,8 @@ def sim_state(env) -> dict[str, np.ndarray]:
         return {k: np.asarray(v, dtype=np.float32).ravel() for k, v in u.get_env_state().items()}
     data = getattr(u, "data", None)
     if data is not None and hasattr(data, "qpos"):
-        return {"qpos": np.asarray(data.qpos, dtype=np.float32).copy(),
-                "qvel": np.asarray(data.qvel, dtype=np.float32).copy()}
+        return {
+            "qpos": np.asarray(data.qpos, dtype=np.float32).copy(),
+            "qvel": np.asarray(data.qvel, dtype=np.float32).copy(),
+        }
     return {}

@@ -65,8 +65,10 @@ def register_adroit() -> None:
     if _registered:
         return
     _drop_reward_notice()
-    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(
-        io.StringIO()
+    with (
+        warnings.catch_warnings(),
+        contextlib.redirect_stdout(io.StringIO()),
+        contextlib.redirect_stderr(io.StringIO()),
     ):
         warnings.simplefilter("ignore")
         # why: gymnasium-robotics (MuJoCo's Adroit envs) only when an Adroit env is made, with its import-time chatter silenced
@@ -305,6 +307,4 @@ def replay_demos(raw, task: str, *, max_demos: int | None = None) -> ReplayResul
         file_ret.append(float(np.sum(raw.rewards[s : e + 1], dtype=np.float64)))
         lengths.append(e - s + 1)
     env.close()
-    return ReplayResult(
-        np.array(file_ret), np.array(rep_ret), np.array(one_ret), max_err, np.array(lengths)
-    )
+    return ReplayResult(np.array(file_ret), np.array(rep_ret), np.array(one_ret), max_err, np.array(lengths))

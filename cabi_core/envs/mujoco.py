@@ -21,9 +21,7 @@ def make_mujoco_env(task: str, *, max_episode_steps: int | None = None, **kwargs
         raise ValueError(f"unknown MuJoCo task {task!r}; valid: {list(MUJOCO_ENV_IDS)}")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # gymnasium flags -v4 as superseded by -v5; we want v4
-        return gym.make(
-            MUJOCO_ENV_IDS[task], max_episode_steps=max_episode_steps or MUJOCO_HORIZON, **kwargs
-        )
+        return gym.make(MUJOCO_ENV_IDS[task], max_episode_steps=max_episode_steps or MUJOCO_HORIZON, **kwargs)
 
 
 def true_step_fn(task: str):
@@ -41,7 +39,7 @@ def true_step_fn(task: str):
     def step(observations, actions):
         next_obs, rewards, done = [], [], []
         for obs, act in zip(np.asarray(observations, np.float64), np.asarray(actions, np.float64)):
-            sim.set_state(np.concatenate([[0.0], obs[: nq - 1]]), obs[nq - 1:])
+            sim.set_state(np.concatenate([[0.0], obs[: nq - 1]]), obs[nq - 1 :])
             o, r, terminated, _, _ = sim.step(act)
             next_obs.append(o)
             rewards.append(r)

@@ -79,9 +79,7 @@ class DynamicsConfig(BaseModel):
     @model_validator(mode="after")
     def _elites_fit(self) -> "DynamicsConfig":
         if self.num_elites > self.ensemble_size:
-            raise ValueError(
-                f"num_elites ({self.num_elites}) cannot exceed ensemble_size ({self.ensemble_size})"
-            )
+            raise ValueError(f"num_elites ({self.num_elites}) cannot exceed ensemble_size ({self.ensemble_size})")
         return self
 
 
@@ -149,11 +147,7 @@ class GaussianEnsemble(nn.Module):
 
     def member_state(self, member: int) -> dict[str, torch.Tensor]:
         """A copy of one member's slice of every stacked tensor (for best-snapshot keeping)."""
-        return {
-            name: p[member].detach().clone()
-            for name, p in self.named_parameters()
-            if p.dim() == 3
-        }
+        return {name: p[member].detach().clone() for name, p in self.named_parameters() if p.dim() == 3}
 
     def load_member_state(self, member: int, state: dict[str, torch.Tensor]) -> None:
         with torch.no_grad():
@@ -167,8 +161,9 @@ def _nll_terms(mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor) -
     return 0.5 * (mean - target) ** 2 * torch.exp(-2.0 * logstd) + logstd
 
 
-def ensemble_loss(net: "GaussianEnsemble", mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor,
-                  config: DynamicsConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def ensemble_loss(
+    net: "GaussianEnsemble", mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor, config: DynamicsConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(loss to minimise, data term) of one training batch of shape (E, B, D).
 
     The authors' form is a mean over members, rows and dimensions; the summed form adds the
@@ -217,8 +212,13 @@ class DynamicsModel:
         net = GaussianEnsemble(obs_dim + act_dim, obs_dim + 1, config)
         net.load_state_dict({k: torch.as_tensor(v) for k, v in arrays.items()})
         return DynamicsModel(
-            meta["direction"], obs_dim, act_dim, config, net.eval(),
-            [int(e) for e in meta["elites"]], list(meta.get("holdout_mse", [])),
+            meta["direction"],
+            obs_dim,
+            act_dim,
+            config,
+            net.eval(),
+            [int(e) for e in meta["elites"]],
+            list(meta.get("holdout_mse", [])),
         )
 
     def _inputs(self, anchor: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -285,8 +285,13 @@ def reselect_elites(model: DynamicsModel, holdout: Transitions) -> DynamicsModel
     """The same ensemble with elites re-ranked on ``holdout`` (e.g. after members changed)."""
     errors = model.holdout_errors(holdout)
     return DynamicsModel(
-        model.direction, model.obs_dim, model.act_dim, model.config, model.network,
-        rank_elites(errors, model.config.num_elites), [float(e) for e in errors],
+        model.direction,
+        model.obs_dim,
+        model.act_dim,
+        model.config,
+        model.network,
+        rank_elites(errors, model.config.num_elites),
+        [float(e) for e in errors],
     )
 
 
@@ -399,9 +404,7 @@ def fit_dynamics(
     for m in range(e):
         net.load_member_state(m, snapshots[m])
     elites = rank_elites(best, config.num_elites)
-    model = DynamicsModel(
-        direction, data.obs_dim, data.act_dim, config, net.eval(), elites, [float(b) for b in best]
-    )
+    model = DynamicsModel(direction, data.obs_dim, data.act_dim, config, net.eval(), elites, [float(b) for b in best])
     report = FitReport(
         epochs_run=len(train_curve),
         train_loss=train_curve,
@@ -420,8 +423,9 @@ def fit_dynamics(
 
 def _make_optimiser(net: GaussianEnsemble, config: DynamicsConfig) -> torch.optim.Optimizer:
     if config.loss_form == "authors":
-        return torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay,
-                                fused=config.fused_adam)
+        return torch.optim.Adam(
+            net.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=config.fused_adam
+        )
     decayed = {id(p) for p in net.weight_parameters()}
     return torch.optim.Adam(
         [

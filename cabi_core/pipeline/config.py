@@ -64,8 +64,12 @@ ADROIT_DYNAMICS_EPOCHS = 80  # the authors' code: 100 epochs, "80 for adroit tas
 
 def _paper_parts(domain: str) -> dict[str, Any]:
     epochs = ADROIT_DYNAMICS_EPOCHS if domain == "adroit" else DynamicsConfig().epochs
-    return {"dynamics": DynamicsConfig(epochs=epochs), "cvae": CVAEConfig(),
-            "imagination": {}, "train": TrainSettings()}
+    return {
+        "dynamics": DynamicsConfig(epochs=epochs),
+        "cvae": CVAEConfig(),
+        "imagination": {},
+        "train": TrainSettings(),
+    }
 
 
 # The study preset's budgets, each a fraction of the paper's (networks and methods unchanged):
@@ -84,19 +88,27 @@ STUDY_BUDGETS: dict[str, Any] = {
 
 def _study_parts(domain: str) -> dict[str, Any]:
     b = STUDY_BUDGETS
-    return {"dynamics": DynamicsConfig(epochs=b["dynamics_epochs"][domain]), "cvae": CVAEConfig(**b["cvae"]),
-            "imagination": dict(b["imagination"]), "train": TrainSettings(**b["train"])}
+    return {
+        "dynamics": DynamicsConfig(epochs=b["dynamics_epochs"][domain]),
+        "cvae": CVAEConfig(**b["cvae"]),
+        "imagination": dict(b["imagination"]),
+        "train": TrainSettings(**b["train"]),
+    }
 
 
 def _quick_parts(base: str) -> dict[str, Any]:
-    small = {"bcq": {"vae_hidden": [64, 64], "actor_hidden": [64, 64], "critic_hidden": [64, 64]},
-             "td3_bc": {}, "iql": {}}[base]
+    small = {
+        "bcq": {"vae_hidden": [64, 64], "actor_hidden": [64, 64], "critic_hidden": [64, 64]},
+        "td3_bc": {},
+        "iql": {},
+    }[base]
     return {
         "dynamics": DynamicsConfig(ensemble_size=4, num_elites=3, hidden_layers=2, hidden_units=64, epochs=5),
         "cvae": CVAEConfig(hidden_units=64, max_steps=300, eval_every=100),
         "imagination": {"rollout_batch": 500, "rounds": 4, "capacity": 5000},
-        "train": TrainSettings(steps=1000, eval_every=500, eval_episodes=2, last_evals=2,
-                               final_eval_episodes=2, learner_overrides=small),
+        "train": TrainSettings(
+            steps=1000, eval_every=500, eval_episodes=2, last_evals=2, final_eval_episodes=2, learner_overrides=small
+        ),
     }
 
 
@@ -143,8 +155,11 @@ class CellRequest(BaseModel):
     def resolve(self) -> CellConfig:
         spec = get_spec(canonical_name(self.task))
         base = self.base or default_base(spec.domain)
-        parts = {"paper": lambda: _paper_parts(spec.domain), "study": lambda: _study_parts(spec.domain),
-                 "quick": lambda: _quick_parts(base)}[self.preset]()
+        parts = {
+            "paper": lambda: _paper_parts(spec.domain),
+            "study": lambda: _study_parts(spec.domain),
+            "quick": lambda: _quick_parts(base),
+        }[self.preset]()
         parts = {name: _dump(value) for name, value in parts.items()}
         parts = _merge(parts, self.overrides)
         parts["train"] = _learner_choice(parts["train"], base, spec)
@@ -169,8 +184,7 @@ class CellRequest(BaseModel):
                 if self.eta is not None and self.eta != 1.0:
                     raise ValueError("k = 0 keeps no imagined samples, so eta must be 1")
                 parts["train"]["eta"] = 1.0
-        return CellConfig(task=spec.name, seed=self.seed, base=base, method=self.method,
-                          preset=self.preset, **parts)
+        return CellConfig(task=spec.name, seed=self.seed, base=base, method=self.method, preset=self.preset, **parts)
 
 
 def _learner_choice(train: dict[str, Any], base: str, spec: Any) -> dict[str, Any]:

@@ -44,11 +44,18 @@ from cabi_core.transitions import Transitions
 # Transitions after D4RL's qlearning_dataset step (v0 files; timeout rows and the last row dropped);
 # human sets: demo rows.
 APPROX_ROWS: dict[str, int] = {
-    "halfcheetah-medium-replay": 100_899, "hopper-medium-replay": 200_918,
-    "walker2d-medium-replay": 100_929, "hopper-medium-expert": 1_199_953,
-    "halfcheetah-medium-expert": 2_000_000, "walker2d-medium-expert": 2_000_000,
-    "pen-human": 5_000, "door-human": 6_703, "hammer-human": 11_000, "relocate-human": 10_000,
-    "pen-cloned": 500_000, "pen-expert": 500_000,
+    "halfcheetah-medium-replay": 100_899,
+    "hopper-medium-replay": 200_918,
+    "walker2d-medium-replay": 100_929,
+    "hopper-medium-expert": 1_199_953,
+    "halfcheetah-medium-expert": 2_000_000,
+    "walker2d-medium-expert": 2_000_000,
+    "pen-human": 5_000,
+    "door-human": 6_703,
+    "hammer-human": 11_000,
+    "relocate-human": 10_000,
+    "pen-cloned": 500_000,
+    "pen-expert": 500_000,
 }
 DEFAULT_ROWS = 1_000_000
 
@@ -108,8 +115,9 @@ def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = Fals
         for d in im.model_directions:
             out[f"fit-dynamics-{d}"] = steps / rates.ensemble_steps
             out[f"fit-cvae-{d}"] = cfg.cvae.max_steps / rates.cvae_steps
-        steps_per_round = sum({"forward": im.forward_horizon, "backward": im.backward_horizon}[d]
-                              for d in im.directions)
+        steps_per_round = sum(
+            {"forward": im.forward_horizon, "backward": im.backward_horizon}[d] for d in im.directions
+        )
         out["imagine"] = im.effective_rounds() * steps_per_round * rates.imagination_step_s
     t = cfg.train
     evals = math.ceil(t.steps / t.eval_every)
@@ -177,8 +185,7 @@ def probe_learners(cfg: CellConfig, data: Any, n: int) -> tuple[list[Any], list[
     learners = [make_learner(cfg.base, data.obs_dim, data.act_dim, lcfg, seed=i) for i in range(n)]
     for learner in learners:
         learner.prepare(data, episode_returns=np.array([0.0, 1.0]))
-    samplers = [MixedSampler(data, data, eta=cfg.train.eta, batch_size=cfg.train.batch_size, seed=i)
-                for i in range(n)]
+    samplers = [MixedSampler(data, data, eta=cfg.train.eta, batch_size=cfg.train.batch_size, seed=i) for i in range(n)]
     return learners, samplers
 
 
@@ -203,17 +210,30 @@ def rates_key(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> str:
     """Cells with equal keys run at equal speed: shape, stage configs, threads, CPU, seed stack."""
     spec = get_spec(cfg.task)
     hw = detect()
-    parts = {"obs": spec.obs_dim, "act": spec.act_dim, "env": spec.env_id or spec.name, "base": cfg.base,
-             "dynamics": cfg.dynamics, "cvae": cfg.cvae, "train": cfg.train.model_dump(exclude={"steps"}),
-             "imagination": _one_step(cfg.imagination) if cfg.imagination else None,
-             "threads": torch.get_num_threads(), "cpu": hw.cpu, "bf16": hw.bf16}
+    parts = {
+        "obs": spec.obs_dim,
+        "act": spec.act_dim,
+        "env": spec.env_id or spec.name,
+        "base": cfg.base,
+        "dynamics": cfg.dynamics,
+        "cvae": cfg.cvae,
+        "train": cfg.train.model_dump(exclude={"steps"}),
+        "imagination": _one_step(cfg.imagination) if cfg.imagination else None,
+        "threads": torch.get_num_threads(),
+        "cpu": hw.cpu,
+        "bf16": hw.bf16,
+    }
     if stack > 1:
         parts.update(stack=stack, stack_precision=precision)
     return digest(parts)
 
 
-def measured_rates(cells: Iterable[CellConfig | tuple[CellConfig, int]], cache: str | Path | None = None,
-                   log=print, precision: str = "fp32") -> dict[str, Rates]:
+def measured_rates(
+    cells: Iterable[CellConfig | tuple[CellConfig, int]],
+    cache: str | Path | None = None,
+    log=print,
+    precision: str = "fp32",
+) -> dict[str, Rates]:
     """Rates per :func:`rates_key`, measured once and kept in ``cache`` (a JSON file). An item
     ``(cell, S)`` asks for the rates of S such cells' seeds trained together."""
     path = Path(cache) if cache else None
@@ -245,9 +265,17 @@ def makespan(durations: list[float], slots: int) -> float:
     return max(free)
 
 
-def plan(cells: list[CellConfig], *, parallelism: int, dataset_dir: str | None = None,
-         cache: str | Path | None = None, done: set[str] | None = None, log=print,
-         units: list[list[CellConfig]] | None = None, precision: str = "fp32") -> dict[str, Any]:
+def plan(
+    cells: list[CellConfig],
+    *,
+    parallelism: int,
+    dataset_dir: str | None = None,
+    cache: str | Path | None = None,
+    done: set[str] | None = None,
+    log=print,
+    units: list[list[CellConfig]] | None = None,
+    precision: str = "fp32",
+) -> dict[str, Any]:
     """Per-cell stage estimates and the grid's wall time on ``parallelism`` units at a time.
     ``units`` (default: one per cell) are what runs as one flow: a unit of S > 1 cells trains its
     seeds together, so it is priced with the stacked rate and scheduled as one job."""
@@ -268,13 +296,23 @@ def plan(cells: list[CellConfig], *, parallelism: int, dataset_dir: str | None =
             unit_seconds += estimate.seconds
         if unit_seconds:
             durations.append(unit_seconds)
-    return {"cells": estimates, "rates": {k: r.to_dict() for k, r in rates.items()},
-            "parallelism": parallelism, "cpu_seconds": sum(durations),
-            "wall_seconds": makespan(durations, parallelism), "hardware": detect().to_dict()}
+    return {
+        "cells": estimates,
+        "rates": {k: r.to_dict() for k, r in rates.items()},
+        "parallelism": parallelism,
+        "cpu_seconds": sum(durations),
+        "wall_seconds": makespan(durations, parallelism),
+        "hardware": detect().to_dict(),
+    }
 
 
-def cached_unit_seconds(units: list[list[CellConfig]], cache: str | Path, dataset_dir: str | None = None,
-                        precision: str = "fp32", done: set[str] | None = None) -> list[float] | None:
+def cached_unit_seconds(
+    units: list[list[CellConfig]],
+    cache: str | Path,
+    dataset_dir: str | None = None,
+    precision: str = "fp32",
+    done: set[str] | None = None,
+) -> list[float] | None:
     """Each unit's estimated seconds (cells in ``done`` count 0) from rates already in ``cache``,
     or None when a rate is missing: measuring one runs the real stage code for about a minute,
     too slow for a progress line."""

@@ -80,8 +80,10 @@ def waiting_message(path: Path, holder: dict | None, stale_after: float) -> str:
     """Who holds the lease and how long the wait can last, for a user watching a silent run."""
     who = "an unknown holder" if holder is None else f"pid {holder.get('pid')} on {holder.get('host')}"
     where = "this host" if holder and holder.get("host") == socket.gethostname() else "another host"
-    return (f"waiting for {path.name}: held by {who} ({where}); the wait ends when it finishes, or at most "
-            f"{stale_after:.0f} s after its last heartbeat if it is gone")
+    return (
+        f"waiting for {path.name}: held by {who} ({where}); the wait ends when it finishes, or at most "
+        f"{stale_after:.0f} s after its last heartbeat if it is gone"
+    )
 
 
 def _try_take(path: Path) -> bool:
@@ -96,8 +98,9 @@ def _try_take(path: Path) -> bool:
 
 
 @contextmanager
-def lease(path: Path, *, stale_after: float = 90.0, heartbeat: float = 15.0, timeout: float | None = None,
-          poll: float = 0.5) -> Iterator[Path]:
+def lease(
+    path: Path, *, stale_after: float = 90.0, heartbeat: float = 15.0, timeout: float | None = None, poll: float = 0.5
+) -> Iterator[Path]:
     """Hold the lease at ``path`` for the duration of the block (waiting for it if needed)."""
     deadline = None if timeout is None else time.monotonic() + timeout
     announced = False

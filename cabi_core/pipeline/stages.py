@@ -53,8 +53,9 @@ def dataset_fingerprint(task: str, seed: int, dataset_dir: str | None, dataset_f
     return {"task": spec.name, "file": path.name, "size": path.stat().st_size, "sha256": sha256_file(path)}
 
 
-def load_dynamics(ref: StageRef | dict | zarr.Group, elites: StageRef | dict | zarr.Group | None = None
-                  ) -> DynamicsModel:
+def load_dynamics(
+    ref: StageRef | dict | zarr.Group, elites: StageRef | dict | zarr.Group | None = None
+) -> DynamicsModel:
     """The fitted ensemble, with the elites of the select-elites stage when given. Each is a ref
     (read only once committed with its key) or a group its caller found committed (the reports,
     which read a store by its commit tokens)."""
@@ -82,8 +83,9 @@ def _commit_model(group: zarr.Group, model: Any, report: Any, seed: int) -> dict
     return {"model": meta, "report": report.to_dict(), "seed": seed}
 
 
-def import_dataset(group: zarr.Group, task: str, seed: int, dataset_dir: str | None = None,
-                   dataset_file: str | None = None) -> dict[str, Any]:
+def import_dataset(
+    group: zarr.Group, task: str, seed: int, dataset_dir: str | None = None, dataset_file: str | None = None
+) -> dict[str, Any]:
     """Copy the dataset (D4RL file, Minari, rebuilt, or generated) into ``group``."""
     ds = load_dataset(task, dataset_dir=dataset_dir, file=dataset_file, seed=seed, progress=False)
     store.write_transitions(group, ds.transitions)
@@ -92,12 +94,16 @@ def import_dataset(group: zarr.Group, task: str, seed: int, dataset_dir: str | N
     return {"dataset": describe(ds), "summary": {"transitions": len(ds.transitions), "source": ds.source}}
 
 
-def fit_dynamics_stage(group: zarr.Group, data: Any, direction: str, cfg: DynamicsConfig, seed: int,
-                       progress: Progress, log: Log = log) -> dict[str, Any]:
+def fit_dynamics_stage(
+    group: zarr.Group, data: Any, direction: str, cfg: DynamicsConfig, seed: int, progress: Progress, log: Log = log
+) -> dict[str, Any]:
     """Fit one direction's ensemble on the committed dataset."""
     transitions = store.read_transitions(committed_group(data))
     model, report = fit_dynamics(
-        transitions, direction, cfg, seed,
+        transitions,
+        direction,
+        cfg,
+        seed,
         progress=lambda e, loss, mse: progress(e + 1, loss=f"{loss:.3f}", holdout_mse=f"{mse:.4f}"),
     )
     log.info("%s ensemble: %d epochs, %.0f samples/s", direction, report.epochs_run, report.samples_per_second)
@@ -116,19 +122,35 @@ def select_elites(group: zarr.Group, data: Any, dynamics: Any, seed: int, log: L
     _, hold = split_holdout(store.read_transitions(committed_group(data)), model.config, seed)
     chosen = reselect_elites(model, hold)
     store.write_arrays(group, {"holdout_mse": np.asarray(chosen.holdout_mse, np.float64)})
-    log.info("%s elites %s of %d (hold-out %d)", model.direction, chosen.elites, model.config.ensemble_size,
-             len(hold))
-    return {"elites": chosen.elites, "holdout_mse": chosen.holdout_mse, "holdout_size": len(hold),
-            "summary": {"elites": chosen.elites,
-                        "elite_mse": float(np.mean([chosen.holdout_mse[i] for i in chosen.elites]))}}
+    log.info("%s elites %s of %d (hold-out %d)", model.direction, chosen.elites, model.config.ensemble_size, len(hold))
+    return {
+        "elites": chosen.elites,
+        "holdout_mse": chosen.holdout_mse,
+        "holdout_size": len(hold),
+        "summary": {
+            "elites": chosen.elites,
+            "elite_mse": float(np.mean([chosen.holdout_mse[i] for i in chosen.elites])),
+        },
+    }
 
 
-def fit_cvae(group: zarr.Group, data: Any, direction: str, max_action: list[float], cfg: CVAEConfig, seed: int,
-             progress: Progress) -> dict[str, Any]:
+def fit_cvae(
+    group: zarr.Group,
+    data: Any,
+    direction: str,
+    max_action: list[float],
+    cfg: CVAEConfig,
+    seed: int,
+    progress: Progress,
+) -> dict[str, Any]:
     """Fit one direction's CVAE rollout policy on the committed dataset."""
     transitions = store.read_transitions(committed_group(data))
     policy, report = fit_rollout_policy(
-        transitions, direction, np.asarray(max_action, np.float32), cfg, seed,
+        transitions,
+        direction,
+        np.asarray(max_action, np.float32),
+        cfg,
+        seed,
         progress=lambda step, loss: progress(step, holdout_loss=f"{loss:.4f}"),
     )
     attrs = _commit_model(group, policy, report, seed)
@@ -148,13 +170,25 @@ def imagination_models(models: Mapping[str, Any]) -> ImaginationModels:
     return pieces
 
 
-def imagine_stage(group: zarr.Group, data: Any, models: Mapping[str, Any], cfg: ImaginationConfig, seed: int,
-                  progress: Progress, log: Log = log) -> dict[str, Any]:
+def imagine_stage(
+    group: zarr.Group,
+    data: Any,
+    models: Mapping[str, Any],
+    cfg: ImaginationConfig,
+    seed: int,
+    progress: Progress,
+    log: Log = log,
+) -> dict[str, Any]:
     """Roll out with the method's directions, filter, and store the buffer."""
     pieces = imagination_models(models)
     transitions = store.read_transitions(committed_group(data))
     buffer = imagine(transitions, pieces, cfg, seed, progress=lambda r, total: progress(r))
     store.write_transitions(group, buffer)
     log.info("%s: %d imagined transitions", cfg.method, len(buffer))
-    return {"config": cfg, "samples": len(buffer), "seed": seed, "direction_codes": {"forward": 0, "backward": 1},
-            "summary": {"samples": len(buffer)}}
+    return {
+        "config": cfg,
+        "samples": len(buffer),
+        "seed": seed,
+        "direction_codes": {"forward": 0, "backward": 1},
+        "summary": {"samples": len(buffer)},
+    }

@@ -89,13 +89,13 @@ def committed_token(root: zarr.Group, name: str, key: str, verify: bool = False)
     try:
         if name not in root:
             if _has_keys(root.store, _key(root, name)):  # arrays left without their group's zarr.json
-                log.warning("%s/%s has files but no group metadata (%s missing): treated as not done",
-                            root.store, name, META)
+                log.warning(
+                    "%s/%s has files but no group metadata (%s missing): treated as not done", root.store, name, META
+                )
             return None
         attrs = dict(root[name].attrs)
     except Exception as err:  # unparsable zarr.json, unreadable folder
-        log.warning("%s/%s cannot be read (%s: %s): treated as not done", root.store, name,
-                    type(err).__name__, err)
+        log.warning("%s/%s cannot be read (%s: %s): treated as not done", root.store, name, type(err).__name__, err)
         return None
     if not attrs.get("complete", False) or attrs.get("key") != key:
         return None
@@ -116,8 +116,7 @@ def damaged_parents(root: zarr.Group, name: str) -> list[str]:
 def repair_parents(root: zarr.Group, name: str) -> list[str]:
     """Rewrite the missing or unreadable metadata above ``name``, a warning for each; returns
     the keys rewritten. These groups hold no attributes, so nothing is lost."""
-    return [_meta_key(prefix) for prefix in _parents(root, name)
-            if _repair_meta(root.store, prefix, str(root.store))]
+    return [_meta_key(prefix) for prefix in _parents(root, name) if _repair_meta(root.store, prefix, str(root.store))]
 
 
 def commit_stage(group: zarr.Group, key: str, attrs: Mapping[str, Any]) -> str:
@@ -147,7 +146,7 @@ def array_checksum(arr: zarr.Array, rows: int = 65_536) -> str:
         h.update(np.asarray(arr[...]).tobytes())
     else:
         for start in range(0, arr.shape[0], rows):
-            h.update(np.ascontiguousarray(arr[start:start + rows]).tobytes())
+            h.update(np.ascontiguousarray(arr[start : start + rows]).tobytes())
     return h.hexdigest()
 
 
@@ -185,8 +184,7 @@ def _repair_meta(store: Store, prefix: str, where: str) -> bool:
     problem = _meta_damage(store, prefix)
     if problem is None:
         return False
-    log.warning("%s/%s is %s: rewritten (the group holds no attributes)", where.rstrip("/"), _meta_key(prefix),
-                problem)
+    log.warning("%s/%s is %s: rewritten (the group holds no attributes)", where.rstrip("/"), _meta_key(prefix), problem)
     sync(store.set(_meta_key(prefix), default_buffer_prototype().buffer.from_bytes(EMPTY_GROUP_META)))
     return True
 
@@ -224,6 +222,7 @@ def _meta_damage(store: Store, prefix: str) -> str | None:
 
 def _has_keys(store: Store, prefix: str) -> bool:
     """Whether anything is stored under ``prefix`` (other than that prefix's own metadata)."""
+
     async def first() -> bool:
         async for key in store.list_prefix(f"{prefix}/" if prefix else ""):
             if key != _meta_key(prefix):

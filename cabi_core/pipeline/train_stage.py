@@ -47,8 +47,7 @@ OnEval = Callable[[dict[str, Any]], None]
 
 def stacked_layout(seeds: Sequence[int], precision: str) -> dict[str, Any]:
     """How seeds trained together were computed, stored with each seed's result."""
-    return {"layout": "stacked", "seeds_together": list(seeds), "precision": precision,
-            "hardware": detect().to_dict()}
+    return {"layout": "stacked", "seeds_together": list(seeds), "precision": precision, "hardware": detect().to_dict()}
 
 
 # ---- a cell's train stage --------------------------------------------------------------------
@@ -94,8 +93,14 @@ class CellRun:
 
     ``reals`` is shared by the seeds of one dataset trained together, so they hold one copy."""
 
-    def __init__(self, ref: StageRef, data: StageRef | dict, imagined: StageRef | dict | None, cell: dict,
-                 reals: dict | None = None) -> None:
+    def __init__(
+        self,
+        ref: StageRef,
+        data: StageRef | dict,
+        imagined: StageRef | dict | None,
+        cell: dict,
+        reals: dict | None = None,
+    ) -> None:
         self.ref, self.data_ref, self.imagined_ref, self.cell = ref, data, imagined, cell
         self.cfg = cfg = CellConfig.model_validate(cell)
         self.spec = get_spec(cfg.task)
@@ -114,8 +119,10 @@ class CellRun:
             ref = StageRef.model_validate(self.data_ref)
             if (ref.store, ref.group) not in self._reals:
                 real_group = committed_group(ref)
-                self._reals[(ref.store, ref.group)] = (store.read_transitions(real_group),
-                                                       np.asarray(real_group["episodes/returns"][...]))
+                self._reals[(ref.store, ref.group)] = (
+                    store.read_transitions(real_group),
+                    np.asarray(real_group["episodes/returns"][...]),
+                )
             real, returns = self._reals[(ref.store, ref.group)]
             im = store.read_transitions(committed_group(self.imagined_ref)) if self.imagined_ref else None
             self._data = (real, im, returns)
@@ -128,35 +135,61 @@ class CellRun:
     def train(self, group: zarr.Group, on_eval: OnEval | None = None, log: Log = log) -> dict[str, Any]:
         """Train (or continue) this cell's learner alone and write its group; returns its attrs."""
         learner, result = train_offline(
-            self.cfg.base, self.real, env_factory=self.env_factory, train_config=self.train_config,
-            learner_config=self.learner_config, imagined=self.imagined, episode_returns=self.returns,
-            normalizer=self.spec.normalized_score, checkpoint_path=self.checkpoint, progress=False,
-            run_info=self.info, on_eval=on_eval,
+            self.cfg.base,
+            self.real,
+            env_factory=self.env_factory,
+            train_config=self.train_config,
+            learner_config=self.learner_config,
+            imagined=self.imagined,
+            episode_returns=self.returns,
+            normalizer=self.spec.normalized_score,
+            checkpoint_path=self.checkpoint,
+            progress=False,
+            run_info=self.info,
+            on_eval=on_eval,
             restart_stale=True,  # see checkpoint_path: another run's file there is left over
         )
         return self.write(group, learner, result, log=log)
 
-    def write(self, group: zarr.Group, learner: Learner, result: TrainResult, layout: dict | None = None,
-              log: Log = log) -> dict[str, Any]:
+    def write(
+        self, group: zarr.Group, learner: Learner, result: TrainResult, layout: dict | None = None, log: Log = log
+    ) -> dict[str, Any]:
         """Store the learner's state and evaluations in ``group``; returns the group's attrs."""
-        store.write_arrays(group, {
-            "learner_state": learner_bytes(learner),
-            "eval_step": np.asarray([e["step"] for e in result.evals], np.int64),
-            "eval_score": np.asarray([e["score"] for e in result.evals], np.float64),
-            "eval_mean_return": np.asarray([e["mean_return"] for e in result.evals], np.float64),
-        })
-        log.info("%s: final score %.1f, mean of last %d %.1f%s", self.cfg.label, result.final_score,
-                 min(self.cfg.train.last_evals, len(result.evals)), result.last_mean_score,
-                 f" (resumed at step {result.resumed_from})" if result.resumed_from else "")
-        return {"learner": self.cfg.base, "learner_config": learner.config.model_dump(mode="json"),
-                "train": self.train_config.run_fields(), "evals": result.evals,
-                "resumed_from": result.resumed_from, "layout": layout or {"layout": "single"},
-                "summary": {"final_score": result.final_score, "last_mean_score": result.last_mean_score,
-                            "resumed_from": result.resumed_from}}
+        store.write_arrays(
+            group,
+            {
+                "learner_state": learner_bytes(learner),
+                "eval_step": np.asarray([e["step"] for e in result.evals], np.int64),
+                "eval_score": np.asarray([e["score"] for e in result.evals], np.float64),
+                "eval_mean_return": np.asarray([e["mean_return"] for e in result.evals], np.float64),
+            },
+        )
+        log.info(
+            "%s: final score %.1f, mean of last %d %.1f%s",
+            self.cfg.label,
+            result.final_score,
+            min(self.cfg.train.last_evals, len(result.evals)),
+            result.last_mean_score,
+            f" (resumed at step {result.resumed_from})" if result.resumed_from else "",
+        )
+        return {
+            "learner": self.cfg.base,
+            "learner_config": learner.config.model_dump(mode="json"),
+            "train": self.train_config.run_fields(),
+            "evals": result.evals,
+            "resumed_from": result.resumed_from,
+            "layout": layout or {"layout": "single"},
+            "summary": {
+                "final_score": result.final_score,
+                "last_mean_score": result.last_mean_score,
+                "resumed_from": result.resumed_from,
+            },
+        }
 
 
-def train_cells_stacked(runs: Sequence[CellRun], groups: Sequence[zarr.Group], precision: str,
-                        log: Log = log) -> list[dict[str, Any]]:
+def train_cells_stacked(
+    runs: Sequence[CellRun], groups: Sequence[zarr.Group], precision: str, log: Log = log
+) -> list[dict[str, Any]]:
     """Cells that differ only in their seed trained as one stack; each group written as its own
     train stage writes it (plus the layout). Returns each group's attrs, in order."""
     first = runs[0]
@@ -164,14 +197,26 @@ def train_cells_stacked(runs: Sequence[CellRun], groups: Sequence[zarr.Group], p
     precision = choose_precision(precision, guard_passed=False)  # bf16 only when asked for, and possible
     log.info("training seeds %s of %s together (%s)", seeds, first.cfg.label, precision)
     stack, results = train_offline_seeds(
-        first.cfg.base, [r.real for r in runs], seeds, env_factory=first.env_factory,
-        train_config=first.train_config, learner_config=first.learner_config,
-        imagined=[r.imagined for r in runs], episode_returns=[r.returns for r in runs],
-        normalizer=first.spec.normalized_score, checkpoint_paths=[r.checkpoint for r in runs],
-        precision=precision, progress=False, run_infos=[r.info for r in runs], restart_stale=True)
+        first.cfg.base,
+        [r.real for r in runs],
+        seeds,
+        env_factory=first.env_factory,
+        train_config=first.train_config,
+        learner_config=first.learner_config,
+        imagined=[r.imagined for r in runs],
+        episode_returns=[r.returns for r in runs],
+        normalizer=first.spec.normalized_score,
+        checkpoint_paths=[r.checkpoint for r in runs],
+        precision=precision,
+        progress=False,
+        run_infos=[r.info for r in runs],
+        restart_stale=True,
+    )
     layout = stacked_layout(seeds, precision)
-    return [run.write(group, stack.member(i), result, layout, log=log)
-            for i, (run, group, result) in enumerate(zip(runs, groups, results))]
+    return [
+        run.write(group, stack.member(i), result, layout, log=log)
+        for i, (run, group, result) in enumerate(zip(runs, groups, results))
+    ]
 
 
 def load_learner(train: StageRef | dict, cell: dict) -> tuple[Learner, zarr.Group]:
@@ -192,15 +237,29 @@ def evaluate_cell(group: zarr.Group, train: StageRef | dict, cell: dict, log: Lo
     spec = get_spec(cfg.task)
     learner, train_group = load_learner(train, cell)
     episodes = cfg.train.final_eval_episodes
-    result = evaluate(learner.act, lambda: make_env(spec.name), episodes=episodes, seed=derive_seed(cfg.seed, 7),
-                      normalizer=spec.normalized_score)
-    store.write_arrays(group, {"returns": np.asarray(result.returns, np.float64),
-                               "lengths": np.asarray(result.lengths, np.int64)})
+    result = evaluate(
+        learner.act,
+        lambda: make_env(spec.name),
+        episodes=episodes,
+        seed=derive_seed(cfg.seed, 7),
+        normalizer=spec.normalized_score,
+    )
+    store.write_arrays(
+        group, {"returns": np.asarray(result.returns, np.float64), "lengths": np.asarray(result.lengths, np.int64)}
+    )
     trained = train_group.attrs["summary"]
-    summary = {"task": cfg.task, "seed": cfg.seed, "base": cfg.base, "method": cfg.method,
-               "preset": cfg.preset, "score": result.score, "mean_return": result.mean_return,
-               "final_train_score": trained["final_score"], "last_mean_score": trained["last_mean_score"],
-               "episodes": episodes}
+    summary = {
+        "task": cfg.task,
+        "seed": cfg.seed,
+        "base": cfg.base,
+        "method": cfg.method,
+        "preset": cfg.preset,
+        "score": result.score,
+        "mean_return": result.mean_return,
+        "final_train_score": trained["final_score"],
+        "last_mean_score": trained["last_mean_score"],
+        "episodes": episodes,
+    }
     log.info("%s: normalised score %.1f over %d episodes", cfg.label, result.score, episodes)
     return {"cell": cfg, "evaluation": result.to_dict(), "summary": summary}
 
@@ -208,8 +267,9 @@ def evaluate_cell(group: zarr.Group, train: StageRef | dict, cell: dict, log: Lo
 # ---- a learner alone (flows.train) ------------------------------------------------------------
 
 
-def run_dir(out: str, name: str, base: str, preset: str, eta: float, imagined: str | None,
-            steps: int, seed: int) -> Path:
+def run_dir(
+    out: str, name: str, base: str, preset: str, eta: float, imagined: str | None, steps: int, seed: int
+) -> Path:
     """A learner-alone run's folder: one per dataset, learner choice, η, budget, buffer and seed."""
     tag = f"{base}-{preset}-eta{eta:g}-{steps}"
     if imagined:
@@ -239,12 +299,19 @@ class RequestRun:
         self.data = self.load(seed)
         self.spec = spec = self.data.spec
         self.eta = r.eta if r.eta is not None else (spec.real_ratio(r.base) if r.imagined else 1.0)
-        self.preset, self.learner_config = choose_learner(r.base, spec.domain, spec.name, r.learner_preset,
-                                                          r.learner_overrides)
+        self.preset, self.learner_config = choose_learner(
+            r.base, spec.domain, spec.name, r.learner_preset, r.learner_overrides
+        )
         self.imagined = load_imagined(r.imagined) if r.imagined else None
-        self.info = {"dataset": spec.name, "source": self.data.source, "path": str(self.data.path),
-                     "base": r.base, "preset": self.preset, "imagined": r.imagined,
-                     "learner_overrides": dict(r.learner_overrides)}
+        self.info = {
+            "dataset": spec.name,
+            "source": self.data.source,
+            "path": str(self.data.path),
+            "base": r.base,
+            "preset": self.preset,
+            "imagined": r.imagined,
+            "learner_overrides": dict(r.learner_overrides),
+        }
 
     def load(self, seed: int) -> Any:
         r = self.r
@@ -257,35 +324,69 @@ class RequestRun:
         return self.r.for_seed(seed, eta=self.eta)
 
     def where(self, seed: int) -> Path:
-        return run_dir(self.r.out, self.spec.name, self.r.base, self.preset, self.eta, self.r.imagined,
-                       self.r.steps, seed)
+        return run_dir(
+            self.r.out, self.spec.name, self.r.base, self.preset, self.eta, self.r.imagined, self.r.steps, seed
+        )
 
     def log_start(self, log: Log, seeds: list[int]) -> None:
         im = self.imagined
-        log.info("training %s (%s) on %s: %d real%s transitions, eta=%g, %d steps, seeds %s → %s", self.r.base,
-                 self.preset, self.spec.name, len(self.data.transitions),
-                 f" + {len(im)} imagined" if im is not None else "", self.eta, self.r.steps, seeds,
-                 self.where(seeds[0]).parent)
+        log.info(
+            "training %s (%s) on %s: %d real%s transitions, eta=%g, %d steps, seeds %s → %s",
+            self.r.base,
+            self.preset,
+            self.spec.name,
+            len(self.data.transitions),
+            f" + {len(im)} imagined" if im is not None else "",
+            self.eta,
+            self.r.steps,
+            seeds,
+            self.where(seeds[0]).parent,
+        )
 
-    def finish(self, log: Log, seed: int, learner_config: LearnerConfig, result: TrainResult,
-               extra: dict | None = None) -> dict[str, Any]:
-        summary = {**self.info, "eta": self.eta, "seed": seed, "train_config": self.config(seed).run_fields(),
-                   "learner_config": learner_config.model_dump(mode="json"), "out": str(self.where(seed)),
-                   **(extra or {})}
+    def finish(
+        self, log: Log, seed: int, learner_config: LearnerConfig, result: TrainResult, extra: dict | None = None
+    ) -> dict[str, Any]:
+        summary = {
+            **self.info,
+            "eta": self.eta,
+            "seed": seed,
+            "train_config": self.config(seed).run_fields(),
+            "learner_config": learner_config.model_dump(mode="json"),
+            "out": str(self.where(seed)),
+            **(extra or {}),
+        }
         save_results(result, self.where(seed), summary)
-        log.info("%s on %s seed %d: final score %.1f, mean of last %d evals %.1f", self.r.base, self.spec.name,
-                 seed, result.final_score, min(self.r.last_evals, len(result.evals)), result.last_mean_score)
-        return {**summary, "final_score": result.final_score, "last_mean_score": result.last_mean_score,
-                "evals": len(result.evals), "resumed_from": result.resumed_from}
+        log.info(
+            "%s on %s seed %d: final score %.1f, mean of last %d evals %.1f",
+            self.r.base,
+            self.spec.name,
+            seed,
+            result.final_score,
+            min(self.r.last_evals, len(result.evals)),
+            result.last_mean_score,
+        )
+        return {
+            **summary,
+            "final_score": result.final_score,
+            "last_mean_score": result.last_mean_score,
+            "evals": len(result.evals),
+            "resumed_from": result.resumed_from,
+        }
 
     def common(self) -> dict[str, Any]:
         """The training arguments every seed shares."""
-        return dict(env_factory=self.env_factory, learner_config=self.learner_config, imagined=self.imagined,
-                    episode_returns=self.data.episode_returns, normalizer=self.spec.normalized_score)
+        return dict(
+            env_factory=self.env_factory,
+            learner_config=self.learner_config,
+            imagined=self.imagined,
+            episode_returns=self.data.episode_returns,
+            normalizer=self.spec.normalized_score,
+        )
 
 
-def train_request(request: TrainRequest | dict, seeds: Sequence[int], precision: str = "auto",
-                  progress: bool = True, log: Log = log) -> list[dict[str, Any]]:
+def train_request(
+    request: TrainRequest | dict, seeds: Sequence[int], precision: str = "auto", progress: bool = True, log: Log = log
+) -> list[dict[str, Any]]:
     """Train a learner alone for each seed: one seed on its own, several as one stacked computation
     (each seed's checkpoint, results.json and curve.csv where its single-seed run puts them, so a
     single-seed rerun of any seed continues from it). Returns each seed's summary."""
@@ -293,16 +394,29 @@ def train_request(request: TrainRequest | dict, seeds: Sequence[int], precision:
     run = RequestRun(TrainRequest.model_validate(request), seeds[0])
     run.log_start(log, seeds)
     if len(seeds) == 1:
-        learner, result = train_offline(run.r.base, run.data.transitions, train_config=run.config(seeds[0]),
-                                        checkpoint_path=run.where(seeds[0]) / "checkpoint.pt", progress=progress,
-                                        run_info=run.info, **run.common())
+        learner, result = train_offline(
+            run.r.base,
+            run.data.transitions,
+            train_config=run.config(seeds[0]),
+            checkpoint_path=run.where(seeds[0]) / "checkpoint.pt",
+            progress=progress,
+            run_info=run.info,
+            **run.common(),
+        )
         return [run.finish(log, seeds[0], learner.config, result)]
     real = [run.load(s).transitions for s in seeds] if run.data.source == "generated" else run.data.transitions
     precision = choose_precision(precision, guard_passed=False)  # the bf16 learner guard is pending
     log.info("stacked seeds %s in %s on %s", seeds, precision, detect().summary())
     stack, results = train_offline_seeds(
-        run.r.base, real, seeds, train_config=run.config(seeds[0]),
-        checkpoint_paths=[run.where(s) / "checkpoint.pt" for s in seeds], precision=precision,
-        progress=progress, run_infos=[run.info] * len(seeds), **run.common())
+        run.r.base,
+        real,
+        seeds,
+        train_config=run.config(seeds[0]),
+        checkpoint_paths=[run.where(s) / "checkpoint.pt" for s in seeds],
+        precision=precision,
+        progress=progress,
+        run_infos=[run.info] * len(seeds),
+        **run.common(),
+    )
     layout = stacked_layout(seeds, precision)
     return [run.finish(log, s, stack.config, r, layout) for s, r in zip(seeds, results)]

@@ -72,12 +72,21 @@ def method_comparison(results: pd.DataFrame, sources: pd.DataFrame | None = None
         if len(alone) == 0 or len(cabi) == 0:
             continue
         paper_base, paper_cabi, paper_diff = _paper_pair(task, base)
-        rows.append({"dataset": task, "learner": base, "seeds": f"{len(alone)} / {len(cabi)}",
-                     "ours X": _mean_std(alone), "ours CABI+X": _mean_std(cabi),
-                     "ours Δ": f"{cabi.mean() - alone.mean():+.1f}",
-                     "p": f"{permutation_p_value(cabi, alone):.3f}" if len(alone) > 1 and len(cabi) > 1 else "—",
-                     "paper X": paper_base, "paper CABI+X": paper_cabi, "paper Δ": paper_diff,
-                     "data": _data_label(task, sources)})
+        rows.append(
+            {
+                "dataset": task,
+                "learner": base,
+                "seeds": f"{len(alone)} / {len(cabi)}",
+                "ours X": _mean_std(alone),
+                "ours CABI+X": _mean_std(cabi),
+                "ours Δ": f"{cabi.mean() - alone.mean():+.1f}",
+                "p": f"{permutation_p_value(cabi, alone):.3f}" if len(alone) > 1 and len(cabi) > 1 else "—",
+                "paper X": paper_base,
+                "paper CABI+X": paper_cabi,
+                "paper Δ": paper_diff,
+                "data": _data_label(task, sources),
+            }
+        )
     return pd.DataFrame(rows).set_index("dataset") if rows else pd.DataFrame()
 
 
@@ -98,8 +107,9 @@ def disagreement_beside_paper(table: pd.DataFrame, sources: pd.DataFrame | None 
         return table
     out = table.copy()
     for column in table.columns:
-        out[f"paper {column}"] = [paper.DISAGREEMENT.get((task, method), {}).get(column, np.nan)
-                                  for task, method in table.index]
+        out[f"paper {column}"] = [
+            paper.DISAGREEMENT.get((task, method), {}).get(column, np.nan) for task, method in table.index
+        ]
     out["data"] = [_data_label(task, sources) for task, _ in table.index]
     return out
 

@@ -65,8 +65,10 @@ def riskworld_figure(panels: Mapping[str, Transitions], path: str | Path, max_po
 
 def _direction_legend(ax) -> None:
     """Which colour is which direction, on panels that hold both (BOMI, CABI)."""
-    handles = [Line2D([], [], marker="o", ls="", color=colour, markersize=4, label=label)
-               for colour, label in (("tab:blue", "forward"), ("tab:orange", "backward"))]
+    handles = [
+        Line2D([], [], marker="o", ls="", color=colour, markersize=4, label=label)
+        for colour, label in (("tab:blue", "forward"), ("tab:orange", "backward"))
+    ]
     ax.legend(handles=handles, loc="lower right", fontsize=7, framealpha=0.8, handletextpad=0.2)
 
 
@@ -75,4 +77,6 @@ def _draw_regions(ax) -> None:
     ax.add_patch(plt.Rectangle((-b, -b), 2 * b, 2 * b, fill=False, lw=1.0, color="black"))
     ax.add_patch(plt.Circle(tuple(riskworld.DANGER_CENTER), riskworld.DANGER_RADIUS, color="red", alpha=0.25, lw=0))
     ax.add_patch(plt.Circle(tuple(riskworld.GOAL_CENTER), riskworld.GOAL_RADIUS, color="green", alpha=0.25, lw=0))
-    ax.add_patch(plt.Circle(tuple(riskworld.START_CORNER), riskworld.START_RADIUS, fill=False, ls="--", lw=0.7, color="gray"))
+    ax.add_patch(
+        plt.Circle(tuple(riskworld.START_CORNER), riskworld.START_RADIUS, fill=False, ls="--", lw=0.7, color="gray")
+    )

@@ -27,8 +27,13 @@ def true_one_step_errors(buffer: Transitions, step: StepFn) -> tuple[np.ndarray,
     return state_err, reward_err
 
 
-def dataset_prediction_errors(data: Transitions, forward_model: DynamicsModel, backward_model: DynamicsModel,
-                              keep_percent: float = 20.0, seed: int = 0) -> dict[str, float]:
+def dataset_prediction_errors(
+    data: Transitions,
+    forward_model: DynamicsModel,
+    backward_model: DynamicsModel,
+    keep_percent: float = 20.0,
+    seed: int = 0,
+) -> dict[str, float]:
     """Table 8 as the appendix defines it: one-step prediction error against the dataset.
 
     For each real (s, a, r, s'): the forward model's sample (ŝ', r̂) from (s, a), with
@@ -44,8 +49,10 @@ def dataset_prediction_errors(data: Transitions, forward_model: DynamicsModel, b
     act, rew = torch.as_tensor(data.actions), torch.as_tensor(data.rewards)
     keep = int(round(len(data) * keep_percent / 100.0))
     out: dict[str, float] = {"rows": float(len(data)), "admitted": float(keep)}
-    for label, model, checker, anchor, target in (("fwd", forward_model, backward_model, obs, nxt),
-                                                   ("bwd", backward_model, forward_model, nxt, obs)):
+    for label, model, checker, anchor, target in (
+        ("fwd", forward_model, backward_model, obs, nxt),
+        ("bwd", backward_model, forward_model, nxt, obs),
+    ):
         elite_pos = torch.randint(model.num_elites, (len(data),), generator=gen)
         predicted, reward = model.sample(anchor, act, elite_pos, gen)
         error = ((target - predicted) ** 2).sum(-1) + (rew - reward) ** 2
@@ -74,11 +81,16 @@ def riskworld_stats(buffer: Transitions, config: riskworld.RiskWorldConfig | Non
     n = len(buffer)
     if n == 0:
         nan = float("nan")
-        return dict(samples=0, danger_share=nan, outside_share=nan, true_state_error=nan,
-                    true_reward_error=nan, gen_danger_share=nan, gen_outside_share=nan)
-    state_err, reward_err = true_one_step_errors(
-        buffer, lambda s, a: riskworld.true_step(s, a, config)
-    )
+        return dict(
+            samples=0,
+            danger_share=nan,
+            outside_share=nan,
+            true_state_error=nan,
+            true_reward_error=nan,
+            gen_danger_share=nan,
+            gen_outside_share=nan,
+        )
+    state_err, reward_err = true_one_step_errors(buffer, lambda s, a: riskworld.true_step(s, a, config))
     nxt, gen = buffer.next_observations, generated_states(buffer)
     return dict(
         samples=n,

@@ -29,8 +29,11 @@ def _group_attrs(root: str | Path) -> Iterator[tuple[str, dict[str, Any]]]:
 
 def stage_times(groups: list[tuple[str, dict[str, Any]]]) -> pd.DataFrame:
     """Median wall seconds of each stage per dataset over the committed groups (and their count)."""
-    rows = [{"task": task, "stage": attrs["stage"], "seconds": float(attrs["seconds"])}
-            for task, attrs in groups if attrs.get("complete") and "seconds" in attrs and "stage" in attrs]
+    rows = [
+        {"task": task, "stage": attrs["stage"], "seconds": float(attrs["seconds"])}
+        for task, attrs in groups
+        if attrs.get("complete") and "seconds" in attrs and "stage" in attrs
+    ]
     frame = pd.DataFrame(rows, columns=["task", "stage", "seconds"])
     if frame.empty:
         return frame
@@ -45,13 +48,21 @@ def _budgets(groups: list[tuple[str, dict[str, Any]]]) -> pd.DataFrame:
     for _, attrs in groups:
         if attrs.get("complete") and "cell" in attrs and "stage" not in attrs:  # a results/<cell id> group
             cfg, im = attrs["cell"], attrs["cell"].get("imagination")
-            rows.append({"dataset": cfg["task"], "learner": cfg["base"], "preset": cfg["preset"],
-                         "ensemble": f"{cfg['dynamics']['ensemble_size']}×{cfg['dynamics']['hidden_layers']}×"
-                                     f"{cfg['dynamics']['hidden_units']}, {cfg['dynamics']['epochs']} epochs",
-                         "CVAE steps ≤": cfg["cvae"]["max_steps"],
-                         "imagination": "" if not im else f"{im['rounds']} × {im['rollout_batch']:,}, FIFO {im['capacity']:,}",
-                         "updates": f"{cfg['train']['steps']:,}",
-                         "episodes (per eval / final)": f"{cfg['train']['eval_episodes']} / {cfg['train']['final_eval_episodes']}"})
+            rows.append(
+                {
+                    "dataset": cfg["task"],
+                    "learner": cfg["base"],
+                    "preset": cfg["preset"],
+                    "ensemble": f"{cfg['dynamics']['ensemble_size']}×{cfg['dynamics']['hidden_layers']}×"
+                    f"{cfg['dynamics']['hidden_units']}, {cfg['dynamics']['epochs']} epochs",
+                    "CVAE steps ≤": cfg["cvae"]["max_steps"],
+                    "imagination": ""
+                    if not im
+                    else f"{im['rounds']} × {im['rollout_batch']:,}, FIFO {im['capacity']:,}",
+                    "updates": f"{cfg['train']['steps']:,}",
+                    "episodes (per eval / final)": f"{cfg['train']['eval_episodes']} / {cfg['train']['final_eval_episodes']}",
+                }
+            )
     frame = pd.DataFrame(rows)
     if frame.empty:
         return frame
@@ -93,20 +104,30 @@ def results_markdown(root: str | Path, figure: str | None, command: str) -> str:
         "The paper measured the real D4RL files at 1M updates; a rebuilt set is other data (see *data*),",
         "so beside it only the effect of CABI (Δ) compares, and at these budgets even that is a first look.",
         "",
-        *_section("Scores: X alone and CABI+X (final evaluation, normalised)", beside_paper.method_comparison(results, sources),
-                  "Mean ± std over seeds; Δ = CABI+X − X; p: exact two-sided permutation test of the "
-                  "difference of means (5 against 5 seeds: the smallest possible p is 0.008)."),
+        *_section(
+            "Scores: X alone and CABI+X (final evaluation, normalised)",
+            beside_paper.method_comparison(results, sources),
+            "Mean ± std over seeds; Δ = CABI+X − X; p: exact two-sided permutation test of the "
+            "difference of means (5 against 5 seeds: the smallest possible p is 0.008).",
+        ),
         *curves_line,
         *_section("Every method's score table", tables.score_table(results)),
-        *_section("Table 8 as the paper defines it (one-step error against the dataset)",
-                  beside_paper.prediction_error_beside_paper(tables.prediction_error_table(root), sources),
-                  "ε = ‖s' − ŝ'‖² + (r − r̂)² of each fitted ensemble on the real transitions: *model* over "
-                  "all of them (the paper's unidirectional column), *admitted* over the 20 % the double "
-                  "check admits (the paper's CABI column); mean over seeds."),
-        *_section("Table 8, our true-simulator analog", tables.model_error_table(root),
-                  "Mean ‖s' − f(s, a)‖ of kept imagined samples against the simulator (MuJoCo only)."),
-        *_section("Table 9: double-check deviation of the kept samples per rollout step",
-                  beside_paper.disagreement_beside_paper(tables.disagreement_table(root), sources)),
+        *_section(
+            "Table 8 as the paper defines it (one-step error against the dataset)",
+            beside_paper.prediction_error_beside_paper(tables.prediction_error_table(root), sources),
+            "ε = ‖s' − ŝ'‖² + (r − r̂)² of each fitted ensemble on the real transitions: *model* over "
+            "all of them (the paper's unidirectional column), *admitted* over the 20 % the double "
+            "check admits (the paper's CABI column); mean over seeds.",
+        ),
+        *_section(
+            "Table 8, our true-simulator analog",
+            tables.model_error_table(root),
+            "Mean ‖s' − f(s, a)‖ of kept imagined samples against the simulator (MuJoCo only).",
+        ),
+        *_section(
+            "Table 9: double-check deviation of the kept samples per rollout step",
+            beside_paper.disagreement_beside_paper(tables.disagreement_table(root), sources),
+        ),
         *_section("Budgets", _budgets(groups)),
         *_section("Wall time of each stage (median seconds, and the number of groups)", stage_times(groups)),
     ]

@@ -26,9 +26,13 @@ from cabi_core.pipeline.layout import STAGE_VERSIONS
 
 _APPENDIX = "paper: appendix"
 _CODE = "authors' code"
-CELL_OF = {"mujoco": ("hopper-medium", "td3_bc"), "bcq": ("door-human", "bcq"),
-           "iql": ("hopper-medium", "iql"), "iql-adroit": ("door-human", "iql"),
-           "adroit": ("door-human", "bcq")}
+CELL_OF = {
+    "mujoco": ("hopper-medium", "td3_bc"),
+    "bcq": ("door-human", "bcq"),
+    "iql": ("hopper-medium", "iql"),
+    "iql-adroit": ("door-human", "iql"),
+    "adroit": ("door-human", "bcq"),
+}
 
 
 def cell_settings(cfg: CellConfig) -> dict[str, Any]:
@@ -51,10 +55,17 @@ def cell_settings(cfg: CellConfig) -> dict[str, Any]:
     else:
         horizon_source = "set by the user"
     return {
-        "task": cfg.task, "seed": cfg.seed, "base": cfg.base, "method": cfg.method, "preset": cfg.preset,
+        "task": cfg.task,
+        "seed": cfg.seed,
+        "base": cfg.base,
+        "method": cfg.method,
+        "preset": cfg.preset,
         "k": imagination.keep_percent if imagination else None,
-        "real_ratio": cfg.train.eta, "real_ratio_source": eta_source,
-        "forward_horizon": horizons[0], "backward_horizon": horizons[1], "horizon_source": horizon_source,
+        "real_ratio": cfg.train.eta,
+        "real_ratio_source": eta_source,
+        "forward_horizon": horizons[0],
+        "backward_horizon": horizons[1],
+        "horizon_source": horizon_source,
         "dynamics": {**cfg.dynamics.model_dump(mode="json"), "precision_here": training_precision(cfg.dynamics)},
         "cvae": cfg.cvae.model_dump(mode="json"),
         "imagination": imagination.model_dump(mode="json") if imagination else None,
@@ -95,22 +106,34 @@ PAPER_SETTINGS: tuple[PaperSetting, ...] = (
     PaperSetting("dynamics.logstd_bound_penalty", 0.01, f"{_CODE} (0.01 · (max − min log-std))"),
     PaperSetting("dynamics.bootstrap", True, f"{_CODE} (a resample per member per epoch)"),
     PaperSetting("dynamics.normalize_inputs", False, f"{_CODE} (no input normalisation)"),
-    PaperSetting("dynamics.precision", "fp32", f"{_CODE} (fp32 on a GPU)",
-                 why="speed: auto is bf16 autocast where the CPU has bf16 units and the ensemble is ≥ 256 "
-                     "wide (--show-settings prints dynamics.precision_here); guard: elites' hold-out MSE within 2 % of fp32 "
-                     "(+0.9 % on a rebuilt hopper-medium, 20 epochs)"),
-    PaperSetting("dynamics.fused_adam", False, f"{_CODE} (torch.optim.Adam)",
-                 why="speed: the same Adam update as one fused kernel, equal up to float rounding (tested)"),
+    PaperSetting(
+        "dynamics.precision",
+        "fp32",
+        f"{_CODE} (fp32 on a GPU)",
+        why="speed: auto is bf16 autocast where the CPU has bf16 units and the ensemble is ≥ 256 "
+        "wide (--show-settings prints dynamics.precision_here); guard: elites' hold-out MSE within 2 % of fp32 "
+        "(+0.9 % on a rebuilt hopper-medium, 20 epochs)",
+    ),
+    PaperSetting(
+        "dynamics.fused_adam",
+        False,
+        f"{_CODE} (torch.optim.Adam)",
+        why="speed: the same Adam update as one fused kernel, equal up to float rounding (tested)",
+    ),
     PaperSetting("cvae.hidden_units", 750, f"{_CODE} (VAE e1/e2/d1/d2)"),
     PaperSetting("cvae.hidden_layers", 2, f"{_CODE} (VAE)"),
     PaperSetting("cvae.latent_factor", 2, f"{_CODE} (latent_dim = 2 · action dim)"),
     PaperSetting("cvae.kl_weight", 0.5, f"{_CODE} (recon + 0.5 · KL)"),
     PaperSetting("cvae.lr", 1e-3, f"{_CODE} (Adam default lr)"),
     PaperSetting("cvae.batch_size", 256, f"{_CODE} (transition_batch_size)"),
-    PaperSetting("cvae.max_steps", 200, f"{_CODE} (vae_train_epoch = 200 steps)",
-                 why="measured: held-out reconstruction MSE on door-human 0.0189 at 200 steps, 0.0095 at "
-                     "5k-10k (benchmarks/cvae_length.py); we keep the best held-out snapshot of up to "
-                     "20k steps, stopping after 6 evaluations without a 0.5 % improvement"),
+    PaperSetting(
+        "cvae.max_steps",
+        200,
+        f"{_CODE} (vae_train_epoch = 200 steps)",
+        why="measured: held-out reconstruction MSE on door-human 0.0189 at 200 steps, 0.0095 at "
+        "5k-10k (benchmarks/cvae_length.py); we keep the best held-out snapshot of up to "
+        "20k steps, stopping after 6 evaluations without a 0.5 % improvement",
+    ),
     PaperSetting("cvae.latent_clip", 0.5, f"{_CODE} (z clipped to ±0.5 when sampling)"),
     PaperSetting("cvae.log_std_min", -4.0, f"{_CODE} (encoder log-std clamp)"),
     PaperSetting("cvae.log_std_max", 15.0, f"{_CODE} (encoder log-std clamp)"),
@@ -122,9 +145,13 @@ PAPER_SETTINGS: tuple[PaperSetting, ...] = (
     PaperSetting("train.steps", 1_000_000, _APPENDIX),
     PaperSetting("train.batch_size", 256, f"{_CODE} (batch_size)"),
     PaperSetting("train.eval_every", 5000, f"{_CODE} (steps_per_epoch)"),
-    PaperSetting("train.eval_episodes", 100, f"{_CODE} (evaluation episodes)",
-                 why="cost on a CPU: 100 episodes every 5000 steps is 2·10^7 simulator steps per MuJoCo "
-                     "cell; 10 per evaluation and 10 in the final evaluate stage"),
+    PaperSetting(
+        "train.eval_episodes",
+        100,
+        f"{_CODE} (evaluation episodes)",
+        why="cost on a CPU: 100 episodes every 5000 steps is 2·10^7 simulator steps per MuJoCo "
+        "cell; 10 per evaluation and 10 in the final evaluate stage",
+    ),
     PaperSetting("learner.alpha", 2.5, "TD3_BC paper"),
     PaperSetting("learner.policy_noise", 0.2, f"TD3_BC paper; {_CODE}"),
     PaperSetting("learner.noise_clip", 0.5, f"TD3_BC paper; {_CODE}"),
@@ -154,17 +181,24 @@ PAPER_SETTINGS: tuple[PaperSetting, ...] = (
     PaperSetting("learner.actor_dropout", 0.1, "IQL paper, Adroit", cell="iql-adroit"),
     PaperSetting("learner.hidden_dim", 256, "IQL paper (official configs)", cell="iql"),
     PaperSetting("learner.reward_scaling", "return_range", "IQL paper, MuJoCo (1000 / return range)", cell="iql"),
-    PaperSetting("learner.normalize_states", False, "IQL paper (raw states)", cell="iql",
-                 why="measured: on raw states IQL's hopper-expert policy fell and decayed (32.8 → 1.7 → "
-                     "21.7 at 10k/60k/100k steps); normalised states reached 114.3 at 100k "
-                     "(benchmarks/iql_diagnostic.py); normalize_states=False restores the official form"),
+    PaperSetting(
+        "learner.normalize_states",
+        False,
+        "IQL paper (raw states)",
+        cell="iql",
+        why="measured: on raw states IQL's hopper-expert policy fell and decayed (32.8 → 1.7 → "
+        "21.7 at 10k/60k/100k steps); normalised states reached 114.3 at 100k "
+        "(benchmarks/iql_diagnostic.py); normalize_states=False restores the official form",
+    ),
 )
 
 # The code-only reward penalty is off: the appendix's method has none. Its row above has the
 # appendix as source, so ours equals it; the authors' 3.0 is a setting (imagination.reward_penalty).
-REWARD_PENALTY_NOTE = ("The authors' code also subtracts 3.0 × ensemble disagreement from every model "
-                       "reward (MOPO-style); the appendix does not describe it, so it is off by default "
-                       "and set with `imagination.reward_penalty`.")
+REWARD_PENALTY_NOTE = (
+    "The authors' code also subtracts 3.0 × ensemble disagreement from every model "
+    "reward (MOPO-style); the appendix does not describe it, so it is off by default "
+    "and set with `imagination.reward_penalty`."
+)
 
 
 def _lookup(settings: dict[str, Any], path: str) -> Any:
@@ -195,11 +229,20 @@ def settings_rows() -> list[dict[str, str]]:
         ours = _lookup(cells[s.cell], s.path)
         same = _fmt(ours) == _fmt(s.paper)
         if not same and not s.why:
-            raise ValueError(f"{s.path} ({s.cell}): ours {ours!r} differs from the paper's {s.paper!r} "
-                             "and the table gives no reason")
+            raise ValueError(
+                f"{s.path} ({s.cell}): ours {ours!r} differs from the paper's {s.paper!r} and the table gives no reason"
+            )
         task, base = CELL_OF[s.cell]
-        rows.append({"setting": s.path, "cell": f"{task} / {base}", "ours": _fmt(ours), "paper": _fmt(s.paper),
-                     "source": s.source, "ours vs paper": "same" if same else f"differs — {s.why}"})
+        rows.append(
+            {
+                "setting": s.path,
+                "cell": f"{task} / {base}",
+                "ours": _fmt(ours),
+                "paper": _fmt(s.paper),
+                "source": s.source,
+                "ours vs paper": "same" if same else f"differs — {s.why}",
+            }
+        )
     return rows
 
 
@@ -210,8 +253,15 @@ def table7_rows() -> list[dict[str, str]]:
         spec = get_spec(name)
         for base in ("td3_bc", "bcq", "iql"):
             cfg = cell_settings(CellRequest(task=name, base=base).resolve())
-            rows.append({"dataset": name, "learner": base, "H": str(cfg["forward_horizon"]),
-                         "η": _fmt(cfg["real_ratio"]), "η source": spec.settings(base).eta_source})
+            rows.append(
+                {
+                    "dataset": name,
+                    "learner": base,
+                    "H": str(cfg["forward_horizon"]),
+                    "η": _fmt(cfg["real_ratio"]),
+                    "η source": spec.settings(base).eta_source,
+                }
+            )
     return rows
 
 
@@ -224,31 +274,35 @@ def _markdown(rows: list[dict[str, str]]) -> str:
 
 def settings_markdown() -> str:
     """The whole of ``docs/settings.md``."""
-    return "\n".join([
-        "# Settings beside the paper's",
-        "",
-        "Generated from the code by `python -m cabi_core.reporting.settings_page --write docs/settings.md`; a test fails",
-        "when this file is stale. *Ours* is read from the resolved default cell named in each row",
-        "(`python -m flows.single --task T --base B --show-settings` prints every setting of a cell).",
-        "*Paper* is the paper's value, or the authors' code's (github.com/dmksjfl/CABI) where the",
-        "appendix is silent; the base learners' rows cite their own papers.",
-        "",
-        _markdown(settings_rows()),
-        "",
-        REWARD_PENALTY_NOTE,
-        "",
-        "## Horizons and η per dataset and learner (appendix Table 7)",
-        "",
-        "Table 7 lists η for BCQ and IQL on Adroit and for TD3_BC and IQL on MuJoCo; the other pairs",
-        "take the authors' code default of the learner and say so.",
-        "",
-        _markdown(table7_rows()),
-        "",
-    ])
+    return "\n".join(
+        [
+            "# Settings beside the paper's",
+            "",
+            "Generated from the code by `python -m cabi_core.reporting.settings_page --write docs/settings.md`; a test fails",
+            "when this file is stale. *Ours* is read from the resolved default cell named in each row",
+            "(`python -m flows.single --task T --base B --show-settings` prints every setting of a cell).",
+            "*Paper* is the paper's value, or the authors' code's (github.com/dmksjfl/CABI) where the",
+            "appendix is silent; the base learners' rows cite their own papers.",
+            "",
+            _markdown(settings_rows()),
+            "",
+            REWARD_PENALTY_NOTE,
+            "",
+            "## Horizons and η per dataset and learner (appendix Table 7)",
+            "",
+            "Table 7 lists η for BCQ and IQL on Adroit and for TD3_BC and IQL on MuJoCo; the other pairs",
+            "take the authors' code default of the learner and say so.",
+            "",
+            _markdown(table7_rows()),
+            "",
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m cabi_core.reporting.settings_page", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m cabi_core.reporting.settings_page", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--write", metavar="FILE", help="write the table there (default: print it)")
     a = p.parse_args(argv)
     text = settings_markdown()

@@ -39,15 +39,34 @@ def cell_results(root: str | Path) -> pd.DataFrame:
             attrs = result.attrs
             cell = attrs["cell"]
             imagination = cell.get("imagination") or {}
-            rows.append({**attrs["summary"], "k": imagination.get("keep_percent"),
-                         "eta": cell["train"]["eta"], "horizon": imagination.get("forward_horizon")})
-    columns = ["task", "seed", "base", "method", "preset", "k", "eta", "horizon", "score",
-               "last_mean_score", "final_train_score", "cell_id", "store", "label"]
+            rows.append(
+                {
+                    **attrs["summary"],
+                    "k": imagination.get("keep_percent"),
+                    "eta": cell["train"]["eta"],
+                    "horizon": imagination.get("forward_horizon"),
+                }
+            )
+    columns = [
+        "task",
+        "seed",
+        "base",
+        "method",
+        "preset",
+        "k",
+        "eta",
+        "horizon",
+        "score",
+        "last_mean_score",
+        "final_train_score",
+        "cell_id",
+        "store",
+        "label",
+    ]
     return pd.DataFrame(rows, columns=columns)
 
 
-def score_table(results: pd.DataFrame, by: tuple[str, ...] | None = None,
-                score: str = "score") -> pd.DataFrame:
+def score_table(results: pd.DataFrame, by: tuple[str, ...] | None = None, score: str = "score") -> pd.DataFrame:
     """Tables 11–14: one row per dataset, one column per (learner, method), 'mean ± std' over
     seeds, a 'seeds' count, and a Total row summing the per-dataset means.
 
@@ -57,8 +76,10 @@ def score_table(results: pd.DataFrame, by: tuple[str, ...] | None = None,
         return pd.DataFrame()
     if by is None:
         by = ("base", "method") + tuple(
-            c for c in ("k", "eta")
-            if c in results and (results.groupby(["base", "method"])[c].nunique(dropna=False) > 1).any())
+            c
+            for c in ("k", "eta")
+            if c in results and (results.groupby(["base", "method"])[c].nunique(dropna=False) > 1).any()
+        )
     cols = list(by)
     stats = results.groupby(["task", *cols])[score].agg(["mean", "std", "count"]).reset_index()
     stats["std"] = stats["std"].fillna(0.0)
@@ -104,13 +125,23 @@ def imagined_stats(root: str | Path) -> pd.DataFrame:
                 continue
             frame = pd.DataFrame(cols)
             for (direction, step), part in frame.groupby(["direction", "step"]):
-                rows.append({"task": path.parent.name, "seed": int(path.stem.removeprefix("seed")),
-                             "method": cfg["method"], "k": cfg["keep_percent"],
-                             "direction": "forward" if direction == 0 else "backward", "step": int(step),
-                             "samples": len(part), "disagreement": float(np.nanmean(part["deviation"]))
-                             if part["deviation"].notna().any() else float("nan"),
-                             "variance": float(np.nanmean(part["variance"])) if "variance" in part
-                             and part["variance"].notna().any() else float("nan")})
+                rows.append(
+                    {
+                        "task": path.parent.name,
+                        "seed": int(path.stem.removeprefix("seed")),
+                        "method": cfg["method"],
+                        "k": cfg["keep_percent"],
+                        "direction": "forward" if direction == 0 else "backward",
+                        "step": int(step),
+                        "samples": len(part),
+                        "disagreement": float(np.nanmean(part["deviation"]))
+                        if part["deviation"].notna().any()
+                        else float("nan"),
+                        "variance": float(np.nanmean(part["variance"]))
+                        if "variance" in part and part["variance"].notna().any()
+                        else float("nan"),
+                    }
+                )
     return pd.DataFrame(rows)
 
 
@@ -158,9 +189,16 @@ def model_error_table(root: str | Path, max_samples: int = 5000, seed: int = 0) 
             cfg = g.attrs["config"]
             for code, label in ((0, "fwd"), (1, "bwd")):
                 if (direction == code).any():
-                    rows.append({"task": task, "method": cfg["method"], "k": cfg["keep_percent"],
-                                 "direction": label, "error": float(state_err[direction == code].mean()),
-                                 "samples": int((direction == code).sum())})
+                    rows.append(
+                        {
+                            "task": task,
+                            "method": cfg["method"],
+                            "k": cfg["keep_percent"],
+                            "direction": label,
+                            "error": float(state_err[direction == code].mean()),
+                            "samples": int((direction == code).sum()),
+                        }
+                    )
     frame = pd.DataFrame(rows, columns=["task", "method", "k", "direction", "error", "samples"])
     if frame.empty:
         return frame
@@ -187,8 +225,9 @@ def _committed_by_token(group: Any, family: str) -> dict[str, Any]:
     return {g.attrs["token"]: g for g in members if g.attrs.get("complete")}
 
 
-def prediction_error_table(root: str | Path, max_rows: int = 50_000, keep_percent: float = 20.0,
-                           seed: int = 0) -> pd.DataFrame:
+def prediction_error_table(
+    root: str | Path, max_rows: int = 50_000, keep_percent: float = 20.0, seed: int = 0
+) -> pd.DataFrame:
     """Table 8 as the appendix defines it, per dataset (mean over seeds): the one-step error
     ‖s' − ŝ'‖² + (r − r̂)² of each fitted ensemble on up to ``max_rows`` real transitions, alone
     (``*_model``) and on the ``keep_percent`` % the double check admits (``*_admitted``); see
@@ -201,8 +240,11 @@ def prediction_error_table(root: str | Path, max_rows: int = 50_000, keep_percen
     rows, seen = [], set()
     for path in iter_cell_stores(root):
         cell = store.open_root(path, mode="r")
-        data = _committed_by_token(store.open_root(path.parent / "data.zarr", mode="r"), "dataset") \
-            if (path.parent / "data.zarr").exists() else {}
+        data = (
+            _committed_by_token(store.open_root(path.parent / "data.zarr", mode="r"), "dataset")
+            if (path.parent / "data.zarr").exists()
+            else {}
+        )
         names = ("dynamics-forward", "dynamics-backward", "elites-forward", "elites-backward")
         fitted = {n: _committed_by_token(cell, n) for n in names}
         for imagined in _committed_by_token(cell, "imagine").values():
@@ -219,8 +261,12 @@ def prediction_error_table(root: str | Path, max_rows: int = 50_000, keep_percen
                 pick = np.random.default_rng(seed).choice(len(transitions), max_rows, replace=False)
                 transitions = transitions.take(np.sort(pick))
             errors = dataset_prediction_errors(
-                transitions, load_dynamics(groups["dynamics-forward"], groups["elites-forward"]),
-                load_dynamics(groups["dynamics-backward"], groups["elites-backward"]), keep_percent, seed)
+                transitions,
+                load_dynamics(groups["dynamics-forward"], groups["elites-forward"]),
+                load_dynamics(groups["dynamics-backward"], groups["elites-backward"]),
+                keep_percent,
+                seed,
+            )
             rows.append({"task": path.parent.name, "seed": int(path.stem.removeprefix("seed")), **errors})
     columns = ["fwd_model", "bwd_model", "fwd_admitted", "bwd_admitted"]
     frame = pd.DataFrame(rows, columns=["task", "seed", "rows", "admitted", *columns])
@@ -247,8 +293,16 @@ def learning_curves(root: str | Path) -> pd.DataFrame:
         for name, g in committed_groups(store.open_root(path, mode="r"), "train"):
             steps, scores = np.asarray(g["eval_step"][...]), np.asarray(g["eval_score"][...])
             for s, v in zip(steps, scores):
-                rows.append({"task": path.parent.name, "seed": int(path.stem.removeprefix("seed")),
-                             "base": g.attrs["learner"], "run": name, "step": int(s), "score": float(v)})
+                rows.append(
+                    {
+                        "task": path.parent.name,
+                        "seed": int(path.stem.removeprefix("seed")),
+                        "base": g.attrs["learner"],
+                        "run": name,
+                        "step": int(s),
+                        "score": float(v),
+                    }
+                )
     return pd.DataFrame(rows, columns=["task", "seed", "base", "run", "step", "score"])
 
 
@@ -260,8 +314,12 @@ def cell_curves(root: str | Path) -> pd.DataFrame:
     for path in iter_cell_stores(root):
         cell = store.open_root(path, mode="r")
         trains = _committed_by_token(cell, "train")
-        evaluations = {f"evaluate/{name}": g for name, g in
-                       ((n, cell["evaluate"][n]) for n in (cell["evaluate"].group_keys() if "evaluate" in cell else []))}
+        evaluations = {
+            f"evaluate/{name}": g
+            for name, g in (
+                (n, cell["evaluate"][n]) for n in (cell["evaluate"].group_keys() if "evaluate" in cell else [])
+            )
+        }
         for name in sorted(cell["results"].group_keys()) if "results" in cell else []:
             attrs = cell["results"][name].attrs
             evaluated = evaluations.get(attrs.get("summary", {}).get("evaluate_group", ""))
@@ -270,11 +328,24 @@ def cell_curves(root: str | Path) -> pd.DataFrame:
                 continue
             s = attrs["summary"]
             steps, scores = np.asarray(train["eval_step"][...]), np.asarray(train["eval_score"][...])
-            rows += [{"task": s["task"], "seed": s["seed"], "base": s["base"], "method": s["method"], "k": s.get("k"),
-                      "eta": s.get("eta"), "preset": s.get("preset"), "cell_id": s.get("cell_id", name),
-                      "step": int(a), "score": float(b)} for a, b in zip(steps, scores)]
-    return pd.DataFrame(rows, columns=["task", "seed", "base", "method", "k", "eta", "preset", "cell_id", "step",
-                                       "score"])
+            rows += [
+                {
+                    "task": s["task"],
+                    "seed": s["seed"],
+                    "base": s["base"],
+                    "method": s["method"],
+                    "k": s.get("k"),
+                    "eta": s.get("eta"),
+                    "preset": s.get("preset"),
+                    "cell_id": s.get("cell_id", name),
+                    "step": int(a),
+                    "score": float(b),
+                }
+                for a, b in zip(steps, scores)
+            ]
+    return pd.DataFrame(
+        rows, columns=["task", "seed", "base", "method", "k", "eta", "preset", "cell_id", "step", "score"]
+    )
 
 
 def plot_learning_curves(curves: pd.DataFrame, out: str | Path, by: tuple[str, ...] = ("base",)) -> Path | None:
@@ -304,7 +375,7 @@ def plot_learning_curves(curves: pd.DataFrame, out: str | Path, by: tuple[str, .
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("normalised score")
         ax.legend()
-    for ax in list(axes.flat)[len(tasks):]:
+    for ax in list(axes.flat)[len(tasks) :]:
         ax.set_visible(False)
     fig.tight_layout()
     out = Path(out)

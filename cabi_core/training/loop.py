@@ -83,7 +83,7 @@ class TrainResult:
     def last_mean_score(self) -> float | None:
         if not self.evals:
             return None
-        return float(np.mean([e["score"] for e in self.evals[-self.last_evals:]]))
+        return float(np.mean([e["score"] for e in self.evals[-self.last_evals :]]))
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -159,10 +159,14 @@ def load_common(paths: Sequence[Path], run_ids: Sequence[dict], restart_stale: b
         return [f[step] for f in per_seed]
     have = [sorted(f) for f in per_seed]
     if not restart_stale:
-        raise ValueError(f"the seeds' checkpoints share no step ({have}); "
-                         "remove them to restart, or train the seeds separately")
-    log.warning("the checkpoints of seeds trained together share no step (%s, in %s): every seed starts "
-                "from the beginning", have, paths[0].parent)
+        raise ValueError(
+            f"the seeds' checkpoints share no step ({have}); remove them to restart, or train the seeds separately"
+        )
+    log.warning(
+        "the checkpoints of seeds trained together share no step (%s, in %s): every seed starts from the beginning",
+        have,
+        paths[0].parent,
+    )
     return None
 
 
@@ -308,8 +312,14 @@ def _loop(
     def results(completed: bool) -> list[TrainResult]:
         return [TrainResult(step, completed, e, resumed_from, c0.last_evals) for e in evals]
 
-    bar = tqdm(total=c0.steps, initial=step, disable=not progress, mininterval=1.0, dynamic_ncols=True,
-               desc=trainee.name if n == 1 else f"{trainee.name} x{n}")
+    bar = tqdm(
+        total=c0.steps,
+        initial=step,
+        disable=not progress,
+        mininterval=1.0,
+        dynamic_ncols=True,
+        desc=trainee.name if n == 1 else f"{trainee.name} x{n}",
+    )
     try:
         while step < c0.steps:
             metrics = trainee.update([s.sample() for s in samplers])
@@ -320,14 +330,22 @@ def _loop(
                 for i, config in enumerate(configs):
                     member = trainee.member(i)
                     result = evaluator(member.act, derive_seed(config.seed, 1, step))
-                    record = {"step": step, **result.to_dict(),
-                              "train": {k: float(v[i]) for k, v in metrics.items()}}
+                    record = {"step": step, **result.to_dict(), "train": {k: float(v[i]) for k, v in metrics.items()}}
                     evals[i].append(record)
                     if paths is not None:
-                        _save(paths[i], {"format": CHECKPOINT_FORMAT, "run": run_ids[i], "step": step,
-                                         "learner": member.state_dict(), "sampler": samplers[i].state_dict(),
-                                         "rng": trainee.rng_state(i), "evals": evals[i]},
-                              trainee.keep_previous)
+                        _save(
+                            paths[i],
+                            {
+                                "format": CHECKPOINT_FORMAT,
+                                "run": run_ids[i],
+                                "step": step,
+                                "learner": member.state_dict(),
+                                "sampler": samplers[i].state_dict(),
+                                "rng": trainee.rng_state(i),
+                                "evals": evals[i],
+                            },
+                            trainee.keep_previous,
+                        )
                     if on_eval is not None:
                         on_eval(i, record)
                 bar.set_postfix(score=f"{sum(e[-1]['score'] for e in evals) / n:.1f}")
@@ -362,8 +380,18 @@ def train(
     _check([sampler], [config], 1)
     paths = [Path(checkpoint_path)] if checkpoint_path is not None else None
     report = (lambda i, record: on_eval(record)) if on_eval is not None else None
-    return _loop(_Alone(learner, config), [sampler], evaluator, [config], paths, [run_info or {}], stop_after,
-                 progress, report, restart_stale)[0]
+    return _loop(
+        _Alone(learner, config),
+        [sampler],
+        evaluator,
+        [config],
+        paths,
+        [run_info or {}],
+        stop_after,
+        progress,
+        report,
+        restart_stale,
+    )[0]
 
 
 def train_seeds(
@@ -390,8 +418,7 @@ def train_seeds(
     _check(samplers, configs, len(learners))
     paths = [Path(p) for p in checkpoint_paths] if checkpoint_paths is not None else None
     infos = list(run_infos) if run_infos is not None else [{}] * len(learners)
-    results = _loop(trainee, samplers, evaluator, configs, paths, infos, stop_after, progress, on_eval,
-                    restart_stale)
+    results = _loop(trainee, samplers, evaluator, configs, paths, infos, stop_after, progress, on_eval, restart_stale)
     return trainee.trained, results
 
 
@@ -443,9 +470,18 @@ def train_offline(
     on the real data, and train it on the η mix with seeded evaluations."""
     learner, sampler = build_run(base, real, imagined, train_config, learner_config, episode_returns)
     evaluator = make_evaluator(env_factory, train_config.eval_episodes, normalizer)
-    result = train(learner, sampler, evaluator, train_config, checkpoint_path=checkpoint_path,
-                   stop_after=stop_after, progress=progress, run_info=run_info, on_eval=on_eval,
-                   restart_stale=restart_stale)
+    result = train(
+        learner,
+        sampler,
+        evaluator,
+        train_config,
+        checkpoint_path=checkpoint_path,
+        stop_after=stop_after,
+        progress=progress,
+        run_info=run_info,
+        on_eval=on_eval,
+        restart_stale=restart_stale,
+    )
     return learner, result
 
 
@@ -479,12 +515,23 @@ def train_offline_seeds(
     cell's own imagined buffer)."""
     configs = [train_config.for_seed(int(s)) for s in seeds]
     n = len(configs)
-    runs = [build_run(base, r, im, c, learner_config, ret)
-            for r, im, ret, c in zip(per_seed(real, n), per_seed(imagined, n), per_seed(episode_returns, n), configs)]
-    return train_seeds([r[0] for r in runs], [r[1] for r in runs],
-                       make_evaluator(env_factory, train_config.eval_episodes, normalizer), configs,
-                       checkpoint_paths=checkpoint_paths, precision=precision, stop_after=stop_after,
-                       progress=progress, run_infos=run_infos, on_eval=on_eval, restart_stale=restart_stale)
+    runs = [
+        build_run(base, r, im, c, learner_config, ret)
+        for r, im, ret, c in zip(per_seed(real, n), per_seed(imagined, n), per_seed(episode_returns, n), configs)
+    ]
+    return train_seeds(
+        [r[0] for r in runs],
+        [r[1] for r in runs],
+        make_evaluator(env_factory, train_config.eval_episodes, normalizer),
+        configs,
+        checkpoint_paths=checkpoint_paths,
+        precision=precision,
+        stop_after=stop_after,
+        progress=progress,
+        run_infos=run_infos,
+        on_eval=on_eval,
+        restart_stale=restart_stale,
+    )
 
 
 def save_results(result: TrainResult, out_dir: str | Path, extra: Mapping[str, Any] | None = None) -> Path:

@@ -57,8 +57,9 @@ class MixedSampler:
         if len(real) == 0 and self.n_real:
             raise ValueError("the real buffer is empty")
         if self.n_imagined and (imagined is None or len(imagined) == 0):
-            raise ValueError(f"eta={eta} asks for {self.n_imagined} imagined rows per batch, "
-                             "but no imagined transitions were given")
+            raise ValueError(
+                f"eta={eta} asks for {self.n_imagined} imagined rows per batch, but no imagined transitions were given"
+            )
         if imagined is not None and (imagined.obs_dim, imagined.act_dim) != (real.obs_dim, real.act_dim):
             raise ValueError("imagined transitions have other dimensions than the real ones")
         self.real = _as_tensors(real)

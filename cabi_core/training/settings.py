@@ -32,7 +32,8 @@ class TrainSettings(BaseModel):
     last_evals: int = Field(10, ge=1, description="the result's 'mean of the last evaluations'")
     final_eval_episodes: int = Field(10, ge=1, description="episodes of the evaluate stage")
     learner_preset: str | None = Field(
-        None, description="None: the learner's default preset (resolve_cell names it, so keys are concrete)")
+        None, description="None: the learner's default preset (resolve_cell names it, so keys are concrete)"
+    )
     learner_overrides: dict[str, Any] = Field(default_factory=dict)
 
     def for_seed(self, seed: int, **changes: Any) -> "TrainConfig":

@@ -21,15 +21,28 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "GridParams": "parameters", "GridError": "parameters", "can_stack": "parameters",
-    "expand_datasets": "parameters", "known_dataset": "parameters", "one_line": "parameters",
-    "DATASET_GROUPS": "parameters", "DATASET_CHOICES": "parameters", "flow_signature": "parameters",
+    "GridParams": "parameters",
+    "GridError": "parameters",
+    "can_stack": "parameters",
+    "expand_datasets": "parameters",
+    "known_dataset": "parameters",
+    "one_line": "parameters",
+    "DATASET_GROUPS": "parameters",
+    "DATASET_CHOICES": "parameters",
+    "flow_signature": "parameters",
     "GRID_DEPLOYMENTS": "catalog",
-    "grid_flow": "flow", "run_grid": "flow", "grid_name": "flow",
-    "GridProgress": "progress", "Outcome": "progress",
-    "Publication": "publishing", "publish_scores": "publishing", "publish_figures": "publishing",
+    "grid_flow": "flow",
+    "run_grid": "flow",
+    "grid_name": "flow",
+    "GridProgress": "progress",
+    "Outcome": "progress",
+    "Publication": "publishing",
+    "publish_scores": "publishing",
+    "publish_figures": "publishing",
     "grid_curves": "publishing",
-    "main": "cli", "print_plan": "cli", "build_parser": "cli",
+    "main": "cli",
+    "print_plan": "cli",
+    "build_parser": "cli",
 }
 __all__ = sorted(_EXPORTS)
 

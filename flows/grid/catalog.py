@@ -20,22 +20,41 @@ STUDY_DATASETS = ["door-human", "halfcheetah-random", "walker2d-random"]
 
 #: deployment name → (description, grid parameters)
 GRID_DEPLOYMENTS: dict[str, tuple[str, dict[str, Any]]] = {
-    "full-grid": ("All 27 datasets x seeds 0-4 at the paper's settings (Table 7 horizons and eta).",
-                  {"datasets": ["paper"], "seeds": SEEDS, "preset": "paper"}),
-    "study": ("CABI against its base learner alone, seeds 0-4, at the study preset: door-human with IQL, "
-              "rebuilt halfcheetah-random and walker2d-random with TD3_BC.",
-              {"datasets": STUDY_DATASETS, "seeds": SEEDS, "preset": "study", "methods": ["none", "cabi"],
-               "learners": {"door-human": "iql"}, "seed_layout": "stacked", "seed_precision": "bf16"}),
-    "smoke": ("Two small datasets at the quick preset: a check that the stack works, in minutes.",
-              {"datasets": ["riskworld-random", "door-human"], "seeds": [0], "preset": "quick"}),
-    "k-sweep": ("Table 6: k in {0, 10, 20, 50, 100} on the random and medium MuJoCo datasets.",
-                {"datasets": MUJOCO_RANDOM_MEDIUM, "seeds": SEEDS, "k": [0, 10, 20, 50, 100]}),
-    "eta-grid": ("The real-ratio grid eta in {0.1, 0.3, 0.5, 0.7, 0.9} on the medium MuJoCo datasets.",
-                 {"datasets": MUJOCO_MEDIUM, "seeds": SEEDS, "eta": [0.1, 0.3, 0.5, 0.7, 0.9]}),
-    "ablation": ("Forward / reverse / BOMI / EV-20 / CABI imagination on the medium MuJoCo datasets.",
-                 {"datasets": MUJOCO_MEDIUM, "seeds": SEEDS,
-                  "methods": ["forward", "reverse", "bomi", "ev20", "cabi"]}),
-    "riskworld": ("The RiskWorld toy (appendix A): every imagination method, seeds 0-4, plus TD3_BC.",
-                  {"datasets": ["riskworld-random"], "seeds": SEEDS,
-                   "methods": ["forward", "reverse", "bomi", "ev20", "cabi"]}),
+    "full-grid": (
+        "All 27 datasets x seeds 0-4 at the paper's settings (Table 7 horizons and eta).",
+        {"datasets": ["paper"], "seeds": SEEDS, "preset": "paper"},
+    ),
+    "study": (
+        "CABI against its base learner alone, seeds 0-4, at the study preset: door-human with IQL, "
+        "rebuilt halfcheetah-random and walker2d-random with TD3_BC.",
+        {
+            "datasets": STUDY_DATASETS,
+            "seeds": SEEDS,
+            "preset": "study",
+            "methods": ["none", "cabi"],
+            "learners": {"door-human": "iql"},
+            "seed_layout": "stacked",
+            "seed_precision": "bf16",
+        },
+    ),
+    "smoke": (
+        "Two small datasets at the quick preset: a check that the stack works, in minutes.",
+        {"datasets": ["riskworld-random", "door-human"], "seeds": [0], "preset": "quick"},
+    ),
+    "k-sweep": (
+        "Table 6: k in {0, 10, 20, 50, 100} on the random and medium MuJoCo datasets.",
+        {"datasets": MUJOCO_RANDOM_MEDIUM, "seeds": SEEDS, "k": [0, 10, 20, 50, 100]},
+    ),
+    "eta-grid": (
+        "The real-ratio grid eta in {0.1, 0.3, 0.5, 0.7, 0.9} on the medium MuJoCo datasets.",
+        {"datasets": MUJOCO_MEDIUM, "seeds": SEEDS, "eta": [0.1, 0.3, 0.5, 0.7, 0.9]},
+    ),
+    "ablation": (
+        "Forward / reverse / BOMI / EV-20 / CABI imagination on the medium MuJoCo datasets.",
+        {"datasets": MUJOCO_MEDIUM, "seeds": SEEDS, "methods": ["forward", "reverse", "bomi", "ev20", "cabi"]},
+    ),
+    "riskworld": (
+        "The RiskWorld toy (appendix A): every imagination method, seeds 0-4, plus TD3_BC.",
+        {"datasets": ["riskworld-random"], "seeds": SEEDS, "methods": ["forward", "reverse", "bomi", "ev20", "cabi"]},
+    ),
 }

@@ -58,11 +58,15 @@ class MappingFlag:
 
 
 MAPPING_FLAGS = {
-    "learners": MappingFlag("--learner", "DATASET=BASE", "a dataset's own base learner, e.g. door-human=iql",
-                            _learner_pairs),
-    "overrides": MappingFlag("--set", "SECTION.KEY=JSON",
-                             "override a setting of every cell, e.g. --set dynamics.epochs=20 --set train.steps=50000",
-                             parse_overrides),
+    "learners": MappingFlag(
+        "--learner", "DATASET=BASE", "a dataset's own base learner, e.g. door-human=iql", _learner_pairs
+    ),
+    "overrides": MappingFlag(
+        "--set",
+        "SECTION.KEY=JSON",
+        "override a setting of every cell, e.g. --set dynamics.epochs=20 --set train.steps=50000",
+        parse_overrides,
+    ),
 }
 
 
@@ -111,8 +115,11 @@ def _shown(default: Any) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flows.grid", description=DESCRIPTION)
-    p.add_argument("--deployment", choices=sorted(GRID_DEPLOYMENTS),
-                   help="start from that deployment's parameters (the flags below change them)")
+    p.add_argument(
+        "--deployment",
+        choices=sorted(GRID_DEPLOYMENTS),
+        help="start from that deployment's parameters (the flags below change them)",
+    )
     for name, field in GridParams.model_fields.items():
         if name in MAPPING_FLAGS:
             spec = MAPPING_FLAGS[name]
@@ -120,8 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             flag, keywords = field_argument(name, field)
             p.add_argument(flag, **keywords)
-    p.add_argument("--plan", action="store_true",
-                   help="dry run: print each cell's estimated time and the grid's, from rates measured here")
+    p.add_argument(
+        "--plan",
+        action="store_true",
+        help="dry run: print each cell's estimated time and the grid's, from rates measured here",
+    )
     return p
 
 
@@ -148,20 +158,45 @@ def print_plan(params: GridParams) -> int:
     root = params.root or default_root()
     done = set(cell_results(root)["cell_id"]) if Path(root).is_dir() else set()
     slots = params.parallelism or (os.cpu_count() or 1)
-    result = plan(params.cells(), parallelism=slots, dataset_dir=params.dataset_dir,
-                  cache=Path(root) / "estimates" / "rates.json", done=done, units=params.units(),
-                  precision=params.seed_precision)
-    frame = pd.DataFrame([{"cell": e.label, "rows": e.rows, **{k: v / 60 for k, v in e.stages.items()},
-                           "total_h": e.seconds / 3600, "status": "done" if e.done else "to run"}
-                          for e in result["cells"]])
+    result = plan(
+        params.cells(),
+        parallelism=slots,
+        dataset_dir=params.dataset_dir,
+        cache=Path(root) / "estimates" / "rates.json",
+        done=done,
+        units=params.units(),
+        precision=params.seed_precision,
+    )
+    frame = pd.DataFrame(
+        [
+            {
+                "cell": e.label,
+                "rows": e.rows,
+                **{k: v / 60 for k, v in e.stages.items()},
+                "total_h": e.seconds / 3600,
+                "status": "done" if e.done else "to run",
+            }
+            for e in result["cells"]
+        ]
+    )
     with pd.option_context("display.width", 200, "display.max_columns", 30, "display.max_rows", 500):
         print("minutes per stage (upper bounds: early stopping and short episodes only shorten them)")
         print(frame.round(2).to_string(index=False))
-    print(f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done; "
-          f"{hours(result['cpu_seconds'])} of cell time; {slots} cells at a time → about "
-          f"{hours(result['wall_seconds'])} wall on {result['hardware']['cpu']}")
-    print(json.dumps({"cells": len(result["cells"]), "cpu_seconds": result["cpu_seconds"],
-                      "wall_seconds": result["wall_seconds"], "parallelism": slots}))
+    print(
+        f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done; "
+        f"{hours(result['cpu_seconds'])} of cell time; {slots} cells at a time → about "
+        f"{hours(result['wall_seconds'])} wall on {result['hardware']['cpu']}"
+    )
+    print(
+        json.dumps(
+            {
+                "cells": len(result["cells"]),
+                "cpu_seconds": result["cpu_seconds"],
+                "wall_seconds": result["wall_seconds"],
+                "parallelism": slots,
+            }
+        )
+    )
     return 0
 
 

@@ -27,8 +27,13 @@ from datetime import datetime, timedelta, timezone
 from typing import Any
 
 from prefect.client.orchestration import get_client
-from prefect.client.schemas.filters import (FlowRunFilter, FlowRunFilterDeploymentId, FlowRunFilterId,
-                                            FlowRunFilterState, FlowRunFilterStateType)
+from prefect.client.schemas.filters import (
+    FlowRunFilter,
+    FlowRunFilterDeploymentId,
+    FlowRunFilterId,
+    FlowRunFilterState,
+    FlowRunFilterStateType,
+)
 from prefect.client.schemas.objects import StateType
 from prefect.deployments import run_deployment
 from prefect.events.filters import EventFilter, EventNameFilter, EventOccurredFilter, EventResourceFilter
@@ -53,12 +58,14 @@ HEARTBEAT_EVENT = "prefect.flow-run.heartbeat"
 # ---- inline ---------------------------------------------------------------------------------------
 
 
-def inline_all(units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int,
-               outcome: Outcome) -> None:
+def inline_all(
+    units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int, outcome: Outcome
+) -> None:
     """The units as subflows of this run, ``parallelism`` at a time in threads."""
     with ThreadPoolExecutor(max_workers=parallelism) as pool:
-        futures = {pool.submit(contextvars.copy_context().run, _inline, unit, root, params, outcome): unit
-                   for unit in units}
+        futures = {
+            pool.submit(contextvars.copy_context().run, _inline, unit, root, params, outcome): unit for unit in units
+        }
         for future in as_completed(futures):
             try:
                 summaries = future.result()
@@ -77,8 +84,7 @@ def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outc
     def count() -> None:
         outcome.retried += 1
 
-    return with_retries(run, what=unit_label(unit), attempts=params.cell_retries + 1, log=run_logger(),
-                        on_retry=count)
+    return with_retries(run, what=unit_label(unit), attempts=params.cell_retries + 1, log=run_logger(), on_retry=count)
 
 
 # ---- dispatch -------------------------------------------------------------------------------------
@@ -105,17 +111,21 @@ class Dispatcher:
     def run(self, units: list[list[CellConfig]]) -> None:
         params = self.params
         self.leftover = with_retries(
-            lambda: adoptable_runs(self.client, [params.cell_deployment, params.seeds_deployment],
-                                   params.lost_seconds, self.log),
-            what="read the runs still queued", log=self.log)
+            lambda: adoptable_runs(
+                self.client, [params.cell_deployment, params.seeds_deployment], params.lost_seconds, self.log
+            ),
+            what="read the runs still queued",
+            log=self.log,
+        )
         queue = list(reversed(units))
         in_flight = params.parallelism or len(units)  # None: every unit's run exists from the start
         while queue or self.pending:
             while queue and len(self.pending) < in_flight:
                 self.submit(queue.pop(), 0)
             time.sleep(params.poll_seconds)
-            runs = with_retries(lambda: _read_runs(self.client, list(self.pending)), what="read the cells' runs",
-                                log=self.log)
+            runs = with_retries(
+                lambda: _read_runs(self.client, list(self.pending)), what="read the cells' runs", log=self.log
+            )
             for run in runs:
                 self.settle(run)
         if self.adopted:
@@ -141,11 +151,18 @@ class Dispatcher:
             return
         key = "-".join([self.grid_id, *(cell_id(c) for c in unit), str(attempt)])
         run_name = cell_run_name(unit[0]) if len(unit) == 1 else seeds_run_name(unit)
-        run = with_retries(lambda: run_deployment(
-            name=name, timeout=0, as_subflow=True, flow_run_name=run_name,
-            idempotency_key=key,  # a lost answer cannot create two runs
-            parameters=parameters),
-            what=f"create the run of {unit_label(unit)}", log=self.log)
+        run = with_retries(
+            lambda: run_deployment(
+                name=name,
+                timeout=0,
+                as_subflow=True,
+                flow_run_name=run_name,
+                idempotency_key=key,  # a lost answer cannot create two runs
+                parameters=parameters,
+            ),
+            what=f"create the run of {unit_label(unit)}",
+            log=self.log,
+        )
         _name_tracking_task(self.client, run, run_name, self.log)
         self.pending[run.id] = (unit, attempt)
 
@@ -154,8 +171,12 @@ class Dispatcher:
         if run.id not in self.pending:
             return
         if stuck_pending(run, self.params.stuck_seconds):
-            run.state = give_up(self.client, run, f"Pending for more than {self.params.stuck_seconds:.0f} s: "
-                                "its worker died while submitting it", self.log)
+            run.state = give_up(
+                self.client,
+                run,
+                f"Pending for more than {self.params.stuck_seconds:.0f} s: its worker died while submitting it",
+                self.log,
+            )
         if run.state is None or not run.state.is_final():
             return
         unit, attempt = self.pending.pop(run.id)
@@ -163,8 +184,13 @@ class Dispatcher:
             self.outcome.completed([cell_summary(cell, self.root) for cell in unit])
         elif is_transient_state(run.state) and attempt < self.params.cell_retries:
             self.outcome.retried += 1
-            self.log.warning("%s: run %s ended %s (%s); creating it again", unit_label(unit), run.name,
-                             run.state.name, (run.state.message or "")[:200])
+            self.log.warning(
+                "%s: run %s ended %s (%s); creating it again",
+                unit_label(unit),
+                run.name,
+                run.state.name,
+                (run.state.message or "")[:200],
+            )
             self.submit(unit, attempt + 1)
         else:
             self.outcome.failed(unit, f"flow run {run.name} ended {run.state.name}: {run.state.message or ''}")
@@ -220,8 +246,12 @@ def unfinished_runs(client: Any, deployments: list[str]) -> list[Any]:
             continue
     if not ids:
         return []
-    flt = FlowRunFilter(deployment_id=FlowRunFilterDeploymentId(any_=ids), state=FlowRunFilterState(
-        type=FlowRunFilterStateType(any_=[StateType.SCHEDULED, StateType.PENDING, StateType.RUNNING])))
+    flt = FlowRunFilter(
+        deployment_id=FlowRunFilterDeploymentId(any_=ids),
+        state=FlowRunFilterState(
+            type=FlowRunFilterStateType(any_=[StateType.SCHEDULED, StateType.PENDING, StateType.RUNNING])
+        ),
+    )
     runs, offset = [], 0
     while True:
         page = client.read_flow_runs(flow_run_filter=flt, limit=PAGE, offset=offset)
@@ -236,13 +266,19 @@ def lost_running(client: Any, runs: list[Any], lost_seconds: float, log: Any) ->
     also been Running that long (a run that only just started has sent none yet). Where the
     heartbeats cannot be read, none is taken for lost: crashing a live run would be worse."""
     since = datetime.now(timezone.utc) - timedelta(seconds=lost_seconds)
-    candidates = [r for r in runs if r.state is not None and r.state.is_running()
-                  and _age_seconds(r.state.timestamp) > lost_seconds]
+    candidates = [
+        r
+        for r in runs
+        if r.state is not None and r.state.is_running() and _age_seconds(r.state.timestamp) > lost_seconds
+    ]
     alive: set[str] = set()
     for start in range(0, len(candidates), EVENTS_PAGE):
-        chunk = [f"prefect.flow-run.{r.id}" for r in candidates[start:start + EVENTS_PAGE]]
-        flt = EventFilter(occurred=EventOccurredFilter(since=since), event=EventNameFilter(name=[HEARTBEAT_EVENT]),
-                          resource=EventResourceFilter(id=chunk, distinct=True))  # one event per run at most
+        chunk = [f"prefect.flow-run.{r.id}" for r in candidates[start : start + EVENTS_PAGE]]
+        flt = EventFilter(
+            occurred=EventOccurredFilter(since=since),
+            event=EventNameFilter(name=[HEARTBEAT_EVENT]),
+            resource=EventResourceFilter(id=chunk, distinct=True),
+        )  # one event per run at most
         try:
             page = client.read_events(filter=flt, limit=EVENTS_PAGE)
         except Exception as err:
@@ -261,15 +297,20 @@ def adoptable_runs(client: Any, deployments: list[str], lost_seconds: float, log
     lost = {r.id for r in lost_running(client, runs, lost_seconds, log)}
     for run in runs:
         if run.id in lost:
-            give_up(client, run, f"Running without a heartbeat for more than {lost_seconds:.0f} s: its process "
-                    "is gone (the machine or the Prefect server stopped under it)", log)
+            give_up(
+                client,
+                run,
+                f"Running without a heartbeat for more than {lost_seconds:.0f} s: its process "
+                "is gone (the machine or the Prefect server stopped under it)",
+                log,
+            )
     return {parameters_key(r.parameters): r for r in runs if r.id not in lost}
 
 
 def _read_runs(client: Any, ids: list[Any]) -> list[Any]:
     runs = []
     for start in range(0, len(ids), PAGE):
-        chunk = ids[start:start + PAGE]
+        chunk = ids[start : start + PAGE]
         runs += client.read_flow_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=chunk)), limit=PAGE)
     return runs
 

@@ -111,10 +111,18 @@ def run_grid(params: GridParams) -> dict[str, Any]:
     if outcome.retried:
         log.info("%d cell runs were retried after an orchestration fault", outcome.retried)
     if outcome.failures:
-        raise GridError(f"{len(outcome.failures)} of {len(cells)} cells failed: "
-                        + "; ".join(f"{f['cell']}: {f['error']}" for f in outcome.failures[:5]))
-    return {"cells": len(cells), "root": root, "scores": outcome.summaries, "table": table,
-            "retried": outcome.retried, "grid": name}
+        raise GridError(
+            f"{len(outcome.failures)} of {len(cells)} cells failed: "
+            + "; ".join(f"{f['cell']}: {f['error']}" for f in outcome.failures[:5])
+        )
+    return {
+        "cells": len(cells),
+        "root": root,
+        "scores": outcome.summaries,
+        "table": table,
+        "retried": outcome.retried,
+        "grid": name,
+    }
 
 
 def grid_name(cells: list[CellConfig], root: str) -> str:

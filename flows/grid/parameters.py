@@ -59,8 +59,10 @@ def known_dataset(name: Any) -> Any:
         return name
     key = canonical_name(name)
     if key not in DATASET_CHOICES:
-        raise ValueError(f"unknown dataset {name!r}; groups: {', '.join(DATASET_GROUPS)}; "
-                         f"names: {', '.join(DATASET_CHOICES[len(DATASET_GROUPS):])}")
+        raise ValueError(
+            f"unknown dataset {name!r}; groups: {', '.join(DATASET_GROUPS)}; "
+            f"names: {', '.join(DATASET_CHOICES[len(DATASET_GROUPS) :])}"
+        )
     return key
 
 
@@ -84,30 +86,40 @@ class GridParams(BaseModel):
     datasets: list[DatasetName] = Field(["paper"], min_length=1, description="names or groups: paper, mujoco, adroit")
     seeds: list[Seed] = Field([0, 1, 2, 3, 4], min_length=1)
     base: Base | None = Field(None, description="None: the paper's per-domain learner")
-    learners: dict[DatasetName, Base] = Field(default_factory=dict,
-                                              description="per-dataset base learner, over base (e.g. door-human: iql)")
+    learners: dict[DatasetName, Base] = Field(
+        default_factory=dict, description="per-dataset base learner, over base (e.g. door-human: iql)"
+    )
     methods: list[Method] = Field(["cabi"], min_length=1)
     preset: Preset = "paper"
     k: list[KeepPercent] | None = Field(None, description="k values to sweep (None: the method's default)")
     eta: list[RealRatio] | None = Field(None, description="η values to sweep (None: Table 7)")
     horizon: Horizon | None = Field(None, description="forward and backward horizon (None: Table 7)")
-    overrides: dict[str, Any] = Field(default_factory=dict, description="settings over the preset, "
-                                      "{section: {key: value}}, as flows.single's --set")
+    overrides: dict[str, Any] = Field(
+        default_factory=dict, description="settings over the preset, {section: {key: value}}, as flows.single's --set"
+    )
     root: str | None = Field(None, description="artefact root (None: $CABI_ROOT or the user data dir)")
     dataset_dir: str | None = Field(None, description="folder with D4RL files")
     parallelism: Slots | None = Field(None, description="cells at a time (inline default: cores)")
-    mode: Literal["inline", "dispatch"] = Field("inline", description="dispatch: each cell is a run of "
-                                                "cell_deployment, taken by any worker on the pool")
+    mode: Literal["inline", "dispatch"] = Field(
+        "inline", description="dispatch: each cell is a run of cell_deployment, taken by any worker on the pool"
+    )
     cell_deployment: str = "cabi-cell/cell"
     cell_retries: Retries = Field(2, description="new runs for a cell whose run Crashed or was failed by the API")
     poll_seconds: PollSeconds = Field(10.0, description="dispatch: how often the cells' runs are read")
-    stuck_seconds: StuckSeconds = Field(600.0, description="dispatch: a run Pending this long (its worker died "
-                                        "while submitting it) is given up and created again")
-    lost_seconds: StuckSeconds = Field(150.0, description="dispatch: a run an earlier grid left Running without "
-                                       "a heartbeat this long (its machine or server stopped; workers beat every "
-                                       "30 s) is marked Crashed and created again")
+    stuck_seconds: StuckSeconds = Field(
+        600.0,
+        description="dispatch: a run Pending this long (its worker died "
+        "while submitting it) is given up and created again",
+    )
+    lost_seconds: StuckSeconds = Field(
+        150.0,
+        description="dispatch: a run an earlier grid left Running without "
+        "a heartbeat this long (its machine or server stopped; workers beat every "
+        "30 s) is marked Crashed and created again",
+    )
     seed_layout: Literal["single", "stacked"] = Field(
-        "single", description="stacked: the seeds of one dataset and method train together (TD3_BC, IQL)")
+        "single", description="stacked: the seeds of one dataset and method train together (TD3_BC, IQL)"
+    )
     seed_precision: Literal["fp32", "bf16"] = Field("fp32", description="the stacked learners' precision")
     seeds_deployment: str = "cabi-seeds/seeds"
 
@@ -139,9 +151,17 @@ class GridParams(BaseModel):
         learners = {expand_datasets([name])[0]: base for name, base in self.learners.items()}
         for task, method, k, eta, seed in itertools.product(datasets, self.methods, ks, etas, self.seeds):
             k_here = k if method != "none" and takes_k(method) else None
-            request = CellRequest(task=task, seed=seed, base=learners.get(task, self.base), method=method,
-                                  preset=self.preset,
-                                  k=k_here, eta=eta, horizon=self.horizon, overrides=self.overrides)
+            request = CellRequest(
+                task=task,
+                seed=seed,
+                base=learners.get(task, self.base),
+                method=method,
+                preset=self.preset,
+                k=k_here,
+                eta=eta,
+                horizon=self.horizon,
+                overrides=self.overrides,
+            )
             cells.append(request.resolve())
         return list({c.model_dump_json(): c for c in cells}.values())
 
@@ -185,6 +205,12 @@ def flow_signature(model: type[BaseModel] = GridParams) -> inspect.Signature:
     for name, field in model.model_fields.items():
         metadata = [*field.metadata, *([Field(description=field.description)] if field.description else [])]
         annotation = Annotated[(field.annotation, *metadata)] if metadata else field.annotation
-        parameters.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation,
-                                            default=field.get_default(call_default_factory=True)))
+        parameters.append(
+            inspect.Parameter(
+                name,
+                inspect.Parameter.KEYWORD_ONLY,
+                annotation=annotation,
+                default=field.get_default(call_default_factory=True),
+            )
+        )
     return inspect.Signature(parameters)

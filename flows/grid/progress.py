@@ -29,8 +29,14 @@ class GridProgress:
     from the ``--plan`` rates when every one is already measured (cached under the root), else
     from the wall time per cell finished so far (cells already in the store not counted)."""
 
-    def __init__(self, units: list[list[CellConfig]], parallelism: int, key: str | None,
-                 planned: list[float] | None, already: set[str]) -> None:
+    def __init__(
+        self,
+        units: list[list[CellConfig]],
+        parallelism: int,
+        key: str | None,
+        planned: list[float] | None,
+        already: set[str],
+    ) -> None:
         """``key``: the progress artifact's (None: no artifact); ``planned``: each unit's estimated
         seconds (None: none cached); ``already``: ids of cells committed before the grid began."""
         self.units = [[cell_id(c) for c in unit] for unit in units]
@@ -44,21 +50,32 @@ class GridProgress:
             self.artifact = _safe(lambda: create_progress_artifact(0.0, key=key, description=self.describe()))
 
     @classmethod
-    def start(cls, units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int,
-              name: str) -> "GridProgress":
+    def start(
+        cls, units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int, name: str
+    ) -> "GridProgress":
         already = _already_done([c for u in units for c in u], root)
         planned = None
         if "://" not in root:
-            planned = _safe(lambda: cached_unit_seconds(units, Path(root) / "estimates" / "rates.json",
-                                                        params.dataset_dir, params.seed_precision, done=already))
+            planned = _safe(
+                lambda: cached_unit_seconds(
+                    units,
+                    Path(root) / "estimates" / "rates.json",
+                    params.dataset_dir,
+                    params.seed_precision,
+                    done=already,
+                )
+            )
         return cls(units, parallelism, artifact_key("grid-progress", name), planned, already)
 
     def record(self, ids: list[str], failed: bool = False) -> None:
         self.finished.update(ids)
         self.failed += len(ids) if failed else 0
         if self.artifact is not None:
-            _safe(lambda: update_progress_artifact(self.artifact, 100.0 * len(self.finished) / max(self.total, 1),
-                                                   description=self.describe()))
+            _safe(
+                lambda: update_progress_artifact(
+                    self.artifact, 100.0 * len(self.finished) / max(self.total, 1), description=self.describe()
+                )
+            )
 
     def describe(self) -> str:
         failed = f", {self.failed} failed" if self.failed else ""
@@ -119,8 +136,13 @@ class Outcome:
         if self.progress is not None:
             self.progress.record([s["cell_id"] for s in summaries])
         for s in summaries:
-            run_logger().info("cell %s done: score %.1f (mean of the last evaluations %.1f); %s", s["label"],
-                              s["score"], s["last_mean_score"], self._status())
+            run_logger().info(
+                "cell %s done: score %.1f (mean of the last evaluations %.1f); %s",
+                s["label"],
+                s["score"],
+                s["last_mean_score"],
+                self._status(),
+            )
 
     def failed(self, unit: list[CellConfig], error: str) -> None:
         """Record the unit's cells as failed: one line each (the error's first line) in the log

@@ -46,29 +46,37 @@ class Publication:
     def describe(self, what: str) -> str:
         if self.complete:
             return what
-        return (f"{what}; INCOMPLETE: {self.failed} of {self.total} cells failed (artifact "
-                f"{artifact_key('grid-scores', self.name)} keeps the last complete table)")
+        return (
+            f"{what}; INCOMPLETE: {self.failed} of {self.total} cells failed (artifact "
+            f"{artifact_key('grid-scores', self.name)} keeps the last complete table)"
+        )
 
 
-def publish_scores(summaries: list[dict[str, Any]], failures: list[dict[str, Any]],
-                   publication: Publication) -> list[dict[str, str]]:
+def publish_scores(
+    summaries: list[dict[str, Any]], failures: list[dict[str, Any]], publication: Publication
+) -> list[dict[str, str]]:
     """The grid's score table as a table artifact and a Markdown artifact, and in the log;
     returns its rows."""
     results = pd.DataFrame(summaries)
     table = tables.score_table(results) if not results.empty else pd.DataFrame()
     rows = table.reset_index().to_dict(orient="records") if not table.empty else []
     what = "normalised score, mean ± std over seeds (Tables 11–14 layout)"
-    create_table_artifact(key=publication.key("grid-scores"), table=rows or [{"dataset": "(no completed cell)"}],
-                          description=publication.describe(what))
+    create_table_artifact(
+        key=publication.key("grid-scores"),
+        table=rows or [{"dataset": "(no completed cell)"}],
+        description=publication.describe(what),
+    )
     md = [f"## CABI grid {publication.name}: normalised scores (mean ± std over seeds)", "", tables.markdown(table)]
     if failures:
         md += ["", f"### {len(failures)} failed cells", ""] + [f"- `{f['cell']}`: {f['error']}" for f in failures]
-    create_markdown_artifact(key=publication.key("grid-report"), markdown="\n".join(md),
-                             description=publication.describe("grid score table"))
+    create_markdown_artifact(
+        key=publication.key("grid-report"), markdown="\n".join(md), description=publication.describe("grid score table")
+    )
     if not table.empty:
         with pd.option_context("display.width", 200, "display.max_columns", 50):
-            run_logger().info("grid %s: normalised scores (mean ± std over seeds)\n%s", publication.name,
-                              table.to_string())
+            run_logger().info(
+                "grid %s: normalised scores (mean ± std over seeds)\n%s", publication.name, table.to_string()
+            )
     return rows
 
 
@@ -77,8 +85,11 @@ def grid_curves(root: str, summaries: list[dict[str, Any]]) -> tuple[pd.DataFram
     learner and method, plus k, η and preset where one learner/method holds several values."""
     curves = tables.cell_curves(root)
     curves = curves[curves["cell_id"].isin({s["cell_id"] for s in summaries})]
-    varying = tuple(c for c in ("k", "eta", "preset")
-                    if not curves.empty and (curves.groupby(["task", "base", "method"])[c].nunique(dropna=False) > 1).any())
+    varying = tuple(
+        c
+        for c in ("k", "eta", "preset")
+        if not curves.empty and (curves.groupby(["task", "base", "method"])[c].nunique(dropna=False) > 1).any()
+    )
     return curves, ("base", "method", *varying)
 
 
@@ -99,15 +110,23 @@ def publish_figures(root: str, summaries: list[dict[str, Any]], publication: Pub
     if riskworld:
         figure, table = riskworld_study(riskworld, out)
         written.append(figure)
-        md += ["", "## RiskWorld (Figure 4): imagined samples per method", "", f"![riskworld]({_data_uri(figure)})",
-               "", tables.markdown(table)]
-        create_table_artifact(key=publication.key("riskworld-study"),
-                              table=table.reset_index().to_dict(orient="records"),
-                              description=publication.describe(
-                                  "RiskWorld: shares of imagined s' in danger / outside, true errors"))
+        md += [
+            "",
+            "## RiskWorld (Figure 4): imagined samples per method",
+            "",
+            f"![riskworld]({_data_uri(figure)})",
+            "",
+            tables.markdown(table),
+        ]
+        create_table_artifact(
+            key=publication.key("riskworld-study"),
+            table=table.reset_index().to_dict(orient="records"),
+            description=publication.describe("RiskWorld: shares of imagined s' in danger / outside, true errors"),
+        )
     md += ["", "Files: " + ", ".join(f"`{p}`" for p in written)]
-    create_markdown_artifact(key=publication.key("grid-figures"), markdown="\n".join(md),
-                             description=publication.describe("grid figures"))
+    create_markdown_artifact(
+        key=publication.key("grid-figures"), markdown="\n".join(md), description=publication.describe("grid figures")
+    )
     return [str(p) for p in written]
 
 
@@ -115,14 +134,17 @@ def riskworld_study(summaries: list[dict[str, Any]], out: Path) -> tuple[Path, p
     """The RiskWorld study's figure and table (:func:`tasks.riskworld.figure_and_table`) from the
     grid's RiskWorld cells: the panels of the lowest seed, the table's mean per method over seeds."""
     data_root = store.open_root(str(Path(summaries[0]["store"]).parent / "data.zarr"), mode="r")
-    dataset = next((store.read_transitions(data_root[f"dataset/{name}"]) for name in data_root["dataset"].group_keys()),
-                   None)
+    dataset = next(
+        (store.read_transitions(data_root[f"dataset/{name}"]) for name in data_root["dataset"].group_keys()), None
+    )
     buffers = {s["seed"]: ({} if dataset is None else {"dataset": dataset}) for s in summaries}
     for s in summaries:
         if s.get("imagine_group"):
             group = store.open_root(s["store"], mode="r")[s["imagine_group"]]
             config = group.attrs["config"]
-            buffers[s["seed"]][method_label(config["method"], config.get("keep_percent"))] = store.read_transitions(group)
+            buffers[s["seed"]][method_label(config["method"], config.get("keep_percent"))] = store.read_transitions(
+                group
+            )
     figure, table = figure_and_table(buffers, out)
     return figure, table.groupby("method").mean(numeric_only=True).drop(columns="seed")
 

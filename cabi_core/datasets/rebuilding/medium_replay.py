@@ -109,11 +109,15 @@ def rebuild_medium_replay(
         if n >= min(start_steps, batch_size) and n % update_every == 0:
             for _ in range(update_every):
                 idx = rng.integers(0, n, batch_size)
-                agent.update({
-                    "obs": rows["observations"][idx], "act": rows["actions"][idx],
-                    "rew": rows["rewards"][idx], "obs2": rows["next_observations"][idx],
-                    "done": rows["terminals"][idx].astype(np.float32),
-                })
+                agent.update(
+                    {
+                        "obs": rows["observations"][idx],
+                        "act": rows["actions"][idx],
+                        "rew": rows["rewards"][idx],
+                        "obs2": rows["next_observations"][idx],
+                        "done": rows["terminals"][idx].astype(np.float32),
+                    }
+                )
         if n % eval_every == 0 or n == total_steps:
             ret = _evaluate(agent, spec, eval_episodes, seed)
             score = float(spec.normalized_score(ret))
@@ -121,8 +125,10 @@ def rebuild_medium_replay(
             eval_returns.append((n, ret))
             if progress:
                 bar.set_postfix(score=f"{score:.1f}")
-                bar.write(f"SAC {spec.task}: step {n}, evaluated return {ret:.1f} (normalised {score:.1f}), "
-                          f"{time.time() - t0:.0f} s")
+                bar.write(
+                    f"SAC {spec.task}: step {n}, evaluated return {ret:.1f} (normalised {score:.1f}), "
+                    f"{time.time() - t0:.0f} s"
+                )
             if target_score is not None and score >= target_score:
                 break
         if progress and n % 1000 == 0:

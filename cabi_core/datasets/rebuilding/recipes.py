@@ -63,8 +63,13 @@ def recipe_for(name: str) -> str:
         return "random"
     if spec.domain == "adroit":
         return {"expert": "adroit-expert", "cloned": "cloned"}[spec.kind]
-    return {"random": "random", "medium": "policy", "expert": "policy",
-            "medium-expert": "medium-expert", "medium-replay": "medium-replay"}[spec.kind]
+    return {
+        "random": "random",
+        "medium": "policy",
+        "expert": "policy",
+        "medium-expert": "medium-expert",
+        "medium-replay": "medium-replay",
+    }[spec.kind]
 
 
 def default_steps(spec: DatasetSpec) -> int:
@@ -226,8 +231,16 @@ def rebuild_from_policy(
     rng = np.random.default_rng(seed + 1)
     act = (lambda o: policy.sample(o, rng)) if stochastic else policy.mean_action
     if spec.domain == "adroit":
-        rows = collect_rows(env, act, steps, seed=seed, episode_steps=spec.horizon,
-                            terminal_at_episode_end=True, progress=progress, desc=spec.name)
+        rows = collect_rows(
+            env,
+            act,
+            steps,
+            seed=seed,
+            episode_steps=spec.horizon,
+            terminal_at_episode_end=True,
+            progress=progress,
+            desc=spec.name,
+        )
         recipe = "adroit-expert"
     else:
         rows = collect_rows(env, act, steps, seed=seed, progress=progress, desc=spec.name)
@@ -323,15 +336,24 @@ def rebuild_cloned(
 ) -> tuple[Rows, dict]:
     """BC on the human demos, fixed-length rollouts for steps/2 rows, + human rows tiled."""
     human = read_d4rl_file(human_file, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
-    policy = clone_policy(human.observations, human.actions, steps=bc_steps, seed=seed,
-                          meta={"task": spec.task, "env_id": spec.env_id})
+    policy = clone_policy(
+        human.observations, human.actions, steps=bc_steps, seed=seed, meta={"task": spec.task, "env_id": spec.env_id}
+    )
     if policy_out:
         save_policy(policy_out, policy)
     env = _make_env(spec)
     rng = np.random.default_rng(seed + 1)
     n_bc = steps // 2
-    bc = collect_rows(env, lambda o: policy.sample(o, rng), n_bc, seed=seed, episode_steps=spec.horizon,
-                      terminal_at_episode_end=True, progress=progress, desc=f"{spec.name} (bc)")
+    bc = collect_rows(
+        env,
+        lambda o: policy.sample(o, rng),
+        n_bc,
+        seed=seed,
+        episode_steps=spec.horizon,
+        terminal_at_episode_end=True,
+        progress=progress,
+        desc=f"{spec.name} (bc)",
+    )
     env.close()
     human_rows = {k: getattr(human, k) for k in ROW_KEYS}
     tiled = tile_rows(human_rows, steps - n_bc)
@@ -360,7 +382,9 @@ class RebuildResult:
     metadata: dict[str, Any]
 
 
-def write_rebuilt(path: str | os.PathLike, spec: DatasetSpec, rows: Rows, meta: dict, *, seed: int, seconds: float = 0.0) -> RebuildResult:
+def write_rebuilt(
+    path: str | os.PathLike, spec: DatasetSpec, rows: Rows, meta: dict, *, seed: int, seconds: float = 0.0
+) -> RebuildResult:
     returns = episode_returns(rows)
     mean = float(returns.mean()) if len(returns) else float("nan")
     metadata = {
@@ -420,7 +444,9 @@ def rebuild(
         if policy is None or expert_policy is None:
             raise RebuildError(f"{spec.name} needs --policy MEDIUM.npz and --expert-policy EXPERT.npz")
         med, mmeta = rebuild_from_policy(get_spec(f"{spec.task}-medium"), policy, steps, seed, progress=progress)
-        exp, emeta = rebuild_from_policy(get_spec(f"{spec.task}-expert"), expert_policy, steps, seed + 1000, progress=progress)
+        exp, emeta = rebuild_from_policy(
+            get_spec(f"{spec.task}-expert"), expert_policy, steps, seed + 1000, progress=progress
+        )
         rows = rebuild_medium_expert(med, exp)
         meta = {"cabi_recipe": "medium-expert", "medium": json.dumps(mmeta), "expert": json.dumps(emeta)}
     elif recipe == "cloned":

@@ -17,15 +17,25 @@ def _mlp(inp: int, out: int, hidden: int):
     # why: torch only when SAC trains; `flows.rebuild`'s start and bad-input exits do without it
     import torch.nn as nn
 
-    return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                         nn.Linear(hidden, out))
+    return nn.Sequential(
+        nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out)
+    )
 
 
 class SAC:
     """Soft actor-critic (Haarnoja et al. 2018, v2 with automatic temperature)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, *, hidden: int = 256, lr: float = 3e-4, gamma: float = 0.99,
-                 tau: float = 0.005, seed: int = 0):
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        *,
+        hidden: int = 256,
+        lr: float = 3e-4,
+        gamma: float = 0.99,
+        tau: float = 0.005,
+        seed: int = 0,
+    ):
         # why: torch only when SAC trains; `flows.rebuild`'s start and bad-input exits do without it
         import torch
 
@@ -111,8 +121,14 @@ class SAC:
         obs_dim = lin[0].weight.shape[1]
         return MLPPolicy(
             hidden=[(f64(m.weight), f64(m.bias)) for m in lin[:-1]],
-            w_mean=w_out[:k], b_mean=b_out[:k], w_log_std=w_out[k:], b_log_std=b_out[k:],
-            obs_shift=np.zeros(obs_dim), obs_scale=np.ones(obs_dim),
-            activation="relu", squash="tanh", log_std_range=(-20.0, 2.0),
+            w_mean=w_out[:k],
+            b_mean=b_out[:k],
+            w_log_std=w_out[k:],
+            b_log_std=b_out[k:],
+            obs_shift=np.zeros(obs_dim),
+            obs_scale=np.ones(obs_dim),
+            activation="relu",
+            squash="tanh",
+            log_std_range=(-20.0, 2.0),
             meta={"format": "mlp-policy/1", "source": "SAC trained by cabi (medium-replay recipe)", **(meta or {})},
         )
