@@ -67,11 +67,9 @@ def stacked_train_peak(args: argparse.Namespace, spec) -> None:
     full imagined buffer, sampler and networks; then 20 stacked updates (memory does not grow with more). Peak RSS of this process."""
     import torch
 
-    from cabi_core.agents import make_learner
+    from cabi_core.agents import STACKED, default_preset, make_learner
     from cabi_core.pipeline.estimate import _synthetic
     from cabi_core.training.mixing import MixedSampler
-    from cabi_core.agents import STACKED
-    from cabi_core.agents import default_preset
 
     torch.set_num_threads(args.threads)
     base = args.base or ("bcq" if spec.domain == "adroit" else "td3_bc")

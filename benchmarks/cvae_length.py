@@ -56,7 +56,9 @@ def main() -> None:
         for direction in args.directions.split(","):
             cfg = CVAEConfig(max_steps=args.max_steps, eval_every=100, patience=None)
             _, report = fit_rollout_policy(data, direction, max_action, cfg, seed=0)
-            by_step = dict(zip(report.eval_steps, zip(report.holdout_recon, report.holdout_loss)))
+            by_step = dict(
+                zip(report.eval_steps, zip(report.holdout_recon, report.holdout_loss, strict=False), strict=False)
+            )
             print(
                 f"\n{name} {direction} ({len(data)} transitions, act dim {data.act_dim}); "
                 f"best held-out loss at step {report.best_step}; {report.seconds:.0f} s"
@@ -78,7 +80,7 @@ def main() -> None:
 def _early_stop_step(steps: list[int], losses: list[float], cfg: CVAEConfig) -> int:
     """Replays ``fit_rollout_policy``'s stopping rule on a recorded curve."""
     best, stale = np.inf, 0
-    for s, loss in zip(steps, losses):
+    for s, loss in zip(steps, losses, strict=False):
         if s % cfg.eval_every:
             continue
         stale = 0 if loss < best * (1 - cfg.min_rel_improvement) else stale + 1

@@ -31,6 +31,7 @@ import json
 import statistics
 import time
 from contextlib import nullcontext
+from pathlib import Path
 
 import torch
 
@@ -188,7 +189,7 @@ def real_data_guard(path: str, epochs: int) -> None:
 
 def _cpu_has(*flags: str) -> bool:
     try:
-        text = open("/proc/cpuinfo").read()
+        text = Path("/proc/cpuinfo").read_text()
     except OSError:
         return False
     return any(f in text for f in flags)

@@ -17,6 +17,7 @@ each elite evaluated only on the rows assigned to it. Both are timed per round i
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import time
@@ -64,7 +65,7 @@ def dataset(rows: int) -> Transitions:
 def timed(data: Transitions, m: ImaginationModels, config: ImaginationConfig) -> tuple[float, int, list[float]]:
     marks: list[float] = [time.perf_counter()]
     out = imagine(data, m, config, seed=0, progress=lambda done, total: marks.append(time.perf_counter()))
-    per_round = [b - a for a, b in zip(marks, marks[1:])]
+    per_round = [b - a for a, b in itertools.pairwise(marks)]
     return marks[-1] - marks[0], len(out), per_round
 
 

@@ -84,7 +84,6 @@ def main(argv: list[str] | None = None) -> int:
     from cabi_core.envs import make_env
     from cabi_core.training.evaluation import evaluate
     from cabi_core.training.mixing import MixedSampler
-
     from flows.train import parse_settings
 
     overrides = parse_settings(a.set)

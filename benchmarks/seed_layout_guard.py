@@ -45,25 +45,24 @@ def _train_layout(a: argparse.Namespace, layout: str) -> dict:
     import torch
 
     torch.set_num_threads(a.threads)
+    from cabi_core.agents import default_preset
     from cabi_core.datasets import load_dataset
     from cabi_core.envs import make_env
-    from cabi_core.training.loop import train_offline_seeds
-    from cabi_core.training.loop import train_offline
+    from cabi_core.training.loop import train_offline, train_offline_seeds
     from cabi_core.training.settings import TrainConfig
-    from cabi_core.agents import default_preset
 
     data = load_dataset(a.task, file=a.dataset_file, dataset_dir=a.dataset_dir, progress=False)
     spec = data.spec
     config = TrainConfig(
         steps=a.steps, eval_every=a.eval_every, eval_episodes=a.eval_episodes, last_evals=a.last_evals, seed=a.seeds[0]
     )
-    common = dict(
-        env_factory=lambda: make_env(spec.name),
-        learner_config=default_preset(a.base, spec.domain),
-        episode_returns=data.episode_returns,
-        normalizer=spec.normalized_score,
-        progress=False,
-    )
+    common = {
+        "env_factory": lambda: make_env(spec.name),
+        "learner_config": default_preset(a.base, spec.domain),
+        "episode_returns": data.episode_returns,
+        "normalizer": spec.normalized_score,
+        "progress": False,
+    }
     started = time.perf_counter()
     if layout == "single":
         results = [
@@ -99,8 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=1, help="layouts trained at once, each in its own process")
     a = p.parse_args(argv)
 
-    from concurrent.futures import ProcessPoolExecutor
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
     from cabi_core.hardware import detect
 

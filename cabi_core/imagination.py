@@ -31,16 +31,16 @@ fraction of the cost.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from cabi_core.methods import DEFAULT_KEEP_PERCENT, KEEP_ALL_METHODS, Method, method_label
 from cabi_core.models.cvae import RolloutPolicy
 from cabi_core.models.dynamics import DynamicsModel
-from cabi_core.methods import DEFAULT_KEEP_PERCENT, KEEP_ALL_METHODS, Method, method_label
 from cabi_core.transitions import Transitions
 
 DIRECTION_CODES = {"forward": 0, "backward": 1}
@@ -98,7 +98,7 @@ class ImaginationConfig(BaseModel):
         return self.directions
 
     def kept_per_step(self) -> int:
-        return int(round(self.rollout_batch * self.keep_percent / 100.0))
+        return round(self.rollout_batch * self.keep_percent / 100.0)
 
     def yield_per_round(self) -> int:
         horizons = {"forward": self.forward_horizon, "backward": self.backward_horizon}

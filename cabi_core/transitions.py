@@ -6,8 +6,8 @@ fitting, CVAE fitting, learners) speaks this type, so shapes and dtypes are chec
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping
 
 import numpy as np
 
@@ -72,7 +72,7 @@ class Transitions(RowDims):
         out.update(self.extras)
         return out
 
-    def take(self, index: np.ndarray | slice) -> "Transitions":
+    def take(self, index: np.ndarray | slice) -> Transitions:
         """Rows selected by an index array, boolean mask or slice."""
         return Transitions(
             *(getattr(self, name)[index] for name in FIELDS),
@@ -80,7 +80,7 @@ class Transitions(RowDims):
         )
 
     @staticmethod
-    def from_arrays(arrays: Mapping[str, np.ndarray]) -> "Transitions":
+    def from_arrays(arrays: Mapping[str, np.ndarray]) -> Transitions:
         """Inverse of ``arrays``: core fields by name, every other column becomes an extra."""
         missing = [name for name in FIELDS if name not in arrays]
         if missing:
@@ -89,7 +89,7 @@ class Transitions(RowDims):
         return Transitions(*(arrays[name] for name in FIELDS), extras=extras)
 
     @staticmethod
-    def concat(parts: "list[Transitions]") -> "Transitions":
+    def concat(parts: list[Transitions]) -> Transitions:
         """Row-wise concatenation; extras are kept only when every part has them."""
         if not parts:
             raise ValueError("concat needs at least one Transitions")

@@ -13,6 +13,7 @@ checkout at the same path (the compose stack mounts it at /app).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from datetime import timedelta
 from pathlib import Path
@@ -81,11 +82,8 @@ def ensure_pool(name: str = POOL, concurrency: int | None = None) -> None:
     from prefect.client.schemas.actions import WorkPoolCreate
     from prefect.exceptions import ObjectAlreadyExists
 
-    with get_client(sync_client=True) as client:
-        try:
-            client.create_work_pool(WorkPoolCreate(name=name, type="process", concurrency_limit=concurrency))
-        except ObjectAlreadyExists:
-            pass
+    with get_client(sync_client=True) as client, contextlib.suppress(ObjectAlreadyExists):
+        client.create_work_pool(WorkPoolCreate(name=name, type="process", concurrency_limit=concurrency))
 
 
 def register(pool: str = POOL, source: Path = REPO) -> list[str]:

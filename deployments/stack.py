@@ -20,6 +20,7 @@ before ``up``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -284,10 +285,8 @@ def _signal_all(pids: list[int], sig: int) -> None:
         try:
             os.killpg(target, sig)
         except (ProcessLookupError, PermissionError):
-            try:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.kill(target, sig)
-            except (ProcessLookupError, PermissionError):
-                pass
 
 
 def stop_pid(pid: int, timeout: float = 20.0) -> None:
@@ -298,10 +297,8 @@ def stop_pid(pid: int, timeout: float = 20.0) -> None:
         deadline = time.monotonic() + wait
         while time.monotonic() < deadline:
             for target in tree:
-                try:
+                with contextlib.suppress(ChildProcessError):
                     os.waitpid(target, os.WNOHANG)
-                except ChildProcessError:
-                    pass
             if not any(pid_alive(t) for t in tree):
                 return
             time.sleep(0.2)

@@ -23,14 +23,14 @@ import sys
 from pathlib import Path
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from prefect import flow
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from cabi_core.models.cvae import CVAEConfig
-from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.envs.riskworld import MAX_ACTION, RiskWorldConfig
 from cabi_core.imagination import ImaginationConfig
 from cabi_core.methods import parse_method
+from cabi_core.models.cvae import CVAEConfig
+from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.pipeline.layout import stage_ref
 from flows.chain import fit_models, imagine, run_committed
 from tasks.riskworld import collect_dataset_task, report_task
@@ -82,13 +82,13 @@ class RiskWorldStudy(BaseModel):
 
 def quick_preset(**overrides) -> RiskWorldStudy:
     """Small networks and budgets: the whole study in well under a minute (tests, demos)."""
-    values = dict(
-        dataset_steps=2000,
-        samples=2000,
-        rollout_batch=500,
-        dynamics=DynamicsConfig(ensemble_size=4, num_elites=3, hidden_layers=2, hidden_units=64, epochs=8),
-        cvae=CVAEConfig(hidden_units=64, max_steps=400, eval_every=100),
-    )
+    values = {
+        "dataset_steps": 2000,
+        "samples": 2000,
+        "rollout_batch": 500,
+        "dynamics": DynamicsConfig(ensemble_size=4, num_elites=3, hidden_layers=2, hidden_units=64, epochs=8),
+        "cvae": CVAEConfig(hidden_units=64, max_steps=400, eval_every=100),
+    }
     values.update(overrides)
     return RiskWorldStudy(**values)
 

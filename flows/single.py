@@ -26,21 +26,21 @@ from prefect.artifacts import create_table_artifact
 from prefect.runtime import flow_run
 from pydantic import ValidationError
 
-from cabi_core.pipeline import store
-from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
-from cabi_core.pipeline.lease import stage_lease
-from cabi_core.reporting.settings_page import cell_settings
-from cabi_core.pipeline.stages import dataset_fingerprint
+from cabi_core.pipeline import store
+from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
 from cabi_core.pipeline.layout import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
-from tasks.cell import evaluate_task, import_dataset_task, train_agent_task, train_agents_task
+from cabi_core.pipeline.lease import stage_lease
+from cabi_core.pipeline.stages import dataset_fingerprint
+from cabi_core.reporting.settings_page import cell_settings
 from flows.chain import fit_models, imagine, run_committed
 from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
 from flows.transient import with_retries
+from tasks.cell import evaluate_task, import_dataset_task, train_agent_task, train_agents_task
 from tasks.run_log import artifact_key, run_logger
 
 
@@ -189,7 +189,7 @@ def seeds_flow(
         what="stage train-agents-stacked",
         log=run_logger(),
     )
-    return [finish_cell(c, p) for c, p in zip(cfgs, prepared)]
+    return [finish_cell(c, p) for c, p in zip(cfgs, prepared, strict=False)]
 
 
 def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -> dict[str, Any]:

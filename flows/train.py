@@ -78,10 +78,14 @@ def train_flow(
         raise ValueError(f"layout must be auto, single or stacked, not {layout!r}")
     if layout == "stacked" and not stackable(base):
         raise ValueError(f"{base} has no stacked implementation yet; use --layout single")
-    if len(seeds) > 1 and layout != "single" and stackable(base):
-        # auto stacks only where it is faster: BCQ's fp32 stack is slower than its seeds alone
-        if layout == "stacked" or worth_stacking(base, choose_precision(precision, guard_passed=False)):
-            return train_learner_task(request, seeds, precision=precision, progress=progress)
+    # auto stacks only where it is faster: BCQ's fp32 stack is slower than its seeds alone
+    if (
+        len(seeds) > 1
+        and layout != "single"
+        and stackable(base)
+        and (layout == "stacked" or worth_stacking(base, choose_precision(precision, guard_passed=False)))
+    ):
+        return train_learner_task(request, seeds, precision=precision, progress=progress)
     results = [train_learner_task(request, [s], progress=progress)[0] for s in seeds]
     return results[0] if isinstance(seed, int) else results
 

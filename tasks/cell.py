@@ -12,8 +12,9 @@ never arrays. Prefect shows a task Cached exactly when its group is committed
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from contextlib import ExitStack
-from typing import Any, Callable
+from typing import Any
 
 import torch
 import zarr
@@ -30,7 +31,7 @@ from cabi_core.pipeline.train_stage import CellRun, drop_checkpoint, evaluate_ce
 from tasks.cache import CommittedStage
 from tasks.run_log import run_logger, stage_progress
 
-STAGE_TASK = dict(cache_policy=CommittedStage(), persist_result=True, result_serializer="json")
+STAGE_TASK = {"cache_policy": CommittedStage(), "persist_result": True, "result_serializer": "json"}
 
 
 def run_stage(ref: StageRef, compute: Callable[[zarr.Group], dict[str, Any]]) -> dict[str, Any]:
@@ -153,7 +154,10 @@ def train_agents_task(
     commit it (plus the layout), so the cells' own stages then find it done. Holds every cell's
     lease while it trains; cells already committed are left alone."""
     reals: dict = {}
-    runs = [CellRun(StageRef.model_validate(r), d, im, c, reals) for r, d, im, c in zip(refs, datas, imagined, cells)]
+    runs = [
+        CellRun(StageRef.model_validate(r), d, im, c, reals)
+        for r, d, im, c in zip(refs, datas, imagined, cells, strict=False)
+    ]
     with ExitStack() as leases:
         for run in sorted(runs, key=lambda r: (r.ref.store, r.ref.group)):  # one order: no deadlock
             leases.enter_context(stage_lease(run.ref.store, run.ref.group))
@@ -173,7 +177,7 @@ def _train_stacked(todo: list[CellRun], precision: str) -> list[dict]:
     started = time.time()
     attrs = train_cells_stacked(todo, groups, precision, run_logger())
     out = []
-    for run, group, a in zip(todo, groups, attrs):
+    for run, group, a in zip(todo, groups, attrs, strict=False):
         out.append(_commit_computed(run.ref, group, a, started))
         drop_checkpoint(run.checkpoint)
     return out

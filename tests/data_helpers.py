@@ -104,5 +104,5 @@ def write_minari(
                 term[-1] = True
             g.create_dataset("terminations", data=term)
             g.create_dataset("truncations", data=trunc)
-    (d / "metadata.json").write_text('{"dataset_id": "D4RL/%s/%s-v%d"}' % (task, kind, version))
+    (d / "metadata.json").write_text(f'{{"dataset_id": "D4RL/{task}/{kind}-v{version:d}"}}')
     return d / "main_data.hdf5"

@@ -35,10 +35,7 @@ def test_resolve_task_errors():
 
 def _palm_target_distance(task, u):
     palm = u.data.site_xpos[u.grasp_site_id if task == "door" else u.S_grasp_site_id]
-    if task == "door":
-        other = u.data.site_xpos[u.handle_site_id]
-    else:
-        other = u.data.xpos[u.obj_body_id]
+    other = u.data.site_xpos[u.handle_site_id] if task == "door" else u.data.xpos[u.obj_body_id]
     return float(np.linalg.norm(palm - other))
 
 
@@ -63,7 +60,7 @@ def test_d4rl_reward_vs_gymnasium(task):
 def test_pen_ends_when_dropped():
     env = make_env("pen", seed=0)
     rng = np.random.default_rng(0)
-    for t in range(100):
+    for t in range(100):  # noqa: B007 - t is read after the loop
         _, r, term, trunc, info = env.step(rng.uniform(-1, 1, 24))
         if term:
             break

@@ -15,7 +15,7 @@ from cabi_core.transitions import Transitions
 
 torch.set_num_threads(1)
 
-SMALL = dict(vae_hidden=(64, 64), actor_hidden=(64, 64), critic_hidden=(64, 64), n_eval_candidates=20)
+SMALL = {"vae_hidden": (64, 64), "actor_hidden": (64, 64), "critic_hidden": (64, 64), "n_eval_candidates": 20}
 
 
 def bandit(n: int, low: float, high: float, best: float, seed: int = 0) -> Transitions:

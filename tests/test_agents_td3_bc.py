@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 
 from cabi_core.agents import Batch, TD3BCConfig, make_learner, resolve_config
 from cabi_core.training.mixing import MixedSampler
@@ -85,10 +86,10 @@ def test_policy_delay_and_targets():
     actor0 = [p.clone() for p in agent.actor.parameters()]
     m1 = agent.update(batch)
     assert "actor_loss" not in m1
-    assert all(torch.equal(a, b) for a, b in zip(actor0, agent.actor.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(actor0, agent.actor.parameters(), strict=False))
     m2 = agent.update(batch)
     assert "actor_loss" in m2 and "bc_loss" in m2
-    assert not all(torch.equal(a, b) for a, b in zip(actor0, agent.actor.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(actor0, agent.actor.parameters(), strict=False))
 
 
 def test_presets_hidden_depth():
@@ -100,5 +101,5 @@ def test_presets_hidden_depth():
     cfg = resolve_config("td3_bc")
     assert (cfg.alpha, cfg.policy_noise, cfg.noise_clip, cfg.policy_freq) == (2.5, 0.2, 0.5, 2)
     assert (cfg.discount, cfg.tau, cfg.actor_lr, cfg.normalize_states) == (0.99, 0.005, 3e-4, True)
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         TD3BCConfig(alhpa=1.0)  # typos are errors

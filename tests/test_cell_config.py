@@ -123,12 +123,12 @@ def test_study_preset_keeps_the_paper_networks_and_cuts_budgets_only():
     paper = CellRequest(task="walker2d-random").resolve()
     study = CellRequest(task="walker2d-random", preset="study").resolve()
     door = CellRequest(task="door-human", base="iql", preset="study").resolve()
-    same = lambda a, b, skip: (
-        {k: v for k, v in a.model_dump().items() if k not in skip}
-        == {  # noqa: E731
+
+    def same(a, b, skip):
+        return {k: v for k, v in a.model_dump().items() if k not in skip} == {
             k: v for k, v in b.model_dump().items() if k not in skip
         }
-    )
+
     assert same(paper.dynamics, study.dynamics, {"epochs"}) and study.dynamics.epochs == 10
     assert door.dynamics.epochs == STUDY_BUDGETS["dynamics_epochs"]["adroit"]
     assert same(paper.cvae, study.cvae, {"max_steps", "eval_every"})

@@ -73,7 +73,7 @@ def test_committed_groups_carry_key_token_and_provenance(cell_root):
         assert attrs["complete"] is True and len(attrs["key"]) == 24 and len(attrs["token"]) == 32
         assert {"torch", "zarr", "git_commit", "host", "torch_threads"} <= set(attrs["provenance"])
         assert attrs["ended_at"] >= attrs["started_at"]
-    evaluate = root[f"evaluate/{list(root['evaluate'].group_keys())[0]}"]
+    evaluate = root[f"evaluate/{next(iter(root['evaluate'].group_keys()))}"]
     assert np.isclose(evaluate.attrs["summary"]["score"], summary["score"])
     assert len(evaluate["returns"][...]) == cfg.train.final_eval_episodes
 
@@ -350,7 +350,7 @@ def test_a_failed_grid_does_not_replace_the_last_complete_table(cell_root, share
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId
 
-    grid = dict(datasets=["door-human"], seeds=[0], methods=["none"], root=str(cell_root))
+    grid = {"datasets": ["door-human"], "seeds": [0], "methods": ["none"], "root": str(cell_root)}
     monkeypatch.setenv("CABI_DOWNLOAD", "0")
     monkeypatch.setenv("CABI_DATASET_DIR", str(shared_dir / "data" / "d4rl"))
     good = run_grid_state(**grid)

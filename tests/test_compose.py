@@ -69,7 +69,7 @@ def test_the_services_commands_exist(compose):
     assert worker[:3] == ["prefect", "worker", "start"] and worker[worker.index("--pool") + 1] == "cabi"
     server = compose["services"]["server"]["command"]
     assert server[:3] == ["prefect", "server", "start"]
-    for args in (server[1:] + ["--help"], worker[1:] + ["--help"]):
+    for args in ([*server[1:], "--help"], [*worker[1:], "--help"]):
         help_out = subprocess.run(
             [sys.executable, "-m", "prefect", args[0], args[1], "--help"], capture_output=True, text=True, timeout=60
         )

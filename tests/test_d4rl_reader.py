@@ -225,7 +225,7 @@ def test_truncated_file(tmp_path):
 def test_not_hdf5(tmp_path):
     p = tmp_path / "hopper_medium.hdf5"
     p.write_text("<html>404 Not Found</html>")
-    with pytest.raises(DatasetFormatError, match="not an HDF5 file.*HTML"):
+    with pytest.raises(DatasetFormatError, match=r"not an HDF5 file.*HTML"):
         load_dataset("hopper-medium", file=p)
 
 

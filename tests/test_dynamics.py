@@ -136,7 +136,7 @@ def test_fused_adam_is_the_plain_update_up_to_rounding():
     plain, plain_report = fit_dynamics(data, "forward", cfg.model_copy(update={"fused_adam": False}), seed=0)
     fused, fused_report = fit_dynamics(data, "forward", cfg, seed=0)
     assert cfg.fused_adam
-    for a, b in zip(plain.network.state_dict().values(), fused.network.state_dict().values()):
+    for a, b in zip(plain.network.state_dict().values(), fused.network.state_dict().values(), strict=False):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(plain_report.best_holdout_mse, fused_report.best_holdout_mse, rtol=1e-3)
     assert plain_report.elites == fused_report.elites

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from cabi_core.pipeline.config import CellRequest
-from cabi_core.pipeline.layout import cell_id
 from cabi_core.pipeline.estimate import Rates, dataset_rows, makespan, measured_rates, plan, stage_seconds
+from cabi_core.pipeline.layout import cell_id
 
 DOOR = Path(__file__).resolve().parents[2] / "shared" / "data" / "d4rl"
 

@@ -102,5 +102,5 @@ def test_set_adds_to_a_deployments_parameters_and_is_refused_like_flows_single(c
 
 
 def test_every_named_grid_validates():
-    for name, (_, params) in GRID_DEPLOYMENTS.items():
+    for _, params in GRID_DEPLOYMENTS.values():
         GridParams.model_validate(params)

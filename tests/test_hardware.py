@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from cabi_core.hardware import Hardware, choose_precision, detect
@@ -14,7 +16,7 @@ WITHOUT = Hardware("old cpu", 2, 1, avx512_bf16=False, amx_bf16=False, torch_cap
 def test_detect_reads_this_machine():
     hw = detect()
     assert hw.cores >= 1 and hw.torch_threads >= 1 and hw.cpu
-    flags = open("/proc/cpuinfo").read()
+    flags = Path("/proc/cpuinfo").read_text()
     assert hw.amx_bf16 == ("amx_bf16" in flags) and hw.avx512_bf16 == ("avx512_bf16" in flags)
     d = hw.to_dict()
     assert d["bf16"] == hw.bf16 and f"{hw.cores} cores" in hw.summary()

@@ -28,7 +28,7 @@ def setup():
 
 
 def cfg(method: str, **kw) -> ImaginationConfig:
-    base = dict(rollout_batch=500, rounds=1, capacity=10**6)
+    base = {"rollout_batch": 500, "rounds": 1, "capacity": 10**6}
     base.update(kw)
     return ImaginationConfig(**parse_method(method), **base)
 
@@ -66,7 +66,7 @@ def test_planted_model_errors_are_rejected(setup):
         for m in bad:
             spoiled.network.head.bias[m, 0, :3] += 0.3
     planted = ImaginationModels(spoiled, models.backward_model, models.forward_policy, models.backward_policy)
-    c = dict(forward_horizon=1, backward_horizon=1, rollout_batch=3000)
+    c = {"forward_horizon": 1, "backward_horizon": 1, "rollout_batch": 3000}
     unchecked = imagine(data, planted, cfg("bomi", **c), seed=1)
     checked = imagine(data, planted, cfg("cabi", keep_percent=20, **c), seed=1)
     fwd_u = unchecked.take(unchecked.extras["direction"] == 0)

@@ -40,20 +40,20 @@ def test_a_waiter_says_who_holds_the_lease_and_how_long_the_wait_can_be(tmp_path
     path = tmp_path / "x.lease"
     path.write_text(json.dumps({"host": "elsewhere", "pid": 4242}))  # a holder on another machine
     os.utime(path)
-    with caplog.at_level(logging.WARNING, logger="cabi.lease"):
-        with pytest.raises(LeaseTimeout):
-            with lease(path, timeout=0.2, poll=0.05, stale_after=90):
-                pass
+    with (
+        caplog.at_level(logging.WARNING, logger="cabi.lease"),
+        pytest.raises(LeaseTimeout),
+        lease(path, timeout=0.2, poll=0.05, stale_after=90),
+    ):
+        pass
     (line,) = [r.getMessage() for r in caplog.records if "waiting for" in r.getMessage()]
     assert "pid 4242 on elsewhere (another host)" in line and "at most 90 s" in line
 
 
 def test_timeout_names_the_holder(tmp_path):
     path = tmp_path / "x.lease"
-    with lease(path):
-        with pytest.raises(LeaseTimeout, match="still held"):
-            with lease(path, timeout=0.3, poll=0.05):
-                pass
+    with lease(path), pytest.raises(LeaseTimeout, match="still held"), lease(path, timeout=0.3, poll=0.05):
+        pass
 
 
 def test_a_lease_of_a_dead_process_is_broken(tmp_path):

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from cabi_core.datasets.registry import get_spec
 from cabi_core.datasets.rebuilding.behaviour_policies import PolicyFormatError, load_policy, save_policy
+from cabi_core.datasets.registry import get_spec
 
 
 def _write(path, meta, arrays):
@@ -148,8 +148,8 @@ def test_shared_policies_load_with_registry_dims(shared_dir):
 
 
 def test_hopper_tqc_scores_like_its_readme(shared_dir):
-    from cabi_core.envs import make_env
     from cabi_core.datasets.rebuilding.behaviour_policies import evaluate_policy
+    from cabi_core.envs import make_env
 
     path = shared_dir / "policies" / "hopper-tqc.npz"
     if not path.is_file():

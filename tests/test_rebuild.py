@@ -34,7 +34,7 @@ def test_recipes():
     assert recipe_for("door-expert") == "adroit-expert"
     assert recipe_for("pen-cloned") == "cloned"
     assert recipe_for("halfcheetah-medium-replay") == "medium-replay"
-    with pytest.raises(RebuildError, match="cannot be rebuilt.*human demos"):
+    with pytest.raises(RebuildError, match=r"cannot be rebuilt.*human demos"):
         recipe_for("door-human")
 
 
@@ -261,7 +261,7 @@ def test_sac_update_keeps_critics_trainable():
     for _ in range(2):
         agent.update(batch)
     assert all(p.requires_grad for p in [*agent.q1.parameters(), *agent.q2.parameters()])
-    assert any(not torch.equal(b, p) for b, p in zip(before, agent.q1.parameters()))
+    assert any(not torch.equal(b, p) for b, p in zip(before, agent.q1.parameters(), strict=False))
 
 
 def test_random_for_adroit_tasks(tmp_path):

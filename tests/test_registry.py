@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -176,5 +177,5 @@ def test_riskworld_entry():
 def test_specs_are_hashable_and_frozen():
     s = get_spec("hopper-medium")
     assert {s: 1}[get_spec("hopper-medium-v0")] == 1
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         s.name = "x"

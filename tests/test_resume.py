@@ -44,7 +44,7 @@ def test_stop_and_resume_is_bitwise_identical(base, tmp_path):
     assert res.last_mean_score == pytest.approx(np.mean([e["score"] for e in full_res.evals[-2:]]))
     # a different seed really is a different run
     other, _ = train_tiny(base, None, seed=4)
-    assert not all(torch.equal(x, y) for x, y in zip(weights(full).values(), weights(other).values()))
+    assert not all(torch.equal(x, y) for x, y in zip(weights(full).values(), weights(other).values(), strict=False))
 
 
 def test_checkpoint_of_another_run_is_refused(tmp_path):
@@ -144,15 +144,15 @@ def test_train_task_on_toy_dataset_writes_results_and_resumes(tmp_path):
 
     from tasks.train import train_learner_task
 
-    kw = dict(
-        task="riskworld-random",
-        base="td3_bc",
-        steps=40,
-        eval_every=20,
-        eval_episodes=1,
-        out=str(tmp_path),
-        learner_overrides={"hidden_dim": 16},
-    )
+    kw = {
+        "task": "riskworld-random",
+        "base": "td3_bc",
+        "steps": 40,
+        "eval_every": 20,
+        "eval_episodes": 1,
+        "out": str(tmp_path),
+        "learner_overrides": {"hidden_dim": 16},
+    }
     (first,) = train_learner_task.fn(kw, [0], progress=False)
     assert first["resumed_from"] is None and first["evals"] == 2 and first["eta"] == 1.0
     saved = json.loads((Path(first["out"]) / "results.json").read_text())

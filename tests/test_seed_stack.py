@@ -99,7 +99,7 @@ def test_single_run_continues_a_stacked_seed(tmp_path):
 
 def test_stop_and_resume_is_bitwise_identical(tmp_path):
     full, full_res, _ = train_stacked(tmp_path / "full")
-    part, part_res, _ = train_stacked(tmp_path / "part", stop_after=20)
+    _part, part_res, _ = train_stacked(tmp_path / "part", stop_after=20)
     assert not part_res[0].completed and part_res[0].steps == 20
     resumed, res, _ = train_stacked(tmp_path / "part")
     assert res[0].resumed_from == 20
@@ -110,7 +110,7 @@ def test_stop_and_resume_is_bitwise_identical(tmp_path):
 
 def test_kill_between_seed_writes_resumes_from_the_common_step(tmp_path):
     """Seed 0 has step 40 written, the others still 20: all restart from 20 and end equal."""
-    full, full_res, _ = train_stacked(tmp_path / "full")
+    full, _full_res, _ = train_stacked(tmp_path / "full")
     _, _, paths = train_stacked(tmp_path / "part", stop_after=40)
     for p in paths[1:]:  # undo the later seeds' step-40 write, as a kill before them would
         p.with_name(p.name + ".prev").replace(p)
@@ -145,19 +145,19 @@ def test_refuses_what_cannot_be_stacked(tmp_path):
 
 def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
     cfg = {"hidden_dim": 16, "max_steps": 40, "reward_scaling": "return_range"}
-    common = dict(
-        env_factory=Bandit,
-        learner_config=cfg,
-        imagined=IMAGINED,
-        episode_returns=np.array([-3.0, -1.0]),
-        normalizer=lambda r: 100 * (r + 1),
-        progress=False,
-    )
+    common = {
+        "env_factory": Bandit,
+        "learner_config": cfg,
+        "imagined": IMAGINED,
+        "episode_returns": np.array([-3.0, -1.0]),
+        "normalizer": lambda r: 100 * (r + 1),
+        "progress": False,
+    }
     tc = STACK_TRAIN.model_copy(update={"steps": 40})
     paths = [tmp_path / f"iql{s}.pt" for s in SEEDS]
-    full, full_res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, **common)
+    full, _full_res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, **common)
     for i, seed in enumerate(SEEDS):
-        alone, alone_res = train_offline("iql", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)
+        alone, _alone_res = train_offline("iql", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)
         assert rounding_gap(weights(full.member(i)), weights(alone)) < 1e-4
         assert alone.actor_opt.param_groups[0]["lr"] == pytest.approx(full.actor_opt.param_groups[0]["lr"])
     train_offline_seeds("iql", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, stop_after=20, **common)
@@ -172,15 +172,15 @@ def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
 def test_stacked_task_writes_each_seed_where_its_single_run_looks(tmp_path):
     from tasks.train import train_learner_task
 
-    request = dict(
-        task="riskworld-random",
-        base="td3_bc",
-        steps=40,
-        eval_every=20,
-        eval_episodes=1,
-        out=str(tmp_path),
-        learner_overrides={"hidden_dim": 16},
-    )
+    request = {
+        "task": "riskworld-random",
+        "base": "td3_bc",
+        "steps": 40,
+        "eval_every": 20,
+        "eval_episodes": 1,
+        "out": str(tmp_path),
+        "learner_overrides": {"hidden_dim": 16},
+    }
     together = train_learner_task.fn(request, [0, 1], precision="fp32", progress=False)
     assert [r["seed"] for r in together] == [0, 1] and together[0]["layout"] == "stacked"
     (alone,) = train_learner_task.fn(request, [1], progress=False)
@@ -195,13 +195,13 @@ BCQ_SMALL = {"vae_hidden": (24, 24), "actor_hidden": (16, 16), "critic_hidden": 
 def test_stacked_bcq_matches_separate_learners_and_resumes_exactly(tmp_path, extra):
     """BCQ draws three noises per update; with each seed's generator in place of the global RNG
     the stack computes each seed's single run (also with the single learner's bf16 target path)."""
-    common = dict(
-        env_factory=Bandit,
-        learner_config={**BCQ_SMALL, **extra},
-        imagined=IMAGINED,
-        normalizer=lambda r: 100 * (r + 1),
-        progress=False,
-    )
+    common = {
+        "env_factory": Bandit,
+        "learner_config": {**BCQ_SMALL, **extra},
+        "imagined": IMAGINED,
+        "normalizer": lambda r: 100 * (r + 1),
+        "progress": False,
+    }
     tc = STACK_TRAIN.model_copy(update={"steps": 40})
     full, full_res = train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, **common)
     for i, seed in enumerate(SEEDS):
@@ -244,17 +244,17 @@ def test_auto_layout_stacks_bcq_only_where_that_is_faster(tmp_path, prefect_harn
     them one by one; asked for explicitly, the stack runs (and lands where single runs look)."""
     from flows.train import train_flow
 
-    common = dict(
-        task="riskworld-random",
-        base="bcq",
-        seed=[0, 1],
-        steps=20,
-        eval_every=10,
-        eval_episodes=1,
-        last_evals=1,
-        learner_overrides=BCQ_SMALL,
-        progress=False,
-    )
+    common = {
+        "task": "riskworld-random",
+        "base": "bcq",
+        "seed": [0, 1],
+        "steps": 20,
+        "eval_every": 10,
+        "eval_episodes": 1,
+        "last_evals": 1,
+        "learner_overrides": BCQ_SMALL,
+        "progress": False,
+    }
     alone = train_flow(**common, out=str(tmp_path / "auto"), precision="fp32")
     assert [r.get("layout") for r in alone] == [None, None]
     together = train_flow(**common, out=str(tmp_path / "stacked"), layout="stacked", precision="fp32")

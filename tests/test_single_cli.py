@@ -43,7 +43,7 @@ def run_single(args: list[str], env: dict[str, str], timeout: float = 300) -> su
     ],
 )
 def test_bad_input_exits_2_with_the_problem_named(tmp_path, args, needle):
-    out = run_single(args + ["--root", str(tmp_path / "root")], cli_env(tmp_path), timeout=60)
+    out = run_single([*args, "--root", str(tmp_path / "root")], cli_env(tmp_path), timeout=60)
     assert out.returncode == 2, out.stderr
     assert needle in out.stderr
     assert "Traceback" not in out.stderr
@@ -133,7 +133,7 @@ def test_door_human_end_to_end(tmp_path, shared_dir, api_url):
 def test_kill_9_at_a_random_moment_then_rerun_gives_the_same_result(tmp_path, api_url):
     args = ["--task", "riskworld-random", "--preset", "quick", *CLI_TINY]
     env = cli_env(tmp_path, api_url)
-    reference = run_single(args + ["--root", str(tmp_path / "clean")], env)
+    reference = run_single([*args, "--root", str(tmp_path / "clean")], env)
     assert reference.returncode == 0, reference.stderr[-3000:]
     started = time.monotonic()
     victim = subprocess.Popen(
@@ -148,7 +148,7 @@ def test_kill_9_at_a_random_moment_then_rerun_gives_the_same_result(tmp_path, ap
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait(timeout=30)
     killed_after = time.monotonic() - started
-    rerun = run_single(args + ["--root", str(tmp_path / "killed")], env)
+    rerun = run_single([*args, "--root", str(tmp_path / "killed")], env)
     assert rerun.returncode == 0, f"rerun after a kill at {killed_after:.1f} s failed:\n{rerun.stderr[-3000:]}"
     assert last_json(rerun.stdout)["score"] == pytest.approx(last_json(reference.stdout)["score"]), killed_after
 
@@ -180,7 +180,7 @@ def test_two_runs_of_the_same_cell_at_once_compute_each_stage_once(tmp_path, api
 
     root = store.open_root(last_json(outs[0][0])["store"], mode="r")
     for stage in ("dynamics-forward", "cvae-backward", "imagine", "train", "evaluate"):
-        assert len([k for k in root[stage].group_keys()]) == 1
+        assert len(list(root[stage].group_keys())) == 1
 
 
 @pytest.mark.parametrize(

@@ -5,6 +5,7 @@ soak found (SQLite's "database is locked" answered as 503 under load)."""
 from __future__ import annotations
 
 import uuid
+from datetime import UTC
 from types import SimpleNamespace
 
 import httpx
@@ -89,7 +90,7 @@ def test_a_cell_whose_stage_call_hits_a_busy_api_still_completes(tmp_path, monke
         return real(*args, **kwargs)
 
     monkeypatch.setattr(single, "evaluate_task", busy_once)
-    summary, run = run_cell(tiny_cell(seed=3), tmp_path)
+    _summary, run = run_cell(tiny_cell(seed=3), tmp_path)
     assert len(calls) == 2 and waits == [5.0]
     states = task_states(run, STAGES)
     assert sum(states.values()) == STAGES and states[("evaluate", "Completed")] == 1, states
@@ -208,14 +209,14 @@ def test_a_run_stuck_pending_after_its_worker_died_is_given_up_and_created_again
     """A worker killed while submitting a run leaves it Pending for good (no heartbeat ever
     starts, so nothing marks it Crashed); the dispatcher marks it Crashed and creates it again."""
     import contextlib
-    from datetime import datetime, timedelta, timezone
+    from datetime import datetime, timedelta
 
     from prefect.states import Pending
 
     from flows.grid import GridParams, Outcome, dispatch
 
     stuck = Pending(message="Submitting")
-    stuck.timestamp = datetime.now(timezone.utc) - timedelta(hours=1)
+    stuck.timestamp = datetime.now(UTC) - timedelta(hours=1)
     fresh = Pending()
     marked = []
     client = SimpleNamespace(set_flow_run_state=lambda run_id, state, force: marked.append((run_id, state.name)))

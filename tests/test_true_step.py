@@ -24,7 +24,7 @@ def test_setting_the_state_from_an_observation_reproduces_a_step(task):
         obs = nxt
         if terminated or truncated:
             obs, _ = env.reset()
-    o, a, r, n = (np.asarray(x, np.float32) for x in zip(*rows))
+    o, a, r, n = (np.asarray(x, np.float32) for x in zip(*rows, strict=False))
     buffer = Transitions(o, a, r, n, np.zeros(len(r), np.float32))
     state_err, reward_err = true_one_step_errors(buffer, true_step_fn(task))
     nq = env.unwrapped.model.nq

@@ -16,7 +16,8 @@ the cell config (which writes the choice into its key) and the learner-alone flo
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 
@@ -131,7 +132,7 @@ def make_learner(
 ) -> Learner:
     """Build a learner with its networks initialised from ``seed`` (the global torch RNG is
     seeded here, so call this before seeding the training RNGs)."""
-    cls, _ = LEARNERS[name] if name in LEARNERS else (None, None)
+    cls, _ = LEARNERS.get(name, (None, None))
     cfg = resolve_config(name, config)
     # validate overrides through the config class (model_copy(update=) skips validation)
     cfg = type(cfg).model_validate(cfg.model_dump())
@@ -140,25 +141,25 @@ def make_learner(
 
 
 __all__ = [
-    "Batch",
-    "Learner",
-    "LearnerConfig",
+    "BCQ",
+    "DEFAULT_PRESET",
+    "IQL",
     "LEARNERS",
     "PRESETS",
-    "DEFAULT_PRESET",
     "STACKED",
+    "TD3BC",
+    "BCQConfig",
+    "Batch",
+    "IQLConfig",
+    "Learner",
+    "LearnerConfig",
+    "TD3BCConfig",
     "choose_learner",
     "dataset_overrides",
     "default_preset",
     "learner_overrides_for",
-    "stackable",
-    "worth_stacking",
-    "TD3BC",
-    "TD3BCConfig",
-    "BCQ",
-    "BCQConfig",
-    "IQL",
-    "IQLConfig",
     "make_learner",
     "resolve_config",
+    "stackable",
+    "worth_stacking",
 ]

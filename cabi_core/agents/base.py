@@ -22,8 +22,9 @@ small BCQ networks slower still), so the single form keeps its plain networks.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal, Sequence
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -48,7 +49,7 @@ class Batch:
         return self.observations.shape[0]
 
     @staticmethod
-    def from_transitions(t: Transitions) -> "Batch":
+    def from_transitions(t: Transitions) -> Batch:
         return Batch(
             torch.as_tensor(t.observations),
             torch.as_tensor(t.actions),
@@ -108,7 +109,7 @@ def mlp_forward(net: nn.Sequential, x: torch.Tensor, bf16: bool = False) -> torc
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging: θ_target ← (1 − τ) θ_target + τ θ."""
-    for tp, sp in zip(target.parameters(), source.parameters()):
+    for tp, sp in zip(target.parameters(), source.parameters(), strict=False):
         tp.lerp_(sp, tau)
 
 
@@ -159,7 +160,7 @@ def return_range_scale(episode_returns: np.ndarray) -> float:
 
 def learner_state(
     name: str,
-    config: "LearnerConfig",
+    config: LearnerConfig,
     total_updates: int,
     obs_mean: torch.Tensor,
     obs_std: torch.Tensor,

@@ -31,7 +31,8 @@ largest Q_1. Presets:
 from __future__ import annotations
 
 import copy
-from typing import ClassVar, Literal, Sequence
+from collections.abc import Sequence
+from typing import ClassVar, Literal
 
 import torch
 from torch import nn
@@ -260,19 +261,22 @@ class BCQSeeds(SeedStack):
         self.latent_dim = learners[0].vae.latent_dim
 
         def stack(get) -> StackedMLP:
-            return StackedMLP.from_mlps([get(l) for l in learners])
+            return StackedMLP.from_mlps([get(member) for member in learners])
 
-        self.encoder, self.decoder = stack(lambda l: l.vae.encoder), stack(lambda l: l.vae.decoder)
-        self.actor, self.actor_target = stack(lambda l: l.actor.net), stack(lambda l: l.actor_target.net)
-        self.critic1, self.critic2 = stack(lambda l: l.critic1.net), stack(lambda l: l.critic2.net)
-        self.critic1_target = stack(lambda l: l.critic1_target.net)
-        self.critic2_target = stack(lambda l: l.critic2_target.net)
+        self.encoder, self.decoder = stack(lambda member: member.vae.encoder), stack(lambda member: member.vae.decoder)
+        self.actor, self.actor_target = (
+            stack(lambda member: member.actor.net),
+            stack(lambda member: member.actor_target.net),
+        )
+        self.critic1, self.critic2 = stack(lambda member: member.critic1.net), stack(lambda member: member.critic2.net)
+        self.critic1_target = stack(lambda member: member.critic1_target.net)
+        self.critic2_target = stack(lambda member: member.critic2_target.net)
         # the single learner's parameter orders: vae = encoder then decoder; critics 1 then 2
         self.vae_opt = torch.optim.Adam([*self.encoder.parameters(), *self.decoder.parameters()], lr=c.vae_lr)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
         for name in ("vae_opt", "actor_opt", "critic_opt"):
-            stack_adam_states(getattr(self, name), [getattr(l, name).state_dict() for l in learners])
+            stack_adam_states(getattr(self, name), [getattr(member, name).state_dict() for member in learners])
 
     def _net(self, net: StackedMLP, x: torch.Tensor, target: bool = False) -> torch.Tensor:
         if self.precision == "bf16":
@@ -335,7 +339,7 @@ class BCQSeeds(SeedStack):
         )
         actor_params = list(self.actor.parameters())
         # gradients for the perturbation model only: the critic's would be thrown away
-        for p, g in zip(actor_params, torch.autograd.grad(PER_SEED.total(actor_loss), actor_params)):
+        for p, g in zip(actor_params, torch.autograd.grad(PER_SEED.total(actor_loss), actor_params), strict=False):
             p.grad = g
         self.actor_opt.step()
 

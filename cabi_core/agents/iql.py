@@ -34,7 +34,8 @@ preset) is not stacked.
 from __future__ import annotations
 
 import copy
-from typing import ClassVar, Literal, Sequence
+from collections.abc import Sequence
+from typing import ClassVar, Literal
 
 import torch
 from torch import nn
@@ -230,11 +231,11 @@ class IQLSeeds(SeedStack):
             raise ValueError("stacked IQL has no actor dropout yet (the adroit preset); train those seeds singly")
 
         def stack(attr: str) -> StackedMLP:
-            return StackedMLP.from_mlps([getattr(l, attr).net for l in learners])
+            return StackedMLP.from_mlps([getattr(member, attr).net for member in learners])
 
         self.actor, self.value = stack("actor"), stack("value")
         self.log_std = nn.Parameter(
-            from_members([l.actor.log_std.detach() for l in learners], torch.empty(len(learners), 1, 1))
+            from_members([member.actor.log_std.detach() for member in learners], torch.empty(len(learners), 1, 1))
         )  # (S, 1, act)
         self.critic1, self.critic2 = stack("critic1"), stack("critic2")
         self.critic1_target, self.critic2_target = stack("critic1_target"), stack("critic2_target")
@@ -245,7 +246,7 @@ class IQLSeeds(SeedStack):
         t_max = c.max_steps if c.actor_lr_schedule == "cosine" else 10**12
         self.actor_sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, T_max=max(1, t_max))
         for name in ("actor_opt", "value_opt", "critic_opt"):
-            stack_adam_states(getattr(self, name), [getattr(l, name).state_dict() for l in learners])
+            stack_adam_states(getattr(self, name), [getattr(member, name).state_dict() for member in learners])
         self.actor_sched.load_state_dict(learners[0].actor_sched.state_dict())
 
     def _net(self, net: StackedMLP, x: torch.Tensor) -> torch.Tensor:

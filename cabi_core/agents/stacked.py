@@ -17,7 +17,8 @@ independent Adams.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Sequence
+from collections.abc import Sequence
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
@@ -32,12 +33,12 @@ class StackedMLP(nn.Module):
         super().__init__()
         self.keys = list(keys)  # the Linear layers' names inside the nn.Sequential ("0", "2", …)
         self.params = nn.ParameterList()
-        for w, b in zip(weights, biases):
+        for w, b in zip(weights, biases, strict=False):
             self.params.append(nn.Parameter(w.detach().clone().contiguous()))  # (S, in, out)
             self.params.append(nn.Parameter(b.detach().clone().contiguous()))  # (S, 1, out)
 
     @classmethod
-    def from_mlps(cls, mlps: Sequence[nn.Sequential]) -> "StackedMLP":
+    def from_mlps(cls, mlps: Sequence[nn.Sequential]) -> StackedMLP:
         for m in mlps:
             bad = [type(layer).__name__ for layer in m if not isinstance(layer, (nn.Linear, nn.ReLU))]
             if bad:
@@ -164,14 +165,14 @@ class SeedStack:
         first = learners[0]
         if len(generators) != len(learners):
             raise ValueError("one noise generator per seed is needed")
-        if any(l.config != first.config or l.total_updates != first.total_updates for l in learners):
+        if any(member.config != first.config or member.total_updates != first.total_updates for member in learners):
             raise ValueError("seeds trained together need the same config and the same update count")
         self.config = first.config
         self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
         self.total_updates, self.generators = first.total_updates, list(generators)
-        self.obs_mean = torch.stack([l.obs_mean for l in learners])[:, None]  # (S, 1, obs)
-        self.obs_std = torch.stack([l.obs_std for l in learners])[:, None]
-        self.reward_scale = torch.tensor([l.reward_scale for l in learners])[:, None]  # (S, 1)
+        self.obs_mean = torch.stack([member.obs_mean for member in learners])[:, None]  # (S, 1, obs)
+        self.obs_std = torch.stack([member.obs_std for member in learners])[:, None]
+        self.reward_scale = torch.tensor([member.reward_scale for member in learners])[:, None]  # (S, 1)
 
     @property
     def n_seeds(self) -> int:

@@ -21,7 +21,8 @@ to float rounding.
 from __future__ import annotations
 
 import copy
-from typing import Callable, ClassVar, Literal, Sequence
+from collections.abc import Callable, Sequence
+from typing import ClassVar, Literal
 
 import torch
 from torch import nn
@@ -177,15 +178,15 @@ class TD3BCSeeds(SeedStack):
         c = self.config
 
         def stack(attr: str) -> StackedMLP:
-            return StackedMLP.from_mlps([getattr(l, attr).net for l in learners])
+            return StackedMLP.from_mlps([getattr(member, attr).net for member in learners])
 
         self.actor, self.actor_target = stack("actor"), stack("actor_target")
         self.critic1, self.critic2 = stack("critic1"), stack("critic2")
         self.critic1_target, self.critic2_target = stack("critic1_target"), stack("critic2_target")
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
-        stack_adam_states(self.actor_opt, [l.actor_opt.state_dict() for l in learners])
-        stack_adam_states(self.critic_opt, [l.critic_opt.state_dict() for l in learners])
+        stack_adam_states(self.actor_opt, [member.actor_opt.state_dict() for member in learners])
+        stack_adam_states(self.critic_opt, [member.critic_opt.state_dict() for member in learners])
 
     def _pi(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
@@ -232,7 +233,7 @@ class TD3BCSeeds(SeedStack):
             actor_params = list(self.actor.parameters())
             # gradients for the actor only: the critic's weight gradients would be thrown away
             grads = torch.autograd.grad(PER_SEED.total(loss), actor_params)
-            for p, g in zip(actor_params, grads):
+            for p, g in zip(actor_params, grads, strict=False):
                 p.grad = g
             self.actor_opt.step()
             for target, source in (

@@ -34,17 +34,17 @@ from cabi_core.transitions import Transitions
 
 __all__ = [
     "PAPER_DATASETS",
-    "DatasetSpec",
     "DatasetError",
     "DatasetFormatError",
     "DatasetNotFoundError",
+    "DatasetSpec",
     "DownloadError",
     "LoadedDataset",
     "all_specs",
+    "describe",
     "get_spec",
     "load_dataset",
     "normalized_score",
-    "describe",
 ]
 
 SOURCES = ("d4rl-file", "minari", "rebuilt", "generated")
@@ -243,12 +243,12 @@ def describe(ds: LoadedDataset) -> dict[str, Any]:
         "raw_terminals": ds.raw_terminals,
         "obs_dim": tr.obs_dim,
         "act_dim": tr.act_dim,
-        "episodes": int(len(ds.episode_returns)),
+        "episodes": len(ds.episode_returns),
         "episode_length": _stats(ds.episode_lengths),
         "return": ret,
         "normalized_return": norm,
         "reward": _stats(tr.rewards),
-        "episodes_split_at_terminals_only": int(len(ds.terminal_split_returns)),
+        "episodes_split_at_terminals_only": len(ds.terminal_split_returns),
         "return_split_at_terminals_only": _stats(ds.terminal_split_returns),
         "metadata": meta,
     }

@@ -26,7 +26,7 @@ from cabi_core.transitions import Transitions
 
 
 def _episode_keys(h5) -> list[str]:
-    keys = [k for k in h5.keys() if re.fullmatch(r"episode_\d+", k)]
+    keys = [k for k in h5 if re.fullmatch(r"episode_\d+", k)]
     return sorted(keys, key=lambda k: int(k.split("_")[1]))
 
 

@@ -16,7 +16,7 @@ from cabi_core.envs.adroit import ADROIT_ENV_IDS, make_adroit_env
 from cabi_core.envs.mujoco import MUJOCO_ENV_IDS, make_mujoco_env
 from cabi_core.envs.riskworld import RiskWorldEnv
 
-__all__ = ["make_env", "resolve_task", "sim_state", "TASKS"]
+__all__ = ["TASKS", "make_env", "resolve_task", "sim_state"]
 
 TASKS = (*MUJOCO_ENV_IDS, *ADROIT_ENV_IDS, "riskworld")
 _ENV_ID_TO_TASK = {v.lower(): k for k, v in {**MUJOCO_ENV_IDS, **ADROIT_ENV_IDS}.items()}

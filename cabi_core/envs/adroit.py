@@ -289,7 +289,7 @@ def replay_demos(raw, task: str, *, max_demos: int | None = None) -> ReplayResul
     extra_at = lambda t: {k: raw.infos[k][t] for k in extra_keys}  # noqa: E731
     file_ret, rep_ret, one_ret, lengths = [], [], [], []
     max_err = 0.0
-    for s, e in zip(starts, ends):
+    for s, e in zip(starts, ends, strict=False):
         set_recorded_state(task, base, qpos[s], qvel[s], raw.observations[s], extra_at(s))
         total = 0.0
         for t in range(s, e + 1):

@@ -38,7 +38,7 @@ def true_step_fn(task: str):
 
     def step(observations, actions):
         next_obs, rewards, done = [], [], []
-        for obs, act in zip(np.asarray(observations, np.float64), np.asarray(actions, np.float64)):
+        for obs, act in zip(np.asarray(observations, np.float64), np.asarray(actions, np.float64), strict=False):
             sim.set_state(np.concatenate([[0.0], obs[: nq - 1]]), obs[nq - 1 :])
             o, r, terminated, _, _ = sim.step(act)
             next_obs.append(o)

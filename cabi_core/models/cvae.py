@@ -13,10 +13,12 @@ held-out loss every ``eval_every`` steps, keep the best snapshot, and stop early
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 import torch
@@ -55,7 +57,7 @@ class CVAEConfig(BaseModel):
 def _mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
     dims = [in_dim] + [hidden] * layers
     mods: list[nn.Module] = []
-    for a, b in zip(dims[:-1], dims[1:]):
+    for a, b in itertools.pairwise(dims):
         mods += [nn.Linear(a, b), nn.ReLU()]
     mods.append(nn.Linear(dims[-1], out_dim))
     return nn.Sequential(*mods)
@@ -119,7 +121,7 @@ class RolloutPolicy:
         return arrays, meta
 
     @staticmethod
-    def from_arrays(arrays: dict[str, np.ndarray], meta: dict) -> "RolloutPolicy":
+    def from_arrays(arrays: dict[str, np.ndarray], meta: dict) -> RolloutPolicy:
         config = CVAEConfig(**meta["config"])
         net = ConditionalVAE(int(meta["cond_dim"]), int(meta["act_dim"]), arrays["max_action"], config)
         net.load_state_dict({k: torch.as_tensor(v) for k, v in arrays.items()})

@@ -14,11 +14,13 @@ member only on its own samples, so no member computes outputs that are thrown aw
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 import torch
@@ -77,7 +79,7 @@ class DynamicsConfig(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _elites_fit(self) -> "DynamicsConfig":
+    def _elites_fit(self) -> DynamicsConfig:
         if self.num_elites > self.ensemble_size:
             raise ValueError(f"num_elites ({self.num_elites}) cannot exceed ensemble_size ({self.ensemble_size})")
         return self
@@ -113,7 +115,7 @@ class GaussianEnsemble(nn.Module):
         super().__init__()
         e, h = config.ensemble_size, config.hidden_units
         dims = [in_dim] + [h] * config.hidden_layers
-        self.hidden = nn.ModuleList(EnsembleLinear(e, a, b) for a, b in zip(dims[:-1], dims[1:]))
+        self.hidden = nn.ModuleList(EnsembleLinear(e, a, b) for a, b in itertools.pairwise(dims))
         self.head = EnsembleLinear(e, h, 2 * out_dim)
         self.max_logstd = nn.Parameter(torch.full((out_dim,), config.max_logstd_init))
         self.min_logstd = nn.Parameter(torch.full((out_dim,), config.min_logstd_init))
@@ -162,7 +164,7 @@ def _nll_terms(mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor) -
 
 
 def ensemble_loss(
-    net: "GaussianEnsemble", mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor, config: DynamicsConfig
+    net: GaussianEnsemble, mean: torch.Tensor, logstd: torch.Tensor, target: torch.Tensor, config: DynamicsConfig
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(loss to minimise, data term) of one training batch of shape (E, B, D).
 
@@ -206,7 +208,7 @@ class DynamicsModel:
         return arrays, meta
 
     @staticmethod
-    def from_arrays(arrays: dict[str, np.ndarray], meta: dict) -> "DynamicsModel":
+    def from_arrays(arrays: dict[str, np.ndarray], meta: dict) -> DynamicsModel:
         config = DynamicsConfig(**meta["config"])
         obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
         net = GaussianEnsemble(obs_dim + act_dim, obs_dim + 1, config)

@@ -15,7 +15,8 @@ networks and budgets for a demo or a test in minutes. Every deviation from the p
 
 from __future__ import annotations
 
-from typing import Any, Literal, Mapping, get_args
+from collections.abc import Mapping
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -145,7 +146,7 @@ class CellRequest(BaseModel):
         return method
 
     @model_validator(mode="after")
-    def _k_fits_method(self) -> "CellRequest":
+    def _k_fits_method(self) -> CellRequest:
         if self.k is not None and self.method == "none":
             raise ValueError("k has no meaning for method 'none' (no imagination)")
         if self.k is not None and names_own_k(self.method):

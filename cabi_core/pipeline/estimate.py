@@ -21,9 +21,10 @@ import heapq
 import json
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import h5py
 import numpy as np
@@ -99,7 +100,7 @@ def dataset_rows(task: str, dataset_dir: str | None = None) -> tuple[int, str]:
         with h5py.File(path, "r") as f:
             if "rewards" in f:
                 return int(f["rewards"].shape[0]), f"file {path}"
-    except Exception:  # noqa: BLE001 - any failure falls back to the published size
+    except Exception:  # any failure falls back to the published size
         pass
     return APPROX_ROWS.get(spec.name, DEFAULT_ROWS), "D4RL size"
 
@@ -326,7 +327,7 @@ def cached_unit_seconds(
         return None
     rows_of: dict[str, int] = {}
     out = []
-    for unit, key in zip(units, keys):
+    for unit, key in zip(units, keys, strict=False):
         rates = Rates(**known[key])
         seconds = 0.0
         for cfg in unit:

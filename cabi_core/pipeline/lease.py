@@ -19,9 +19,9 @@ import os
 import socket
 import threading
 import time
-from contextlib import contextmanager
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import Iterator
 
 log = logging.getLogger("cabi.lease")
 _warned_remote = False
@@ -124,10 +124,8 @@ def lease(
     finally:
         stop.set()
         beat.join(timeout=5)
-        try:
+        with suppress(FileNotFoundError):
             path.unlink()
-        except FileNotFoundError:
-            pass
 
 
 def _break(path: Path, judged: dict | None) -> None:

@@ -10,8 +10,9 @@ key (:func:`committed_group`), so a stage never reads a half-written or recomput
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 import zarr

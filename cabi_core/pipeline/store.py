@@ -22,8 +22,9 @@ import socket
 import subprocess
 import time
 import uuid
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import zarr
@@ -235,7 +236,7 @@ def _has_keys(store: Store, prefix: str) -> bool:
 def write_arrays(group: zarr.Group, arrays: Mapping[str, np.ndarray]) -> None:
     for name, value in arrays.items():
         value = np.ascontiguousarray(value)
-        chunks = (max(1, min(len(value), 65_536)),) + value.shape[1:] if value.ndim else ()
+        chunks = (max(1, min(len(value), 65_536)), *value.shape[1:]) if value.ndim else ()
         group.create_array(name, data=value, chunks=chunks or None, overwrite=True)
         fault_point("array")
 

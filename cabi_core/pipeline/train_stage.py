@@ -16,8 +16,9 @@ import hashlib
 import io
 import logging
 import os
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -215,7 +216,7 @@ def train_cells_stacked(
     layout = stacked_layout(seeds, precision)
     return [
         run.write(group, stack.member(i), result, layout, log=log)
-        for i, (run, group, result) in enumerate(zip(runs, groups, results))
+        for i, (run, group, result) in enumerate(zip(runs, groups, results, strict=False))
     ]
 
 
@@ -375,13 +376,13 @@ class RequestRun:
 
     def common(self) -> dict[str, Any]:
         """The training arguments every seed shares."""
-        return dict(
-            env_factory=self.env_factory,
-            learner_config=self.learner_config,
-            imagined=self.imagined,
-            episode_returns=self.data.episode_returns,
-            normalizer=self.spec.normalized_score,
-        )
+        return {
+            "env_factory": self.env_factory,
+            "learner_config": self.learner_config,
+            "imagined": self.imagined,
+            "episode_returns": self.data.episode_returns,
+            "normalizer": self.spec.normalized_score,
+        }
 
 
 def train_request(
@@ -419,4 +420,4 @@ def train_request(
         **run.common(),
     )
     layout = stacked_layout(seeds, precision)
-    return [run.finish(log, s, stack.config, r, layout) for s, r in zip(seeds, results)]
+    return [run.finish(log, s, stack.config, r, layout) for s, r in zip(seeds, results, strict=False)]

@@ -2,19 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 from matplotlib.lines import Line2D
 
-from cabi_core.envs import riskworld  # noqa: E402
-from cabi_core.reporting.metrics import generated_states  # noqa: E402
-from cabi_core.transitions import Transitions  # noqa: E402
+from cabi_core.envs import riskworld
+from cabi_core.reporting.metrics import generated_states
+from cabi_core.transitions import Transitions
 
 PANEL_TITLES = {
     "dataset": "RiskWorld-random (real)",
@@ -37,7 +37,7 @@ def riskworld_figure(panels: Mapping[str, Transitions], path: str | Path, max_po
     names = list(panels)
     fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.4), squeeze=False)
     rng = np.random.default_rng(0)
-    for ax, name in zip(axes[0], names):
+    for ax, name in zip(axes[0], names, strict=False):
         data = panels[name]
         states = generated_states(data) if name != "dataset" else data.next_observations
         idx = rng.permutation(len(states))[:max_points]

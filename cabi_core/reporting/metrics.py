@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -47,7 +47,7 @@ def dataset_prediction_errors(
     gen = torch.Generator().manual_seed(seed)
     obs, nxt = torch.as_tensor(data.observations), torch.as_tensor(data.next_observations)
     act, rew = torch.as_tensor(data.actions), torch.as_tensor(data.rewards)
-    keep = int(round(len(data) * keep_percent / 100.0))
+    keep = int(round(len(data) * keep_percent / 100.0))  # noqa: RUF046 - a NumPy keep_percent rounds to a float on NumPy 1.x
     out: dict[str, float] = {"rows": float(len(data)), "admitted": float(keep)}
     for label, model, checker, anchor, target in (
         ("fwd", forward_model, backward_model, obs, nxt),
@@ -81,23 +81,23 @@ def riskworld_stats(buffer: Transitions, config: riskworld.RiskWorldConfig | Non
     n = len(buffer)
     if n == 0:
         nan = float("nan")
-        return dict(
-            samples=0,
-            danger_share=nan,
-            outside_share=nan,
-            true_state_error=nan,
-            true_reward_error=nan,
-            gen_danger_share=nan,
-            gen_outside_share=nan,
-        )
+        return {
+            "samples": 0,
+            "danger_share": nan,
+            "outside_share": nan,
+            "true_state_error": nan,
+            "true_reward_error": nan,
+            "gen_danger_share": nan,
+            "gen_outside_share": nan,
+        }
     state_err, reward_err = true_one_step_errors(buffer, lambda s, a: riskworld.true_step(s, a, config))
     nxt, gen = buffer.next_observations, generated_states(buffer)
-    return dict(
-        samples=n,
-        danger_share=float(riskworld.in_danger(nxt).mean()),
-        outside_share=float((~riskworld.inside_domain(nxt)).mean()),
-        true_state_error=float(state_err.mean()),
-        true_reward_error=float(reward_err.mean()),
-        gen_danger_share=float(riskworld.in_danger(gen).mean()),
-        gen_outside_share=float((~riskworld.inside_domain(gen)).mean()),
-    )
+    return {
+        "samples": n,
+        "danger_share": float(riskworld.in_danger(nxt).mean()),
+        "outside_share": float((~riskworld.inside_domain(nxt)).mean()),
+        "true_state_error": float(state_err.mean()),
+        "true_reward_error": float(reward_err.mean()),
+        "gen_danger_share": float(riskworld.in_danger(gen).mean()),
+        "gen_outside_share": float((~riskworld.inside_domain(gen)).mean()),
+    }

@@ -9,8 +9,9 @@ Every number is read from committed groups; nothing on the page is typed by hand
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import pandas as pd
 

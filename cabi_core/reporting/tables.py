@@ -7,8 +7,9 @@ Everything reads committed groups only (``results/<cell id>`` summaries, ``imagi
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -75,10 +76,14 @@ def score_table(results: pd.DataFrame, by: tuple[str, ...] | None = None, score:
     if results.empty:
         return pd.DataFrame()
     if by is None:
-        by = ("base", "method") + tuple(
-            c
-            for c in ("k", "eta")
-            if c in results and (results.groupby(["base", "method"])[c].nunique(dropna=False) > 1).any()
+        by = (
+            "base",
+            "method",
+            *(
+                c
+                for c in ("k", "eta")
+                if c in results and (results.groupby(["base", "method"])[c].nunique(dropna=False) > 1).any()
+            ),
         )
     cols = list(by)
     stats = results.groupby(["task", *cols])[score].agg(["mean", "std", "count"]).reset_index()
@@ -89,7 +94,7 @@ def score_table(results: pd.DataFrame, by: tuple[str, ...] | None = None, score:
     seeds = stats.pivot(index="task", columns="column", values="count").max(axis=1)
     totals = stats.groupby("column")["mean"].sum()
     table.loc["Total"] = [f"{totals[c]:.1f}" for c in table.columns]
-    table["seeds"] = list(seeds.astype(int)) + [""]
+    table["seeds"] = [*list(seeds.astype(int)), ""]
     table.index.name = "dataset"
     return table
 
@@ -292,7 +297,7 @@ def learning_curves(root: str | Path) -> pd.DataFrame:
     for path in iter_cell_stores(root):
         for name, g in committed_groups(store.open_root(path, mode="r"), "train"):
             steps, scores = np.asarray(g["eval_step"][...]), np.asarray(g["eval_score"][...])
-            for s, v in zip(steps, scores):
+            for s, v in zip(steps, scores, strict=False):
                 rows.append(
                     {
                         "task": path.parent.name,
@@ -341,7 +346,7 @@ def cell_curves(root: str | Path) -> pd.DataFrame:
                     "step": int(a),
                     "score": float(b),
                 }
-                for a, b in zip(steps, scores)
+                for a, b in zip(steps, scores, strict=False)
             ]
     return pd.DataFrame(
         rows, columns=["task", "seed", "base", "method", "k", "eta", "preset", "cell_id", "step", "score"]
@@ -363,11 +368,11 @@ def plot_learning_curves(curves: pd.DataFrame, out: str | Path, by: tuple[str, .
     cols = min(3, len(tasks))
     rows = int(np.ceil(len(tasks) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
-    for ax, task in zip(axes.flat, tasks):
+    for ax, task in zip(axes.flat, tasks, strict=False):
         part = curves[curves["task"] == task]
         for key, line in part.groupby(list(by), dropna=False):
             key = key if isinstance(key, tuple) else (key,)
-            label = "/".join(_curve_label(column, v) for column, v in zip(by, key) if not pd.isna(v))
+            label = "/".join(_curve_label(column, v) for column, v in zip(by, key, strict=False) if not pd.isna(v))
             mean = line.groupby("step")["score"].agg(["mean", "std"]).fillna(0.0)
             ax.plot(mean.index, mean["mean"], label=f"{label} (n={line['seed'].nunique()})")
             ax.fill_between(mean.index, mean["mean"] - mean["std"], mean["mean"] + mean["std"], alpha=0.2)

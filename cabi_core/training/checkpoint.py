@@ -15,6 +15,7 @@ such a file aside (:func:`set_aside`) and continue from the other generation or 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import logging
@@ -66,10 +67,8 @@ def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
         fault_point("checkpoint")
         os.replace(tmp, path)
     except BaseException:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:

@@ -13,8 +13,9 @@ The D4RL-normalised score is computed by a passed-in ``normalizer`` (returns →
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -93,7 +94,7 @@ def _run_wave(policy, envs, ids, seeds, returns, lengths, max_steps) -> None:
     while running:
         actions = np.asarray(policy(np.stack([obs[i] for i in running])))
         still = []
-        for i, action in zip(running, actions):
+        for i, action in zip(running, actions, strict=False):
             o, r, terminated, truncated, _ = env_of[i].step(action)
             returns[i] += float(r)
             lengths[i] += 1

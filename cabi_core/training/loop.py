@@ -34,9 +34,10 @@ import json
 import logging
 import os
 import random
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -150,7 +151,7 @@ def usable_checkpoints(path: Path, run: dict[str, Any], restart_stale: bool = Fa
 def load_common(paths: Sequence[Path], run_ids: Sequence[dict], restart_stale: bool) -> list[dict] | None:
     """Each seed's checkpoint at the newest step all seeds have (current or previous generation);
     None to start every seed from the beginning. One seed: its newest checkpoint."""
-    per_seed = [usable_checkpoints(path, run, restart_stale) for path, run in zip(paths, run_ids)]
+    per_seed = [usable_checkpoints(path, run, restart_stale) for path, run in zip(paths, run_ids, strict=False)]
     if not any(per_seed):
         return None
     common = set.intersection(*(set(f) for f in per_seed))
@@ -248,7 +249,7 @@ class _Stacked(_Trainee):
         self.stack: Any = None
 
     def start(self, states: list[dict] | None) -> None:
-        for learner, gen, state in zip(self.learners, self.generators, states or []):
+        for learner, gen, state in zip(self.learners, self.generators, states or [], strict=False):
             learner.load_state_dict(state["learner"])
             gen.set_state(state["rng"]["torch"])
         self.stack = STACKED[self.name](self.learners, self.generators, precision=self.precision)
@@ -299,11 +300,11 @@ def _loop(
 ) -> list[TrainResult]:
     """Run (or continue) every seed to ``configs[0].steps`` updates; one TrainResult per seed."""
     n, c0 = len(configs), configs[0]
-    run_ids = [run_id(c, info) for c, info in zip(configs, infos)]
+    run_ids = [run_id(c, info) for c, info in zip(configs, infos, strict=False)]
     states = load_common(paths, run_ids, restart_stale) if paths is not None else None
     step, evals, resumed_from = 0, [[] for _ in range(n)], None
     if states is not None:
-        for sampler, state in zip(samplers, states):
+        for sampler, state in zip(samplers, states, strict=False):
             sampler.load_state_dict(state["sampler"])
         step = resumed_from = int(states[0]["step"])
         evals = [list(s["evals"]) for s in states]
@@ -517,7 +518,9 @@ def train_offline_seeds(
     n = len(configs)
     runs = [
         build_run(base, r, im, c, learner_config, ret)
-        for r, im, ret, c in zip(per_seed(real, n), per_seed(imagined, n), per_seed(episode_returns, n), configs)
+        for r, im, ret, c in zip(
+            per_seed(real, n), per_seed(imagined, n), per_seed(episode_returns, n), configs, strict=False
+        )
     ]
     return train_seeds(
         [r[0] for r in runs],

@@ -29,7 +29,7 @@ def split_counts(eta: float, batch_size: int) -> tuple[int, int]:
         raise ValueError(f"eta must be in [0, 1], got {eta}")
     if batch_size < 1:
         raise ValueError(f"batch_size must be positive, got {batch_size}")
-    n_real = int(math.floor(eta * batch_size + 0.5))
+    n_real = math.floor(eta * batch_size + 0.5)
     return n_real, batch_size - n_real
 
 
@@ -75,10 +75,7 @@ class MixedSampler:
             assert self.imagined is not None
             idx = torch.from_numpy(self.rng.integers(0, len(self.imagined["rewards"]), self.n_imagined))
             parts.append({k: v.index_select(0, idx) for k, v in self.imagined.items()})
-        if len(parts) == 1:
-            cols = parts[0]
-        else:
-            cols = {k: torch.cat([p[k] for p in parts]) for k in FIELDS}
+        cols = parts[0] if len(parts) == 1 else {k: torch.cat([p[k] for p in parts]) for k in FIELDS}
         return Batch(**cols)
 
     # RNG state as plain dicts/ints (torch.load(weights_only=True) accepts them).

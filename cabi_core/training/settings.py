@@ -36,7 +36,7 @@ class TrainSettings(BaseModel):
     )
     learner_overrides: dict[str, Any] = Field(default_factory=dict)
 
-    def for_seed(self, seed: int, **changes: Any) -> "TrainConfig":
+    def for_seed(self, seed: int, **changes: Any) -> TrainConfig:
         """These settings (with ``changes``) as one seed's run."""
         own = {name: getattr(self, name) for name in TrainSettings.model_fields}
         return TrainConfig.model_validate({**own, **changes, "seed": seed})

@@ -23,7 +23,7 @@ import contextvars
 import json
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 from prefect.client.orchestration import get_client
@@ -208,7 +208,7 @@ def _name_tracking_task(client: Any, run: Any, name: str, log: Any) -> None:
 
 
 def _age_seconds(when: datetime | None) -> float:
-    return float("inf") if when is None else (datetime.now(timezone.utc) - when).total_seconds()
+    return float("inf") if when is None else (datetime.now(UTC) - when).total_seconds()
 
 
 def stuck_pending(run: Any, stuck_seconds: float) -> bool:
@@ -265,7 +265,7 @@ def lost_running(client: Any, runs: list[Any], lost_seconds: float, log: Any) ->
     """The Running runs among ``runs`` with no heartbeat in the last ``lost_seconds`` that have
     also been Running that long (a run that only just started has sent none yet). Where the
     heartbeats cannot be read, none is taken for lost: crashing a live run would be worse."""
-    since = datetime.now(timezone.utc) - timedelta(seconds=lost_seconds)
+    since = datetime.now(UTC) - timedelta(seconds=lost_seconds)
     candidates = [
         r
         for r in runs

@@ -139,7 +139,7 @@ class GridParams(BaseModel):
         return list(dict.fromkeys(seeds))
 
     @model_validator(mode="after")
-    def _cells_resolve(self) -> "GridParams":
+    def _cells_resolve(self) -> GridParams:
         self.cells()  # every cell must resolve (unknown dataset, bad k/η, …) before anything runs
         return self
 

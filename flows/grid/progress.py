@@ -52,7 +52,7 @@ class GridProgress:
     @classmethod
     def start(
         cls, units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int, name: str
-    ) -> "GridProgress":
+    ) -> GridProgress:
         already = _already_done([c for u in units for c in u], root)
         planned = None
         if "://" not in root:

@@ -15,9 +15,10 @@ from __future__ import annotations
 import json
 import os
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -121,15 +122,14 @@ class MLPPolicy:
         for i, (w, b) in enumerate(self.hidden):
             out[f"W{i}"], out[f"b{i}"] = w, b
         out["W_mean"], out["b_mean"] = self.w_mean, self.b_mean
-        for key, val in (
-            ("out_scale", self.out_scale),
-            ("out_shift", self.out_shift),
-            ("log_std", self.log_std),
-            ("W_log_std", self.w_log_std),
-            ("b_log_std", self.b_log_std),
-        ):
-            if val is not None:
-                out[key] = val
+        optional = {
+            "out_scale": self.out_scale,
+            "out_shift": self.out_shift,
+            "log_std": self.log_std,
+            "W_log_std": self.w_log_std,
+            "b_log_std": self.b_log_std,
+        }
+        out.update({key: val for key, val in optional.items() if val is not None})
         return {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
 
 

@@ -25,9 +25,10 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -395,8 +396,8 @@ def write_rebuilt(
         "stands_for": spec.d4rl_id,
         "env_id": spec.env_id,
         "seed": int(seed),
-        "rows": int(len(rows["observations"])),
-        "episodes": int(len(returns)),
+        "rows": len(rows["observations"]),
+        "episodes": len(returns),
         "mean_episode_return": mean,
         "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **{k: v for k, v in meta.items() if k != "cabi_recipe"},
@@ -404,8 +405,8 @@ def write_rebuilt(
     out = write_d4rl_file(path, rows, metadata)
     return RebuildResult(
         path=out,
-        rows=int(len(rows["observations"])),
-        episodes=int(len(returns)),
+        rows=len(rows["observations"]),
+        episodes=len(returns),
         mean_return=mean,
         normalized_mean_return=float(spec.normalized_score(mean)),
         seconds=seconds,

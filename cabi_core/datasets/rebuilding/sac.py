@@ -109,7 +109,7 @@ class SAC:
         self.opt_alpha.step()
         with torch.no_grad():
             for net, tgt in ((self.q1, self.q1_t), (self.q2, self.q2_t)):
-                for p, pt in zip(net.parameters(), tgt.parameters()):
+                for p, pt in zip(net.parameters(), tgt.parameters(), strict=False):
                     pt.mul_(1 - self.tau).add_(self.tau * p)
 
     def to_policy(self, meta: dict | None = None):
