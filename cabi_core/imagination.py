@@ -184,6 +184,8 @@ def _rollout(
     checker = models.backward_model if forward else models.forward_model
     policy = models.forward_policy if forward else models.backward_policy
     horizon = config.forward_horizon if forward else config.backward_horizon
+    if model is None or policy is None:
+        raise ValueError(f"imagining {direction} needs the {direction} model and rollout policy")
     pool = data.observations if forward else data.next_observations
     starts = torch.randint(len(pool), (config.rollout_batch,), generator=gen)
     anchor = torch.as_tensor(pool)[starts]
@@ -198,6 +200,7 @@ def _rollout(
         need_spread = config.method == "ev" or config.reward_penalty > 0
         variance, disagreement = _spread(model, anchor, actions) if need_spread else (None, None)
         if config.reward_penalty > 0:
+            assert disagreement is not None  # need_spread holds
             reward = reward - config.reward_penalty * disagreement
         score = {"cabi": deviation, "ev": variance}.get(config.method)
         rows = keep_smallest(score, keep, len(anchor))

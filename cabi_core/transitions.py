@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,10 @@ FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals"
 class RowDims:
     """``len``, ``obs_dim`` and ``act_dim`` of a type with ``observations`` (N, obs_dim) and
     ``actions`` (N, act_dim): transitions and raw dataset rows alike."""
+
+    if TYPE_CHECKING:  # what the subclasses provide
+        observations: np.ndarray
+        actions: np.ndarray
 
     def __len__(self) -> int:
         return len(self.observations)
@@ -74,8 +79,8 @@ class Transitions(RowDims):
 
     def take(self, index: np.ndarray | slice) -> Transitions:
         """Rows selected by an index array, boolean mask or slice."""
-        return Transitions(
-            *(getattr(self, name)[index] for name in FIELDS),
+        return _from_columns(
+            [getattr(self, name)[index] for name in FIELDS],
             extras={k: v[index] for k, v in self.extras.items()},
         )
 
@@ -86,7 +91,7 @@ class Transitions(RowDims):
         if missing:
             raise KeyError(f"missing transition columns: {missing}")
         extras = {k: np.asarray(v) for k, v in arrays.items() if k not in FIELDS}
-        return Transitions(*(arrays[name] for name in FIELDS), extras=extras)
+        return _from_columns([arrays[name] for name in FIELDS], extras=extras)
 
     @staticmethod
     def concat(parts: list[Transitions]) -> Transitions:
@@ -96,7 +101,13 @@ class Transitions(RowDims):
         common = set(parts[0].extras)
         for p in parts[1:]:
             common &= set(p.extras)
-        return Transitions(
-            *(np.concatenate([getattr(p, name) for p in parts]) for name in FIELDS),
+        return _from_columns(
+            [np.concatenate([getattr(p, name) for p in parts]) for name in FIELDS],
             extras={k: np.concatenate([p.extras[k] for p in parts]) for k in sorted(common)},
         )
+
+
+def _from_columns(columns: list[np.ndarray], extras: Mapping[str, np.ndarray]) -> Transitions:
+    """``Transitions`` from the core columns in ``FIELDS`` order."""
+    observations, actions, rewards, next_observations, terminals = columns
+    return Transitions(observations, actions, rewards, next_observations, terminals, extras=extras)

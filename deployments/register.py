@@ -17,7 +17,7 @@ import contextlib
 import sys
 from datetime import timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from flows.grid.catalog import GRID_DEPLOYMENTS
 
@@ -89,11 +89,13 @@ def ensure_pool(name: str = POOL, concurrency: int | None = None) -> None:
 def register(pool: str = POOL, source: Path = REPO) -> list[str]:
     """Create or update every deployment on ``pool``; returns 'flow/deployment' names."""
     # why: prefect only when deployments are registered; `deployments.stack status` and `down` do without it
+    from prefect import Flow
     from prefect import flow as prefect_flow
 
     names = []
     for spec in deployment_specs():
-        loaded = prefect_flow.from_source(source=str(source), entrypoint=spec["entrypoint"])
+        # async_dispatch types the call as either; from sync code it returns the flow
+        loaded = cast(Flow[..., Any], prefect_flow.from_source(source=str(source), entrypoint=spec["entrypoint"]))
         loaded.deploy(
             name=spec["name"],
             work_pool_name=pool,
@@ -118,7 +120,7 @@ def ensure_zombie_automation(after_seconds: int = 120) -> None:
     from prefect.client.schemas.objects import StateType
 
     try:
-        Automation.read(name=ZOMBIE_AUTOMATION)
+        Automation.read(name=ZOMBIE_AUTOMATION)  # type: ignore[unused-coroutine]  # async_dispatch: from sync code read() runs
         return
     except ValueError:
         pass

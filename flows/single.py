@@ -93,7 +93,8 @@ def _directions(cfg: CellConfig) -> list[str]:
 def _max_action(task: str) -> list[float]:
     env = make_env(task)
     try:
-        return [float(x) for x in env.action_space.high]
+        space: Any = env.action_space  # a Box
+        return [float(x) for x in space.high]
     finally:
         env.close()
 

@@ -23,13 +23,13 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from prefect import flow
 
 from cabi_core.agents import stackable, worth_stacking
-from cabi_core.hardware import choose_precision
+from cabi_core.hardware import PrecisionSetting, choose_precision
 from cabi_core.pipeline.train_stage import TrainRequest
 from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
@@ -83,7 +83,10 @@ def train_flow(
         len(seeds) > 1
         and layout != "single"
         and stackable(base)
-        and (layout == "stacked" or worth_stacking(base, choose_precision(precision, guard_passed=False)))
+        and (
+            layout == "stacked"
+            or worth_stacking(base, choose_precision(cast(PrecisionSetting, precision), guard_passed=False))
+        )
     ):
         return train_learner_task(request, seeds, precision=precision, progress=progress)
     results = [train_learner_task(request, [s], progress=progress)[0] for s in seeds]

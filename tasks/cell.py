@@ -31,7 +31,7 @@ from cabi_core.pipeline.train_stage import CellRun, drop_checkpoint, evaluate_ce
 from tasks.cache import CommittedStage
 from tasks.run_log import run_logger, stage_progress
 
-STAGE_TASK = {"cache_policy": CommittedStage(), "persist_result": True, "result_serializer": "json"}
+STAGE_TASK: dict[str, Any] = {"cache_policy": CommittedStage(), "persist_result": True, "result_serializer": "json"}
 
 
 def run_stage(ref: StageRef, compute: Callable[[zarr.Group], dict[str, Any]]) -> dict[str, Any]:
@@ -128,7 +128,7 @@ def imagine_task(ref: StageRef, data: StageRef, models: dict[str, StageRef], con
 
 
 @task(name="train-agent", **STAGE_TASK)
-def train_agent_task(ref: StageRef, data: StageRef, imagined: StageRef | None, cell: dict) -> dict:
+def train_agent_task(ref: StageRef, data: StageRef | dict, imagined: StageRef | dict | None, cell: dict) -> dict:
     """The η-mixed learner run; resumes from its checkpoint after a kill (exactly, per seed)."""
     run = CellRun(StageRef.model_validate(ref), data, imagined, cell)
 

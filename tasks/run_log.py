@@ -11,6 +11,7 @@ import re
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import cast
 from uuid import UUID
 
 from prefect import get_run_logger
@@ -45,11 +46,11 @@ class StageProgress:
         self._last = 0.0
         try:
             if TaskRunContext.get() is not None:
-                self.artifact = create_progress_artifact(progress=0.0, description=description)
+                self.artifact = cast(UUID, create_progress_artifact(progress=0.0, description=description))
         except Exception:  # the dashboard is a convenience: never fail a stage over it
             self.artifact = None
 
-    def update_to(self, n: int, **postfix: object) -> None:
+    def update_to(self, n: int, **postfix: str) -> None:
         self.bar.update_to(n, **postfix)
         now = time.monotonic()
         if self.artifact is not None and (now - self._last >= self.every or n >= self.total):

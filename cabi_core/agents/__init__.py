@@ -33,7 +33,7 @@ LEARNERS: dict[str, tuple[type[Learner], type[LearnerConfig]]] = {
     "iql": (IQL, IQLConfig),
 }
 
-PRESETS: dict[str, dict[str, LearnerConfig]] = {
+PRESETS: dict[str, Mapping[str, LearnerConfig]] = {
     "td3_bc": td3_bc.PRESETS,
     "bcq": bcq.PRESETS,
     "iql": iql.PRESETS,

@@ -101,7 +101,7 @@ def mlp_forward(net: nn.Sequential, x: torch.Tensor, bf16: bool = False) -> torc
         return net(x)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         h = x
-        for layer in net[:-1]:
+        for layer in list(net)[:-1]:
             h = layer(h)
     return net[-1](h.float())
 

@@ -211,7 +211,7 @@ def load_dataset(
     return load_file(spec, hit.path, kind=hit.kind, found_by=hit.how)
 
 
-def _stats(x: np.ndarray) -> dict[str, float | None]:
+def _stats(x: np.ndarray | list[float]) -> dict[str, float | None]:
     x = np.asarray(x, dtype=np.float64)
     if x.size == 0:
         return {"mean": None, "std": None, "min": None, "max": None}

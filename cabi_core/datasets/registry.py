@@ -290,6 +290,7 @@ def _riskworld_spec() -> DatasetSpec:
 
         env = rw.RiskWorldEnv()
         try:
+            assert env.observation_space.shape is not None and env.action_space.shape is not None  # Boxes
             obs_dim = int(np.prod(env.observation_space.shape))
             act_dim = int(np.prod(env.action_space.shape))
             spec_limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)

@@ -18,8 +18,9 @@ def collect_random_dataset(steps: int = 10_000, seed: int = 0, config: RiskWorld
         raise ValueError(f"steps must be >= 1, got {steps}")
     env = RiskWorldEnv(config)
     rng = np.random.default_rng(seed)
+    assert env.observation_space.shape is not None  # a Box
     obs_dim = env.observation_space.shape[0]
-    cols = {
+    cols: dict[str, np.ndarray] = {
         "observations": np.empty((steps, obs_dim), np.float32),
         "actions": rng.uniform(-MAX_ACTION, MAX_ACTION, (steps, 2)).astype(np.float32),
         "rewards": np.empty(steps, np.float32),

@@ -20,6 +20,7 @@ import contextlib
 import io
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -283,8 +284,9 @@ def replay_demos(raw, task: str, *, max_demos: int | None = None) -> ReplayResul
     if max_demos is not None:
         starts, ends = starts[:max_demos], ends[:max_demos]
     qpos, qvel = raw.infos["qpos"], raw.infos["qvel"]
-    space = getattr(base.unwrapped, "_state_space", None)  # what set_env_state accepts
-    wanted = set(space.spaces if space is not None else base.unwrapped.get_env_state()) - {"qpos", "qvel"}
+    unwrapped: Any = base.unwrapped  # the Adroit env: get_env_state
+    space = getattr(unwrapped, "_state_space", None)  # what set_env_state accepts
+    wanted = set(space.spaces if space is not None else unwrapped.get_env_state()) - {"qpos", "qvel"}
     extra_keys = sorted(wanted) if wanted <= set(raw.infos) else []
     extra_at = lambda t: {k: raw.infos[k][t] for k in extra_keys}  # noqa: E731
     file_ret, rep_ret, one_ret, lengths = [], [], [], []

@@ -8,6 +8,7 @@ same dims, frame skip and dt, and D4RL's 1000-step limit.
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -33,7 +34,7 @@ def true_step_fn(task: str):
     row is set from the clipped values (the error of such rows is an upper bound).
     """
     env = make_mujoco_env(task)
-    sim = env.unwrapped
+    sim: Any = env.unwrapped  # the MuJoCo env: model, set_state
     nq = sim.model.nq
 
     def step(observations, actions):

@@ -19,7 +19,7 @@ can be scored against the real simulator.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -97,7 +97,7 @@ def sample_start(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
 class RiskWorldEnv(gym.Env):
     """Gymnasium env: observation (x, y), action (dx, dy) in [-0.5, 0.5]^2."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - gymnasium declares metadata an instance attribute
 
     def __init__(self, config: RiskWorldConfig | None = None) -> None:
         self.config = config or RiskWorldConfig()

@@ -18,7 +18,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import torch
@@ -66,6 +66,8 @@ def _mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
 class ConditionalVAE(nn.Module):
     """Encoder E(c, a) -> N(mu, sigma) over z; decoder D(c, z) -> max_action * tanh(.)."""
 
+    max_action: torch.Tensor  # a registered buffer
+
     def __init__(self, cond_dim: int, act_dim: int, max_action: np.ndarray, config: CVAEConfig):
         super().__init__()
         self.latent_dim = config.latent_factor * act_dim
@@ -111,7 +113,7 @@ class RolloutPolicy:
 
     def to_arrays(self) -> tuple[dict[str, np.ndarray], dict]:
         arrays = {k: v.detach().numpy().copy() for k, v in self.network.state_dict().items()}
-        cond_dim = self.network.encoder[0].in_features - self.network.max_action.numel()
+        cond_dim = cast(nn.Linear, self.network.encoder[0]).in_features - self.network.max_action.numel()
         meta = {
             "direction": self.direction,
             "config": self.config.model_dump(mode="json"),

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import torch
@@ -111,6 +111,9 @@ class EnsembleLinear(nn.Module):
 class GaussianEnsemble(nn.Module):
     """E MLPs (Swish) with a diagonal Gaussian head and learnable soft log-std bounds."""
 
+    input_mean: torch.Tensor  # registered buffers
+    input_std: torch.Tensor
+
     def __init__(self, in_dim: int, out_dim: int, config: DynamicsConfig) -> None:
         super().__init__()
         e, h = config.ensemble_size, config.hidden_units
@@ -140,7 +143,7 @@ class GaussianEnsemble(nn.Module):
         """One member: x (B, in) -> mean, logstd (B, out)."""
         h = (x - self.input_mean) / self.input_std
         for layer in self.hidden:
-            h = nn.functional.silu(layer.forward_member(h, member))
+            h = nn.functional.silu(cast(EnsembleLinear, layer).forward_member(h, member))
         mean, raw = self.head.forward_member(h, member).chunk(2, dim=-1)
         return mean, self._bound(raw)
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zarr
@@ -22,7 +22,14 @@ from cabi_core.datasets.locate import locate, sha256_file
 from cabi_core.datasets.registry import get_spec
 from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
 from cabi_core.models.cvae import CVAEConfig, RolloutPolicy, fit_rollout_policy
-from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, fit_dynamics, reselect_elites, split_holdout
+from cabi_core.models.dynamics import (
+    Direction,
+    DynamicsConfig,
+    DynamicsModel,
+    fit_dynamics,
+    reselect_elites,
+    split_holdout,
+)
 from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef
 
@@ -102,7 +109,7 @@ def fit_dynamics_stage(
     transitions = store.read_transitions(committed_group(data))
     model, report = fit_dynamics(
         transitions,
-        direction,
+        cast(Direction, direction),
         cfg,
         seed,
         progress=lambda e, loss, mse: progress(e + 1, loss=f"{loss:.3f}", holdout_mse=f"{mse:.4f}"),
@@ -148,7 +155,7 @@ def fit_cvae(
     transitions = store.read_transitions(committed_group(data))
     policy, report = fit_rollout_policy(
         transitions,
-        direction,
+        cast(Direction, direction),
         np.asarray(max_action, np.float32),
         cfg,
         seed,

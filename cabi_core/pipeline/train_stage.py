@@ -18,7 +18,7 @@ import logging
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from cabi_core.agents import Learner, LearnerConfig, choose_learner, make_learne
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
-from cabi_core.hardware import choose_precision, detect
+from cabi_core.hardware import PrecisionSetting, choose_precision, detect
 from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import StageRef, digest
@@ -195,7 +195,8 @@ def train_cells_stacked(
     train stage writes it (plus the layout). Returns each group's attrs, in order."""
     first = runs[0]
     seeds = [r.cfg.seed for r in runs]
-    precision = choose_precision(precision, guard_passed=False)  # bf16 only when asked for, and possible
+    # bf16 only when asked for, and possible
+    precision = choose_precision(cast(PrecisionSetting, precision), guard_passed=False)
     log.info("training seeds %s of %s together (%s)", seeds, first.cfg.label, precision)
     stack, results = train_offline_seeds(
         first.cfg.base,
@@ -284,7 +285,7 @@ class TrainRequest(TrainSettings):
 
     task: str
     base: Literal["td3_bc", "bcq", "iql"]
-    eta: float | None = Field(None, gt=0, le=1, description="None: 1, or Table 7's with an imagined buffer")
+    eta: float | None = Field(None, gt=0, le=1, description="None: 1, or Table 7's with an imagined buffer")  # type: ignore[assignment]  # open here, resolved before training
     imagined: str | None = None
     out: str = "runs/train"
     dataset_dir: str | None = None
@@ -406,7 +407,8 @@ def train_request(
         )
         return [run.finish(log, seeds[0], learner.config, result)]
     real = [run.load(s).transitions for s in seeds] if run.data.source == "generated" else run.data.transitions
-    precision = choose_precision(precision, guard_passed=False)  # the bf16 learner guard is pending
+    # the bf16 learner guard is pending
+    precision = choose_precision(cast(PrecisionSetting, precision), guard_passed=False)
     log.info("stacked seeds %s in %s on %s", seeds, precision, detect().summary())
     stack, results = train_offline_seeds(
         run.r.base,

@@ -328,7 +328,8 @@ def cell_curves(root: str | Path) -> pd.DataFrame:
         for name in sorted(cell["results"].group_keys()) if "results" in cell else []:
             attrs = cell["results"][name].attrs
             evaluated = evaluations.get(attrs.get("summary", {}).get("evaluate_group", ""))
-            train = trains.get((evaluated.attrs.get("inputs") or {}).get("train")) if evaluated is not None else None
+            token = (evaluated.attrs.get("inputs") or {}).get("train") if evaluated is not None else None
+            train = trains.get(token) if token is not None else None
             if not attrs.get("complete") or train is None:
                 continue
             s = attrs["summary"]

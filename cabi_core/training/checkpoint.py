@@ -23,7 +23,7 @@ import os
 import random
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
 import numpy as np
 import torch
@@ -60,7 +60,7 @@ def save_checkpoint(obj: dict[str, Any], path: str | Path) -> Path:
     try:
         with os.fdopen(fd, "wb") as f:
             hashing = _Hashing(f)
-            torch.save(obj, hashing)
+            torch.save(obj, cast(IO[bytes], hashing))  # only write and flush are called
             f.write(MAGIC + hashing.sha256.digest())
             f.flush()
             os.fsync(f.fileno())
@@ -117,7 +117,7 @@ def set_aside(path: Path, reason: str, why: str) -> Path:
 def global_rng_state() -> dict[str, Any]:
     """torch's CPU generator, Python's ``random`` and numpy's legacy global RNG."""
     version, internal, gauss = random.getstate()
-    legacy = np.random.get_state()
+    legacy = cast(tuple[str, np.ndarray, int, int, float], np.random.get_state())  # legacy=True: the tuple
     return {
         "torch": torch.get_rng_state(),
         "python": [version, list(internal), gauss],
@@ -131,7 +131,7 @@ def seeded_rng_state(seed: int, torch_state: torch.Tensor) -> dict[str, Any]:
     seed (which draws from its own generator) writes this, so its checkpoint is the one a
     single-seed run would have written."""
     version, internal, gauss = random.Random(seed).getstate()
-    legacy = np.random.RandomState(seed % 2**32).get_state()
+    legacy = cast(tuple[str, np.ndarray, int, int, float], np.random.RandomState(seed % 2**32).get_state())
     return {
         "torch": torch_state.clone(),
         "python": [version, list(internal), gauss],
@@ -149,7 +149,7 @@ def set_global_rng_state(state: dict[str, Any]) -> None:
 
 def generator_state(rng: np.random.Generator) -> dict[str, Any]:
     """A numpy Generator's bit-generator state (plain dict of ints/strings)."""
-    return rng.bit_generator.state
+    return cast(dict[str, Any], rng.bit_generator.state)
 
 
 def set_generator_state(rng: np.random.Generator, state: dict[str, Any]) -> None:

@@ -302,7 +302,8 @@ def _loop(
     n, c0 = len(configs), configs[0]
     run_ids = [run_id(c, info) for c, info in zip(configs, infos, strict=False)]
     states = load_common(paths, run_ids, restart_stale) if paths is not None else None
-    step, evals, resumed_from = 0, [[] for _ in range(n)], None
+    evals: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+    step, resumed_from = 0, None
     if states is not None:
         for sampler, state in zip(samplers, states, strict=False):
             sampler.load_state_dict(state["sampler"])

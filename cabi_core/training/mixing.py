@@ -63,7 +63,7 @@ class MixedSampler:
         if imagined is not None and (imagined.obs_dim, imagined.act_dim) != (real.obs_dim, real.act_dim):
             raise ValueError("imagined transitions have other dimensions than the real ones")
         self.real = _as_tensors(real)
-        self.imagined = _as_tensors(imagined, zero_terminals=True) if self.n_imagined else None
+        self.imagined = _as_tensors(imagined, zero_terminals=True) if self.n_imagined and imagined is not None else None
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
 
     def sample(self) -> Batch:
@@ -102,4 +102,4 @@ def load_imagined(path: str | Path) -> Transitions:
     for name in ("rewards", "terminals"):
         if cols[name].ndim == 2 and cols[name].shape[1] == 1:
             cols[name] = cols[name][:, 0]
-    return Transitions(**cols)
+    return Transitions.from_arrays(cols)

@@ -22,7 +22,7 @@ import sys
 import types
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union, get_args, get_origin
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union, cast, get_args, get_origin
 
 import pandas as pd
 import torch
@@ -36,6 +36,9 @@ from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams, one_line
 from flows.server import ServerUnreachable, which_server
 from flows.single import default_root, parse_overrides
+
+if TYPE_CHECKING:
+    from prefect.states import State
 
 DESCRIPTION = "The grid flow ``cabi``: many cells (datasets × seeds × methods × k × η), resumable."
 
@@ -218,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     except ServerUnreachable as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    state = grid_flow(**params.model_dump(), return_state=True)
+    state = cast("State[Any]", grid_flow(**params.model_dump(), return_state=True))
     if not state.is_completed():
         print(f"error: {state.message}", file=sys.stderr)
         return 1

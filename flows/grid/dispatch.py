@@ -24,7 +24,7 @@ import json
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from datetime import UTC, datetime, timedelta
-from typing import Any
+from typing import Any, cast
 
 from prefect.client.orchestration import get_client
 from prefect.client.schemas.filters import (
@@ -34,12 +34,12 @@ from prefect.client.schemas.filters import (
     FlowRunFilterState,
     FlowRunFilterStateType,
 )
-from prefect.client.schemas.objects import StateType
+from prefect.client.schemas.objects import FlowRun, StateType
 from prefect.deployments import run_deployment
 from prefect.events.filters import EventFilter, EventNameFilter, EventOccurredFilter, EventResourceFilter
 from prefect.exceptions import ObjectNotFound
 from prefect.runtime import flow_run
-from prefect.states import Crashed
+from prefect.states import Crashed, State
 
 from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellConfig
@@ -133,6 +133,7 @@ class Dispatcher:
 
     def parameters(self, unit: list[CellConfig]) -> tuple[str, dict[str, Any]]:
         """The deployment that runs ``unit`` and its run's parameters."""
+        parameters: dict[str, Any]
         if len(unit) == 1:
             name, parameters = self.params.cell_deployment, {"cell": unit[0].model_dump(mode="json")}
         else:
@@ -152,13 +153,16 @@ class Dispatcher:
         key = "-".join([self.grid_id, *(cell_id(c) for c in unit), str(attempt)])
         run_name = cell_run_name(unit[0]) if len(unit) == 1 else seeds_run_name(unit)
         run = with_retries(
-            lambda: run_deployment(
-                name=name,
-                timeout=0,
-                as_subflow=True,
-                flow_run_name=run_name,
-                idempotency_key=key,  # a lost answer cannot create two runs
-                parameters=parameters,
+            lambda: cast(
+                FlowRun,
+                run_deployment(
+                    name=name,
+                    timeout=0,
+                    as_subflow=True,
+                    flow_run_name=run_name,
+                    idempotency_key=key,  # a lost answer cannot create two runs
+                    parameters=parameters,
+                ),
             ),
             what=f"create the run of {unit_label(unit)}",
             log=self.log,
@@ -223,7 +227,7 @@ def stuck_pending(run: Any, stuck_seconds: float) -> bool:
 def give_up(client: Any, run: Any, why: str, log: Any) -> Any:
     """Mark a run that cannot finish Crashed (so the dashboard says so, and a late start is
     refused) and return that state; the dispatcher then creates the unit's run again."""
-    state = Crashed(message=why)
+    state: State[Any] = Crashed(message=why)
     log.warning("run %s: %s", run.name, why)
     try:
         client.set_flow_run_state(run.id, state=state, force=True)

@@ -70,10 +70,11 @@ class GridProgress:
     def record(self, ids: list[str], failed: bool = False) -> None:
         self.finished.update(ids)
         self.failed += len(ids) if failed else 0
-        if self.artifact is not None:
+        artifact = self.artifact
+        if artifact is not None:
             _safe(
                 lambda: update_progress_artifact(
-                    self.artifact, 100.0 * len(self.finished) / max(self.total, 1), description=self.describe()
+                    artifact, 100.0 * len(self.finished) / max(self.total, 1), description=self.describe()
                 )
             )
 

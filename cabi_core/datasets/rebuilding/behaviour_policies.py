@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +33,7 @@ class PolicyFormatError(ValueError):
         self.path = str(path)
 
 
-_ACTS = {"relu": lambda x: np.maximum(x, 0.0), "tanh": np.tanh}
+_ACTS: dict[str, Callable[[np.ndarray], np.ndarray]] = {"relu": lambda x: np.maximum(x, 0.0), "tanh": np.tanh}
 
 
 @dataclass
@@ -97,6 +97,8 @@ class MLPPolicy:
             log_std = h @ self.w_log_std.T + self.b_log_std
             log_std = np.clip(log_std, *self.log_std_range)
         else:
+            if self.log_std is None:
+                raise ValueError("the policy has neither a log-std head nor a fixed log_std")
             log_std = np.broadcast_to(self.log_std, mean.shape)
         return mean, log_std
 
@@ -216,7 +218,7 @@ def save_policy(path: str | os.PathLike, policy: MLPPolicy, meta: Mapping[str, A
     if policy.w_log_std is not None:
         m["log_std_range"] = list(policy.log_std_range)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, meta=np.array(json.dumps(m)), **policy.to_arrays())
+    np.savez(tmp, meta=np.array(json.dumps(m)), **policy.to_arrays())  # type: ignore[arg-type]  # numpy's stub lets **kwds fill allow_pickle
     os.replace(tmp, path)
     return path
 

@@ -74,7 +74,7 @@ def rebuild_medium_replay(
     obs_dim, act_dim = spec.obs_dim, spec.act_dim
     agent = SAC(obs_dim, act_dim, hidden=hidden, seed=seed)
     rng = np.random.default_rng(seed)
-    rows = {
+    rows: dict[str, Any] = {
         "observations": np.zeros((total_steps, obs_dim), np.float32),
         "actions": np.zeros((total_steps, act_dim), np.float32),
         "rewards": np.zeros(total_steps, np.float32),
@@ -83,7 +83,7 @@ def rebuild_medium_replay(
         "next_observations": np.zeros((total_steps, obs_dim), np.float32),
         "infos/qpos": None,
         "infos/qvel": None,
-    }
+    }  # the infos columns are allocated at the first step, once the state's size is known
     obs, _ = env.reset(seed=seed)
     evals: list[tuple[int, float]] = []
     eval_returns: list[tuple[int, float]] = []
