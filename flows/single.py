@@ -40,6 +40,7 @@ from flows.chain import fit_models, imagine, run_committed
 from flows.cli_types import non_negative_int, positive_int
 from flows.server import ServerUnreachable, which_server
 from flows.transient import with_retries
+from tasks.cache import stage_is_committed
 from tasks.cell import evaluate_task, import_dataset_task, train_agent_task, train_agents_task
 from tasks.run_log import artifact_key, run_logger
 
@@ -179,6 +180,13 @@ def seeds_flow(
     if len({c.model_copy(update={"seed": 0}).model_dump_json() for c in cfgs}) != 1:
         raise ValueError("seeds_flow takes cells that differ only in their seed")
     prepared = [prepare_cell(c, root, dataset_dir) for c in cfgs]
+    if sum(not stage_is_committed(p.train) for p in prepared) >= 2:
+        # a re-run of finished cells shows only Cached stages, not an empty stacked task
+        _train_together(cfgs, prepared, precision)
+    return [finish_cell(c, p) for c, p in zip(cfgs, prepared, strict=False)]
+
+
+def _train_together(cfgs: list[CellConfig], prepared: list[Prepared], precision: str) -> None:
     with_retries(
         lambda: train_agents_task(
             [p.train for p in prepared],
@@ -190,7 +198,6 @@ def seeds_flow(
         what="stage train-agents-stacked",
         log=run_logger(),
     )
-    return [finish_cell(c, p) for c, p in zip(cfgs, prepared, strict=False)]
 
 
 def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -> dict[str, Any]:

@@ -66,6 +66,16 @@ def test_stacked_seeds_commit_each_cells_own_groups_and_equal_single_training(tm
     assert sum(task_states(run, STAGES).values()) == STAGES
     assert {s for (_, s) in task_states(run, STAGES)} == {"Cached"}
 
+    # the seeds run again: every stage Cached, and no stacked training task with nothing to do
+    from flows.single import seeds_flow
+
+    again = seeds_flow(cells=[tiny_cell(seed=0), tiny_cell(seed=1)], root=str(stacked_root), return_state=True)
+    assert again.is_completed(), again
+    states = task_states(again.state_details.flow_run_id, 2 * STAGES)
+    assert sum(states.values()) == 2 * STAGES
+    assert {s for (_, s) in states} == {"Cached"}
+    assert "train-agents-stacked" not in {name for (name, _) in states}
+
     # and the stacked agent is the one the single layout trains, up to float rounding
     run_cell(tiny_cell(seed=1), single_root)
     single = train_group(single_root, 1)
