@@ -73,7 +73,6 @@ def dismiss_first_visit(driver: Any) -> bool:
 def shoot(driver: Any, url: str, out: Path, settle: float = 6.0) -> Path:
     driver.get(url)
     time.sleep(settle)
-    dismiss_first_visit(driver)
     driver.save_screenshot(str(out))
     print(f"{out}  ←  {url}")
     return out
@@ -85,6 +84,9 @@ def screenshot_set(ui: str, run_id: str, out_dir: Path, width: int = 1500, heigh
     driver = _driver(width, height)
     written = []
     try:
+        driver.get(f"{ui}/runs")  # the dialog shows on the first page only
+        time.sleep(6.0)
+        dismiss_first_visit(driver)
         written.append(shoot(driver, f"{ui}/runs", out_dir / "dashboard-runs.png"))
         written.append(shoot(driver, f"{ui}/runs/flow-run/{run_id}", out_dir / "dashboard-grid.png"))
         for prefix, name in ARTIFACT_SHOTS.items():

@@ -183,7 +183,7 @@ def seeds_flow(
     if sum(not stage_is_committed(p.train) for p in prepared) >= 2:
         # a re-run of finished cells shows only Cached stages, not an empty stacked task
         _train_together(cfgs, prepared, precision)
-    return [finish_cell(c, p) for c, p in zip(cfgs, prepared, strict=False)]
+    return [finish_cell(c, p) for c, p in zip(cfgs, prepared, strict=True)]
 
 
 def _train_together(cfgs: list[CellConfig], prepared: list[Prepared], precision: str) -> None:

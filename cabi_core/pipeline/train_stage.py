@@ -25,7 +25,7 @@ import torch
 import zarr
 from pydantic import Field
 
-from cabi_core.agents import Learner, LearnerConfig, choose_learner, make_learner
+from cabi_core.agents import LEARNERS, Learner, LearnerConfig, choose_learner, make_learner
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
@@ -226,7 +226,7 @@ def load_learner(train: StageRef | dict, cell: dict) -> tuple[Learner, zarr.Grou
     cfg = CellConfig.model_validate(cell)
     group = committed_group(train)
     spec = get_spec(cfg.task)
-    learner_cfg = type(cell_learner_config(cfg, spec.domain)).model_validate(group.attrs["learner_config"])
+    learner_cfg = LEARNERS[cfg.base][1].model_validate(group.attrs["learner_config"])
     learner = make_learner(cfg.base, spec.obs_dim, spec.act_dim, learner_cfg, seed=0)
     state = torch.load(io.BytesIO(np.asarray(group["learner_state"][...]).tobytes()), weights_only=True)
     learner.load_state_dict(state)

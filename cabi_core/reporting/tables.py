@@ -224,10 +224,7 @@ def data_sources(root: str | Path) -> pd.DataFrame:
 
 
 def _committed_by_token(group: Any, family: str) -> dict[str, Any]:
-    if family not in group:
-        return {}
-    members = (group[family][name] for name in group[family].group_keys())
-    return {g.attrs["token"]: g for g in members if g.attrs.get("complete")}
+    return {g.attrs["token"]: g for _, g in committed_groups(group, family)}
 
 
 def prediction_error_table(

@@ -117,7 +117,7 @@ def _already_done(cells: list[CellConfig], root: str) -> set[str]:
             continue
         try:
             group = store.open_root(path, mode="r")
-            done.update(i for i in ids if f"results/{i}" in group and group[f"results/{i}"].attrs.get("complete"))
+            done.update(i for i in ids if store.is_complete(group, f"results/{i}"))
         except Exception as err:  # a damaged store is the cell's business; here it only counts as not done
             run_logger().warning("grid progress: %s unreadable (%s)", path, err)
     return done
