@@ -2,17 +2,33 @@
 
 With ``PREFECT_API_URL`` set (a stack is up: ``python -m deployments.stack up``) the flow runs
 there and shows on its dashboard; that server must answer, or the command stops with one line
-instead of Prefect's minute of retries. Without it Prefect starts a temporary server for the one
-command (10 to 80 s on a loaded machine), which is worth saying, and so is a local stack that is up
-but not exported.
+instead of Prefect's minute of retries. Without it the command starts a temporary server of its own
+(10 to 80 s on a loaded machine), which is worth saying, and so is a local stack that is up but not
+exported.
+
+The temporary server is ours rather than Prefect's ephemeral one because Prefect's outlives a
+command killed with SIGKILL (its ``atexit`` stop never runs), leaving a ~200 MB server per killed
+command. Ours is one uvicorn process that the kernel signals when its parent dies (Linux's
+parent-death signal), and it keeps Prefect's ephemeral settings and database.
 """
 
 from __future__ import annotations
 
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
-from prefect.settings import get_current_settings
+import prefect
+from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
 
 from deployments import stack
 
@@ -58,3 +74,102 @@ def which_server() -> str:
     if stack_url:
         line += f"; a stack is up, to use it: export PREFECT_API_URL={stack_url}"
     return line
+
+
+# prctl(2) option: the signal a process receives when the thread that started it exits
+_PR_SET_PDEATHSIG = 1
+# uvicorn's exit code when its port is taken (another process won the race for a free port)
+_PORT_TAKEN = 3
+STARTUP_TIMEOUT = 240.0  # seconds; 10 to 80 s measured on a loaded 2-core machine
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _dies_with(parent: int) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that makes the child receive SIGTERM when ``parent`` dies (Linux only)."""
+    if not sys.platform.startswith("linux"):
+        return None
+
+    def arm() -> None:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the signal was armed
+            os._exit(1)
+
+    return arm
+
+
+def _start_uvicorn(port: int) -> subprocess.Popen[bytes]:
+    """Prefect's API app with the settings of Prefect's own ephemeral server (no UI)."""
+    env = {
+        **os.environ,
+        **get_current_settings().to_environment_variables(exclude_unset=True),
+        "PREFECT_UI_ENABLED": "0",
+        "PREFECT__SERVER_EPHEMERAL": "1",
+        "PREFECT__SERVER_FINAL": "1",
+    }
+    env.pop("PREFECT_API_URL", None)
+    command = [sys.executable, "-m", "uvicorn", "--app-dir", str(Path(prefect.__file__).parent.parent)]
+    command += ["--factory", "prefect.server.api.server:create_app", "--host", "127.0.0.1"]
+    command += ["--port", str(port), "--log-level", "error", "--lifespan", "on"]
+    return subprocess.Popen(command, env=env, preexec_fn=_dies_with(os.getpid()))
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def start_temporary_server(timeout: float = STARTUP_TIMEOUT) -> tuple[subprocess.Popen[bytes], str]:
+    """A loopback Prefect API on a free port, answering ``/health``; raises
+    :class:`ServerUnreachable` when it exits or does not answer within ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        port = _free_port()
+        proc = _start_uvicorn(port)
+        url = f"http://127.0.0.1:{port}/api"
+        while time.monotonic() < deadline:
+            code = proc.poll()
+            if code is not None:
+                break
+            if answers(url, timeout=2.0):
+                return proc, url
+            time.sleep(0.2)
+        else:
+            _stop(proc)
+            raise ServerUnreachable(f"the temporary Prefect server did not answer within {timeout:.0f} s")
+        if code != _PORT_TAKEN:
+            raise ServerUnreachable(f"the temporary Prefect server exited with code {code} before it answered")
+
+
+@contextmanager
+def command_server() -> Iterator[str]:
+    """The Prefect API this command's runs go to, for the duration of the ``with`` block:
+    ``PREFECT_API_URL``'s server when set (it must answer), else a temporary server of our own
+    that stops with the block, or with this process however it dies. Call :func:`which_server`
+    first: it says which, and checks that a configured server answers."""
+    configured = configured_api_url()
+    if configured:
+        yield configured
+        return
+    proc, url = start_temporary_server()
+    previous = os.environ.get("PREFECT_API_URL")
+    os.environ["PREFECT_API_URL"] = url  # for any process this command starts
+    try:
+        with temporary_settings(updates={PREFECT_API_URL: url}):
+            yield url
+    finally:
+        if previous is None:
+            os.environ.pop("PREFECT_API_URL", None)
+        else:
+            os.environ["PREFECT_API_URL"] = previous
+        _stop(proc)

@@ -38,7 +38,7 @@ from cabi_core.pipeline.stages import dataset_fingerprint
 from cabi_core.reporting.settings_page import cell_settings
 from flows.chain import fit_models, imagine, run_committed
 from flows.cli_types import non_negative_int, positive_int
-from flows.server import ServerUnreachable, which_server
+from flows.server import ServerUnreachable, command_server, which_server
 from flows.transient import with_retries
 from tasks.cache import stage_is_committed
 from tasks.cell import evaluate_task, import_dataset_task, train_agent_task, train_agents_task
@@ -313,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
         dataset_fingerprint(cfg.task, cfg.seed, args.dataset_dir, args.dataset_file)
         check_dataset(cfg.task, args.dataset_dir, args.dataset_file)
         print(which_server(), file=sys.stderr)
-        summary = cell_flow(cell=cfg, root=root, dataset_dir=args.dataset_dir, dataset_file=args.dataset_file)
+        with command_server():
+            summary = cell_flow(cell=cfg, root=root, dataset_dir=args.dataset_dir, dataset_file=args.dataset_file)
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3

@@ -32,7 +32,7 @@ from cabi_core.agents import stackable, worth_stacking
 from cabi_core.hardware import PrecisionSetting, choose_precision
 from cabi_core.pipeline.train_stage import TrainRequest
 from flows.cli_types import non_negative_int, positive_int
-from flows.server import ServerUnreachable, which_server
+from flows.server import ServerUnreachable, command_server, which_server
 from tasks.train import train_learner_task
 
 BASES = ("td3_bc", "bcq", "iql")
@@ -158,25 +158,30 @@ def main(argv: list[str] | None = None) -> int:
     except ServerUnreachable as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    result = train_flow(
-        task=a.task,
-        base=a.base,
-        seed=a.seed[0] if len(a.seed) == 1 else a.seed,
-        steps=a.steps,
-        eta=a.eta,
-        imagined=a.imagined,
-        preset=a.preset,
-        learner_overrides=overrides or None,
-        eval_every=a.eval_every,
-        eval_episodes=a.eval_episodes,
-        last_evals=a.last_evals,
-        out=a.out,
-        dataset_dir=a.dataset_dir,
-        dataset_file=a.dataset_file,
-        progress=not a.no_progress,
-        layout=a.layout,
-        precision=a.precision,
-    )
+    try:
+        with command_server():
+            result = train_flow(
+                task=a.task,
+                base=a.base,
+                seed=a.seed[0] if len(a.seed) == 1 else a.seed,
+                steps=a.steps,
+                eta=a.eta,
+                imagined=a.imagined,
+                preset=a.preset,
+                learner_overrides=overrides or None,
+                eval_every=a.eval_every,
+                eval_episodes=a.eval_episodes,
+                last_evals=a.last_evals,
+                out=a.out,
+                dataset_dir=a.dataset_dir,
+                dataset_file=a.dataset_file,
+                progress=not a.no_progress,
+                layout=a.layout,
+                precision=a.precision,
+            )
+    except ServerUnreachable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(json.dumps(result, indent=2, default=str))
     return 0
 

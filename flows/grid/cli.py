@@ -34,7 +34,7 @@ from cabi_core.reporting.tables import cell_results
 from flows.grid.catalog import GRID_DEPLOYMENTS
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams, one_line
-from flows.server import ServerUnreachable, which_server
+from flows.server import ServerUnreachable, command_server, which_server
 from flows.single import default_root, parse_overrides
 
 if TYPE_CHECKING:
@@ -221,7 +221,12 @@ def main(argv: list[str] | None = None) -> int:
     except ServerUnreachable as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    state = cast("State[Any]", grid_flow(**params.model_dump(), return_state=True))
+    try:
+        with command_server():
+            state = cast("State[Any]", grid_flow(**params.model_dump(), return_state=True))
+    except ServerUnreachable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if not state.is_completed():
         print(f"error: {state.message}", file=sys.stderr)
         return 1
