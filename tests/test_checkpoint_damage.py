@@ -150,3 +150,37 @@ def test_checkpoints_carry_a_checksum_and_older_files_still_load(tmp_path):
     assert torch.load(path, weights_only=True)["step"] == 3  # torch's own loader reads past the trailer
     path.write_bytes(data[: -32 - len(MAGIC)])  # a file from before the trailer existed
     assert load_checkpoint(path)["step"] == 3
+
+
+def test_a_checkpoint_whose_networks_no_longer_fit_is_set_aside_and_training_starts_over(tmp_path, caplog):
+    """The learner's code changed a network's shape without a new setting: the run's own
+    checkpoint would fail ``load_state_dict`` on every rerun."""
+    full, full_res = train_tiny("td3_bc", None)
+    ckpt = tmp_path / "c.pt"
+    train_tiny("td3_bc", ckpt, stop_after=40)
+    state = load_checkpoint(ckpt)
+    module = next(iter(state["learner"]["modules"]))
+    key = next(k for k, v in state["learner"]["modules"][module].items() if v.ndim == 2)
+    state["learner"]["modules"][module][key] = state["learner"]["modules"][module][key][:-1]
+    save_checkpoint(state, ckpt)
+    with caplog.at_level(logging.WARNING, logger="cabi.checkpoint"):
+        again, res = train_tiny("td3_bc", ckpt)
+    said = warnings_of(caplog)
+    assert f"checkpoint {ckpt} does not fit the learner: modules.{module}.{key} is (" in said
+    assert f"set aside as {ckpt}.misfit" in said
+    assert res.resumed_from is None and res.evals == full_res.evals
+    assert_bitwise_equal(full, again)
+
+
+def test_stacked_seeds_start_over_together_when_one_checkpoint_does_not_fit(tmp_path, caplog):
+    full, full_res, _ = train_stacked(tmp_path / "full")
+    _, _, paths = train_stacked(tmp_path / "part", stop_after=40)
+    state = load_checkpoint(paths[1])
+    del state["learner"]["modules"][next(iter(state["learner"]["modules"]))]
+    save_checkpoint(state, paths[1])
+    with caplog.at_level(logging.WARNING, logger="cabi.checkpoint"):
+        resumed, res, _ = train_stacked(tmp_path / "part")
+    assert f"checkpoint {paths[1]} does not fit the learner: modules: missing" in warnings_of(caplog)
+    assert all(r.resumed_from is None for r in res)
+    for i in range(len(SEEDS)):
+        assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0

@@ -56,6 +56,7 @@ from cabi_core.training.checkpoint import (
     set_global_rng_state,
 )
 from cabi_core.training.evaluation import EnvFactory, EvaluationResult, Normalizer, evaluate
+from cabi_core.training.fitting import fitting_states
 from cabi_core.training.mixing import MixedSampler
 from cabi_core.training.settings import TrainConfig, TrainSettings
 from cabi_core.transitions import Transitions
@@ -182,6 +183,7 @@ class _Trainee:
 
     name: str
     keep_previous: bool  # rotate each checkpoint to ``<file>.prev`` before replacing it
+    learners: list[Learner]  # before start: what each seed's checkpoint is loaded into
 
     def start(self, states: list[dict] | None) -> None:
         """Load each seed's checkpointed learner and RNG state, or seed a fresh start."""
@@ -212,6 +214,7 @@ class _Alone(_Trainee):
 
     def __init__(self, learner: Learner, config: TrainConfig) -> None:
         self.learner, self.config, self.name = learner, config, learner.name
+        self.learners = [learner]
 
     def start(self, states: list[dict] | None) -> None:
         if states:
@@ -301,7 +304,9 @@ def _loop(
     """Run (or continue) every seed to ``configs[0].steps`` updates; one TrainResult per seed."""
     n, c0 = len(configs), configs[0]
     run_ids = [run_id(c, info) for c, info in zip(configs, infos, strict=False)]
-    states = load_common(paths, run_ids, restart_stale) if paths is not None else None
+    states = None
+    if paths is not None:
+        states = fitting_states(load_common(paths, run_ids, restart_stale), trainee.learners, paths)
     evals: list[list[dict[str, Any]]] = [[] for _ in range(n)]
     step, resumed_from = 0, None
     if states is not None:
