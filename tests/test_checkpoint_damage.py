@@ -173,7 +173,7 @@ def test_a_checkpoint_whose_networks_no_longer_fit_is_set_aside_and_training_sta
 
 
 def test_stacked_seeds_start_over_together_when_one_checkpoint_does_not_fit(tmp_path, caplog):
-    full, full_res, _ = train_stacked(tmp_path / "full")
+    full, _, _ = train_stacked(tmp_path / "full")
     _, _, paths = train_stacked(tmp_path / "part", stop_after=40)
     state = load_checkpoint(paths[1])
     del state["learner"]["modules"][next(iter(state["learner"]["modules"]))]
