@@ -16,8 +16,9 @@ from uuid import UUID
 
 from prefect import get_run_logger
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
-from prefect.context import TaskRunContext
+from prefect.context import FlowRunContext, TaskRunContext
 from prefect.exceptions import MissingContextError
+from prefect.logging.handlers import APILogHandler
 
 from cabi_core.progress import Bar, progress_bar
 
@@ -28,6 +29,32 @@ def run_logger() -> logging.Logger | logging.LoggerAdapter:
         return get_run_logger()
     except MissingContextError:
         return logging.getLogger("cabi")
+
+
+class _InPrefectRun(logging.Filter):
+    """Passes records logged inside a flow or task run, the only ones the API can file."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return FlowRunContext.get() is not None or TaskRunContext.get() is not None
+
+
+def forward_core_logs() -> None:
+    """Send what ``cabi_core`` logs (its ``cabi.*`` loggers) inside a run to that run's page.
+
+    The core knows nothing of Prefect, so its warnings (a damaged group recomputed, a checkpoint
+    set aside, a lease held by another host) would otherwise reach only the process's stderr,
+    which a dashboard user never sees. Records outside a run stay on stderr only. Idempotent, and
+    a no-op where ``PREFECT_LOGGING_EXTRA_LOGGERS`` already attached Prefect's handler.
+    """
+    core = logging.getLogger("cabi")
+    if any(isinstance(h, APILogHandler) for h in core.handlers):
+        return
+    handler = APILogHandler()
+    handler.addFilter(_InPrefectRun())
+    core.addHandler(handler)
+
+
+forward_core_logs()  # every task and flow module imports this one, in every worker process
 
 
 def artifact_key(*parts: object) -> str:
