@@ -27,15 +27,25 @@ from pathlib import Path
 
 import pandas as pd
 
+from cabi_core.pipeline import objectstore
 from cabi_core.reporting import beside_paper, tables
 from cabi_core.reporting.results_page import write_results
 
 
 def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, str]:
-    root = Path(root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"artefact root {root} does not exist")
-    out = Path(out) if out else root / "report"
+    """The report of a local root (into ``<root>/report`` by default) or an ``s3://`` root (read
+    from the bucket; written into ``--out``, by default ``./report``, a local folder)."""
+    if objectstore.is_remote(str(root)):
+        try:
+            objectstore.check_root(str(root))
+        except objectstore.RootError as err:
+            raise FileNotFoundError(str(err)) from None
+        out = Path(out) if out else Path("report")
+    else:
+        root = Path(root)
+        if not root.is_dir():
+            raise FileNotFoundError(f"artefact root {root} does not exist")
+        out = Path(out) if out else root / "report"
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, str] = {}
     results = tables.cell_results(root)

@@ -30,7 +30,7 @@ from cabi_core.datasets import load_dataset
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
-from cabi_core.pipeline import store
+from cabi_core.pipeline import objectstore, store
 from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
 from cabi_core.pipeline.layout import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from cabi_core.pipeline.lease import stage_lease
@@ -54,9 +54,10 @@ def default_root() -> str:
 
 
 def check_root(root: str) -> str:
-    """A local root must be a folder we can write (created if missing); URLs are left to fsspec."""
+    """A local root must be a folder we can write (created if missing); an ``s3://`` root a
+    bucket we can write (probed: raises one line naming the problem); other URLs are left to fsspec."""
     if "://" in root:
-        return root
+        return objectstore.check_root(root)
     path = Path(root).expanduser()
     try:
         path.mkdir(parents=True, exist_ok=True)

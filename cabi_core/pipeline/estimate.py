@@ -20,6 +20,9 @@ from __future__ import annotations
 import heapq
 import json
 import math
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
@@ -256,6 +259,38 @@ def measured_rates(
     return out
 
 
+def rates_cache(root: str | Path) -> Path:
+    """Where measured rates are kept: ``<root>/estimates/rates.json`` for a local root; for an
+    object-store root a local file (``$XDG_CACHE_HOME/cabi/estimates/<digest of the root>/``),
+    since rates describe this machine, not the store."""
+    if "://" not in str(root):
+        return Path(root) / "estimates" / "rates.json"
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "cabi" / "estimates" / digest(str(root)) / "rates.json"
+
+
+# What a dispatched run's process loads before its first stage: the cell flow's imports.
+STARTUP_IMPORTS = "import torch, prefect, zarr, cabi_core.pipeline.stages, flows.single"
+
+
+def startup_seconds(cache: str | Path | None = None, log=print) -> float:
+    """A run's start-up here: a fresh Python process importing torch, Prefect and the cell flow
+    (what each dispatched run pays on its machine before its first stage), measured once per CPU
+    and Python and kept in ``cache`` beside the stage rates."""
+    path = Path(cache) if cache else None
+    known: dict[str, Any] = json.loads(path.read_text()) if path and path.exists() else {}
+    key = f"startup:{digest({'cpu': detect().cpu, 'python': sys.version, 'exe': sys.executable})}"
+    if key not in known:
+        log("measuring a run's start-up (a fresh process importing torch, Prefect and the cell flow) …")
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", STARTUP_IMPORTS], check=True, capture_output=True, timeout=600)
+        known[key] = {"seconds": time.perf_counter() - t0}
+        if path:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(known, indent=1))
+    return float(known[key]["seconds"])
+
+
 def makespan(durations: list[float], slots: int) -> float:
     """Wall time of independent jobs on ``slots`` workers, longest first to the freest worker."""
     if not durations:
@@ -276,10 +311,12 @@ def plan(
     log=print,
     units: list[list[CellConfig]] | None = None,
     precision: str = "fp32",
+    startup: float = 0.0,
 ) -> dict[str, Any]:
-    """Per-cell stage estimates and the grid's wall time on ``parallelism`` units at a time.
-    ``units`` (default: one per cell) are what runs as one flow: a unit of S > 1 cells trains its
-    seeds together, so it is priced with the stacked rate and scheduled as one job."""
+    """Per-cell stage estimates and the grid's wall time on ``parallelism`` units at a time (as
+    many machines, or cores of one). ``units`` (default: one per cell) are what runs as one flow:
+    a unit of S > 1 cells trains its seeds together, so it is priced with the stacked rate and
+    scheduled as one job. ``startup``: the seconds each unit's run pays before its first stage."""
     units = units or [[c] for c in cells]
     rates = measured_rates([(u[0], len(u)) if len(u) > 1 else u[0] for u in units], cache, log, precision)
     rows_of: dict[str, tuple[int, str]] = {}
@@ -296,13 +333,15 @@ def plan(
             estimates.append(estimate)
             unit_seconds += estimate.seconds
         if unit_seconds:
-            durations.append(unit_seconds)
+            durations.append(unit_seconds + startup)
     return {
         "cells": estimates,
         "rates": {k: r.to_dict() for k, r in rates.items()},
         "parallelism": parallelism,
         "cpu_seconds": sum(durations),
         "wall_seconds": makespan(durations, parallelism),
+        "startup_seconds": startup,
+        "runs": len(durations),
         "hardware": detect().to_dict(),
     }
 

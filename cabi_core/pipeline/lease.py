@@ -7,8 +7,10 @@ seconds (a crashed machine), is broken by the next taker. A waiter polls until t
 then takes it itself and re-checks the store: whoever waited usually finds the group committed
 and reuses it.
 
-Leases need a local (or network-mounted) root; for fsspec URLs :func:`stage_lease` is a no-op and
-says so once in the log.
+On an ``s3://`` root the lease is an object beside the store, taken by the object store's own
+conditional write (:mod:`cabi_core.pipeline.s3lease`), so it holds across machines that share
+nothing but the bucket. For other fsspec URLs :func:`stage_lease` is a no-op and says so once in
+the log.
 """
 
 from __future__ import annotations
@@ -22,6 +24,9 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
+from typing import Any
+
+from cabi_core.pipeline import objectstore, s3lease
 
 log = logging.getLogger("cabi.lease")
 _warned_remote = False
@@ -151,14 +156,20 @@ def _heartbeat(path: Path, stop: threading.Event, every: float) -> None:
 
 
 @contextmanager
-def stage_lease(store: str, group: str, **kwargs) -> Iterator[Path | None]:
-    """The lease of one stage's group; a no-op for remote (fsspec URL) stores."""
+def stage_lease(store: str, group: str, **kwargs: Any) -> Iterator[Path | str | None]:
+    """The lease of one stage's group: a file for a local root, an object for an ``s3://`` root
+    (same layout, ``<store's folder>/locks/…``); a no-op for other fsspec URLs."""
     global _warned_remote
-    if "://" in store:
+    kind = objectstore.scheme(store)
+    if kind == "s3":
+        with s3lease.object_lease(s3lease.lease_url(store, group), **kwargs) as url:
+            yield url
+        return
+    if kind != "file":
         if not _warned_remote:
-            log.warning("stage leases need a local or mounted root; %s is remote: none taken", store)
+            log.warning("stage leases need a local, mounted or s3:// root; %s is not: none taken", store)
             _warned_remote = True
         yield None
         return
-    with lease(lease_path(store, group), **kwargs) as path:
+    with lease(lease_path(store.removeprefix("file://"), group), **kwargs) as path:
         yield path

@@ -34,6 +34,7 @@ from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore
 
 import cabi_core
+from cabi_core.pipeline import objectstore
 from cabi_core.pipeline.faults import fault_point
 from cabi_core.transitions import Transitions
 
@@ -45,12 +46,14 @@ EMPTY_GROUP_META = json.dumps({"attributes": {}, "zarr_format": 3, "node_type": 
 META = "zarr.json"
 
 
-def open_root(path: str | Path, mode: str = "a") -> zarr.Group:
-    """The root group of a store; a local path or an fsspec URL. Opened for writing, a store
-    whose root metadata is missing or unreadable has it rewritten first (with a warning)."""
+def open_root(path: str | Path | objectstore.StorePath, mode: str = "a") -> zarr.Group:
+    """The root group of a store; a local path or an fsspec URL (``s3://``: reached as
+    :mod:`cabi_core.pipeline.objectstore` says). Opened for writing, a store whose root metadata
+    is missing or unreadable has it rewritten first (with a warning)."""
     if mode in ("a", "r+"):
         _repair_meta(_raw_store(str(path)), "", str(path))
-    return zarr.open_group(str(path), mode=mode)
+    options = objectstore.storage_options(str(path))
+    return zarr.open_group(str(path), mode=mode, **({"storage_options": options} if options else {}))
 
 
 def begin_group(root: zarr.Group, name: str) -> zarr.Group:
@@ -201,8 +204,8 @@ def _meta_key(prefix: str) -> str:
 
 def _raw_store(path: str) -> Store:
     """The store at a local path or fsspec URL, for reading and writing keys below zarr."""
-    if "://" in path and not path.startswith("file://"):
-        return FsspecStore.from_url(path)
+    if objectstore.is_remote(path):
+        return FsspecStore.from_url(path, storage_options=objectstore.storage_options(path) or None)
     return LocalStore(path.removeprefix("file://"))
 
 

@@ -14,12 +14,21 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cabi_core.pipeline import store
+from cabi_core.pipeline import objectstore, store
+from cabi_core.pipeline.objectstore import StorePath
 
 
-def iter_cell_stores(root: str | Path) -> Iterable[Path]:
-    """Every ``<root>/<dataset>/seed<S>.zarr`` of a local root."""
-    yield from sorted(Path(root).glob("*/seed*.zarr"))
+def iter_cell_stores(root: str | Path) -> Iterable[Path | StorePath]:
+    """Every ``<root>/<dataset>/seed<S>.zarr`` of a local root or an object-store URL."""
+    yield from _stores(root, "*/seed*.zarr")
+
+
+def _stores(root: str | Path, pattern: str) -> list[Path | StorePath]:
+    """The stores matching ``pattern`` under ``root``: paths locally, :class:`StorePath` for URLs
+    (with the same ``parent`` / ``name`` / ``stem`` the tables read)."""
+    if objectstore.is_remote(str(root)):
+        return [StorePath(url) for url in objectstore.glob(str(root), pattern)]
+    return sorted(Path(root).glob(pattern))
 
 
 def committed_groups(group: Any, family: str) -> Iterator[tuple[str, Any]]:
@@ -215,7 +224,7 @@ def data_sources(root: str | Path) -> pd.DataFrame:
     """Per dataset: where its committed data came from (D4RL file, rebuilt, …) and how many
     transitions, since a rebuilt set's absolute score is not the paper's."""
     rows = []
-    for path in sorted(Path(root).glob("*/data.zarr")):
+    for path in _stores(root, "*/data.zarr"):
         for _, dataset in committed_groups(store.open_root(path, mode="r"), "dataset"):
             info = dataset.attrs["dataset"]
             rows.append({"task": path.parent.name, "source": info["source"], "transitions": info["transitions"]})

@@ -29,7 +29,9 @@ import torch
 from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
-from cabi_core.pipeline.estimate import hours, plan
+from cabi_core.pipeline import objectstore
+from cabi_core.pipeline.estimate import hours, plan, rates_cache, startup_seconds
+from cabi_core.pipeline.objectstore import StorePath
 from cabi_core.reporting.tables import cell_results
 from flows.grid.catalog import GRID_DEPLOYMENTS
 from flows.grid.flow import grid_flow
@@ -159,16 +161,18 @@ def params_from_args(a: argparse.Namespace) -> GridParams:
 def print_plan(params: GridParams) -> int:
     """The ``--plan`` dry run: no server, no stage; rates cached under the root."""
     root = params.root or default_root()
-    done = set(cell_results(root)["cell_id"]) if Path(root).is_dir() else set()
+    done = set(cell_results(root)["cell_id"]) if _store_exists(root) else set()
     slots = params.parallelism or (os.cpu_count() or 1)
+    cache = rates_cache(root)
     result = plan(
         params.cells(),
         parallelism=slots,
         dataset_dir=params.dataset_dir,
-        cache=Path(root) / "estimates" / "rates.json",
+        cache=cache,
         done=done,
         units=params.units(),
         precision=params.seed_precision,
+        startup=startup_seconds(cache),
     )
     frame = pd.DataFrame(
         [
@@ -186,9 +190,10 @@ def print_plan(params: GridParams) -> int:
         print("minutes per stage (upper bounds: early stopping and short episodes only shorten them)")
         print(frame.round(2).to_string(index=False))
     print(
-        f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done; "
-        f"{hours(result['cpu_seconds'])} of cell time; {slots} cells at a time → about "
-        f"{hours(result['wall_seconds'])} wall on {result['hardware']['cpu']}"
+        f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done, {result['runs']} runs to go; "
+        f"{hours(result['cpu_seconds'])} of run time, each run's {hours(result['startup_seconds'])} start-up "
+        f"included; on {slots} machines (one run at a time each, or {slots} at a time on one) → about "
+        f"{hours(result['wall_seconds'])} wall, at the speed of this {result['hardware']['cpu']}"
     )
     print(
         json.dumps(
@@ -196,6 +201,8 @@ def print_plan(params: GridParams) -> int:
                 "cells": len(result["cells"]),
                 "cpu_seconds": result["cpu_seconds"],
                 "wall_seconds": result["wall_seconds"],
+                "startup_seconds": result["startup_seconds"],
+                "runs": result["runs"],
                 "parallelism": slots,
             }
         )
@@ -203,10 +210,16 @@ def print_plan(params: GridParams) -> int:
     return 0
 
 
+def _store_exists(root: str) -> bool:
+    return StorePath(root).exists() if "://" in root else Path(root).is_dir()
+
+
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         params = params_from_args(a)
+        if "://" in (params.root or default_root()):  # an unusable bucket is one line, before any server
+            objectstore.check_root(params.root or default_root())
     except ValidationError as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
         return 2

@@ -6,15 +6,15 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
 from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellConfig
-from cabi_core.pipeline.estimate import cached_unit_seconds, hours, makespan
+from cabi_core.pipeline.estimate import cached_unit_seconds, hours, makespan, rates_cache
 from cabi_core.pipeline.layout import cell_id, cell_store
+from cabi_core.pipeline.objectstore import StorePath
 from flows.grid.parameters import GridParams
 from tasks.run_log import artifact_key, run_logger
 
@@ -54,17 +54,11 @@ class GridProgress:
         cls, units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int, name: str
     ) -> GridProgress:
         already = _already_done([c for u in units for c in u], root)
-        planned = None
-        if "://" not in root:
-            planned = _safe(
-                lambda: cached_unit_seconds(
-                    units,
-                    Path(root) / "estimates" / "rates.json",
-                    params.dataset_dir,
-                    params.seed_precision,
-                    done=already,
-                )
+        planned = _safe(
+            lambda: cached_unit_seconds(
+                units, rates_cache(root), params.dataset_dir, params.seed_precision, done=already
             )
+        )
         return cls(units, parallelism, artifact_key("grid-progress", name), planned, already)
 
     def record(self, ids: list[str], failed: bool = False) -> None:
@@ -107,13 +101,11 @@ def _safe(call: Callable[[], Any]) -> Any:
 def _already_done(cells: list[CellConfig], root: str) -> set[str]:
     """Ids of the cells whose result is already committed (reading only these cells' stores)."""
     done: set[str] = set()
-    if "://" in root:
-        return done
     by_store: dict[str, list[str]] = {}
     for cell in cells:
         by_store.setdefault(cell_store(root, cell.task, cell.seed), []).append(cell_id(cell))
     for path, ids in by_store.items():
-        if not Path(path).is_dir():
+        if not StorePath(path).exists():
             continue
         try:
             group = store.open_root(path, mode="r")

@@ -9,6 +9,7 @@ writes its figures beside the complete grid's, so it never replaces the last com
 from __future__ import annotations
 
 import base64
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,9 @@ import pandas as pd
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from cabi_core.methods import method_label
-from cabi_core.pipeline import store
+from cabi_core.pipeline import objectstore, store
+from cabi_core.pipeline.layout import join
+from cabi_core.pipeline.objectstore import StorePath
 from cabi_core.reporting import tables
 from tasks.riskworld import figure_and_table
 from tasks.run_log import artifact_key, run_logger
@@ -40,8 +43,9 @@ class Publication:
     def key(self, kind: str) -> str | None:
         return artifact_key(kind, self.name) if self.complete else None
 
-    def figures(self, root: str) -> Path:
-        return Path(root) / "figures" / (self.name if self.complete else f"{self.name}-incomplete")
+    def figures(self, root: str) -> str:
+        """``<root>/figures/<grid>`` (``…-incomplete`` for a grid with failed cells), a path or a URL."""
+        return join(root, "figures", self.name if self.complete else f"{self.name}-incomplete")
 
     def describe(self, what: str) -> str:
         if self.complete:
@@ -96,11 +100,24 @@ def grid_curves(root: str, summaries: list[dict[str, Any]]) -> tuple[pd.DataFram
 def publish_figures(root: str, summaries: list[dict[str, Any]], publication: Publication) -> list[str]:
     """Learning curves of the grid's own cells and, with RiskWorld cells, the Figure 4 panels and
     region table; PNGs (and the curves as CSV) under :meth:`Publication.figures` and one Markdown
-    artifact that embeds them."""
-    if not summaries or "://" in root:
+    artifact that embeds them. On an object-store root they are drawn in a temporary folder and
+    uploaded there."""
+    if not summaries:
         return []
-    out = publication.figures(root)
-    out.mkdir(parents=True, exist_ok=True)
+    target = publication.figures(root)
+    if not objectstore.is_remote(root):
+        Path(target).mkdir(parents=True, exist_ok=True)
+        return [str(p) for p in _draw_figures(root, summaries, publication, Path(target), target)]
+    with tempfile.TemporaryDirectory() as tmp:
+        written = _draw_figures(root, summaries, publication, Path(tmp), target)
+        objectstore.filesystem(root).put(f"{tmp}/", f"{target}/", recursive=True)
+    return [f"{target}/{p.name}" for p in written]
+
+
+def _draw_figures(
+    root: str, summaries: list[dict[str, Any]], publication: Publication, out: Path, shown: str
+) -> list[Path]:
+    """Draw the figures into ``out`` and publish the artifact naming them under ``shown``."""
     curves, by = grid_curves(root, summaries)
     curves.to_csv(out / "learning_curves.csv", index=False)
     written = [p for p in [tables.plot_learning_curves(curves, out / "learning_curves.png", by=by)] if p]
@@ -123,17 +140,17 @@ def publish_figures(root: str, summaries: list[dict[str, Any]], publication: Pub
             table=table.reset_index().to_dict(orient="records"),
             description=publication.describe("RiskWorld: shares of imagined s' in danger / outside, true errors"),
         )
-    md += ["", "Files: " + ", ".join(f"`{p}`" for p in written)]
+    md += ["", "Files: " + ", ".join(f"`{shown}/{Path(p).name}`" for p in written)]
     create_markdown_artifact(
         key=publication.key("grid-figures"), markdown="\n".join(md), description=publication.describe("grid figures")
     )
-    return [str(p) for p in written]
+    return [Path(p) for p in written]
 
 
 def riskworld_study(summaries: list[dict[str, Any]], out: Path) -> tuple[Path, pd.DataFrame]:
     """The RiskWorld study's figure and table (:func:`tasks.riskworld.figure_and_table`) from the
     grid's RiskWorld cells: the panels of the lowest seed, the table's mean per method over seeds."""
-    data_root = store.open_root(str(Path(summaries[0]["store"]).parent / "data.zarr"), mode="r")
+    data_root = store.open_root(str(StorePath(summaries[0]["store"]).parent / "data.zarr"), mode="r")
     dataset = next(
         (store.read_transitions(data_root[f"dataset/{name}"]) for name in data_root["dataset"].group_keys()), None
     )

@@ -1,0 +1,211 @@
+"""Roots on an object store (``s3://bucket/prefix``): how they are reached, checked and listed.
+
+Credentials come from botocore's usual chain (``AWS_ACCESS_KEY_ID`` / ``AWS_SECRET_ACCESS_KEY``,
+``AWS_PROFILE``, ``~/.aws``, an instance role). The endpoint of an S3-compatible server (MinIO,
+moto) is ``CABI_S3_ENDPOINT_URL`` when set, else whatever botocore reads itself
+(``AWS_ENDPOINT_URL_S3``, then ``AWS_ENDPOINT_URL``), else AWS. Every consumer (zarr through
+fsspec / s3fs, the leases through botocore) builds its client from one
+:class:`ObjectStoreSettings`, so they never disagree on where the bucket is.
+
+fsspec's listings cache is turned off: workers on other machines commit groups at any time, and
+a cached listing would show a committed group as missing (and make it computed twice).
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from functools import lru_cache
+from pathlib import PurePosixPath
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+OBJECT_SCHEMES = ("s3",)  # what the cross-host leases support; other fsspec URLs run without a lease
+
+
+class RootError(ValueError):
+    """A root that cannot be used as given: one line for the user."""
+
+
+class ObjectStoreSettings(BaseModel):
+    """How an ``s3://`` root is reached; read from the environment by :meth:`from_env`."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    endpoint_url: str | None = Field(None, pattern=r"^https?://[^/\s]+", description="S3-compatible server")
+    region: str | None = None
+    connect_timeout: float = Field(10.0, gt=0)
+    read_timeout: float = Field(60.0, gt=0)
+    max_attempts: int = Field(5, ge=1, description="botocore's tries per request (transient errors)")
+
+    @classmethod
+    def from_env(cls) -> ObjectStoreSettings:
+        """``CABI_S3_ENDPOINT_URL`` (or botocore's own ``AWS_ENDPOINT_URL_S3`` / ``AWS_ENDPOINT_URL``)
+        and ``AWS_REGION`` / ``AWS_DEFAULT_REGION``; a malformed value is a :class:`RootError`."""
+        env = os.environ
+        endpoint = env.get("CABI_S3_ENDPOINT_URL") or env.get("AWS_ENDPOINT_URL_S3") or env.get("AWS_ENDPOINT_URL")
+        try:
+            return cls(endpoint_url=endpoint or None, region=env.get("AWS_REGION") or env.get("AWS_DEFAULT_REGION"))
+        except ValidationError as err:
+            raise RootError(f"S3 endpoint {endpoint!r} is not an http(s) URL ({err.errors()[0]['msg']})") from None
+
+    def botocore_config(self, **overrides: Any) -> dict[str, Any]:
+        """Keywords of ``botocore.config.Config``."""
+        out: dict[str, Any] = {
+            "connect_timeout": self.connect_timeout,
+            "read_timeout": self.read_timeout,
+            "retries": {"max_attempts": self.max_attempts, "mode": "standard"},
+        }
+        out.update(overrides)
+        return out
+
+
+def scheme(url: str) -> str:
+    """``s3`` for ``s3://…``, ``file`` for local paths and ``file://`` URLs."""
+    head, sep, _ = str(url).partition("://")
+    return head.lower() if sep else "file"
+
+
+def is_remote(url: str) -> bool:
+    return scheme(url) != "file"
+
+
+def split_url(url: str) -> tuple[str, str]:
+    """(bucket, key prefix) of ``s3://bucket/prefix``."""
+    rest = str(url).partition("://")[2]
+    bucket, _, key = rest.partition("/")
+    return bucket, key.strip("/")
+
+
+def storage_options(url: str, settings: ObjectStoreSettings | None = None, **config: Any) -> dict[str, Any]:
+    """fsspec keywords for ``url`` (empty for local paths and schemes other than s3)."""
+    if scheme(url) != "s3":
+        return {}
+    settings = settings or ObjectStoreSettings.from_env()
+    client: dict[str, Any] = {}
+    if settings.endpoint_url:
+        client["endpoint_url"] = settings.endpoint_url
+    if settings.region:
+        client["region_name"] = settings.region
+    return {"use_listings_cache": False, "client_kwargs": client, "config_kwargs": settings.botocore_config(**config)}
+
+
+@lru_cache(maxsize=8)
+def _client(settings: ObjectStoreSettings) -> Any:
+    # why: botocore only for s3 roots; a local root never imports it
+    import botocore.config
+    import botocore.session
+
+    session = botocore.session.get_session()
+    return session.create_client(
+        "s3",
+        endpoint_url=settings.endpoint_url,
+        region_name=settings.region,
+        config=botocore.config.Config(**settings.botocore_config()),
+    )
+
+
+def s3_client(settings: ObjectStoreSettings | None = None) -> Any:
+    """A botocore S3 client (thread-safe, one per settings) for the leases' conditional requests."""
+    return _client(settings or ObjectStoreSettings.from_env())
+
+
+def filesystem(url: str, **config: Any) -> Any:
+    """The fsspec filesystem of ``url`` with :func:`storage_options`."""
+    import fsspec
+
+    return fsspec.filesystem(scheme(url), **storage_options(url, **config))
+
+
+def check_root(url: str) -> str:
+    """Write and delete a probe object under ``url``; a :class:`RootError` saying what is wrong
+    (no credentials, endpoint unreachable, no such bucket, access denied) instead of a traceback."""
+    if scheme(url) != "s3":
+        return url
+    bucket, _ = split_url(url)
+    if not bucket:
+        raise RootError(f"artefact root {url!r} names no bucket (expected s3://BUCKET/PREFIX)")
+    settings = ObjectStoreSettings.from_env()
+    where = settings.endpoint_url or "AWS (no CABI_S3_ENDPOINT_URL / AWS_ENDPOINT_URL set)"
+    fs = filesystem(url, connect_timeout=5, read_timeout=15, retries={"max_attempts": 2, "mode": "standard"})
+    probe = f"{url.rstrip('/')}/.write-test-{uuid.uuid4().hex}"
+    try:
+        fs.pipe_file(probe, b"")
+        fs.rm_file(probe)
+    except Exception as err:
+        raise RootError(f"artefact root {url}: {_explain(err, bucket, where)}") from None
+    return url
+
+
+def _explain(err: BaseException, bucket: str, where: str) -> str:
+    name = type(err).__name__
+    text = str(err)
+    if "Credential" in name or "credentials" in text.lower():
+        return (
+            "no S3 credentials found: set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY (or AWS_PROFILE) "
+            f"for the endpoint {where}"
+        )
+    if isinstance(err, FileNotFoundError) or "NoSuchBucket" in text:
+        return f"bucket {bucket!r} does not exist at {where}"
+    if isinstance(err, PermissionError) or "AccessDenied" in text or "Forbidden" in text:
+        return f"access denied to bucket {bucket!r} at {where} ({text.splitlines()[0][:160]})"
+    if "connect" in (name + text).lower() or isinstance(err, (ConnectionError, TimeoutError)):
+        return f"cannot reach the S3 endpoint {where} ({name})"
+    return f"{name}: {text.splitlines()[0][:200] if text else 'unreadable'} (endpoint {where})"
+
+
+def glob(root: str, pattern: str) -> list[str]:
+    """``root/pattern`` matches, sorted, as URLs for a remote root (with the scheme)."""
+    fs = filesystem(root)
+    found = fs.glob(f"{root.rstrip('/')}/{pattern}")
+    return sorted(f"{scheme(root)}://{p.partition('://')[2] or p}" for p in found)
+
+
+def exists(url: str) -> bool:
+    return bool(filesystem(url).exists(url))
+
+
+class StorePath:
+    """A store location under a local or remote root, with the few ``Path`` operations the
+    reports use (``parent``, ``name``, ``stem``, ``/``, ``exists``); ``str`` gives the URL."""
+
+    def __init__(self, url: str) -> None:
+        self.scheme = scheme(url)
+        self._path = PurePosixPath(url.partition("://")[2]) if self.scheme != "file" else PurePosixPath(url)
+
+    @property
+    def parent(self) -> StorePath:
+        return StorePath(self._wrap(self._path.parent))
+
+    @property
+    def name(self) -> str:
+        return self._path.name
+
+    @property
+    def stem(self) -> str:
+        return self._path.stem
+
+    def __truediv__(self, part: str) -> StorePath:
+        return StorePath(self._wrap(self._path / part))
+
+    def exists(self) -> bool:
+        return exists(str(self)) if self.scheme != "file" else os.path.exists(str(self))
+
+    def _wrap(self, path: PurePosixPath) -> str:
+        return str(path) if self.scheme == "file" else f"{self.scheme}://{path}"
+
+    def __str__(self) -> str:
+        return self._wrap(self._path)
+
+    def __repr__(self) -> str:
+        return f"StorePath({str(self)!r})"
+
+    def __lt__(self, other: StorePath) -> bool:
+        return str(self) < str(other)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, StorePath) and str(self) == str(other)
+
+    def __hash__(self) -> int:
+        return hash(str(self))

@@ -1,0 +1,237 @@
+"""Stage leases on an S3 root: one object per stage group, taken with a conditional write.
+
+Why this mechanism: the lease must hold between machines that share only the bucket and the
+Prefect server. The object store already offers an atomic test-and-set: a PUT with
+``If-None-Match: *`` succeeds for exactly one writer of a key (412 for the others), and a PUT or
+DELETE with ``If-Match: <etag>`` only replaces or removes the version its caller last saw. That
+needs no extra service (a Prefect concurrency limit would tie every stage of the library to the
+orchestrator, which ``cabi_core`` knows nothing of) and keeps the lease beside the data it guards.
+
+- take: ``PUT <key> If-None-Match: *`` with the holder (host, machine, pid, time);
+- heartbeat: every ``heartbeat`` s the holder rewrites the object with ``If-Match`` on its own
+  ETag, so the object's ``Last-Modified`` (the server's clock, never a worker's) says it lives;
+- expiry: a waiter that sees the object unchanged for more than ``stale_after`` s (server time:
+  the response's ``Date`` against ``Last-Modified``), or held by a dead process of its own
+  machine, takes it over with ``PUT If-Match: <the ETag it judged>``: of several breakers only
+  one wins, and a holder that beat in between keeps its lease;
+- release: ``DELETE If-Match: <own ETag>``, so a holder that was taken over never deletes the
+  new holder's lease.
+
+A holder whose heartbeat finds its lease taken over logs it loudly; its group is then computed
+twice at worst, never committed half-written (a commit is one final attrs update).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from email.utils import parsedate_to_datetime
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from cabi_core.pipeline import objectstore
+
+log = logging.getLogger("cabi.lease")
+
+PRECONDITION = {"PreconditionFailed", "412", "ConditionalRequestConflict", "409"}
+MISSING = {"NoSuchKey", "404", "NotFound"}
+
+
+class ObjectLeaseTimeout(TimeoutError):
+    pass
+
+
+def lease_url(store: str, group: str) -> str:
+    """``s3://…/<dataset>/locks/<store name>/<group with '/' as '-'>.lease``: outside the Zarr store."""
+    path = objectstore.StorePath(store)
+    return str(path.parent / "locks" / path.stem / f"{group.replace('/', '-')}.lease")
+
+
+def machine_id() -> str:
+    """What tells two machines apart even under one hostname: the kernel's boot id and this
+    process's pid namespace (containers on one kernel have their own). A pid is judged alive or
+    dead only by a process with the same machine id."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        boot = "?"
+    try:
+        namespace = os.readlink("/proc/self/ns/pid")
+    except OSError:
+        namespace = "?"
+    return f"{socket.gethostname()}|{boot}|{namespace}"
+
+
+def _holder() -> dict[str, Any]:
+    return {
+        "host": socket.gethostname(),
+        "machine": machine_id(),
+        "pid": os.getpid(),
+        "thread": threading.get_ident(),
+        "since": time.time(),
+    }
+
+
+class Seen(NamedTuple):
+    """One look at a held lease: its ETag, age by the server's clock, and holder."""
+
+    etag: str
+    age: float
+    holder: dict[str, Any] | None
+
+
+def _code(err: Exception) -> str:
+    response = getattr(err, "response", None) or {}
+    return str(response.get("Error", {}).get("Code", "")) or str(
+        response.get("ResponseMetadata", {}).get("HTTPStatusCode", "")
+    )
+
+
+def _is(err: Exception, codes: set[str]) -> bool:
+    return _code(err) in codes
+
+
+class ObjectLease:
+    """The conditional requests on one lease object (``s3://bucket/key``)."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.bucket, self.key = objectstore.split_url(url)
+        self.client = objectstore.s3_client()
+        self.etag: str | None = None
+
+    def try_take(self) -> bool:
+        return self._put(IfNoneMatch="*")
+
+    def take_over(self, seen: Seen) -> bool:
+        return self._put(IfMatch=seen.etag)
+
+    def _put(self, **condition: str) -> bool:
+        body = json.dumps(_holder()).encode()
+        try:
+            out = self.client.put_object(Bucket=self.bucket, Key=self.key, Body=body, **condition)
+        except Exception as err:
+            if _is(err, PRECONDITION | MISSING):  # another holder, or it vanished before our If-Match
+                return False
+            raise
+        self.etag = out["ETag"]
+        return True
+
+    def look(self) -> Seen | None:
+        """The lease as the server has it now, or None when nobody holds it."""
+        try:
+            out = self.client.get_object(Bucket=self.bucket, Key=self.key)
+        except Exception as err:
+            if _is(err, MISSING):
+                return None
+            raise
+        served = out["ResponseMetadata"].get("HTTPHeaders", {}).get("date")
+        now = parsedate_to_datetime(served).timestamp() if served else time.time()
+        try:
+            holder = json.loads(out["Body"].read())
+        except ValueError:
+            holder = None
+        return Seen(out["ETag"], now - out["LastModified"].timestamp(), holder)
+
+    def beat(self) -> bool:
+        """Rewrite our lease (Last-Modified moves on); False when it is no longer ours."""
+        assert self.etag is not None
+        return self._put(IfMatch=self.etag)
+
+    def release(self) -> None:
+        """Delete the lease if it is still ours (If-Match on our ETag)."""
+        if self.etag is None:
+            return
+        try:
+            self.client.delete_object(Bucket=self.bucket, Key=self.key, IfMatch=self.etag)
+        except Exception as err:
+            if _is(err, PRECONDITION | MISSING):
+                log.warning("%s was taken over by another holder before we released it", self.url)
+            elif _code(err) in {"NotImplemented", "501"}:  # a server without conditional deletes
+                self._release_unconditionally()
+            else:
+                log.warning("%s not released (%s); it expires after its last heartbeat", self.url, err)
+
+    def _release_unconditionally(self) -> None:
+        seen = self.look()
+        if seen is not None and seen.etag == self.etag:
+            self.client.delete_object(Bucket=self.bucket, Key=self.key)
+
+
+def is_stale(seen: Seen, stale_after: float) -> bool:
+    """Not refreshed for ``stale_after`` s, or held by a dead process of this very machine."""
+    if seen.age > stale_after:
+        return True
+    holder = seen.holder
+    if holder is None:  # unreadable body: judge by age only
+        return False
+    if holder.get("machine") != machine_id():
+        return False
+    # why: lease imports this module; the local liveness check is read when a lease is judged
+    from cabi_core.pipeline.lease import pid_alive
+
+    return not pid_alive(int(holder.get("pid", -1)))
+
+
+def waiting_message(url: str, seen: Seen, stale_after: float) -> str:
+    holder = seen.holder or {}
+    who = f"pid {holder.get('pid')} on {holder.get('host')}" if holder else "an unknown holder"
+    where = "this machine" if holder.get("machine") == machine_id() else "another machine"
+    return (
+        f"waiting for {url}: held by {who} ({where}); the wait ends when it finishes, or at most "
+        f"{stale_after:.0f} s after its last heartbeat if it is gone"
+    )
+
+
+def _acquire(lease: ObjectLease, stale_after: float, timeout: float | None, poll: float) -> None:
+    deadline = None if timeout is None else time.monotonic() + timeout
+    announced = False
+    while not lease.try_take():
+        seen = lease.look()
+        if seen is None:
+            continue  # released between our PUT and our look
+        if is_stale(seen, stale_after):
+            log.warning("taking over the stale lease %s (holder %s, %.0f s old)", lease.url, seen.holder, seen.age)
+            if lease.take_over(seen):
+                return
+            continue
+        if not announced:
+            log.warning("%s", waiting_message(lease.url, seen, stale_after))
+            announced = True
+        if deadline is not None and time.monotonic() > deadline:
+            raise ObjectLeaseTimeout(f"lease {lease.url} still held by {seen.holder} after {timeout:.0f} s")
+        time.sleep(poll)
+
+
+def _heartbeat(lease: ObjectLease, stop: threading.Event, every: float) -> None:
+    while not stop.wait(every):
+        try:
+            if not lease.beat():
+                log.error("%s was taken over by another holder (our heartbeats were late)", lease.url)
+                return
+        except Exception as err:  # the store busy or unreachable a moment: the next beat tries again
+            log.warning("heartbeat of %s failed: %s", lease.url, err)
+
+
+@contextmanager
+def object_lease(
+    url: str, *, stale_after: float = 90.0, heartbeat: float = 15.0, timeout: float | None = None, poll: float = 1.0
+) -> Iterator[str]:
+    """Hold the lease object at ``url`` for the duration of the block (waiting for it if needed)."""
+    lease = ObjectLease(url)
+    _acquire(lease, stale_after, timeout, poll)
+    stop = threading.Event()
+    beat = threading.Thread(target=_heartbeat, args=(lease, stop, heartbeat), daemon=True)
+    beat.start()
+    try:
+        yield url
+    finally:
+        stop.set()
+        beat.join(timeout=5)
+        lease.release()
