@@ -150,10 +150,49 @@ def ensure_zombie_automation(after_seconds: int = 120) -> None:
     ).create()
 
 
-def setup(pool: str = POOL, source: Path = REPO) -> list[str]:
-    """Pool, automation and deployments: everything a fresh server needs."""
+def crash_orphaned_runs() -> list[str]:
+    """Mark Crashed every deployment run left Pending or Running; returns their names.
+
+    Only for a server whose workers are all new (``deployments.stack up``): the runs an earlier
+    stack's workers had taken died with them, and nothing else would ever end them. The zombie
+    automation fires only on heartbeats that stop while the server watches, and the grid's
+    dispatcher checks only the cell runs it adopts, so a grid run left Running would stay so for
+    good. Scheduled runs stay: the new workers take them. Runs started from a command line (no
+    deployment) stay too: their process may outlive a server restart.
+    """
+    # why: prefect's client only when the stack starts; `deployments.stack status` and `down` do without it
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (
+        FlowRunFilter,
+        FlowRunFilterDeploymentId,
+        FlowRunFilterState,
+        FlowRunFilterStateType,
+    )
+    from prefect.client.schemas.objects import StateType
+    from prefect.states import Crashed
+
+    flt = FlowRunFilter(
+        deployment_id=FlowRunFilterDeploymentId(is_null_=False),
+        state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.PENDING, StateType.RUNNING])),
+    )
+    why = "its worker stopped with the previous stack (found unfinished when the stack started again)"
+    crashed: dict[Any, str] = {}
+    with get_client(sync_client=True) as client:
+        while page := [r for r in client.read_flow_runs(flow_run_filter=flt, limit=200) if r.id not in crashed]:
+            for run in page:
+                client.set_flow_run_state(run.id, state=Crashed(message=why), force=True)
+                crashed[run.id] = run.name
+    return list(crashed.values())
+
+
+def setup(pool: str = POOL, source: Path = REPO, crash_orphans: bool = False) -> list[str]:
+    """Pool, automation and deployments: everything a fresh server needs; with ``crash_orphans``
+    (all workers are new) the runs an earlier stack's workers left unfinished end Crashed."""
     ensure_pool(pool)
     ensure_zombie_automation()
+    if crash_orphans:
+        for name in crash_orphaned_runs():
+            print(f"crashed: {name} (left unfinished by the previous stack)", file=sys.stderr)
     return register(pool, source)
 
 
@@ -161,8 +200,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deployments.register", description=__doc__.split("\n\n")[0])
     p.add_argument("--pool", default=POOL)
     p.add_argument("--source", type=Path, default=REPO, help="the checkout the workers run")
+    p.add_argument(
+        "--crash-orphans",
+        action="store_true",
+        help="every worker on this server is new: mark the deployment runs left Pending or Running Crashed",
+    )
     a = p.parse_args(argv)
-    for name in setup(a.pool, a.source.resolve()):
+    for name in setup(a.pool, a.source.resolve(), a.crash_orphans):
         print(name)
     return 0
 

@@ -168,7 +168,7 @@ def up(
     try:
         wait_healthy(api_url, pid=record["pids"]["server"])
         _check_listener(port, record["pids"]["server"])
-        _setup_in_subprocess(state, api_url, pool)
+        record["crashed_on_start"] = _setup_in_subprocess(state, api_url, pool)
         for i in range(workers):
             record_process(record, f"worker-{i}", start_worker(state, api_url, pool, i, worker_env))
             _write_stack(state, record)
@@ -227,10 +227,11 @@ def restart(state: Path, name: str, worker_env: dict[str, str] | None = None) ->
     return pid
 
 
-def _setup_in_subprocess(state: Path, api_url: str, pool: str) -> None:
-    """Register in a child process so this process's Prefect settings stay untouched."""
+def _setup_in_subprocess(state: Path, api_url: str, pool: str) -> list[str]:
+    """Register in a child process so this process's Prefect settings stay untouched; every
+    worker is about to start, so the runs the previous stack's workers left unfinished are dead."""
     out = subprocess.run(
-        [sys.executable, "-m", "deployments.register", "--pool", pool],
+        [sys.executable, "-m", "deployments.register", "--pool", pool, "--crash-orphans"],
         env=prefect_env(state, api_url),
         cwd=REPO,
         capture_output=True,
@@ -239,6 +240,7 @@ def _setup_in_subprocess(state: Path, api_url: str, pool: str) -> None:
     )
     if out.returncode != 0:
         raise RuntimeError(f"registering the deployments failed:\n{out.stdout}\n{out.stderr}")
+    return [line.removeprefix("crashed: ") for line in out.stderr.splitlines() if line.startswith("crashed: ")]
 
 
 def read_stack(state: Path = DEFAULT_STATE) -> dict[str, Any]:
@@ -470,6 +472,8 @@ def dataset_dir_note() -> str:
 def _command(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     if a.command == "up":
         record = up(a.state_dir, a.port or None, a.workers, a.pool)
+        for line in record.get("crashed_on_start", []):
+            print(f"marked Crashed: {line}")
         print(f"dashboard: {record['ui_url']}\nexport PREFECT_API_URL={record['api_url']}\n{dataset_dir_note()}")
     elif a.command == "down":
         reused = status(a.state_dir)["not_ours"]
