@@ -1,13 +1,18 @@
-# The cabi stack with Postgres: database, Prefect server, a one-shot deploy step (work pool,
-# deployments, zombie-run automation) and workers. Ports are published on 127.0.0.1 only.
+# The cabi stack with Postgres and an S3-compatible object store (MinIO) as the artefact root:
+# database, Prefect server, MinIO, one-shot steps (the bucket; work pool, deployments, zombie-run
+# automation) and workers.
 #
+#   mkdir -p datasets                       # D4RL files for the workers (mounted read-only at /datasets)
 #   docker compose up -d --build            # then open http://127.0.0.1:4200
 #   docker compose run --rm deploy prefect deployment run cabi/smoke
 #   docker compose up -d --scale worker=2   # more workers on this machine
-#   docker compose down                     # volumes keep the database and the artefacts
+#   docker compose down                     # volumes keep the database and the bucket
 #
-# Workers on other machines join by running the same image with PREFECT_API_URL pointing at
-# this server and the same artefact root mounted (or an fsspec URL as CABI_ROOT).
+# Ports are published on ${CABI_PUBLISH_ADDRESS}, 127.0.0.1 by default (this machine only). For
+# workers on other machines, publish on an address they reach (CABI_PUBLISH_ADDRESS=0.0.0.0 or a
+# LAN address, and CABI_UI_API_URL=http://THAT_ADDRESS:4200/api for the dashboard); the server
+# then logs a warning, since Prefect's API has no authentication. On each other machine, with the
+# same checkout: CABI_SERVER_HOST=THAT_ADDRESS docker compose --profile remote up -d remote-worker
 # The image tag of the server matches the Prefect pin in pyproject.toml (tests check it).
 
 name: cabi
@@ -16,8 +21,13 @@ x-cabi-env: &cabi-env
   PREFECT_API_URL: http://server:4200/api
   PREFECT_SERVER_ANALYTICS_ENABLED: "false"
   PREFECT_FLOWS_HEARTBEAT_FREQUENCY: "30"
-  CABI_ROOT: /artefacts
+  CABI_ROOT: s3://${CABI_BUCKET:-cabi}/artefacts
+  AWS_ENDPOINT_URL: http://minio:9000
+  AWS_ACCESS_KEY_ID: ${CABI_S3_ACCESS_KEY:-cabi}
+  AWS_SECRET_ACCESS_KEY: ${CABI_S3_SECRET_KEY:-cabi-secret}
+  AWS_DEFAULT_REGION: us-east-1
   CABI_DATASET_DIR: /datasets
+  CABI_CHECKPOINT_DIR: /checkpoints
   OMP_NUM_THREADS: "1"
 
 services:
@@ -38,13 +48,22 @@ services:
 
   server:
     image: prefecthq/prefect:3.9.4-python3.11
-    command: ["prefect", "server", "start", "--host", "0.0.0.0", "--port", "4200"]
+    command:
+      - sh
+      - -c
+      - |
+        case "$$CABI_PUBLISH_ADDRESS" in
+          127.*|localhost|::1|"") ;;
+          *) echo "WARNING: the Prefect API and dashboard are published on $$CABI_PUBLISH_ADDRESS:4200 and reachable from other machines; Prefect's API has no authentication, so publish it only on a network you trust" >&2 ;;
+        esac
+        exec prefect server start --host 0.0.0.0 --port 4200
     environment:
+      CABI_PUBLISH_ADDRESS: ${CABI_PUBLISH_ADDRESS:-127.0.0.1}
       PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://prefect:${CABI_DB_PASSWORD:-prefect}@postgres:5432/prefect
       PREFECT_SERVER_ANALYTICS_ENABLED: "false"
-      PREFECT_UI_API_URL: http://127.0.0.1:4200/api
+      PREFECT_UI_API_URL: ${CABI_UI_API_URL:-http://127.0.0.1:4200/api}
     ports:
-      - "127.0.0.1:4200:4200"
+      - "${CABI_PUBLISH_ADDRESS:-127.0.0.1}:4200:4200"
     depends_on:
       postgres:
         condition: service_healthy
@@ -54,6 +73,34 @@ services:
       timeout: 5s
       retries: 30
     restart: unless-stopped
+
+  minio:
+    image: minio/minio:RELEASE.2025-04-22T22-12-26Z
+    command: ["server", "/data", "--address", ":9000", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${CABI_S3_ACCESS_KEY:-cabi}
+      MINIO_ROOT_PASSWORD: ${CABI_S3_SECRET_KEY:-cabi-secret}
+    volumes:
+      - artefacts:/data
+    ports:
+      - "${CABI_PUBLISH_ADDRESS:-127.0.0.1}:9000:9000"
+      - "127.0.0.1:9001:9001"
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 5s
+      retries: 20
+    restart: unless-stopped
+
+  bucket:
+    build: .
+    image: cabi:0.1.0
+    command: ["python", "-m", "cabi_core.pipeline.objectstore", "ensure-bucket"]
+    environment: *cabi-env
+    depends_on:
+      minio:
+        condition: service_healthy
+    restart: "no"
 
   deploy:
     build: .
@@ -71,15 +118,33 @@ services:
     command: ["prefect", "worker", "start", "--pool", "cabi", "--type", "process", "--limit", "3"]
     environment: *cabi-env
     volumes:
-      - artefacts:/artefacts
       - ${CABI_DATASETS:-./datasets}:/datasets:ro
+      - checkpoints:/checkpoints
     depends_on:
       server:
         condition: service_healthy
+      bucket:
+        condition: service_completed_successfully
       deploy:
         condition: service_completed_successfully
+    restart: unless-stopped
+
+  # A worker on another machine: the server and the bucket of the machine at CABI_SERVER_HOST.
+  remote-worker:
+    profiles: ["remote"]
+    build: .
+    image: cabi:0.1.0
+    command: ["prefect", "worker", "start", "--pool", "cabi", "--type", "process", "--limit", "3"]
+    environment:
+      <<: *cabi-env
+      PREFECT_API_URL: http://${CABI_SERVER_HOST:-127.0.0.1}:4200/api
+      AWS_ENDPOINT_URL: http://${CABI_SERVER_HOST:-127.0.0.1}:9000
+    volumes:
+      - ${CABI_DATASETS:-./datasets}:/datasets:ro
+      - checkpoints:/checkpoints
     restart: unless-stopped
 
 volumes:
   db:
   artefacts:
+  checkpoints:

@@ -1,16 +1,21 @@
 """docker-compose.yml, correct by construction (Docker does not run here): pinned images that
-match the Prefect pin, healthchecks, loopback-only ports, volumes, and commands that exist.
+match the Prefect pin, healthchecks, ports on loopback unless the publish address is set (and then
+a warning in the server's log), the artefact root in the MinIO bucket, the datasets folder, a
+.dockerignore that keeps the venv and runs out of the build context, and commands that exist.
 
 The commands themselves run for real elsewhere: `prefect server start` and `prefect worker start
 --pool cabi --type process --limit N` in tests/test_stack_e2e.py, `python -m deployments.stack
-setup` below against the stack's own code path."""
+setup` below against the stack's own code path, the bucket step against a real S3-compatible
+server in tests/test_object_store.py, the server's publish-address check below in sh."""
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
 from importlib.metadata import version
+from pathlib import Path
 
 import pytest
 import yaml
@@ -23,14 +28,25 @@ def compose() -> dict:
     return yaml.safe_load((REPO_ROOT / "docker-compose.yml").read_text())
 
 
+def interpolate(value: str, env: dict[str, str] | None = None) -> str:
+    """Compose's ``${NAME:-default}`` and ``$$`` as compose resolves them, with ``env`` set."""
+    env = env or {}
+    value = re.sub(r"\$\{(\w+):-([^}]*)\}", lambda m: env.get(m.group(1)) or m.group(2), value)
+    value = re.sub(r"\$\{(\w+)\}", lambda m: env.get(m.group(1), ""), value)
+    return value.replace("$$", "$")
+
+
 def test_services_and_dependencies(compose):
     services = compose["services"]
-    assert set(services) == {"postgres", "server", "deploy", "worker"}
+    assert set(services) == {"postgres", "server", "minio", "bucket", "deploy", "worker", "remote-worker"}
     assert services["server"]["depends_on"]["postgres"]["condition"] == "service_healthy"
     assert services["deploy"]["depends_on"]["server"]["condition"] == "service_healthy"
-    assert services["worker"]["depends_on"]["deploy"]["condition"] == "service_completed_successfully"
-    for name in ("postgres", "server"):
+    assert services["bucket"]["depends_on"]["minio"]["condition"] == "service_healthy"
+    worker = services["worker"]["depends_on"]
+    assert worker["deploy"]["condition"] == worker["bucket"]["condition"] == "service_completed_successfully"
+    for name in ("postgres", "server", "minio"):
         assert services[name]["healthcheck"]["test"], name
+    assert services["remote-worker"]["profiles"] == ["remote"]  # not started by a plain `up`
 
 
 def test_images_are_pinned_and_match_the_prefect_pin(compose):
@@ -39,23 +55,75 @@ def test_images_are_pinned_and_match_the_prefect_pin(compose):
     pyproject = (REPO_ROOT / "pyproject.toml").read_text()
     assert f'"prefect=={version("prefect")}"' in pyproject
     assert re.fullmatch(r"postgres:\d+\.\d+-alpine", compose["services"]["postgres"]["image"])
+    assert re.fullmatch(r"minio/minio:RELEASE\.\d{4}-\d\d-\d\dT\d\d-\d\d-\d\dZ", compose["services"]["minio"]["image"])
     dockerfile = (REPO_ROOT / "Dockerfile").read_text()
     assert "FROM python:3.11-slim" in dockerfile and "torch==2.13.0" in dockerfile
     assert "download.pytorch.org/whl/cpu" in dockerfile  # never the multi-GB CUDA build
 
 
-def test_ports_bind_loopback_only_and_state_lives_in_volumes(compose):
+def test_ports_bind_loopback_by_default_and_state_lives_in_volumes(compose):
     for name, service in compose["services"].items():
         for port in service.get("ports", []):
-            assert str(port).startswith("127.0.0.1:"), (name, port)
-    assert "db" in compose["volumes"] and "artefacts" in compose["volumes"]
+            assert interpolate(str(port)).startswith("127.0.0.1:"), (name, port)
+            assert interpolate(str(port), {"CABI_PUBLISH_ADDRESS": "0.0.0.0"}).split(":")[0] in ("0.0.0.0", "127.0.0.1")
+    assert {"db", "artefacts", "checkpoints"} <= set(compose["volumes"])
     assert any(v.startswith("db:") for v in compose["services"]["postgres"]["volumes"])
-    assert any(v.startswith("artefacts:/artefacts") for v in compose["services"]["worker"]["volumes"])
-    env = compose["services"]["worker"]["environment"]
-    assert env["CABI_ROOT"] == "/artefacts" and env["PREFECT_FLOWS_HEARTBEAT_FREQUENCY"] == "30"
-    assert env["PREFECT_API_URL"] == "http://server:4200/api"
+    assert "artefacts:/data" in compose["services"]["minio"]["volumes"]  # the bucket is the artefact root
     db_url = compose["services"]["server"]["environment"]["PREFECT_API_DATABASE_CONNECTION_URL"]
     assert db_url.startswith("postgresql+asyncpg://") and "@postgres:5432/" in db_url
+
+
+def test_the_workers_use_the_bucket_and_the_datasets_folder(compose):
+    services = compose["services"]
+    env = services["worker"]["environment"]
+    assert interpolate(env["CABI_ROOT"]) == "s3://cabi/artefacts"
+    assert env["AWS_ENDPOINT_URL"] == "http://minio:9000" and env["PREFECT_API_URL"] == "http://server:4200/api"
+    assert env["PREFECT_FLOWS_HEARTBEAT_FREQUENCY"] == "30" and env["CABI_DATASET_DIR"] == "/datasets"
+    minio = services["minio"]["environment"]
+    assert interpolate(env["AWS_ACCESS_KEY_ID"]) == interpolate(minio["MINIO_ROOT_USER"])
+    assert interpolate(env["AWS_SECRET_ACCESS_KEY"]) == interpolate(minio["MINIO_ROOT_PASSWORD"])
+    assert len(interpolate(minio["MINIO_ROOT_PASSWORD"])) >= 8  # MinIO refuses shorter
+    assert services["bucket"]["environment"] == env and services["deploy"]["environment"] == env
+    mount = next(v for v in services["worker"]["volumes"] if v.endswith(":/datasets:ro"))
+    assert (REPO_ROOT / interpolate(mount).split(":")[0]).is_dir()  # ./datasets exists (and is documented)
+    assert (REPO_ROOT / "datasets" / "README.md").is_file()
+    remote = services["remote-worker"]["environment"]
+    assert interpolate(remote["PREFECT_API_URL"], {"CABI_SERVER_HOST": "10.0.0.5"}) == "http://10.0.0.5:4200/api"
+    assert interpolate(remote["AWS_ENDPOINT_URL"], {"CABI_SERVER_HOST": "10.0.0.5"}) == "http://10.0.0.5:9000"
+
+
+def server_script(compose) -> str:
+    command = compose["services"]["server"]["command"]
+    assert command[:2] == ["sh", "-c"]
+    return interpolate(command[2])
+
+
+@pytest.mark.parametrize("address, warned", [("127.0.0.1", False), ("0.0.0.0", True), ("192.168.1.20", True)])
+def test_the_server_warns_when_published_beyond_loopback(compose, tmp_path, address, warned):
+    """The server's start script, run in sh with a stand-in ``prefect`` that records its arguments."""
+    fake = tmp_path / "prefect"
+    fake.write_text(f'#!/bin/sh\necho "$@" > {tmp_path}/args\n')
+    fake.chmod(0o755)
+    env = {**os.environ, "PATH": f"{tmp_path}:{os.environ['PATH']}", "CABI_PUBLISH_ADDRESS": address}
+    out = subprocess.run(["sh", "-c", server_script(compose)], env=env, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    assert ("WARNING" in out.stderr and address in out.stderr) is warned, out.stderr
+    assert (tmp_path / "args").read_text().split() == ["server", "start", "--host", "0.0.0.0", "--port", "4200"]
+
+
+def test_dockerignore_keeps_the_venv_and_runs_out_but_not_what_the_image_copies():
+    ignored = [
+        line.strip()
+        for line in (REPO_ROOT / ".dockerignore").read_text().splitlines()
+        if line.strip() and line[0] != "#"
+    ]
+    for heavy in (".venv", "runs", ".git", "datasets", ".cabi-stack"):
+        assert heavy in ignored, heavy
+    dockerfile = (REPO_ROOT / "Dockerfile").read_text().splitlines()
+    copied = [source for line in dockerfile if line.startswith("COPY ") for source in line.split()[1:-1]]
+    assert "cabi_core" in copied and "pyproject.toml" in copied
+    for source in copied:
+        assert Path(source).parts[0] not in ignored, source
 
 
 def test_the_services_commands_exist(compose):
@@ -65,9 +133,15 @@ def test_the_services_commands_exist(compose):
         [sys.executable, "-m", "deployments.stack", "--help"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60
     )
     assert out.returncode == 0 and "setup" in out.stdout
+    bucket = compose["services"]["bucket"]["command"]
+    out = subprocess.run(
+        [sys.executable, *bucket[1:], "--help"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0 and "ensure-bucket" in out.stdout
     worker = compose["services"]["worker"]["command"]
+    assert worker == compose["services"]["remote-worker"]["command"]
     assert worker[:3] == ["prefect", "worker", "start"] and worker[worker.index("--pool") + 1] == "cabi"
-    server = compose["services"]["server"]["command"]
+    server = server_script(compose).split("exec ", 1)[1].split()
     assert server[:3] == ["prefect", "server", "start"]
     for args in ([*server[1:], "--help"], [*worker[1:], "--help"]):
         help_out = subprocess.run(

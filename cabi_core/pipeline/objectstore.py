@@ -209,3 +209,57 @@ class StorePath:
 
     def __hash__(self) -> int:
         return hash(str(self))
+
+
+def ensure_bucket(url: str) -> str:
+    """Create the bucket of ``url`` if it is missing, then probe the root (:func:`check_root`)."""
+    bucket, _ = split_url(url)
+    if scheme(url) != "s3" or not bucket:
+        raise RootError(f"{url!r} is not an s3://BUCKET/PREFIX root")
+    try:
+        s3_client().head_bucket(Bucket=bucket)
+    except Exception as err:
+        if _missing_bucket(err):
+            region = ObjectStoreSettings.from_env().region
+            where = (
+                {"CreateBucketConfiguration": {"LocationConstraint": region}}
+                if region not in (None, "us-east-1")
+                else {}
+            )
+            s3_client().create_bucket(Bucket=bucket, **where)
+        else:
+            raise RootError(f"artefact root {url}: {_explain(err, bucket, _where())}") from None
+    return check_root(url)
+
+
+def _missing_bucket(err: Exception) -> bool:
+    code = str((getattr(err, "response", None) or {}).get("Error", {}).get("Code", ""))
+    return code in {"404", "NoSuchBucket", "NotFound"}
+
+
+def _where() -> str:
+    return ObjectStoreSettings.from_env().endpoint_url or "AWS"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m cabi_core.pipeline.objectstore ensure-bucket|check [URL]`` (default ``$CABI_ROOT``):
+    what the compose stack runs before its workers start."""
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m cabi_core.pipeline.objectstore", description=main.__doc__)
+    p.add_argument("command", choices=["ensure-bucket", "check"])
+    p.add_argument("url", nargs="?", default=os.environ.get("CABI_ROOT"))
+    a = p.parse_args(argv)
+    if not a.url:
+        p.error("give the root's URL or set CABI_ROOT")
+    try:
+        print(ensure_bucket(a.url) if a.command == "ensure-bucket" else check_root(a.url))
+    except RootError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
