@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= runs/riskworld
 
-.PHONY: install demo test test-slow lint bench up down clean
+.PHONY: install install-gpu demo test test-slow lint bench up down clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -15,6 +15,17 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# A GPU machine: the same pinned torch release, its CUDA build (pip's == pin admits the +cuXXX
+# local version), then the project as `make install` installs it. CUDA_INDEX picks the build.
+CUDA_INDEX ?= https://download.pytorch.org/whl/cu128
+install-gpu:
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet --index-url $(CUDA_INDEX) torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e '.[test,lint]'
+	$(BIN)/python -c "import torch; print('torch', torch.__version__, 'CUDA', torch.version.cuda, 'GPU', torch.cuda.is_available())"
+	touch $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/python -m flows.riskworld --out $(OUT)

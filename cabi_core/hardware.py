@@ -84,8 +84,17 @@ def detect() -> Hardware:
     return Hardware(model, cores, torch.get_num_threads(), avx512_bf16, amx, capability)
 
 
-def choose_precision(setting: PrecisionSetting, *, guard_passed: bool, hardware: Hardware | None = None) -> Precision:
-    """The precision a stage runs in, from its setting; see the module docstring for the rule."""
+def choose_precision(
+    setting: PrecisionSetting,
+    *,
+    guard_passed: bool,
+    hardware: Hardware | None = None,
+    device: torch.device | None = None,
+) -> Precision:
+    """The precision a stage runs in, from its setting; see the module docstring for the rule.
+    On a CUDA ``device`` the same rule holds with the GPU's bf16 support in place of the CPU's."""
+    if device is not None and device.type == "cuda":
+        return _cuda_precision(setting, guard_passed, device)
     hw = hardware or detect()
     if setting == "fp32":
         return "fp32"
@@ -98,3 +107,61 @@ def choose_precision(setting: PrecisionSetting, *, guard_passed: bool, hardware:
     if setting == "auto":
         return "bf16" if hw.bf16 and guard_passed else "fp32"
     raise ValueError(f"precision must be fp32, bf16 or auto, not {setting!r}")
+
+
+def _cuda_precision(setting: PrecisionSetting, guard_passed: bool, device: torch.device) -> Precision:
+    if setting not in ("fp32", "bf16", "auto"):
+        raise ValueError(f"precision must be fp32, bf16 or auto, not {setting!r}")
+    with torch.cuda.device(device):
+        supported = torch.cuda.is_bf16_supported()
+    if setting == "bf16" and not supported:
+        raise ValueError(f"precision bf16 was asked for, but {torch.cuda.get_device_name(device)} has no bf16")
+    if setting == "fp32" or not supported:
+        return "fp32"
+    return "bf16" if setting == "bf16" or guard_passed else "fp32"
+
+
+# ---- the device a run computes on ---------------------------------------------------------------
+
+# ``auto``, ``cpu``, ``cuda`` or ``cuda:N``: what a cell, the grid and the benchmarks accept.
+DEVICE_PATTERN = r"^(auto|cpu|cuda(:[0-9]+)?)$"
+
+
+class DeviceUnavailable(ValueError):
+    """A device was asked for that this machine does not have (one line for the user)."""
+
+
+def resolve_device(setting: str | torch.device = "auto") -> torch.device:
+    """The concrete device of a setting: ``auto`` is the first CUDA GPU when torch sees one, else
+    the CPU. Asking for CUDA where torch has none (the CPU build, or no GPU) is refused here,
+    before any stage starts, rather than failing inside the first stage that allocates."""
+    text = str(setting).strip().lower()
+    if text == "auto":
+        return torch.device("cuda", 0) if torch.cuda.is_available() else torch.device("cpu")
+    try:
+        device = torch.device(text)
+    except RuntimeError:
+        raise DeviceUnavailable(f"device must be auto, cpu, cuda or cuda:N, not {setting!r}") from None
+    if device.type == "cpu":
+        return torch.device("cpu")
+    if device.type != "cuda":
+        raise DeviceUnavailable(f"device must be auto, cpu, cuda or cuda:N, not {setting!r}")
+    if not torch.cuda.is_available():
+        build = "a CPU-only build" if torch.version.cuda is None else f"built for CUDA {torch.version.cuda}"
+        raise DeviceUnavailable(f"device {text} was asked for, but torch {torch.__version__} ({build}) sees no GPU")
+    index = 0 if device.index is None else device.index
+    if index >= torch.cuda.device_count():
+        raise DeviceUnavailable(f"device {text} was asked for, but torch sees {torch.cuda.device_count()} GPU(s)")
+    return torch.device("cuda", index)
+
+
+def device_info(device: torch.device) -> dict[str, str]:
+    """What an artefact's provenance says about where it was computed (the GPU's name on CUDA)."""
+    if device.type != "cuda":
+        return {"device": "cpu"}
+    return {"device": str(device), "gpu": torch.cuda.get_device_name(device), "cuda": str(torch.version.cuda)}
+
+
+def autocast(device: torch.device, enabled: bool = True) -> torch.autocast:
+    """bf16 autocast on ``device`` (CPU or CUDA): the one way every stage lowers its precision."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)

@@ -26,6 +26,10 @@ direction into a FIFO buffer of the newest ``capacity`` samples. Rounds are inde
 draws fresh start states from the real data), so rounds whose every sample the FIFO would push
 out are skipped (``skip_discarded_rounds``): the kept buffer has the same distribution at a
 fraction of the cost.
+
+The rollouts run where the models are (their device); every random number (start states, elite
+choices, model and policy noise) is drawn from the one CPU generator and moved there, so a seed
+rolls out from the same draws on every device.
 """
 
 from __future__ import annotations
@@ -188,13 +192,14 @@ def _rollout(
         raise ValueError(f"imagining {direction} needs the {direction} model and rollout policy")
     pool = data.observations if forward else data.next_observations
     starts = torch.randint(len(pool), (config.rollout_batch,), generator=gen)
-    anchor = torch.as_tensor(pool)[starts]
+    device = model.device
+    anchor = torch.as_tensor(pool)[starts].to(device)
     keep = config.kept_per_step()
-    model_elites = torch.as_tensor(model.elites)
+    model_elites = torch.as_tensor(model.elites).to(device)
     out: list[Transitions] = []
     for step in range(1, horizon + 1):
         actions = policy.sample(anchor, gen)
-        elite_pos = torch.randint(model.num_elites, (len(anchor),), generator=gen)
+        elite_pos = torch.randint(model.num_elites, (len(anchor),), generator=gen).to(device)
         other, reward = model.sample(anchor, actions, elite_pos, gen)
         deviation = double_check_deviation(checker, anchor, other, actions, elite_pos, gen)
         need_spread = config.method == "ev" or config.reward_penalty > 0
@@ -203,28 +208,33 @@ def _rollout(
             assert disagreement is not None  # need_spread holds
             reward = reward - config.reward_penalty * disagreement
         score = {"cabi": deviation, "ev": variance}.get(config.method)
-        rows = keep_smallest(score, keep, len(anchor))
+        rows = keep_smallest(score, keep, len(anchor)).to(device)
         states, next_states = (anchor, other) if forward else (other, anchor)
-        nan = torch.full((len(anchor),), float("nan"))
+        nan = torch.full((len(anchor),), float("nan"), device=device)
         out.append(
             Transitions(
-                states[rows].numpy(),
-                actions[rows].numpy(),
-                reward[rows].numpy(),
-                next_states[rows].numpy(),
+                _host(states[rows]),
+                _host(actions[rows]),
+                _host(reward[rows]),
+                _host(next_states[rows]),
                 np.zeros(len(rows), np.float32),
                 extras={
                     "direction": np.full(len(rows), DIRECTION_CODES[direction], np.int8),
                     "step": np.full(len(rows), step, np.int16),
-                    "deviation": (nan if deviation is None else deviation)[rows].numpy(),
-                    "variance": (nan if variance is None else variance)[rows].numpy(),
+                    "deviation": _host(nan if deviation is None else deviation, rows),
+                    "variance": _host(nan if variance is None else variance, rows),
                     "round": np.full(len(rows), round_index, np.int32),
-                    "elite": model_elites[elite_pos[rows]].numpy().astype(np.int8),
+                    "elite": _host(model_elites[elite_pos[rows]]).astype(np.int8),
                 },
             )
         )
         anchor = other  # continue from every next state, rejected ones too
     return out
+
+
+def _host(values: torch.Tensor, rows: torch.Tensor | None = None) -> np.ndarray:
+    """``values`` (at ``rows``) as a numpy array in host memory, whatever device computed them."""
+    return (values if rows is None else values[rows]).cpu().numpy()
 
 
 def double_check_deviation(

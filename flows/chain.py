@@ -60,9 +60,11 @@ def fit_models(
     cvae: BaseModel,
     max_action: list[float],
     seed: int,
+    device: str = "cpu",
 ) -> dict[str, Committed]:
     """Per direction: the dynamics ensemble, its elites and the rollout CVAE, committed in
-    ``store_path``; returns them by stage name (``dynamics-forward``, ``elites-forward``, …)."""
+    ``store_path`` and computed on ``device`` (a resolved device; no part of any key); returns
+    them by stage name (``dynamics-forward``, ``elites-forward``, …)."""
     models: dict[str, Committed] = {}
     for i, d in enumerate(directions):
         dyn_seed, cvae_seed = model_seeds(seed, i)
@@ -73,6 +75,7 @@ def fit_models(
             d,
             dynamics.model_dump(),
             dyn_seed,
+            device,
         )
         elites = run_committed(
             select_elites_task,
@@ -80,6 +83,7 @@ def fit_models(
             data.ref,
             dyn.ref,
             dyn_seed,
+            device,
         )
         model = run_committed(
             fit_cvae_task,
@@ -89,15 +93,22 @@ def fit_models(
             max_action,
             cvae.model_dump(),
             cvae_seed,
+            device,
         )
         models.update({f"dynamics-{d}": dyn, f"elites-{d}": elites, f"cvae-{d}": model})
     return models
 
 
 def imagine(
-    data: Committed, models: dict[str, Committed], store_path: str, config: ImaginationConfig, seed: int
+    data: Committed,
+    models: dict[str, Committed],
+    store_path: str,
+    config: ImaginationConfig,
+    seed: int,
+    device: str = "cpu",
 ) -> Committed:
-    """The imagined buffer of ``config`` from the fitted ``models``, committed in ``store_path``."""
+    """The imagined buffer of ``config`` from the fitted ``models``, committed in ``store_path``
+    and rolled out on ``device``."""
     return run_committed(
         imagine_task,
         stage_ref("imagine", store_path, {"config": config, "seed": seed}, {"data": data, **models}),
@@ -105,4 +116,5 @@ def imagine(
         {k: v.ref for k, v in models.items()},
         config.model_dump(mode="json"),
         seed,
+        device,
     )

@@ -30,8 +30,9 @@ from cabi_core.datasets import load_dataset
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
+from cabi_core.hardware import device_info, resolve_device
 from cabi_core.pipeline import objectstore, store
-from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest
+from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest, DeviceSetting
 from cabi_core.pipeline.layout import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from cabi_core.pipeline.lease import stage_lease
 from cabi_core.pipeline.stages import dataset_fingerprint
@@ -103,11 +104,24 @@ def _max_action(task: str) -> list[float]:
 
 @flow(name="cabi-cell", flow_run_name=_cell_run_name, log_prints=True)
 def cell_flow(
-    cell: CellConfig, root: str, dataset_dir: str | None = None, dataset_file: str | None = None
+    cell: CellConfig,
+    root: str,
+    dataset_dir: str | None = None,
+    dataset_file: str | None = None,
+    device: DeviceSetting = "auto",
 ) -> dict[str, Any]:
-    """Every stage of one cell; returns the evaluate stage's summary plus the store location."""
+    """Every stage of one cell, on ``device`` (resolved here, on the machine that runs the cell);
+    returns the evaluate stage's summary plus the store location."""
     cfg = CellConfig.model_validate(cell)
-    return finish_cell(cfg, prepare_cell(cfg, root, dataset_dir, dataset_file))
+    where = run_device(device)
+    return finish_cell(cfg, prepare_cell(cfg, root, dataset_dir, dataset_file, where), where)
+
+
+def run_device(setting: str) -> str:
+    """The concrete device of a run's setting (``cpu`` or ``cuda:N``), logged once."""
+    device = str(resolve_device(setting))
+    run_logger().info("computing on %s (device setting %s)", device, setting)
+    return device
 
 
 class Prepared(NamedTuple):
@@ -119,9 +133,14 @@ class Prepared(NamedTuple):
 
 
 def prepare_cell(
-    cfg: CellConfig, root: str, dataset_dir: str | None = None, dataset_file: str | None = None
+    cfg: CellConfig,
+    root: str,
+    dataset_dir: str | None = None,
+    dataset_file: str | None = None,
+    device: str = "cpu",
 ) -> Prepared:
-    """The stages before the agent: dataset, models and imagination (none for a plain learner)."""
+    """The stages before the agent: dataset, models and imagination (none for a plain learner),
+    the models fitted and rolled out on the resolved ``device``."""
     seed, cell_path = cfg.seed, cell_store(root, cfg.task, cfg.seed)
     fingerprint = dataset_fingerprint(cfg.task, seed, dataset_dir, dataset_file)
     data = run_committed(
@@ -134,8 +153,10 @@ def prepare_cell(
     )
     imagined = None
     if cfg.imagination is not None:
-        models = fit_models(data, cell_path, _directions(cfg), cfg.dynamics, cfg.cvae, _max_action(cfg.task), seed)
-        imagined = imagine(data, models, cell_path, cfg.imagination, seed)
+        models = fit_models(
+            data, cell_path, _directions(cfg), cfg.dynamics, cfg.cvae, _max_action(cfg.task), seed, device
+        )
+        imagined = imagine(data, models, cell_path, cfg.imagination, seed, device)
     train_inputs = {"data": data, **({"imagined": imagined} if imagined else {})}
     train = stage_ref(
         "train", cell_path, {"base": cfg.base, "train": cfg.train, "seed": seed, "task": cfg.task}, train_inputs
@@ -143,11 +164,16 @@ def prepare_cell(
     return Prepared(data, imagined, train)
 
 
-def finish_cell(cfg: CellConfig, prepared: Prepared) -> dict[str, Any]:
+def finish_cell(cfg: CellConfig, prepared: Prepared, device: str = "cpu") -> dict[str, Any]:
     """The agent (reused when a stacked-seed stage has trained it), the evaluation and the record."""
     data, imagined = prepared.data, prepared.imagined
     trained = run_committed(
-        train_agent_task, prepared.train, data.ref, imagined.ref if imagined else None, cfg.model_dump(mode="json")
+        train_agent_task,
+        prepared.train,
+        data.ref,
+        imagined.ref if imagined else None,
+        cfg.model_dump(mode="json"),
+        device,
     )
     scored = run_committed(
         evaluate_task,
@@ -159,8 +185,9 @@ def finish_cell(cfg: CellConfig, prepared: Prepared) -> dict[str, Any]:
         ),
         trained.ref,
         cfg.model_dump(mode="json"),
+        device,
     )
-    summary = _record_cell(cfg, scored.ref, imagined.ref.group if imagined else None)
+    summary = _record_cell(cfg, scored.ref, imagined.ref.group if imagined else None, device)
     _score_artifact(cfg, summary)
     return summary
 
@@ -171,7 +198,11 @@ def _seeds_run_name() -> str:
 
 @flow(name="cabi-seeds", flow_run_name=_seeds_run_name, log_prints=True)
 def seeds_flow(
-    cells: list[CellConfig], root: str, dataset_dir: str | None = None, precision: str = "fp32"
+    cells: list[CellConfig],
+    root: str,
+    dataset_dir: str | None = None,
+    precision: str = "fp32",
+    device: DeviceSetting = "auto",
 ) -> list[dict[str, Any]]:
     """Cells that differ only in their seed, their agents trained together (one stacked
     computation, ``cabi_core.agents.stacked``). Each cell keeps its own stages and groups, so the
@@ -180,14 +211,15 @@ def seeds_flow(
     cfgs = [CellConfig.model_validate(c) for c in cells]
     if len({c.model_copy(update={"seed": 0}).model_dump_json() for c in cfgs}) != 1:
         raise ValueError("seeds_flow takes cells that differ only in their seed")
-    prepared = [prepare_cell(c, root, dataset_dir) for c in cfgs]
+    where = run_device(device)
+    prepared = [prepare_cell(c, root, dataset_dir, device=where) for c in cfgs]
     if sum(not stage_is_committed(p.train) for p in prepared) >= 2:
         # a re-run of finished cells shows only Cached stages, not an empty stacked task
-        _train_together(cfgs, prepared, precision)
-    return [finish_cell(c, p) for c, p in zip(cfgs, prepared, strict=True)]
+        _train_together(cfgs, prepared, precision, where)
+    return [finish_cell(c, p, where) for c, p in zip(cfgs, prepared, strict=True)]
 
 
-def _train_together(cfgs: list[CellConfig], prepared: list[Prepared], precision: str) -> None:
+def _train_together(cfgs: list[CellConfig], prepared: list[Prepared], precision: str, device: str) -> None:
     with_retries(
         lambda: train_agents_task(
             [p.train for p in prepared],
@@ -195,13 +227,14 @@ def _train_together(cfgs: list[CellConfig], prepared: list[Prepared], precision:
             [p.imagined.ref if p.imagined else None for p in prepared],
             [c.model_dump(mode="json") for c in cfgs],
             precision,
+            device,
         ),
         what="stage train-agents-stacked",
         log=run_logger(),
     )
 
 
-def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -> dict[str, Any]:
+def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None, device: str) -> dict[str, Any]:
     """The cell's result as a committed group ``results/<cell id>`` in its store (for reports)."""
     group_attrs = store.open_root(scored.store, mode="r")[scored.group].attrs
     summary = {
@@ -217,7 +250,8 @@ def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None) -
     name = f"results/{cell_id(cfg)}"
     with stage_lease(scored.store, name):
         group = store.begin_group(store.open_root(scored.store), name)
-        store.commit_group(group, {"summary": summary, "cell": cfg, "provenance": store.provenance()})
+        provenance = store.provenance(**device_info(torch.device(device)))
+        store.commit_group(group, {"summary": summary, "cell": cfg, "provenance": provenance})
     return summary
 
 
@@ -252,6 +286,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset-dir", help="folder with D4RL files")
     p.add_argument("--dataset-file", help="an explicit dataset file")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--device",
+        default="auto",
+        help="where the models and the learner compute: auto (a CUDA GPU when torch sees one, else the CPU), "
+        "cpu, cuda or cuda:N (default auto)",
+    )
     p.add_argument(
         "--show-settings",
         action="store_true",
@@ -296,6 +336,7 @@ def main(argv: list[str] | None = None) -> int:
             overrides=parse_overrides(args.set),
         )
         cfg = request.resolve()
+        device = str(resolve_device(args.device))  # a device this machine lacks: one line, nothing started
     except (ValidationError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -315,7 +356,9 @@ def main(argv: list[str] | None = None) -> int:
         check_dataset(cfg.task, args.dataset_dir, args.dataset_file)
         print(which_server(), file=sys.stderr)
         with command_server():
-            summary = cell_flow(cell=cfg, root=root, dataset_dir=args.dataset_dir, dataset_file=args.dataset_file)
+            summary = cell_flow(
+                cell=cfg, root=root, dataset_dir=args.dataset_dir, dataset_file=args.dataset_file, device=device
+            )
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3

@@ -7,6 +7,12 @@ Every task is thin and has the same shape (what a stage computes is in ``cabi_co
 task reuses it, otherwise it wipes the group, calls ``cabi_core`` and commits. Tasks pass refs,
 never arrays. Prefect shows a task Cached exactly when its group is committed
 (:class:`~tasks.cache.CommittedStage`); results are tiny JSON dicts.
+
+``device`` (``cpu`` or ``cuda:N``, resolved by the flow on the machine that runs it) is where a
+stage computes. It is recorded in each group's provenance but is no part of the stage's key: a
+model fitted on one device is the same experiment on another (the results differ there only by
+float rounding, as they do across thread counts), so a GPU run reuses what a CPU run committed
+and the other way round, and a cell never recomputes because it moved machines.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import zarr
 from prefect import task
 from prefect.cache_policies import NONE
 
+from cabi_core.hardware import device_info
 from cabi_core.imagination import ImaginationConfig
 from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
@@ -34,20 +41,26 @@ from tasks.run_log import run_logger, stage_progress
 STAGE_TASK: dict[str, Any] = {"cache_policy": CommittedStage(), "persist_result": True, "result_serializer": "json"}
 
 
-def run_stage(ref: StageRef, compute: Callable[[zarr.Group], dict[str, Any]]) -> dict[str, Any]:
-    """Reuse the committed group or (re)compute it; returns the ref, token and the summary."""
+def run_stage(
+    ref: StageRef, compute: Callable[[zarr.Group], dict[str, Any]], device: torch.device | None = None
+) -> dict[str, Any]:
+    """Reuse the committed group or (re)compute it on ``device`` (default the CPU); returns the
+    ref, token and the summary."""
+    device = device or torch.device("cpu")
     ref = StageRef.model_validate(ref)
     root = store.open_root(ref.store)
     store.repair_parents(root, ref.group)  # a reused group must show up in listings (reports) too
     token = store.committed_token(root, ref.group, ref.key, verify=True)
     if token is None:
         with stage_lease(ref.store, ref.group):  # one computer per group; waiters then reuse it
-            return _compute_stage(ref, root, compute)
+            return _compute_stage(ref, root, compute, device)
     run_logger().info("%s: reusing the committed group %s", ref.stage, ref.group)
     return _summary(ref, root[ref.group].attrs, token)
 
 
-def _compute_stage(ref: StageRef, root: zarr.Group, compute: Callable[[zarr.Group], dict[str, Any]]) -> dict:
+def _compute_stage(
+    ref: StageRef, root: zarr.Group, compute: Callable[[zarr.Group], dict[str, Any]], device: torch.device
+) -> dict:
     root = store.open_root(ref.store)  # reopened: another process may have committed meanwhile
     token = store.committed_token(root, ref.group, ref.key, verify=True)
     if token is not None:
@@ -55,10 +68,12 @@ def _compute_stage(ref: StageRef, root: zarr.Group, compute: Callable[[zarr.Grou
         return _summary(ref, root[ref.group].attrs, token)
     group = store.begin_group(root, ref.group)
     started = time.time()
-    return _commit_computed(ref, group, compute(group), started)
+    return _commit_computed(ref, group, compute(group), started, device)
 
 
-def _commit_computed(ref: StageRef, group: zarr.Group, attrs: dict[str, Any], started: float) -> dict[str, Any]:
+def _commit_computed(
+    ref: StageRef, group: zarr.Group, attrs: dict[str, Any], started: float, device: torch.device
+) -> dict[str, Any]:
     """Commit a computed group with the stage's bookkeeping (inputs, timings, provenance)."""
     attrs.update(
         stage=ref.stage,
@@ -66,7 +81,7 @@ def _commit_computed(ref: StageRef, group: zarr.Group, attrs: dict[str, Any], st
         started_at=started,
         ended_at=time.time(),
         seconds=time.time() - started,
-        provenance=store.provenance(torch_threads=torch.get_num_threads()),
+        provenance=store.provenance(torch_threads=torch.get_num_threads(), **device_info(device)),
     )
     token = store.commit_stage(group, ref.key, attrs)
     return _summary(ref, group.attrs, token)
@@ -85,58 +100,74 @@ def import_dataset_task(
 
 
 @task(name="fit-dynamics", **STAGE_TASK)
-def fit_dynamics_task(ref: StageRef, data: StageRef, direction: str, config: dict, seed: int) -> dict:
+def fit_dynamics_task(
+    ref: StageRef, data: StageRef, direction: str, config: dict, seed: int, device: str = "cpu"
+) -> dict:
     cfg = DynamicsConfig.model_validate(config)
+    where = torch.device(device)
 
     def compute(group: zarr.Group) -> dict[str, Any]:
         with stage_progress(cfg.epochs, f"dynamics {direction}", unit="epoch") as bar:
-            return stages.fit_dynamics_stage(group, data, direction, cfg, seed, bar.update_to, run_logger())
+            return stages.fit_dynamics_stage(group, data, direction, cfg, seed, bar.update_to, run_logger(), where)
 
-    return run_stage(ref, compute)
+    return run_stage(ref, compute, where)
 
 
 @task(name="select-elites", **STAGE_TASK)
-def select_elites_task(ref: StageRef, data: StageRef, dynamics: StageRef, seed: int) -> dict:
+def select_elites_task(ref: StageRef, data: StageRef, dynamics: StageRef, seed: int, device: str = "cpu") -> dict:
     """Rank all members on the fit's hold-out and keep the best ``num_elites``."""
-    return run_stage(ref, lambda group: stages.select_elites(group, data, dynamics, seed, run_logger()))
+    where = torch.device(device)
+    return run_stage(ref, lambda group: stages.select_elites(group, data, dynamics, seed, run_logger(), where), where)
 
 
 @task(name="fit-cvae", **STAGE_TASK)
 def fit_cvae_task(
-    ref: StageRef, data: StageRef, direction: str, max_action: list[float], config: dict, seed: int
+    ref: StageRef,
+    data: StageRef,
+    direction: str,
+    max_action: list[float],
+    config: dict,
+    seed: int,
+    device: str = "cpu",
 ) -> dict:
     cfg = CVAEConfig.model_validate(config)
+    where = torch.device(device)
 
     def compute(group: zarr.Group) -> dict[str, Any]:
         with stage_progress(cfg.max_steps, f"cvae {direction}", unit="step") as bar:
-            return stages.fit_cvae(group, data, direction, max_action, cfg, seed, bar.update_to)
+            return stages.fit_cvae(group, data, direction, max_action, cfg, seed, bar.update_to, where)
 
-    return run_stage(ref, compute)
+    return run_stage(ref, compute, where)
 
 
 @task(name="imagine", **STAGE_TASK)
-def imagine_task(ref: StageRef, data: StageRef, models: dict[str, StageRef], config: dict, seed: int) -> dict:
+def imagine_task(
+    ref: StageRef, data: StageRef, models: dict[str, StageRef], config: dict, seed: int, device: str = "cpu"
+) -> dict:
     """Roll out with the method's directions and filter; ``models`` maps 'dynamics-forward',
     'elites-forward', 'cvae-forward' (and the backward ones) to their refs."""
     cfg = ImaginationConfig.model_validate(config)
+    where = torch.device(device)
 
     def compute(group: zarr.Group) -> dict[str, Any]:
         with stage_progress(cfg.effective_rounds(), f"imagine {cfg.method}", unit="round") as bar:
-            return stages.imagine_stage(group, data, models, cfg, seed, bar.update_to, run_logger())
+            return stages.imagine_stage(group, data, models, cfg, seed, bar.update_to, run_logger(), where)
 
-    return run_stage(ref, compute)
+    return run_stage(ref, compute, where)
 
 
 @task(name="train-agent", **STAGE_TASK)
-def train_agent_task(ref: StageRef, data: StageRef | dict, imagined: StageRef | dict | None, cell: dict) -> dict:
+def train_agent_task(
+    ref: StageRef, data: StageRef | dict, imagined: StageRef | dict | None, cell: dict, device: str = "cpu"
+) -> dict:
     """The η-mixed learner run; resumes from its checkpoint after a kill (exactly, per seed)."""
-    run = CellRun(StageRef.model_validate(ref), data, imagined, cell)
+    run = CellRun(StageRef.model_validate(ref), data, imagined, cell, device=torch.device(device))
 
     def compute(group: zarr.Group) -> dict[str, Any]:
         with stage_progress(run.cfg.train.steps, f"{run.cfg.base} {run.cfg.task}", unit="step") as bar:
             return run.train(group, lambda rec: bar.update_to(rec["step"], score=f"{rec['score']:.1f}"), run_logger())
 
-    out = run_stage(ref, compute)
+    out = run_stage(ref, compute, run.device)
     drop_checkpoint(run.checkpoint)  # the group holds the final state
     return out
 
@@ -148,14 +179,16 @@ def train_agents_task(
     imagined: list[StageRef | None],
     cells: list[dict],
     precision: str = "fp32",
+    device: str = "cpu",
 ) -> list[dict]:
     """The train stages of several cells that differ only in their seed, computed as one stacked
     computation; each cell's group is committed exactly as its own ``train-agent`` stage would
     commit it (plus the layout), so the cells' own stages then find it done. Holds every cell's
     lease while it trains; cells already committed are left alone."""
     reals: dict = {}
+    where = torch.device(device)
     runs = [
-        CellRun(StageRef.model_validate(r), d, im, c, reals)
+        CellRun(StageRef.model_validate(r), d, im, c, reals, where)
         for r, d, im, c in zip(refs, datas, imagined, cells, strict=False)
     ]
     with ExitStack() as leases:
@@ -165,7 +198,7 @@ def train_agents_task(
         if len(todo) >= 2:
             return _train_stacked(todo, precision)
     # nothing or one seed left: the cell's own stage does it (after the leases are let go)
-    return [train_agent_task.fn(r.ref, r.data_ref, r.imagined_ref, r.cell) for r in todo]
+    return [train_agent_task.fn(r.ref, r.data_ref, r.imagined_ref, r.cell, device) for r in todo]
 
 
 def _committed(ref: StageRef) -> bool:
@@ -178,12 +211,13 @@ def _train_stacked(todo: list[CellRun], precision: str) -> list[dict]:
     attrs = train_cells_stacked(todo, groups, precision, run_logger())
     out = []
     for run, group, a in zip(todo, groups, attrs, strict=False):
-        out.append(_commit_computed(run.ref, group, a, started))
+        out.append(_commit_computed(run.ref, group, a, started, run.device))
         drop_checkpoint(run.checkpoint)
     return out
 
 
 @task(name="evaluate", **STAGE_TASK)
-def evaluate_task(ref: StageRef, train: StageRef, cell: dict) -> dict:
+def evaluate_task(ref: StageRef, train: StageRef, cell: dict, device: str = "cpu") -> dict:
     """A fresh seeded evaluation of the final policy: the cell's normalised score."""
-    return run_stage(ref, lambda group: evaluate_cell(group, train, cell, run_logger()))
+    where = torch.device(device)
+    return run_stage(ref, lambda group: evaluate_cell(group, train, cell, run_logger(), where), where)

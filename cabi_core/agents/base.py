@@ -8,7 +8,9 @@ imagined rows alike, so imagined samples always get exactly the treatment real o
 
 Everything a learner needs to continue bit-for-bit (networks, target networks, optimisers,
 schedules, its update counter, the preprocessing constants) is in ``state_dict()``: plain dicts
-of tensors and Python numbers that ``torch.load(weights_only=True)`` accepts.
+of tensors and Python numbers that ``torch.load(weights_only=True)`` accepts. A learner is built
+on the CPU (so a seed's initial weights are the same everywhere) and moved with :meth:`Learner.to`;
+its state is always given in host memory, so a state saved on one device loads on any other.
 
 Each learner's losses are written once, as functions of tensors and a :class:`Reduction`: a single
 learner's batch is (B, ·) and its losses are scalars; a stack's is (S, B, ·) and its losses are
@@ -21,6 +23,7 @@ small BCQ networks slower still), so the single form keeps its plain networks.
 
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,6 +35,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict
 from torch import nn
 
+from cabi_core.hardware import autocast
 from cabi_core.transitions import Transitions
 
 
@@ -47,6 +51,9 @@ class Batch:
 
     def __len__(self) -> int:
         return self.observations.shape[0]
+
+    def to(self, device: torch.device) -> Batch:
+        return Batch(*(t.to(device) for t in vars(self).values()))
 
     @staticmethod
     def from_transitions(t: Transitions) -> Batch:
@@ -95,11 +102,12 @@ def mlp(
 
 
 def mlp_forward(net: nn.Sequential, x: torch.Tensor, bf16: bool = False) -> torch.Tensor:
-    """``net(x)``; with ``bf16`` the hidden layers run under CPU bfloat16 autocast (AMX) and the
-    output layer in float32 on the up-cast activations. Meant for no-grad target computations."""
+    """``net(x)``; with ``bf16`` the hidden layers run under bfloat16 autocast on ``x``'s device
+    (AMX on a CPU) and the output layer in float32 on the up-cast activations. Meant for no-grad
+    target computations."""
     if not bf16:
         return net(x)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with autocast(x.device):
         h = x
         for layer in list(net)[:-1]:
             h = layer(h)
@@ -158,6 +166,32 @@ def return_range_scale(episode_returns: np.ndarray) -> float:
     return 1000.0 / spread
 
 
+def on_device(obj: Any) -> bool:
+    """Whether ``obj`` (a tensor, or dicts and lists of them) holds a tensor outside host memory."""
+    if isinstance(obj, torch.Tensor):
+        return obj.device.type != "cpu"
+    if isinstance(obj, dict):
+        return any(on_device(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return any(on_device(v) for v in obj)
+    return False
+
+
+def to_host(obj: Any) -> Any:
+    """``obj`` with every tensor in host memory; ``obj`` itself when it holds none elsewhere, so
+    a CPU learner's state is the very object it always was (``torch.save`` writes the same bytes)."""
+    if not on_device(obj):
+        return obj
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        out = copy.copy(obj)  # keeps an OrderedDict's type and a state dict's _metadata
+        for k, v in obj.items():
+            out[k] = to_host(v)
+        return out
+    return type(obj)(to_host(v) for v in obj)
+
+
 def learner_state(
     name: str,
     config: LearnerConfig,
@@ -169,16 +203,16 @@ def learner_state(
     optimizers: dict[str, Any],
 ) -> dict[str, Any]:
     """The one format of a learner's state (a single learner's, or one seed's of a stack):
-    everything :meth:`Learner.load_state_dict` needs to continue exactly."""
+    everything :meth:`Learner.load_state_dict` needs to continue exactly, in host memory."""
     return {
         "name": name,
         "config": config.model_dump(mode="json"),
         "total_updates": total_updates,
-        "obs_mean": obs_mean.clone(),
-        "obs_std": obs_std.clone(),
+        "obs_mean": obs_mean.clone().cpu(),
+        "obs_std": obs_std.clone().cpu(),
         "reward_scale": float(reward_scale),
-        "modules": modules,
-        "optimizers": optimizers,
+        "modules": to_host(modules),
+        "optimizers": to_host(optimizers),
     }
 
 
@@ -196,14 +230,32 @@ class Learner(ABC):
         self.obs_mean = torch.zeros(obs_dim)
         self.obs_std = torch.ones(obs_dim)
         self.reward_scale = 1.0
+        self.device = torch.device("cpu")
+
+    def to(self, device: torch.device) -> Learner:
+        """Move the networks, the optimisers' state and the preprocessing constants to ``device``
+        (in place; returns the learner). Environments stay on the CPU: :meth:`act` takes and
+        gives numpy arrays."""
+        if device == self.device:
+            return self
+        self.device = device
+        for m in self.modules().values():
+            m.to(device)  # parameters change in place, so the optimisers keep pointing at them
+        for o in self.optimizers().values():
+            if isinstance(o, torch.optim.Optimizer):
+                o.load_state_dict(o.state_dict())  # casts any state onto the parameters' device
+        self.obs_mean, self.obs_std = self.obs_mean.to(device), self.obs_std.to(device)
+        return self
 
     # -- preprocessing, fitted on the real data only ------------------------------------------
     def prepare(self, real: Transitions, episode_returns: np.ndarray | None = None) -> None:
         """Fit the state statistics and reward scale on the real dataset (call once, before training)."""
         if self.config.normalize_states:
             obs = real.observations.astype(np.float64)
-            self.obs_mean = torch.as_tensor(obs.mean(0), dtype=torch.float32)
-            self.obs_std = torch.as_tensor(obs.std(0) + self.config.state_std_eps, dtype=torch.float32)
+            self.obs_mean = torch.as_tensor(obs.mean(0), dtype=torch.float32, device=self.device)
+            self.obs_std = torch.as_tensor(
+                obs.std(0) + self.config.state_std_eps, dtype=torch.float32, device=self.device
+            )
         if self.config.reward_scaling == "return_range":
             if episode_returns is None:
                 raise ValueError(f"{self.name}: reward_scaling='return_range' needs episode_returns")
@@ -237,7 +289,7 @@ class Learner(ABC):
     @torch.no_grad()
     def act(self, observations: np.ndarray) -> np.ndarray:
         """Evaluation policy on raw environment observations, (obs_dim,) or (B, obs_dim)."""
-        obs = torch.as_tensor(np.asarray(observations, dtype=np.float32))
+        obs = torch.as_tensor(np.asarray(observations, dtype=np.float32)).to(self.device)
         single = obs.ndim == 1
         if single:
             obs = obs[None]
@@ -246,7 +298,7 @@ class Learner(ABC):
             actions = self._act(self.normalize(obs))
         finally:
             self.train_mode(True)
-        out = actions.clamp(-self.config.max_action, self.config.max_action).numpy()
+        out = actions.clamp(-self.config.max_action, self.config.max_action).cpu().numpy()
         return out[0] if single else out
 
     def modules(self) -> dict[str, nn.Module]:
@@ -286,8 +338,8 @@ class Learner(ABC):
                 f"  checkpoint: {state['config']}\n  this:       {self.config.model_dump(mode='json')}"
             )
         self.total_updates = int(state["total_updates"])
-        self.obs_mean = state["obs_mean"].clone()
-        self.obs_std = state["obs_std"].clone()
+        self.obs_mean = state["obs_mean"].clone().to(self.device)
+        self.obs_std = state["obs_std"].clone().to(self.device)
         self.reward_scale = float(state["reward_scale"])
         for k, m in self.modules().items():
             m.load_state_dict(state["modules"][k])

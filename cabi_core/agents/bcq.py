@@ -51,6 +51,7 @@ from cabi_core.agents.base import (
     twin_critic_loss,
 )
 from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
+from cabi_core.hardware import autocast
 
 
 class BCQConfig(LearnerConfig):
@@ -137,7 +138,7 @@ class VAE(nn.Module):
 
     def decode(self, obs: torch.Tensor, z: torch.Tensor | None = None, bf16: bool = False) -> torch.Tensor:
         if z is None:
-            z = torch.randn(obs.shape[0], self.latent_dim).clamp(-self.latent_clip, self.latent_clip)
+            z = torch.randn(obs.shape[0], self.latent_dim, device=obs.device).clamp(-self.latent_clip, self.latent_clip)
         return self.max_action * torch.tanh(mlp_forward(self.decoder, torch.cat([obs, z], dim=-1), bf16))
 
 
@@ -241,7 +242,7 @@ class BCQ(Learner):
         cand = self.candidates(obs, n)  # (B, n, A)
         q = self.critic1(obs.repeat_interleave(n, dim=0), cand.reshape(-1, self.act_dim)).view(-1, n)
         best = q.argmax(dim=1)
-        return cand[torch.arange(obs.shape[0]), best]
+        return cand[torch.arange(obs.shape[0], device=obs.device), best]
 
 
 class BCQSeeds(SeedStack):
@@ -280,12 +281,12 @@ class BCQSeeds(SeedStack):
 
     def _net(self, net: StackedMLP, x: torch.Tensor, target: bool = False) -> torch.Tensor:
         if self.precision == "bf16":
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with autocast(self.device):
                 return net(x).float()
         return net(x, bf16_hidden=target and self.config.bf16_target)
 
     def _noise(self, rows: int, clip: bool) -> torch.Tensor:
-        z = torch.stack([torch.randn((rows, self.latent_dim), generator=g) for g in self.generators])
+        z = torch.stack([torch.randn((rows, self.latent_dim), generator=g) for g in self.generators]).to(self.device)
         return z.clamp(-self.config.latent_clip, self.config.latent_clip) if clip else z
 
     def _decode(self, obs: torch.Tensor, target: bool = False) -> torch.Tensor:

@@ -59,6 +59,7 @@ from cabi_core.agents.stacked import (
     stack_adam_states,
     to_member,
 )
+from cabi_core.hardware import autocast
 
 EXP_ADV_MAX = 100.0
 
@@ -250,7 +251,7 @@ class IQLSeeds(SeedStack):
         self.actor_sched.load_state_dict(learners[0].actor_sched.state_dict())
 
     def _net(self, net: StackedMLP, x: torch.Tensor) -> torch.Tensor:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+        with autocast(self.device, enabled=self.precision == "bf16"):
             out = net(x)
         return out.float()
 

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from cabi_core.agents.base import Batch, learner_state
+from cabi_core.hardware import autocast
 
 
 class StackedMLP(nn.Module):
@@ -58,7 +59,7 @@ class StackedMLP(nn.Module):
         the output layer in float32 on the up-cast activations, as ``base.mlp_forward(bf16=True)``."""
         n = len(self.keys)
         if bf16_hidden:
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with autocast(x.device):
                 x = self._layers(x, range(n - 1))
             return self._layers(x.float(), [n - 1])
         return self._layers(x, range(n))
@@ -152,8 +153,9 @@ class SeedStack:
 
     The contract: the seeds come as S single learners with one config and one update count (fresh,
     or loaded from checkpoints) and one torch Generator each, which replaces the global RNG the
-    single learner draws its noise from. Each seed's state is read back in the single learner's own
-    format (:meth:`member_state`), so the unit of checkpointing stays one seed.
+    single learner draws its noise from (drawn on the CPU and moved to the seeds' device, so a seed
+    draws the same noise on every device). Each seed's state is read back in the single learner's
+    own format (:meth:`member_state`), in host memory, so the unit of checkpointing stays one seed.
     ``precision="bf16"`` runs the networks under CPU bfloat16 autocast (losses, optimiser and
     weights stay float32): a different computation, for the caller to choose after its guard.
     """
@@ -169,10 +171,13 @@ class SeedStack:
             raise ValueError("seeds trained together need the same config and the same update count")
         self.config = first.config
         self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
+        self.device: torch.device = first.device  # the seeds' networks are stacked where they are
         self.total_updates, self.generators = first.total_updates, list(generators)
         self.obs_mean = torch.stack([member.obs_mean for member in learners])[:, None]  # (S, 1, obs)
         self.obs_std = torch.stack([member.obs_std for member in learners])[:, None]
-        self.reward_scale = torch.tensor([member.reward_scale for member in learners])[:, None]  # (S, 1)
+        self.reward_scale = torch.tensor([member.reward_scale for member in learners], device=self.device)[
+            :, None
+        ]  # (S, 1)
 
     @property
     def n_seeds(self) -> int:
@@ -204,7 +209,7 @@ class SeedStack:
 
     def member(self, i: int) -> Any:
         """Seed i as a stand-alone single learner (a copy: updating it does not touch the stack)."""
-        learner = self.single(self.obs_dim, self.act_dim, self.config)
+        learner = self.single(self.obs_dim, self.act_dim, self.config).to(self.device)
         learner.load_state_dict(self.member_state(i))
         return learner
 

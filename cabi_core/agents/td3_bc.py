@@ -40,6 +40,7 @@ from cabi_core.agents.base import (
     twin_critic_loss,
 )
 from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
+from cabi_core.hardware import autocast
 
 
 class TD3BCConfig(LearnerConfig):
@@ -189,12 +190,12 @@ class TD3BCSeeds(SeedStack):
         stack_adam_states(self.critic_opt, [member.critic_opt.state_dict() for member in learners])
 
     def _pi(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+        with autocast(self.device, enabled=self.precision == "bf16"):
             out = net(obs)
         return self.config.max_action * torch.tanh(out.float())
 
     def _q(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+        with autocast(self.device, enabled=self.precision == "bf16"):
             out = net(torch.cat([obs, act], dim=-1))
         return out.float().squeeze(-1)
 
@@ -210,7 +211,7 @@ class TD3BCSeeds(SeedStack):
 
         with torch.no_grad():
             shape = b.actions.shape[1:]
-            raw_noise = torch.stack([torch.randn(shape, generator=g) for g in self.generators])
+            raw_noise = torch.stack([torch.randn(shape, generator=g) for g in self.generators]).to(self.device)
             target_q = smoothed_target(
                 b,
                 raw_noise,

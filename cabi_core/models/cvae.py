@@ -95,7 +95,8 @@ class ConditionalVAE(nn.Module):
 
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        z = torch.randn(len(cond), self.latent_dim, generator=generator)
+        """Actions for ``cond``; the latents come from the (CPU) ``generator`` on every device."""
+        z = torch.randn(len(cond), self.latent_dim, generator=generator).to(cond.device)
         return self.decode(cond, z.clamp(-self.latent_clip, self.latent_clip))
 
 
@@ -112,7 +113,7 @@ class RolloutPolicy:
         return self.network.sample(states, generator)
 
     def to_arrays(self) -> tuple[dict[str, np.ndarray], dict]:
-        arrays = {k: v.detach().numpy().copy() for k, v in self.network.state_dict().items()}
+        arrays = {k: v.detach().cpu().numpy().copy() for k, v in self.network.state_dict().items()}
         cond_dim = cast(nn.Linear, self.network.encoder[0]).in_features - self.network.max_action.numel()
         meta = {
             "direction": self.direction,
@@ -123,11 +124,12 @@ class RolloutPolicy:
         return arrays, meta
 
     @staticmethod
-    def from_arrays(arrays: dict[str, np.ndarray], meta: dict) -> RolloutPolicy:
+    def from_arrays(arrays: dict[str, np.ndarray], meta: dict, device: torch.device | None = None) -> RolloutPolicy:
+        """The policy stored by :meth:`to_arrays`, its weights on ``device`` (default the CPU)."""
         config = CVAEConfig(**meta["config"])
         net = ConditionalVAE(int(meta["cond_dim"]), int(meta["act_dim"]), arrays["max_action"], config)
         net.load_state_dict({k: torch.as_tensor(v) for k, v in arrays.items()})
-        return RolloutPolicy(meta["direction"], config, net.eval())
+        return RolloutPolicy(meta["direction"], config, net.to(device or torch.device("cpu")).eval())
 
 
 @dataclass
@@ -156,20 +158,25 @@ def fit_rollout_policy(
     config: CVAEConfig | None = None,
     seed: int = 0,
     progress: Callable[[int, float], None] | None = None,
+    device: torch.device | None = None,
 ) -> tuple[RolloutPolicy, CVAEFitReport]:
-    """Fit pi_f(a | s) (forward) or pi_b(a | s') (backward), keeping the best held-out snapshot."""
+    """Fit pi_f(a | s) (forward) or pi_b(a | s') (backward), keeping the best held-out snapshot.
+    ``device`` (default the CPU) holds the data and the network; the split, the initial weights
+    and the batches' rows are drawn on the CPU, the same on every device."""
     config = config or CVAEConfig()
+    device = device or torch.device("cpu")
     if len(data) < 2:
         raise ValueError(f"need at least 2 transitions to fit a CVAE, got {len(data)}")
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     n_hold = min(int(len(data) * config.holdout_fraction) + 1, config.holdout_max, len(data) - 1)
     perm = torch.randperm(len(data), generator=gen)
-    cond, act = _pairs(data, direction)
+    cond, act = (t.to(device) for t in _pairs(data, direction))
+    perm = perm.to(device)
     c_hold, a_hold = cond[perm[:n_hold]], act[perm[:n_hold]]
     c_train, a_train = cond[perm[n_hold:]], act[perm[n_hold:]]
     max_action = np.broadcast_to(np.asarray(max_action, np.float32), (data.act_dim,)).copy()
-    net = ConditionalVAE(data.obs_dim, data.act_dim, max_action, config)
+    net = ConditionalVAE(data.obs_dim, data.act_dim, max_action, config).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
 
     best_loss, best_step, best_state = math.inf, 0, copy.deepcopy(net.state_dict())
@@ -177,7 +184,7 @@ def fit_rollout_policy(
     stale, step = 0, 0
     start = time.perf_counter()
     while step < config.max_steps:
-        idx = torch.randint(len(c_train), (config.batch_size,), generator=gen)
+        idx = torch.randint(len(c_train), (config.batch_size,), generator=gen).to(device)
         loss, _ = net.loss(c_train[idx], a_train[idx], config.kl_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -205,9 +212,10 @@ def fit_rollout_policy(
 def _holdout(
     net: ConditionalVAE, cond: torch.Tensor, act: torch.Tensor, config: CVAEConfig, seed: int
 ) -> tuple[float, float]:
-    """Held-out ELBO loss and reconstruction MSE, with a fixed latent draw so evals compare."""
-    state = torch.random.get_rng_state()
-    torch.manual_seed(seed + 1)
-    loss, recon = net.loss(cond, act, config.kl_weight)
-    torch.random.set_rng_state(state)
+    """Held-out ELBO loss and reconstruction MSE, with a fixed latent draw so evals compare (the
+    training RNG of the CPU, and of the GPU when the data is there, is left as it was)."""
+    devices = [cond.device.index or 0] if cond.device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices, device_type="cuda"):
+        torch.manual_seed(seed + 1)
+        loss, recon = net.loss(cond, act, config.kl_weight)
     return float(loss), float(recon)

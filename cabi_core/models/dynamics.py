@@ -18,7 +18,6 @@ import itertools
 import math
 import time
 from collections.abc import Callable
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Literal, cast
 
@@ -27,7 +26,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
-from cabi_core.hardware import choose_precision
+from cabi_core.hardware import autocast, choose_precision
 from cabi_core.transitions import Transitions
 
 Direction = Literal["forward", "backward"]
@@ -197,9 +196,13 @@ class DynamicsModel:
     def num_elites(self) -> int:
         return len(self.elites)
 
+    @property
+    def device(self) -> torch.device:
+        return self.network.head.weight.device
+
     def to_arrays(self) -> tuple[dict[str, np.ndarray], dict]:
         """Weights as one array per tensor, and the attrs needed to rebuild the model."""
-        arrays = {k: v.detach().numpy().copy() for k, v in self.network.state_dict().items()}
+        arrays = {k: v.detach().cpu().numpy().copy() for k, v in self.network.state_dict().items()}
         meta = {
             "direction": self.direction,
             "obs_dim": self.obs_dim,
@@ -211,11 +214,13 @@ class DynamicsModel:
         return arrays, meta
 
     @staticmethod
-    def from_arrays(arrays: dict[str, np.ndarray], meta: dict) -> DynamicsModel:
+    def from_arrays(arrays: dict[str, np.ndarray], meta: dict, device: torch.device | None = None) -> DynamicsModel:
+        """The model stored by :meth:`to_arrays`, its weights on ``device`` (default the CPU)."""
         config = DynamicsConfig(**meta["config"])
         obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
         net = GaussianEnsemble(obs_dim + act_dim, obs_dim + 1, config)
         net.load_state_dict({k: torch.as_tensor(v) for k, v in arrays.items()})
+        net.to(device or torch.device("cpu"))
         return DynamicsModel(
             meta["direction"],
             obs_dim,
@@ -241,17 +246,19 @@ class DynamicsModel:
         """One Gaussian sample per row from the elite at position ``elite_pos[row]``.
 
         Returns (other_state, reward): s' for a forward model, s for a backward one.
-        Each elite is evaluated only on the rows assigned to it.
+        Each elite is evaluated only on the rows assigned to it. The noise is drawn from the
+        (CPU) ``generator`` and moved to the model's device, so a seed draws the same noise on
+        every device.
         """
         x = self._inputs(anchor, actions)
-        out = torch.empty(len(x), self.obs_dim + 1, dtype=x.dtype)
+        out = torch.empty(len(x), self.obs_dim + 1, dtype=x.dtype, device=x.device)
         for pos, member in enumerate(self.elites):
             rows = (elite_pos == pos).nonzero(as_tuple=True)[0]
             if len(rows) == 0:
                 continue
             mean, logstd = self.network.forward_member(x[rows], member)
             if not deterministic:
-                noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+                noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype).to(mean.device)
                 mean = mean + noise * logstd.exp()
             out[rows] = mean
         return anchor + out[:, :-1], out[:, -1]
@@ -268,10 +275,10 @@ class DynamicsModel:
     @torch.no_grad()
     def holdout_errors(self, data: Transitions) -> np.ndarray:
         """MSE of each member's mean on ``data`` (targets as in training): shape (E,)."""
-        x, y = make_training_pairs(data, self.direction)
+        x, y = (t.to(self.device) for t in make_training_pairs(data, self.direction))
         e = self.config.ensemble_size
         mean, _ = self.network(x.unsqueeze(0).expand(e, -1, -1))
-        return ((mean - y) ** 2).mean(dim=(1, 2)).numpy()
+        return ((mean - y) ** 2).mean(dim=(1, 2)).cpu().numpy()
 
 
 def split_holdout(data: Transitions, config: DynamicsConfig, seed: int) -> tuple[Transitions, Transitions]:
@@ -319,10 +326,10 @@ def make_training_pairs(data: Transitions, direction: Direction) -> tuple[torch.
 BF16_MIN_WIDTH = 256
 
 
-def training_precision(config: DynamicsConfig) -> str:
-    """The precision ``fit_dynamics`` trains in on this CPU (recorded in its report)."""
+def training_precision(config: DynamicsConfig, device: torch.device | None = None) -> str:
+    """The precision ``fit_dynamics`` trains in on this CPU, or on ``device`` (recorded in its report)."""
     guard = config.hidden_units >= BF16_MIN_WIDTH
-    return choose_precision(config.precision, guard_passed=guard)
+    return choose_precision(config.precision, guard_passed=guard, device=device)
 
 
 @dataclass
@@ -354,28 +361,32 @@ def fit_dynamics(
     config: DynamicsConfig | None = None,
     seed: int = 0,
     progress: ProgressFn | None = None,
+    device: torch.device | None = None,
 ) -> tuple[DynamicsModel, FitReport]:
     """Fit an ensemble on ``data`` in one direction; keep each member's best hold-out snapshot.
 
     The hold-out split (min(20 % + 1, 1000) transitions) is drawn with ``seed``; elites are the
     ``num_elites`` members with the lowest hold-out MSE of the mean at their kept snapshot.
+    ``device`` (default the CPU) holds the data and the network; the initial weights and every
+    batch's rows are drawn on the CPU, so a seed starts from the same weights on every device.
     """
     config = config or DynamicsConfig()
+    device = device or torch.device("cpu")
     if len(data) < 2:
         raise ValueError(f"need at least 2 transitions to fit dynamics, got {len(data)}")
     train, hold = split_holdout(data, config, seed)
     n_hold = len(hold)
     gen = torch.Generator().manual_seed(seed + 1)
     torch.manual_seed(seed)
-    x_train, y_train = make_training_pairs(train, direction)
-    x_hold, y_hold = make_training_pairs(hold, direction)
+    x_train, y_train = (t.to(device) for t in make_training_pairs(train, direction))
+    x_hold, y_hold = (t.to(device) for t in make_training_pairs(hold, direction))
 
-    net = GaussianEnsemble(x_train.shape[1], y_train.shape[1], config)
+    net = GaussianEnsemble(x_train.shape[1], y_train.shape[1], config).to(device)
     if config.normalize_inputs:
         net.input_mean.copy_(x_train.mean(0))
         net.input_std.copy_(x_train.std(0).clamp_min(1e-6))
     optimiser = _make_optimiser(net, config)
-    precision = training_precision(config)
+    precision = training_precision(config, device)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=config.lr_decay)
     e, n = config.ensemble_size, len(x_train)
     best = [math.inf] * e
@@ -389,6 +400,7 @@ def fit_dynamics(
     for epoch in range(config.epochs):
         loss_sum, steps = 0.0, 0
         for idx in _epoch_batches(n, e, config, gen):
+            idx = idx.to(device)
             loss = _train_step(net, optimiser, x_train[idx], y_train[idx], config, precision)
             loss_sum, steps, samples = loss_sum + loss, steps + 1, samples + idx.numel()
         scheduler.step()
@@ -460,8 +472,7 @@ def _train_step(
     config: DynamicsConfig,
     precision: str = "fp32",
 ) -> float:
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
-    with autocast:
+    with autocast(x.device, enabled=precision == "bf16"):
         mean, logstd = net(x)
     loss, _ = ensemble_loss(net, mean.float(), logstd.float(), y, config)
     optimiser.zero_grad(set_to_none=True)

@@ -16,12 +16,13 @@ networks and budgets for a demo or a test in minutes. Every deviation from the p
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cabi_core.agents import default_preset, learner_overrides_for, resolve_config
 from cabi_core.datasets.registry import canonical_name, get_spec
+from cabi_core.hardware import DEVICE_PATTERN
 from cabi_core.imagination import ImaginationConfig
 from cabi_core.methods import METHOD_NAMES, names_own_k, parse_method
 from cabi_core.models.cvae import CVAEConfig
@@ -32,6 +33,13 @@ Base = Literal["td3_bc", "bcq", "iql"]
 Preset = Literal["paper", "study", "quick"]
 PRESETS: tuple[str, ...] = get_args(Preset)
 METHODS_HELP = " | ".join([*METHOD_NAMES, "ev<K> (e.g. ev20)", "none"])
+
+# Where a cell's models and learner compute: a run setting beside the cell config, not a field of
+# it, so it never enters a stage key or a cell id (see tasks/cell.py for why). ``auto`` is
+# resolved by cabi_core.hardware.resolve_device on the machine that runs the cell.
+DeviceSetting = Annotated[
+    str, Field(pattern=DEVICE_PATTERN, description="auto (a CUDA GPU when torch sees one, else the CPU), cpu, cuda[:N]")
+]
 
 
 class CellConfig(BaseModel):

@@ -5,6 +5,8 @@ A stage task (``tasks/cell.py``) only keys, checks the store, calls one of these
 Inputs are named by :class:`~cabi_core.pipeline.layout.StageRef` and read only once committed with their
 key (:func:`committed_group`), so a stage never reads a half-written or recomputed input.
 ``progress(n, **postfix)`` reports a stage's position; ``log`` is the caller's logger.
+``device`` is where a stage's models compute (a concrete ``torch.device``, resolved by the flow);
+it is not part of any stage's identity, see :func:`cabi_core.hardware.resolve_device`'s callers.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+import torch
 import zarr
 
 from cabi_core.datasets import describe, load_dataset
@@ -62,27 +65,29 @@ def dataset_fingerprint(task: str, seed: int, dataset_dir: str | None, dataset_f
 
 
 def load_dynamics(
-    ref: StageRef | dict | zarr.Group, elites: StageRef | dict | zarr.Group | None = None
+    ref: StageRef | dict | zarr.Group,
+    elites: StageRef | dict | zarr.Group | None = None,
+    device: torch.device | None = None,
 ) -> DynamicsModel:
-    """The fitted ensemble, with the elites of the select-elites stage when given. Each is a ref
-    (read only once committed with its key) or a group its caller found committed (the reports,
-    which read a store by its commit tokens)."""
+    """The fitted ensemble, with the elites of the select-elites stage when given, on ``device``
+    (default the CPU). Each is a ref (read only once committed with its key) or a group its
+    caller found committed (the reports, which read a store by its commit tokens)."""
     group = _input_group(ref)
     meta = dict(group.attrs["model"])
     if elites is not None:
         chosen = _input_group(elites).attrs
         meta.update(elites=list(chosen["elites"]), holdout_mse=list(chosen["holdout_mse"]))
-    return DynamicsModel.from_arrays(store.read_arrays(group), meta)
+    return DynamicsModel.from_arrays(store.read_arrays(group), meta, device)
 
 
 def _input_group(ref: StageRef | dict | zarr.Group) -> zarr.Group:
     return ref if isinstance(ref, zarr.Group) else committed_group(ref)
 
 
-def load_policy(ref: Any) -> RolloutPolicy:
-    """A fitted CVAE rollout policy."""
+def load_policy(ref: Any, device: torch.device | None = None) -> RolloutPolicy:
+    """A fitted CVAE rollout policy, on ``device`` (default the CPU)."""
     group = committed_group(ref)
-    return RolloutPolicy.from_arrays(store.read_arrays(group), group.attrs["model"])
+    return RolloutPolicy.from_arrays(store.read_arrays(group), group.attrs["model"], device)
 
 
 def _commit_model(group: zarr.Group, model: Any, report: Any, seed: int) -> dict[str, Any]:
@@ -103,7 +108,14 @@ def import_dataset(
 
 
 def fit_dynamics_stage(
-    group: zarr.Group, data: Any, direction: str, cfg: DynamicsConfig, seed: int, progress: Progress, log: Log = log
+    group: zarr.Group,
+    data: Any,
+    direction: str,
+    cfg: DynamicsConfig,
+    seed: int,
+    progress: Progress,
+    log: Log = log,
+    device: torch.device | None = None,
 ) -> dict[str, Any]:
     """Fit one direction's ensemble on the committed dataset."""
     transitions = store.read_transitions(committed_group(data))
@@ -113,6 +125,7 @@ def fit_dynamics_stage(
         cfg,
         seed,
         progress=lambda e, loss, mse: progress(e + 1, loss=f"{loss:.3f}", holdout_mse=f"{mse:.4f}"),
+        device=device,
     )
     log.info("%s ensemble: %d epochs, %.0f samples/s", direction, report.epochs_run, report.samples_per_second)
     attrs = _commit_model(group, model, report, seed)
@@ -120,13 +133,15 @@ def fit_dynamics_stage(
     return attrs
 
 
-def select_elites(group: zarr.Group, data: Any, dynamics: Any, seed: int, log: Log = log) -> dict[str, Any]:
+def select_elites(
+    group: zarr.Group, data: Any, dynamics: Any, seed: int, log: Log = log, device: torch.device | None = None
+) -> dict[str, Any]:
     """Rank all members on the fit's hold-out and keep the best ``num_elites``.
 
     The hold-out is redrawn with the fit's seed, so this is the split the members never trained
     on; the errors are recomputed from the stored weights (a check that they round-tripped).
     """
-    model = load_dynamics(dynamics)
+    model = load_dynamics(dynamics, device=device)
     _, hold = split_holdout(store.read_transitions(committed_group(data)), model.config, seed)
     chosen = reselect_elites(model, hold)
     store.write_arrays(group, {"holdout_mse": np.asarray(chosen.holdout_mse, np.float64)})
@@ -150,6 +165,7 @@ def fit_cvae(
     cfg: CVAEConfig,
     seed: int,
     progress: Progress,
+    device: torch.device | None = None,
 ) -> dict[str, Any]:
     """Fit one direction's CVAE rollout policy on the committed dataset."""
     transitions = store.read_transitions(committed_group(data))
@@ -160,21 +176,23 @@ def fit_cvae(
         cfg,
         seed,
         progress=lambda step, loss: progress(step, holdout_loss=f"{loss:.4f}"),
+        device=device,
     )
     attrs = _commit_model(group, policy, report, seed)
     attrs["summary"] = {"steps": report.steps_run, "best_holdout_loss": report.best_holdout_loss}
     return attrs
 
 
-def imagination_models(models: Mapping[str, Any]) -> ImaginationModels:
-    """The committed pieces a method rolls out with; ``models`` maps 'dynamics-forward',
-    'elites-forward', 'cvae-forward' (and the backward ones) to their refs."""
+def imagination_models(models: Mapping[str, Any], device: torch.device | None = None) -> ImaginationModels:
+    """The committed pieces a method rolls out with, on ``device``; ``models`` maps
+    'dynamics-forward', 'elites-forward', 'cvae-forward' (and the backward ones) to their refs."""
     pieces = ImaginationModels()
     for d in ("forward", "backward"):
         if f"dynamics-{d}" in models:
-            setattr(pieces, f"{d}_model", load_dynamics(models[f"dynamics-{d}"], models.get(f"elites-{d}")))
+            model = load_dynamics(models[f"dynamics-{d}"], models.get(f"elites-{d}"), device)
+            setattr(pieces, f"{d}_model", model)
         if f"cvae-{d}" in models:
-            setattr(pieces, f"{d}_policy", load_policy(models[f"cvae-{d}"]))
+            setattr(pieces, f"{d}_policy", load_policy(models[f"cvae-{d}"], device))
     return pieces
 
 
@@ -186,9 +204,10 @@ def imagine_stage(
     seed: int,
     progress: Progress,
     log: Log = log,
+    device: torch.device | None = None,
 ) -> dict[str, Any]:
     """Roll out with the method's directions, filter, and store the buffer."""
-    pieces = imagination_models(models)
+    pieces = imagination_models(models, device)
     transitions = store.read_transitions(committed_group(data))
     buffer = imagine(transitions, pieces, cfg, seed, progress=lambda r, total: progress(r))
     store.write_transitions(group, buffer)

@@ -92,7 +92,8 @@ class CellRun:
     """What one cell's agent training needs, read once: the real and imagined data, the learner
     config, the checkpoint path; and how its group is written (the same for both layouts).
 
-    ``reals`` is shared by the seeds of one dataset trained together, so they hold one copy."""
+    ``reals`` is shared by the seeds of one dataset trained together, so they hold one copy.
+    ``device`` is where the learner trains (the data stays in host memory until the sampler)."""
 
     def __init__(
         self,
@@ -101,8 +102,10 @@ class CellRun:
         imagined: StageRef | dict | None,
         cell: dict,
         reals: dict | None = None,
+        device: torch.device | None = None,
     ) -> None:
         self.ref, self.data_ref, self.imagined_ref, self.cell = ref, data, imagined, cell
+        self.device = device or torch.device("cpu")
         self.cfg = cfg = CellConfig.model_validate(cell)
         self.spec = get_spec(cfg.task)
         self.train_config: TrainConfig = cfg.train.for_seed(cfg.seed)
@@ -149,6 +152,7 @@ class CellRun:
             run_info=self.info,
             on_eval=on_eval,
             restart_stale=True,  # see checkpoint_path: another run's file there is left over
+            device=self.device,
         )
         return self.write(group, learner, result, log=log)
 
@@ -196,8 +200,8 @@ def train_cells_stacked(
     first = runs[0]
     seeds = [r.cfg.seed for r in runs]
     # bf16 only when asked for, and possible
-    precision = choose_precision(cast(PrecisionSetting, precision), guard_passed=False)
-    log.info("training seeds %s of %s together (%s)", seeds, first.cfg.label, precision)
+    precision = choose_precision(cast(PrecisionSetting, precision), guard_passed=False, device=first.device)
+    log.info("training seeds %s of %s together (%s, on %s)", seeds, first.cfg.label, precision, first.device)
     stack, results = train_offline_seeds(
         first.cfg.base,
         [r.real for r in runs],
@@ -213,6 +217,7 @@ def train_cells_stacked(
         progress=False,
         run_infos=[r.info for r in runs],
         restart_stale=True,
+        device=first.device,
     )
     layout = stacked_layout(seeds, precision)
     return [
@@ -221,23 +226,27 @@ def train_cells_stacked(
     ]
 
 
-def load_learner(train: StageRef | dict, cell: dict) -> tuple[Learner, zarr.Group]:
-    """The trained learner from the train stage's committed state (weights_only load)."""
+def load_learner(train: StageRef | dict, cell: dict, device: torch.device | None = None) -> tuple[Learner, zarr.Group]:
+    """The trained learner from the train stage's committed state (weights_only load), on
+    ``device`` (default the CPU); the stored state is in host memory whatever trained it."""
     cfg = CellConfig.model_validate(cell)
     group = committed_group(train)
     spec = get_spec(cfg.task)
     learner_cfg = LEARNERS[cfg.base][1].model_validate(group.attrs["learner_config"])
-    learner = make_learner(cfg.base, spec.obs_dim, spec.act_dim, learner_cfg, seed=0)
+    learner = make_learner(cfg.base, spec.obs_dim, spec.act_dim, learner_cfg, seed=0).to(device or torch.device("cpu"))
     state = torch.load(io.BytesIO(np.asarray(group["learner_state"][...]).tobytes()), weights_only=True)
     learner.load_state_dict(state)
     return learner, group
 
 
-def evaluate_cell(group: zarr.Group, train: StageRef | dict, cell: dict, log: Log = log) -> dict[str, Any]:
-    """A fresh seeded evaluation of the trained policy: the cell's normalised score."""
+def evaluate_cell(
+    group: zarr.Group, train: StageRef | dict, cell: dict, log: Log = log, device: torch.device | None = None
+) -> dict[str, Any]:
+    """A fresh seeded evaluation of the trained policy (on ``device``; the environments on the
+    CPU): the cell's normalised score."""
     cfg = CellConfig.model_validate(cell)
     spec = get_spec(cfg.task)
-    learner, train_group = load_learner(train, cell)
+    learner, train_group = load_learner(train, cell, device)
     episodes = cfg.train.final_eval_episodes
     result = evaluate(
         learner.act,
@@ -387,11 +396,16 @@ class RequestRun:
 
 
 def train_request(
-    request: TrainRequest | dict, seeds: Sequence[int], precision: str = "auto", progress: bool = True, log: Log = log
+    request: TrainRequest | dict,
+    seeds: Sequence[int],
+    precision: str = "auto",
+    progress: bool = True,
+    log: Log = log,
+    device: torch.device | None = None,
 ) -> list[dict[str, Any]]:
     """Train a learner alone for each seed: one seed on its own, several as one stacked computation
     (each seed's checkpoint, results.json and curve.csv where its single-seed run puts them, so a
-    single-seed rerun of any seed continues from it). Returns each seed's summary."""
+    single-seed rerun of any seed continues from it), on ``device``. Returns each seed's summary."""
     seeds = [int(s) for s in seeds]
     run = RequestRun(TrainRequest.model_validate(request), seeds[0])
     run.log_start(log, seeds)
@@ -403,12 +417,13 @@ def train_request(
             checkpoint_path=run.where(seeds[0]) / "checkpoint.pt",
             progress=progress,
             run_info=run.info,
+            device=device,
             **run.common(),
         )
         return [run.finish(log, seeds[0], learner.config, result)]
     real = [run.load(s).transitions for s in seeds] if run.data.source == "generated" else run.data.transitions
     # the bf16 learner guard is pending
-    precision = choose_precision(cast(PrecisionSetting, precision), guard_passed=False)
+    precision = choose_precision(cast(PrecisionSetting, precision), guard_passed=False, device=device)
     log.info("stacked seeds %s in %s on %s", seeds, precision, detect().summary())
     stack, results = train_offline_seeds(
         run.r.base,
@@ -419,6 +434,7 @@ def train_request(
         precision=precision,
         progress=progress,
         run_infos=[run.info] * len(seeds),
+        device=device,
         **run.common(),
     )
     layout = stacked_layout(seeds, precision)

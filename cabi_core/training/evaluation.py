@@ -75,7 +75,7 @@ def evaluate(
     lengths = np.zeros(episodes, dtype=np.int64)
     envs = [env_factory() for _ in range(min(parallel, episodes))]
     try:
-        with torch.random.fork_rng(devices=[]):
+        with torch.random.fork_rng(devices=_gpus_in_use(), device_type="cuda"):
             torch.manual_seed(seed)
             for start in range(0, episodes, len(envs)):
                 ids = list(range(start, min(start + len(envs), episodes)))
@@ -85,6 +85,12 @@ def evaluate(
             env.close()
     normalized = None if normalizer is None else np.asarray(normalizer(returns), dtype=np.float64)
     return EvaluationResult(returns, lengths, normalized)
+
+
+def _gpus_in_use() -> list[int]:
+    """The GPUs whose RNG an evaluation forks: all of them once this process has used CUDA (a
+    policy on a GPU draws its noise there), none before (forking them would start CUDA)."""
+    return list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
 
 
 def _run_wave(policy, envs, ids, seeds, returns, lengths, max_steps) -> None:

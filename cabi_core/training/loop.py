@@ -436,16 +436,23 @@ def build_run(
     train_config: TrainConfig,
     learner_config: str | Mapping[str, Any] | LearnerConfig | None = None,
     episode_returns: np.ndarray | None = None,
+    device: torch.device | None = None,
 ) -> tuple[Learner, MixedSampler]:
     """A run's learner (initialised from its seed, preprocessing fitted on the real data) and
-    its η-mixed sampler: the one recipe both the single and the stacked-seed layout start from."""
+    its η-mixed sampler: the one recipe both the single and the stacked-seed layout start from.
+    Both are built on the CPU and then put on ``device`` (default the CPU), so a seed starts
+    from the same weights on every device."""
+    device = device or torch.device("cpu")
     cfg = resolve_config(base, learner_config)
     if "max_steps" in type(cfg).model_fields:
         cfg = cfg.model_copy(update={"max_steps": train_config.steps})
     c = train_config
     learner = make_learner(base, real.obs_dim, real.act_dim, cfg, seed=derive_seed(c.seed, 2))
     learner.prepare(real, episode_returns)
-    sampler = MixedSampler(real, imagined, eta=c.eta, batch_size=c.batch_size, seed=derive_seed(c.seed, 3))
+    learner.to(device)
+    sampler = MixedSampler(
+        real, imagined, eta=c.eta, batch_size=c.batch_size, seed=derive_seed(c.seed, 3), device=device
+    )
     return learner, sampler
 
 
@@ -472,10 +479,11 @@ def train_offline(
     run_info: Mapping[str, Any] | None = None,
     on_eval: Callable[[dict[str, Any]], None] | None = None,
     restart_stale: bool = False,
+    device: torch.device | None = None,
 ) -> tuple[Learner, TrainResult]:
     """Build the learner (IQL's cosine schedule set to the run's length), fit its preprocessing
-    on the real data, and train it on the η mix with seeded evaluations."""
-    learner, sampler = build_run(base, real, imagined, train_config, learner_config, episode_returns)
+    on the real data, and train it on the η mix with seeded evaluations, on ``device``."""
+    learner, sampler = build_run(base, real, imagined, train_config, learner_config, episode_returns, device)
     evaluator = make_evaluator(env_factory, train_config.eval_episodes, normalizer)
     result = train(
         learner,
@@ -515,6 +523,7 @@ def train_offline_seeds(
     run_infos: Sequence[Mapping[str, Any]] | None = None,
     on_eval: Callable[[int, dict[str, Any]], None] | None = None,
     restart_stale: bool = False,
+    device: torch.device | None = None,
 ) -> tuple[Any, list[TrainResult]]:
     """:func:`train_offline` for several seeds trained together: each seed is built exactly as its
     single-seed run would be (:func:`build_run`). ``real``, ``imagined`` and ``episode_returns``
@@ -523,7 +532,7 @@ def train_offline_seeds(
     configs = [train_config.for_seed(int(s)) for s in seeds]
     n = len(configs)
     runs = [
-        build_run(base, r, im, c, learner_config, ret)
+        build_run(base, r, im, c, learner_config, ret, device)
         for r, im, ret, c in zip(
             per_seed(real, n), per_seed(imagined, n), per_seed(episode_returns, n), configs, strict=False
         )

@@ -33,15 +33,16 @@ def split_counts(eta: float, batch_size: int) -> tuple[int, int]:
     return n_real, batch_size - n_real
 
 
-def _as_tensors(t: Transitions, zero_terminals: bool = False) -> dict[str, torch.Tensor]:
-    out = {name: torch.from_numpy(np.ascontiguousarray(getattr(t, name))) for name in FIELDS}
+def _as_tensors(t: Transitions, device: torch.device, zero_terminals: bool = False) -> dict[str, torch.Tensor]:
+    out = {name: torch.from_numpy(np.ascontiguousarray(getattr(t, name))).to(device) for name in FIELDS}
     if zero_terminals:
         out["terminals"] = torch.zeros_like(out["terminals"])
     return out
 
 
 class MixedSampler:
-    """Draws η-mixed batches from a real and an (optional) imagined buffer."""
+    """Draws η-mixed batches from a real and an (optional) imagined buffer. Both buffers are held
+    on ``device`` (the learner's), so a batch is gathered there; the rows are drawn on the CPU."""
 
     def __init__(
         self,
@@ -51,7 +52,9 @@ class MixedSampler:
         eta: float = 1.0,
         batch_size: int = 256,
         seed: int | np.random.Generator = 0,
+        device: torch.device | None = None,
     ) -> None:
+        self.device = device = device or torch.device("cpu")
         self.n_real, self.n_imagined = split_counts(eta, batch_size)
         self.eta, self.batch_size = eta, batch_size
         if len(real) == 0 and self.n_real:
@@ -62,18 +65,20 @@ class MixedSampler:
             )
         if imagined is not None and (imagined.obs_dim, imagined.act_dim) != (real.obs_dim, real.act_dim):
             raise ValueError("imagined transitions have other dimensions than the real ones")
-        self.real = _as_tensors(real)
-        self.imagined = _as_tensors(imagined, zero_terminals=True) if self.n_imagined and imagined is not None else None
+        self.real = _as_tensors(real, device)
+        self.imagined = (
+            _as_tensors(imagined, device, zero_terminals=True) if self.n_imagined and imagined is not None else None
+        )
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
 
     def sample(self) -> Batch:
         parts = []
         if self.n_real:
-            idx = torch.from_numpy(self.rng.integers(0, len(self.real["rewards"]), self.n_real))
+            idx = torch.from_numpy(self.rng.integers(0, len(self.real["rewards"]), self.n_real)).to(self.device)
             parts.append({k: v.index_select(0, idx) for k, v in self.real.items()})
         if self.n_imagined:
             assert self.imagined is not None
-            idx = torch.from_numpy(self.rng.integers(0, len(self.imagined["rewards"]), self.n_imagined))
+            idx = torch.from_numpy(self.rng.integers(0, len(self.imagined["rewards"]), self.n_imagined)).to(self.device)
             parts.append({k: v.index_select(0, idx) for k, v in self.imagined.items()})
         cols = parts[0] if len(parts) == 1 else {k: torch.cat([p[k] for p in parts]) for k in FIELDS}
         return Batch(**cols)

@@ -78,8 +78,14 @@ def inline_all(
 def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outcome) -> list[dict[str, Any]]:
     def run() -> list[dict[str, Any]]:
         if len(unit) == 1:
-            return [cell_flow(cell=unit[0], root=root, dataset_dir=params.dataset_dir)]
-        return seeds_flow(cells=unit, root=root, dataset_dir=params.dataset_dir, precision=params.seed_precision)
+            return [cell_flow(cell=unit[0], root=root, dataset_dir=params.dataset_dir, device=params.device)]
+        return seeds_flow(
+            cells=unit,
+            root=root,
+            dataset_dir=params.dataset_dir,
+            precision=params.seed_precision,
+            device=params.device,
+        )
 
     def count() -> None:
         outcome.retried += 1
@@ -140,6 +146,8 @@ class Dispatcher:
             name = self.params.seeds_deployment
             parameters = {"cells": [c.model_dump(mode="json") for c in unit], "precision": self.params.seed_precision}
         parameters.update(root=self.root, dataset_dir=self.params.dataset_dir)
+        if self.params.device != "auto":  # auto is the flows' default: earlier grids' runs stay adoptable
+            parameters["device"] = self.params.device
         return name, parameters
 
     def submit(self, unit: list[CellConfig], attempt: int) -> None:

@@ -21,8 +21,9 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 
 from cabi_core.agents import worth_stacking
 from cabi_core.datasets.registry import PAPER_DATASETS, canonical_name, get_spec, valid_names
+from cabi_core.hardware import resolve_device
 from cabi_core.methods import split_method, takes_k
-from cabi_core.pipeline.config import Base, CellConfig, CellRequest, Preset
+from cabi_core.pipeline.config import Base, CellConfig, CellRequest, DeviceSetting, Preset
 from cabi_core.pipeline.train_stage import cell_learner_config
 
 DATASET_GROUPS = ("paper", "mujoco", "adroit")
@@ -122,6 +123,9 @@ class GridParams(BaseModel):
     )
     seed_precision: Literal["fp32", "bf16"] = Field("fp32", description="the stacked learners' precision")
     seeds_deployment: str = "cabi-seeds/seeds"
+    device: DeviceSetting = Field(
+        "auto", description="where each cell computes: auto (a CUDA GPU when its machine has one), cpu, cuda[:N]"
+    )
 
     @field_validator("datasets", mode="before")
     @classmethod
@@ -137,6 +141,14 @@ class GridParams(BaseModel):
     @classmethod
     def _distinct(cls, seeds: list[int]) -> list[int]:
         return list(dict.fromkeys(seeds))
+
+    @model_validator(mode="after")
+    def _device_here(self) -> GridParams:
+        """An inline grid computes on this machine, so a device it lacks is refused before any cell
+        starts; a dispatched grid's cells resolve the setting on the workers that take them."""
+        if self.mode == "inline":
+            resolve_device(self.device)
+        return self
 
     @model_validator(mode="after")
     def _cells_resolve(self) -> GridParams:
