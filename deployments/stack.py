@@ -23,6 +23,7 @@ import argparse
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -211,6 +212,10 @@ def restart(state: Path, name: str, worker_env: dict[str, str] | None = None) ->
     """Start the recorded ``server`` or ``worker-<i>`` again (after a crash); returns its pid."""
     state = state.resolve()
     record = read_stack(state)
+    if not record:
+        raise StackError(f"no stack was started from {state}: start one with python -m deployments.stack up")
+    if name != "server" and not re.fullmatch(r"worker-\d+", name):
+        raise StackError(f"cannot restart {name!r}: name server or worker-N")
     if name in record.get("pids", {}) and owned(state, record, name):
         raise StackError(f"{name} is still running (pid {record['pids'][name]})")
     if name == "server":
@@ -442,13 +447,25 @@ def port_holder(port: int) -> str | None:
     return "a process this user cannot see (another user's, or another network namespace)"
 
 
+def _port(text: str) -> int:
+    if not text.isdigit() or not 0 <= int(text) <= 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port is 0 to 65535 (0: a free one), got {text!r}")
+    return int(text)
+
+
+def _workers(text: str) -> int:
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"must be a whole number of workers, got {text!r}")
+    return int(text)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deployments.stack", description=__doc__.split("\n\n")[0])
     p.add_argument("command", choices=["up", "down", "status", "setup", "restart"])
     p.add_argument("name", nargs="?", help="restart: server or worker-N")
     p.add_argument("--state-dir", type=Path, default=DEFAULT_STATE)
-    p.add_argument("--port", type=int, default=4200, help="0: a free port")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--port", type=_port, default=4200, help="0: a free port")
+    p.add_argument("--workers", type=_workers, default=1)
     p.add_argument("--pool", default=POOL)
     a = p.parse_args(argv)
     try:

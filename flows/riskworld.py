@@ -33,6 +33,8 @@ from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.pipeline.layout import stage_ref
 from flows.chain import fit_models, imagine, run_committed
+from flows.cli_types import non_negative_int, positive_int
+from flows.server import ServerUnreachable, command_server, which_server
 from tasks.riskworld import collect_dataset_task, report_task
 
 METHODS = ("forward", "reverse", "bomi", "cabi", "ev20")
@@ -116,13 +118,21 @@ def riskworld_flow(study: RiskWorldStudy) -> dict:
     return result
 
 
+def writable_folder(path: Path) -> None:
+    """Create ``path`` and write a probe there: a bad ``--out`` is refused before any stage runs."""
+    path.mkdir(parents=True, exist_ok=True)
+    probe = path / f".write-test-{os.getpid()}"
+    probe.write_bytes(b"")
+    probe.unlink()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, type=Path, help="output folder")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--preset", choices=["paper", "quick"], default="paper")
-    parser.add_argument("--epochs", type=int, help="override the dynamics epochs")
-    parser.add_argument("--threads", type=int, help="torch threads (default: min(2, cores))")
+    parser.add_argument("--epochs", type=positive_int, help="override the dynamics epochs")
+    parser.add_argument("--threads", type=positive_int, help="torch threads (default: min(2, cores))")
     parser.add_argument("--boundary", choices=["clip", "stay"], help="RiskWorld edge rule")
     parser.add_argument("--reward-on", choices=["next", "current"], help="RiskWorld reward rule")
     args = parser.parse_args(argv)
@@ -140,7 +150,18 @@ def main(argv: list[str] | None = None) -> int:
     except ValidationError as err:
         print(f"error: invalid settings: {err}", file=sys.stderr)
         return 2
-    result = riskworld_flow(study)
+    try:
+        writable_folder(args.out)
+    except OSError as err:
+        print(f"error: --out {args.out} is not a writable folder: {err.strerror or err}", file=sys.stderr)
+        return 2
+    try:
+        print(which_server(), file=sys.stderr)
+        with command_server():
+            result = riskworld_flow(study)
+    except ServerUnreachable as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(json.dumps({"csv": result["csv"], "figure": result["figure"], "seed": study.seed}))
     return 0
 

@@ -255,6 +255,14 @@ def test_a_bad_dataset_file_exits_3_naming_the_file_and_leaves_artefacts_alone(t
             3,
             "--imagined no/such.zarr: no such Zarr group",
         ),
+        (["-m", "flows.riskworld", "--out", "/proc/no-such"], 2, "--out /proc/no-such is not a writable folder"),
+        (["-m", "flows.riskworld", "--out", "x", "--epochs", "0"], 2, "--epochs: must be a positive integer"),
+        (["-m", "deployments.stack", "up", "--port", "99999"], 2, "--port: a TCP port is 0 to 65535"),
+        (
+            ["-m", "deployments.stack", "restart", "worker-0", "--state-dir", "/no/such/stack"],
+            1,
+            "error: no stack was started from /no/such/stack",
+        ),
     ],
 )
 def test_bad_command_lines_are_one_line_before_anything_starts(argv, code, words, tmp_path):
