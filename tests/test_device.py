@@ -152,3 +152,19 @@ def test_a_cell_asked_for_the_cpu_hands_it_to_every_stage(tmp_path, prefect_harn
                 devices[f"{path.name}/{stage}/{slot}"] = root[f"{stage}/{slot}"].attrs["provenance"].get("device")
     # the dataset, 2 x (dynamics, elites, cvae), imagine, train, evaluate and the cell's record
     assert len(devices) == 11 and set(devices.values()) == {"cpu"}, json.dumps(devices, indent=1)
+
+
+def test_a_state_saved_on_the_cpu_loads_into_a_learner_on_another_device():
+    """A checkpoint holds host tensors; loading it casts weights and Adam's moments onto the
+    learner's device (what a run checkpointed on the CPU and resumed on a GPU relies on)."""
+    data = bandit_data(50, 0)
+    learner = make_learner("td3_bc", 2, 1, seed=0)
+    learner.prepare(data)
+    sampler = MixedSampler(data, None, batch_size=8)
+    for _ in range(2):
+        learner.update(sampler.sample())
+    moved = make_learner("td3_bc", 2, 1, seed=1).to(META)
+    moved.load_state_dict(learner.state_dict())
+    moments = [s["exp_avg"] for s in moved.critic_opt.state.values()]
+    assert moved.total_updates == 2 and len(moments) == 12 and _on(moments, META)
+    assert _on([*moved.critic1.parameters(), moved.obs_mean], META)

@@ -239,11 +239,19 @@ class Learner(ABC):
         if device == self.device:
             return self
         self.device = device
+        before = [p for m in self.modules().values() for p in m.parameters()]
         for m in self.modules().values():
-            m.to(device)  # parameters change in place, so the optimisers keep pointing at them
+            m.to(device)
+        # CPU -> CUDA changes each parameter in place; a move torch cannot do in place (to the
+        # meta device, say) gives new parameters, which the optimisers are pointed at here
+        after = [p for m in self.modules().values() for p in m.parameters()]
+        moved = {id(old): new for old, new in zip(before, after, strict=True)}
         for o in self.optimizers().values():
             if isinstance(o, torch.optim.Optimizer):
-                o.load_state_dict(o.state_dict())  # casts any state onto the parameters' device
+                state = o.state_dict()
+                for group in o.param_groups:
+                    group["params"] = [moved.get(id(p), p) for p in group["params"]]
+                o.load_state_dict(state)  # casts any state onto the parameters' device
         self.obs_mean, self.obs_std = self.obs_mean.to(device), self.obs_std.to(device)
         return self
 
