@@ -22,6 +22,9 @@ from prefect.cache_policies import CachePolicy
 
 from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef, digest
+from tasks import storage as s3_credentials  # registers the Prefect block as a source of S3 credentials
+
+__all__ = ["CommittedStage", "s3_credentials", "stage_is_committed"]
 
 log = logging.getLogger("cabi.cache")
 

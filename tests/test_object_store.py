@@ -187,3 +187,28 @@ def test_a_malformed_endpoint_setting_is_refused(monkeypatch):
     monkeypatch.setenv("CABI_S3_ENDPOINT_URL", "not a url")
     with pytest.raises(objectstore.RootError, match="not an http"):
         objectstore.ObjectStoreSettings.from_env()
+
+
+def test_credentials_from_a_prefect_secret_block(s3, root, monkeypatch, prefect_harness):
+    """Workers given only the block's name (no keys in their environment) reach the bucket."""
+    from prefect.blocks.system import Secret
+
+    from tasks import storage
+
+    Secret(value={"aws_access_key_id": "testing", "aws_secret_access_key": "testing"}).save(
+        "cabi-s3-test", overwrite=True
+    )
+    monkeypatch.delenv("AWS_ACCESS_KEY_ID")
+    monkeypatch.delenv("AWS_SECRET_ACCESS_KEY")
+    monkeypatch.setenv(storage.BLOCK_VARIABLE, "cabi-s3-test")
+    objectstore.provided_credentials.cache_clear()
+    try:
+        assert objectstore.check_root(root) == root
+        with stage_lease(f"{root}/ds/seed0.zarr", "g/5"):
+            pass
+        monkeypatch.setenv(storage.BLOCK_VARIABLE, "no-such-block")
+        objectstore.provided_credentials.cache_clear()
+        with pytest.raises(objectstore.RootError, match="no-such-block: the Secret block cannot be read"):
+            objectstore.check_root(root)
+    finally:
+        objectstore.provided_credentials.cache_clear()

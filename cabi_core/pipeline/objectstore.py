@@ -1,7 +1,9 @@
 """Roots on an object store (``s3://bucket/prefix``): how they are reached, checked and listed.
 
 Credentials come from botocore's usual chain (``AWS_ACCESS_KEY_ID`` / ``AWS_SECRET_ACCESS_KEY``,
-``AWS_PROFILE``, ``~/.aws``, an instance role). The endpoint of an S3-compatible server (MinIO,
+``AWS_PROFILE``, ``~/.aws``, an instance role) or, where ``AWS_ACCESS_KEY_ID`` is unset, from a
+provider the orchestration layer registers (:func:`register_credentials`: ``tasks.storage``
+reads a Prefect Secret block). The endpoint of an S3-compatible server (MinIO,
 moto) is ``CABI_S3_ENDPOINT_URL`` when set, else whatever botocore reads itself
 (``AWS_ENDPOINT_URL_S3``, then ``AWS_ENDPOINT_URL``), else AWS. Every consumer (zarr through
 fsspec / s3fs, the leases through botocore) builds its client from one
@@ -15,17 +17,55 @@ from __future__ import annotations
 
 import os
 import uuid
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import PurePosixPath
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError
 
 OBJECT_SCHEMES = ("s3",)  # what the cross-host leases support; other fsspec URLs run without a lease
 
 
 class RootError(ValueError):
     """A root that cannot be used as given: one line for the user."""
+
+
+class Credentials(BaseModel):
+    """Keys handed over by a provider (:func:`register_credentials`), e.g. a Prefect block."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore")
+
+    aws_access_key_id: str = Field(min_length=1)
+    aws_secret_access_key: SecretStr
+    aws_session_token: SecretStr | None = None
+    endpoint_url: str | None = None
+
+    def __hash__(self) -> int:  # settings are cache keys of the clients
+        return hash((self.aws_access_key_id, self.aws_secret_access_key.get_secret_value(), self.endpoint_url))
+
+
+CredentialsProvider = Callable[[], "Credentials | None"]
+_providers: list[CredentialsProvider] = []
+
+
+def register_credentials(provider: CredentialsProvider) -> None:
+    """Add a source of credentials, asked (once per process) when ``AWS_ACCESS_KEY_ID`` is unset:
+    how the orchestration layer hands over keys kept in its own store without this library
+    knowing it."""
+    if provider not in _providers:
+        _providers.append(provider)
+    provided_credentials.cache_clear()
+
+
+@lru_cache(maxsize=1)
+def provided_credentials() -> Credentials | None:
+    """The first registered provider's credentials, or None (then botocore's chain applies)."""
+    for provider in _providers:
+        found = provider()
+        if found is not None:
+            return found
+    return None
 
 
 class ObjectStoreSettings(BaseModel):
@@ -35,6 +75,7 @@ class ObjectStoreSettings(BaseModel):
 
     endpoint_url: str | None = Field(None, pattern=r"^https?://[^/\s]+", description="S3-compatible server")
     region: str | None = None
+    credentials: Credentials | None = Field(None, description="None: botocore's own chain (environment, profile)")
     connect_timeout: float = Field(10.0, gt=0)
     read_timeout: float = Field(60.0, gt=0)
     max_attempts: int = Field(5, ge=1, description="botocore's tries per request (transient errors)")
@@ -44,9 +85,15 @@ class ObjectStoreSettings(BaseModel):
         """``CABI_S3_ENDPOINT_URL`` (or botocore's own ``AWS_ENDPOINT_URL_S3`` / ``AWS_ENDPOINT_URL``)
         and ``AWS_REGION`` / ``AWS_DEFAULT_REGION``; a malformed value is a :class:`RootError`."""
         env = os.environ
+        provided = None if env.get("AWS_ACCESS_KEY_ID") else provided_credentials()
         endpoint = env.get("CABI_S3_ENDPOINT_URL") or env.get("AWS_ENDPOINT_URL_S3") or env.get("AWS_ENDPOINT_URL")
+        endpoint = endpoint or (provided.endpoint_url if provided else None)
         try:
-            return cls(endpoint_url=endpoint or None, region=env.get("AWS_REGION") or env.get("AWS_DEFAULT_REGION"))
+            return cls(
+                endpoint_url=endpoint or None,
+                region=env.get("AWS_REGION") or env.get("AWS_DEFAULT_REGION"),
+                credentials=provided,
+            )
         except ValidationError as err:
             raise RootError(f"S3 endpoint {endpoint!r} is not an http(s) URL ({err.errors()[0]['msg']})") from None
 
@@ -88,7 +135,14 @@ def storage_options(url: str, settings: ObjectStoreSettings | None = None, **con
         client["endpoint_url"] = settings.endpoint_url
     if settings.region:
         client["region_name"] = settings.region
-    return {"use_listings_cache": False, "client_kwargs": client, "config_kwargs": settings.botocore_config(**config)}
+    options: dict[str, Any] = {"use_listings_cache": False, "client_kwargs": client}
+    options["config_kwargs"] = settings.botocore_config(**config)
+    if settings.credentials:
+        keys = settings.credentials
+        options.update(key=keys.aws_access_key_id, secret=keys.aws_secret_access_key.get_secret_value())
+        if keys.aws_session_token:
+            options["token"] = keys.aws_session_token.get_secret_value()
+    return options
 
 
 @lru_cache(maxsize=8)
@@ -97,12 +151,21 @@ def _client(settings: ObjectStoreSettings) -> Any:
     import botocore.config
     import botocore.session
 
+    keys: dict[str, Any] = {}
+    if settings.credentials:
+        token = settings.credentials.aws_session_token
+        keys = {
+            "aws_access_key_id": settings.credentials.aws_access_key_id,
+            "aws_secret_access_key": settings.credentials.aws_secret_access_key.get_secret_value(),
+            "aws_session_token": token.get_secret_value() if token else None,
+        }
     session = botocore.session.get_session()
     return session.create_client(
         "s3",
         endpoint_url=settings.endpoint_url,
         region_name=settings.region,
         config=botocore.config.Config(**settings.botocore_config()),
+        **keys,
     )
 
 
