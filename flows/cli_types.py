@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from pydantic import ValidationError
+
 
 def positive_int(text: str) -> int:
     value = _int(text)
@@ -25,3 +27,12 @@ def _int(text: str) -> int:
         return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+
+
+def one_line(err: ValidationError) -> str:
+    """Pydantic's errors as 'where: what; …' on one line, the setting first."""
+    parts = []
+    for e in err.errors():
+        what = e["msg"].removeprefix("Value error, ")
+        parts.append(f"{'.'.join(str(p) for p in e['loc'])}: {what}" if e["loc"] else what)
+    return "; ".join(parts)

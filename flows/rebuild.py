@@ -15,11 +15,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from prefect import flow
 
 from cabi_core.datasets.rebuilding import recipes
 from cabi_core.datasets.registry import get_spec
+from flows.cli_types import non_negative_int, positive_int
 from tasks.rebuild import cloned_stage, collect_stage, medium_expert_stage, medium_replay_stage
 
 
@@ -36,18 +38,14 @@ def rebuild_flow(
     sac_kwargs: dict | None = None,
 ) -> dict:
     spec = get_spec(task)
-    recipe = recipes.recipe_for(spec.name)
+    recipe = check_inputs(spec.name, policy, expert_policy, human_file)
     out_path = recipes.default_out_path(spec, out)
     stages = out_path.parent / ".stages"
     if recipe == "random":
         ref = collect_stage(spec.name, str(out_path), policy=None, steps=steps, seed=seed, progress=progress)
     elif recipe in ("policy", "adroit-expert"):
-        if not policy:
-            raise recipes.RebuildError(f"{spec.name} needs --policy FILE (an mlp-policy/1 .npz)")
         ref = collect_stage(spec.name, str(out_path), policy=policy, steps=steps, seed=seed, progress=progress)
     elif recipe == "medium-expert":
-        if not policy or not expert_policy:
-            raise recipes.RebuildError(f"{spec.name} needs --policy MEDIUM.npz and --expert-policy EXPERT.npz")
         med = collect_stage(
             f"{spec.task}-medium",
             str(stages / f"{spec.task}-medium.hdf5"),
@@ -66,8 +64,7 @@ def rebuild_flow(
         )
         ref = medium_expert_stage(spec.name, med, exp, str(out_path), seed=seed)
     elif recipe == "cloned":
-        if not human_file:
-            raise recipes.RebuildError(f"{spec.name} needs --human-file {spec.task}-v0_demos_clipped.hdf5")
+        assert human_file is not None  # check_inputs
         ref = cloned_stage(spec.name, human_file, str(out_path), steps=steps, seed=seed, progress=progress)
     elif recipe == "medium-replay":
         ref = medium_replay_stage(spec.name, str(out_path), seed=seed, sac_kwargs=sac_kwargs, progress=progress)
@@ -76,29 +73,51 @@ def rebuild_flow(
     return ref
 
 
+def check_inputs(task: str, policy: str | None, expert_policy: str | None, human_file: str | None) -> str:
+    """The dataset's recipe, once the files it needs are named and exist; raises RebuildError
+    (one line) otherwise, so a command line is refused before any flow or server starts."""
+    spec = get_spec(task)
+    recipe = recipes.recipe_for(spec.name)
+    needs = {
+        "policy": [("--policy", policy, "an mlp-policy/1 .npz")],
+        "adroit-expert": [("--policy", policy, "an mlp-policy/1 .npz")],
+        "medium-expert": [
+            ("--policy", policy, "the medium mlp-policy/1 .npz"),
+            ("--expert-policy", expert_policy, "the expert one"),
+        ],
+        "cloned": [("--human-file", human_file, f"{spec.task}-v0_demos_clipped.hdf5")],
+    }.get(recipe, [])
+    for flag, given, what in needs:
+        if not given:
+            raise recipes.RebuildError(f"{spec.name} needs {flag} FILE ({what})")
+        if not Path(given).is_file():
+            raise recipes.RebuildError(f"{flag} {given}: no such file")
+    return recipe
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.rebuild", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert (or hopper-expert-v0)")
     p.add_argument("--policy", help="mlp-policy/1 .npz (expert/medium; the medium one for medium-expert)")
     p.add_argument("--expert-policy", help="expert mlp-policy/1 .npz for medium-expert")
     p.add_argument("--human-file", help="D4RL human HDF5 for the cloned recipe")
-    p.add_argument("--steps", type=int, help="rows to collect (default: D4RL's size)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=positive_int, help="rows to collect (default: D4RL's size)")
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--out", help="output directory")
-    p.add_argument("--sac-steps", type=int, help="medium-replay: SAC environment steps (default: D4RL's size)")
+    p.add_argument("--sac-steps", type=positive_int, help="medium-replay: SAC environment steps (default: D4RL's size)")
     p.add_argument(
         "--sac-target-score", type=float, help="medium-replay: stop at the first evaluation with this normalised score"
     )
     p.add_argument(
         "--sac-eval-every",
-        type=int,
+        type=positive_int,
         help="medium-replay: environment steps between evaluations (default 10000); a finer grid "
         "stops closer to --sac-target-score",
     )
     p.add_argument("--progress", action="store_true")
     a = p.parse_args(argv)
     try:
-        recipes.recipe_for(a.task)
+        check_inputs(a.task, a.policy, a.expert_policy, a.human_file)
     except (recipes.RebuildError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -38,7 +38,7 @@ from cabi_core.pipeline.lease import stage_lease
 from cabi_core.pipeline.stages import dataset_fingerprint
 from cabi_core.reporting.settings_page import cell_settings
 from flows.chain import fit_models, imagine, run_committed
-from flows.cli_types import non_negative_int, positive_int
+from flows.cli_types import non_negative_int, one_line, positive_int
 from flows.server import ServerUnreachable, command_server, which_server
 from flows.transient import with_retries
 from tasks.cache import stage_is_committed
@@ -337,7 +337,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         cfg = request.resolve()
         device = str(resolve_device(args.device))  # a device this machine lacks: one line, nothing started
-    except (ValidationError, ValueError) as err:
+    except ValidationError as err:
+        print(f"error: {one_line(err)}", file=sys.stderr)
+        return 2
+    except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.show_settings:

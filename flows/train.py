@@ -27,12 +27,16 @@ from typing import Any, cast
 
 import torch
 from prefect import flow
+from pydantic import ValidationError
 
-from cabi_core.agents import stackable, worth_stacking
+from cabi_core.agents import choose_learner, stackable, worth_stacking
+from cabi_core.datasets.errors import DatasetError
+from cabi_core.datasets.registry import get_spec
 from cabi_core.hardware import PrecisionSetting, choose_precision
 from cabi_core.pipeline.train_stage import TrainRequest
-from flows.cli_types import non_negative_int, positive_int
+from flows.cli_types import non_negative_int, one_line, positive_int
 from flows.server import ServerUnreachable, command_server, which_server
+from flows.single import check_dataset
 from tasks.train import train_learner_task
 
 BASES = ("td3_bc", "bcq", "iql")
@@ -73,6 +77,22 @@ def train_flow(
         dataset_dir=dataset_dir,
         dataset_file=dataset_file,
     )
+    return _train(request, seed, layout, precision, progress)
+
+
+def check_request(request: TrainRequest) -> None:
+    """Everything a run can be refused for before a server starts: the dataset's name, the
+    learner's preset and overrides (ValueError, ValidationError), the data file with every check
+    of its reader (the data layer's DatasetError)."""
+    spec = get_spec(request.task)
+    choose_learner(request.base, spec.domain, spec.name, request.learner_preset, request.learner_overrides)
+    check_dataset(request.task, request.dataset_dir, request.dataset_file)
+
+
+def _train(
+    request: TrainRequest, seed: int | list[int], layout: str, precision: str, progress: bool
+) -> dict[str, Any] | list[dict[str, Any]]:
+    base = request.base
     seeds = [seed] if isinstance(seed, int) else list(seed)
     if layout not in ("auto", "single", "stacked"):
         raise ValueError(f"layout must be auto, single or stacked, not {layout!r}")
@@ -151,6 +171,32 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 3
     overrides = parse_settings(a.set)
+    try:
+        request = TrainRequest(
+            task=a.task,
+            base=a.base,
+            steps=a.steps,
+            eta=a.eta,
+            imagined=a.imagined,
+            learner_preset=a.preset,
+            learner_overrides=overrides,
+            eval_every=a.eval_every,
+            eval_episodes=a.eval_episodes,
+            last_evals=a.last_evals,
+            out=a.out,
+            dataset_dir=a.dataset_dir,
+            dataset_file=a.dataset_file,
+        )
+        check_request(request)
+    except ValidationError as err:
+        print(f"error: {one_line(err)}", file=sys.stderr)
+        return 2
+    except DatasetError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 3
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
     torch.set_num_threads(a.threads)
     try:

@@ -256,6 +256,19 @@ def test_a_bad_dataset_file_exits_3_naming_the_file_and_leaves_artefacts_alone(t
             "--imagined no/such.zarr: no such Zarr group",
         ),
         (["-m", "flows.riskworld", "--out", "/proc/no-such"], 2, "--out /proc/no-such is not a writable folder"),
+        (["-m", "flows.single", "--task", "door-human", "--eta", "1.5"], 2, "error: eta: Input should be less than"),
+        (["-m", "flows.train", "--task", "nope", "--base", "iql", "--seed", "0"], 2, "error: unknown dataset 'nope'"),
+        (
+            ["-m", "flows.train", "--task", "door-human", "--base", "iql", "--seed", "0", "--eta", "2"],
+            2,
+            "error: eta: Input should be less than or equal to 1",
+        ),
+        (["-m", "flows.rebuild", "--task", "hopper-medium"], 2, "error: hopper-medium needs --policy FILE"),
+        (
+            ["-m", "flows.rebuild", "--task", "hopper-medium", "--policy", "/no/such.npz"],
+            2,
+            "error: --policy /no/such.npz: no such file",
+        ),
         (["-m", "flows.riskworld", "--out", "x", "--epochs", "0"], 2, "--epochs: must be a positive integer"),
         (["-m", "deployments.stack", "up", "--port", "99999"], 2, "--port: a TCP port is 0 to 65535"),
         (

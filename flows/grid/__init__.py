@@ -26,7 +26,6 @@ _EXPORTS = {
     "can_stack": "parameters",
     "expand_datasets": "parameters",
     "known_dataset": "parameters",
-    "one_line": "parameters",
     "DATASET_GROUPS": "parameters",
     "DATASET_CHOICES": "parameters",
     "flow_signature": "parameters",

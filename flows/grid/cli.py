@@ -33,9 +33,10 @@ from cabi_core.pipeline import objectstore
 from cabi_core.pipeline.estimate import hours, plan, rates_cache, startup_seconds
 from cabi_core.pipeline.objectstore import StorePath
 from cabi_core.reporting.tables import cell_results
+from flows.cli_types import one_line
 from flows.grid.catalog import GRID_DEPLOYMENTS
 from flows.grid.flow import grid_flow
-from flows.grid.parameters import GridParams, one_line
+from flows.grid.parameters import GridParams
 from flows.server import ServerUnreachable, command_server, which_server
 from flows.single import default_root, parse_overrides
 

@@ -37,8 +37,9 @@ from pydantic import ValidationError
 
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import cell_id, digest
+from flows.cli_types import one_line
 from flows.grid.dispatch import dispatch_all, inline_all
-from flows.grid.parameters import GridError, GridParams, flow_signature, one_line
+from flows.grid.parameters import GridError, GridParams, flow_signature
 from flows.grid.progress import GridProgress, Outcome
 from flows.grid.publishing import Publication, publish_figures, publish_scores
 from flows.single import check_root, default_root

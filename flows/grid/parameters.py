@@ -17,7 +17,7 @@ import inspect
 import itertools
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from cabi_core.agents import worth_stacking
 from cabi_core.datasets.registry import PAPER_DATASETS, canonical_name, get_spec, valid_names
@@ -197,15 +197,6 @@ def can_stack(cell: CellConfig, precision: str = "fp32") -> bool:
     if not worth_stacking(cell.base, precision):
         return False
     return getattr(cell_learner_config(cell, get_spec(cell.task).domain), "actor_dropout", 0.0) == 0.0
-
-
-def one_line(err: ValidationError) -> str:
-    """Pydantic's errors as 'where: what; …' on one line."""
-    parts = []
-    for e in err.errors():
-        what = e["msg"].removeprefix("Value error, ")
-        parts.append(f"{'.'.join(str(p) for p in e['loc'])}: {what}" if e["loc"] else what)
-    return "; ".join(parts)
 
 
 def flow_signature(model: type[BaseModel] = GridParams) -> inspect.Signature:
