@@ -51,7 +51,7 @@ from typing import Any
 # ensure_imports has put the checkout (and any offline-installed dependencies) on the path
 REPO = Path(__file__).resolve().parents[1]
 SHAPES = {"hopper-medium": (11, 3), "door-human": (39, 28)}  # obs, act
-NEEDED = ["pydantic", "numpy", "h5py", "zarr", "tqdm", "gymnasium"]
+NEEDED = ["pydantic", "numpy", "h5py", "zarr", "tqdm", "gymnasium"]  # gymnasium_robotics optional: Adroit envs
 
 
 def ensure_imports(wheels: str | None) -> None:
@@ -65,7 +65,8 @@ def ensure_imports(wheels: str | None) -> None:
         sys.exit(f"missing {', '.join(missing)}: install them, or pass --wheels DIR (see the README)")
     target = Path(tempfile.mkdtemp(prefix="cabi-wheels-"))
     cmd = [sys.executable, "-m", "pip", "install", "--quiet", "--no-index", "--find-links", wheels]
-    subprocess.run([*cmd, "--target", str(target), *missing, "mujoco"], check=True)
+    extras = ["gymnasium[mujoco]" if name == "gymnasium" else name for name in missing]
+    subprocess.run([*cmd, "--target", str(target), *extras], check=True)
     sys.path.insert(0, str(target))
 
 
@@ -280,16 +281,21 @@ def _fuse_adams(trainee: Any) -> None:
                     sched.optimizer = fused
 
 
-def env_rate(task: str, fallback: float | None) -> dict:
-    """Environment steps/s on the CPU with a random policy (the learner's act is timed apart)."""
+def env_rate(task: str, fallback: float | None, other: dict | None) -> dict:
+    """Environment steps/s on the CPU with a random policy (the learner's act is timed apart).
+    Where the environment cannot be made (gymnasium-robotics, 26 MB, left at home), the rate is
+    ``--env-steps`` or else the other task's measured one; evaluations are a small share of a cell."""
     try:
         from cabi_core.envs import make_env
 
         env = make_env(task, seed=0)
     except Exception as err:
-        if fallback is None:
-            sys.exit(f"cannot make {task} here ({type(err).__name__}: {err}); pass --env-steps N")
-        return {"steps_per_s": fallback, "source": "--env-steps"}
+        why = f"{type(err).__name__}: {str(err)[:120]}"
+        if fallback is not None:
+            return {"steps_per_s": fallback, "source": f"--env-steps ({why})"}
+        if other is not None:
+            return {"steps_per_s": other["steps_per_s"], "source": f"the other task's ({why})"}
+        sys.exit(f"cannot make {task} here ({why}); pass --env-steps N")
     env.reset(seed=0)
     t0, n = time.perf_counter(), 0
     while time.perf_counter() - t0 < 2.0:
@@ -379,7 +385,7 @@ def measure(device: Any, args: argparse.Namespace, deadline: float) -> dict:
         m["cvae"] = cvae_rate(device, shape, args.seconds, args.repeats)
         batch = args.rollout_batch or (60_000 if device.type == "cuda" else 10_000)
         m["imagination"] = imagination_round(device, task, batch, max(1, args.repeats - 2))
-        m["env"] = env_rate(task, args.env_steps)
+        m["env"] = env_rate(task, args.env_steps, next((t["env"] for t in out.values()), None))
         m["learners"], m["act"] = {}, {}
         for base in args.learners:
             log(f"[{device}] {task}: {base} updates (single, {args.stack} stacked) …")
@@ -471,6 +477,8 @@ def main(argv: list[str] | None = None) -> int:
         result["measured"][str(device)] = measure(device, args, deadline)
         result["hardware"][str(device)] = hardware_line(device)
         result["device_info"][str(device)] = device_info(device)
+    if not {"td3_bc", "bcq"} <= set(args.learners):
+        sys.exit("pricing needs the paper's learners: --learners td3_bc bcq [iql]")
     for device in devices:
         for variant in ["eager"] + (["fused", "compiled"] if device.type == "cuda" else []):
             result["prices"][f"{device} {variant}"] = price(
