@@ -258,9 +258,10 @@ def _learner_step(device: Any, base: str, shape: tuple[int, int], stack: int, va
     if variant in ("fused", "compiled"):
         _fuse_adams(trainee)
     if variant == "compiled":
+        mode = "reduce-overhead" if device.type == "cuda" else "default"  # CUDA graphs on a GPU
         for module in vars(trainee).values():
             if isinstance(module, torch.nn.Module):
-                module.compile(mode="reduce-overhead")
+                module.compile(mode=mode)
     if stack:
         return lambda: trainee.update([s.sample() for s in samplers])
     return lambda: trainee.update(samplers[0].sample())
