@@ -464,13 +464,16 @@ def main(argv: list[str] | None = None) -> int:
     ensure_imports(args.wheels)
     import torch
 
-    from cabi_core.hardware import device_info, resolve_device
+    from cabi_core.hardware import DeviceUnavailable, device_info, resolve_device
 
     torch.set_num_threads(args.threads)
     settings = args.device or (["cuda:0", "cpu"] if torch.cuda.is_available() else ["cpu"])
     if not torch.cuda.is_available():
         log("no GPU: torch sees no CUDA device here, so only the CPU is timed")
-    devices = [resolve_device(s) for s in settings]
+    try:
+        devices = [resolve_device(s) for s in settings]
+    except DeviceUnavailable as err:
+        sys.exit(f"error: {err}")
     started = time.time()
     deadline = started + args.budget
     result: dict[str, Any] = {"measured": {}, "hardware": {}, "device_info": {}, "prices": {}}
