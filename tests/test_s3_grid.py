@@ -1,5 +1,5 @@
 """A dispatch grid on an s3:// root, on two workers that share nothing but the Prefect server and
-the bucket (slow: about 3 minutes on 2 cores, `-m slow`).
+the bucket (slow: about 4 minutes on 2 cores, `-m slow`).
 
 The S3-compatible server is moto's, started here on 127.0.0.1 with a versioned bucket, so every
 write of a group's ``zarr.json`` is kept and the commits of each group can be counted. Each
@@ -177,7 +177,7 @@ def test_two_workers_share_a_grid_through_the_bucket(world):
         stack.kill_tree(first.pid, signal.SIGKILL)
         first.wait(timeout=30)
     killed_at = time.monotonic() - t0
-    survivor = workers.pop(1 - killed)
+    stack.stop_pid(workers.pop(killed), timeout=5)  # reaped now; the fixture stops the survivor
     time.sleep(LOST + 5)  # the killed runs' last heartbeat is then older than lost_seconds
 
     again = subprocess.run(
@@ -244,4 +244,3 @@ def test_two_workers_share_a_grid_through_the_bucket(world):
             indent=1,
         )
     )
-    assert survivor
