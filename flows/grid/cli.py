@@ -163,7 +163,8 @@ def print_plan(params: GridParams) -> int:
     """The ``--plan`` dry run: no server, no stage; rates cached under the root."""
     root = params.root or default_root()
     done = set(cell_results(root)["cell_id"]) if _store_exists(root) else set()
-    slots = params.parallelism or (os.cpu_count() or 1)
+    # inline runs one cell at a time unless told otherwise; dispatched cells go as wide as the workers
+    slots = params.parallelism or (1 if params.mode == "inline" else (os.cpu_count() or 1))
     cache = rates_cache(root)
     result = plan(
         params.cells(),

@@ -6,7 +6,9 @@
 
 Two ways to run the cells (:mod:`flows.grid.dispatch`):
 - ``inline``: the cells run as subflows of this run on one machine, ``parallelism`` at a time
-  (default: one per core; every cell uses one torch thread);
+  (default: one; more run as threads of this process, which share torch's and NumPy's global
+  random generators that model initialisation, the single-seed learners and the evaluation seed,
+  so their draws interleave and the results are no longer reproducible bit for bit);
 - ``dispatch``: each cell is its own run of the ``cabi-cell/cell`` deployment, so every worker on
   the pool — on any machine that shares the artefact root — takes cells from the same grid.
 
@@ -26,7 +28,6 @@ each; its signature is generated from the model (:func:`flows.grid.parameters.fl
 from __future__ import annotations
 
 import logging
-import os
 from typing import Any
 
 from prefect import flow
@@ -96,7 +97,13 @@ def run_grid(params: GridParams) -> dict[str, Any]:
         raise GridError(str(err)) from None
     cells, units = params.cells(), params.units()
     log = run_logger()
-    parallelism = params.parallelism or (len(cells) if params.mode == "dispatch" else (os.cpu_count() or 1))
+    parallelism = params.parallelism or (len(cells) if params.mode == "dispatch" else 1)
+    if params.mode == "inline" and parallelism > 1 and len(units) > 1:
+        log.warning(
+            "inline mode with parallelism %d: the cells share this process's global random generators, "
+            "so their results are not reproducible bit for bit; dispatch mode runs each cell in its own process",
+            parallelism,
+        )
     name = grid_name(cells, root)
     log.info("grid %s: %d cells (%s mode, %d at a time) under %s", name, len(cells), params.mode, parallelism, root)
     if len(units) < len(cells):

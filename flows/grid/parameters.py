@@ -100,7 +100,9 @@ class GridParams(BaseModel):
     )
     root: str | None = Field(None, description="artefact root (None: $CABI_ROOT or the user data dir)")
     dataset_dir: str | None = Field(None, description="folder with D4RL files")
-    parallelism: Slots | None = Field(None, description="cells at a time (inline default: cores)")
+    parallelism: Slots | None = Field(
+        None, description="cells at a time (inline default 1: more share one process's random generators)"
+    )
     mode: Literal["inline", "dispatch"] = Field(
         "inline", description="dispatch: each cell is a run of cell_deployment, taken by any worker on the pool"
     )
