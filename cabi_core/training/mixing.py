@@ -20,6 +20,7 @@ import torch
 import zarr
 
 from cabi_core.agents.base import Batch
+from cabi_core.pipeline import objectstore
 from cabi_core.transitions import FIELDS, Transitions
 
 
@@ -97,7 +98,8 @@ def load_imagined(path: str | Path) -> Transitions:
     """Read an imagined buffer: a Zarr group with arrays observations, actions, rewards,
     next_observations, terminals (any other arrays in the group are ignored). A group whose
     attrs say ``complete: false`` (a stage that never committed) is refused."""
-    group = zarr.open_group(str(path), mode="r")
+    options = objectstore.storage_options(str(path))  # an s3:// buffer reached as the store roots are
+    group = zarr.open_group(str(path), mode="r", **({"storage_options": options} if options else {}))
     if group.attrs.get("complete") is False:
         raise ValueError(f"imagined buffer {path} is not committed (attrs complete: false)")
     missing = [name for name in FIELDS if name not in group]
