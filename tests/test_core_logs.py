@@ -6,6 +6,7 @@ import logging
 
 from prefect import flow, task
 from prefect.client.orchestration import get_client
+from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
 from prefect.logging.handlers import APILogHandler
 
 from tasks.run_log import forward_core_logs
@@ -27,9 +28,9 @@ def test_core_warnings_are_filed_with_their_run(prefect_harness):
     assert sum(isinstance(h, APILogHandler) for h in logging.getLogger("cabi").handlers) == 1
     state = run_that_warns("group stage/slot cannot be read", return_state=True)
     APILogHandler().flush()
-    with get_client(sync_client=True) as client:
-        logs = client.read_logs()
-    mine = [entry for entry in logs if entry.flow_run_id == state.state_details.flow_run_id]
+    run_id = state.state_details.flow_run_id
+    with get_client(sync_client=True) as client:  # the session's server holds other tests' logs too
+        mine = client.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=[run_id])), limit=200)
     messages = {entry.message for entry in mine}
     assert "group stage/slot cannot be read" in messages
     assert "group stage/slot cannot be read (flow)" in messages
