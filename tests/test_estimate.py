@@ -135,3 +135,15 @@ def test_a_stacked_unit_is_priced_with_the_stacked_rate_and_scheduled_as_one_job
     for estimate in out["cells"]:
         assert estimate.stages["train-agent"] == pytest.approx(t.steps / rate["stacked_seed_updates"] + evals)
     assert out["wall_seconds"] == pytest.approx(out["cpu_seconds"])  # one job, even with 3 slots
+
+
+def test_runs_on_the_servers_machine_share_its_cores_with_the_orchestration():
+    from cabi_core.pipeline.estimate import makespan, shared_machine_wall
+
+    jobs = [100.0, 100.0, 100.0, 100.0]
+    # two runs on four cores: each keeps a whole core, the server fits beside them
+    assert shared_machine_wall(jobs, 2, cores=4, orchestration=0.5) == makespan(jobs, 2) == 200.0
+    # two runs on two cores beside a server taking 0.2 of one: each gets 0.9 of a core
+    assert shared_machine_wall(jobs, 2, cores=2, orchestration=0.2) == pytest.approx(200.0 / 0.9)
+    # more runs than cores: they share what is left
+    assert shared_machine_wall(jobs, 4, cores=2, orchestration=0.0) == pytest.approx(200.0)

@@ -291,6 +291,22 @@ def startup_seconds(cache: str | Path | None = None, log=print) -> float:
     return float(known[key]["seconds"])
 
 
+# Cores the Prefect server (SQLite) and the workers' own processes take while cells run: CPU
+# seconds over wall, measured by ``benchmarks/scale_out.py`` (2 workers, 4 quick cells, whose
+# short stages make the most state changes per second: the heaviest case; Intel Xeon, 2 cores).
+ORCHESTRATION_CORES = 0.12
+
+
+def shared_machine_wall(
+    durations: list[float], slots: int, cores: int, orchestration: float = ORCHESTRATION_CORES
+) -> float:
+    """Wall time of the runs ``slots`` at a time on one machine of ``cores`` that also runs the
+    server and workers: each run gets at most one core of what the orchestration leaves."""
+    running = max(1, min(slots, len(durations)))
+    per_run = min(1.0, max(cores - orchestration, 0.1) / running)
+    return makespan(durations, slots) / per_run
+
+
 def makespan(durations: list[float], slots: int) -> float:
     """Wall time of independent jobs on ``slots`` workers, longest first to the freest worker."""
     if not durations:
@@ -340,6 +356,8 @@ def plan(
         "parallelism": parallelism,
         "cpu_seconds": sum(durations),
         "wall_seconds": makespan(durations, parallelism),
+        "one_machine_wall_seconds": shared_machine_wall(durations, parallelism, os.cpu_count() or 1),
+        "orchestration_cores": ORCHESTRATION_CORES,
         "startup_seconds": startup,
         "runs": len(durations),
         "hardware": detect().to_dict(),

@@ -194,8 +194,10 @@ def print_plan(params: GridParams) -> int:
     print(
         f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done, {result['runs']} runs to go; "
         f"{hours(result['cpu_seconds'])} of run time, each run's {hours(result['startup_seconds'])} start-up "
-        f"included; on {slots} machines (one run at a time each, or {slots} at a time on one) → about "
-        f"{hours(result['wall_seconds'])} wall, at the speed of this {result['hardware']['cpu']}"
+        f"included; on {slots} machines (one run at a time each) → about {hours(result['wall_seconds'])} wall; "
+        f"{slots} at a time on this machine ({os.cpu_count()} cores, {result['orchestration_cores']:.2f} of a core "
+        f"to the server and workers) → about {hours(result['one_machine_wall_seconds'])}; at the speed of this "
+        f"{result['hardware']['cpu']}"
     )
     print(
         json.dumps(
@@ -203,6 +205,7 @@ def print_plan(params: GridParams) -> int:
                 "cells": len(result["cells"]),
                 "cpu_seconds": result["cpu_seconds"],
                 "wall_seconds": result["wall_seconds"],
+                "one_machine_wall_seconds": result["one_machine_wall_seconds"],
                 "startup_seconds": result["startup_seconds"],
                 "runs": result["runs"],
                 "parallelism": slots,
