@@ -95,6 +95,10 @@ def test_a_rerun_reuses_every_stage(study_out):
 
 
 def test_cli_rejects_bad_settings(tmp_path, capsys):
-    assert main(["--out", str(tmp_path / "x"), "--epochs", "0"]) == 2
-    assert "invalid settings" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        main(["--out", str(tmp_path / "x"), "--epochs", "0"])
+    assert stop.value.code == 2
+    assert "--epochs: must be a positive integer" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+    assert main(["--out", "/proc/no-such"]) == 2
+    assert "--out /proc/no-such is not a writable folder" in capsys.readouterr().err
