@@ -31,6 +31,7 @@ import prefect
 from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
 
 from deployments import stack
+from deployments.stack import listening_pids
 
 
 class ServerUnreachable(RuntimeError):
@@ -78,7 +79,7 @@ def which_server() -> str:
 
 # prctl(2) option: the signal a process receives when the thread that started it exits
 _PR_SET_PDEATHSIG = 1
-# uvicorn's exit code when its port is taken (another process won the race for a free port)
+# uvicorn's exit code when it cannot start, a taken port included (another process won the race)
 _PORT_TAKEN = 3
 STARTUP_TIMEOUT = 240.0  # seconds; 10 to 80 s measured on a loaded 2-core machine
 
@@ -94,9 +95,10 @@ def _dies_with(parent: int) -> Callable[[], None] | None:
     if not sys.platform.startswith("linux"):
         return None
 
+    prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: loading a library after fork is unsafe
+
     def arm() -> None:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
         if os.getppid() != parent:  # the parent died before the signal was armed
             os._exit(1)
 
@@ -116,7 +118,23 @@ def _start_uvicorn(port: int) -> subprocess.Popen[bytes]:
     command = [sys.executable, "-m", "uvicorn", "--app-dir", str(Path(prefect.__file__).parent.parent)]
     command += ["--factory", "prefect.server.api.server:create_app", "--host", "127.0.0.1"]
     command += ["--port", str(port), "--log-level", "error", "--lifespan", "on"]
-    return subprocess.Popen(command, env=env, preexec_fn=_dies_with(os.getpid()))
+    # its own session: a Ctrl-C of the command reaches the command, whose exit then stops the server
+    return subprocess.Popen(command, env=env, preexec_fn=_dies_with(os.getpid()), start_new_session=True)
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def _ours_answers(proc: subprocess.Popen[bytes], port: int) -> bool:
+    """Our server answers on ``port``: another command's server that drew the same port (while
+    ours was still starting, before it binds) must not pass for it."""
+    return answers(f"http://127.0.0.1:{port}/api", timeout=2.0) and proc.pid in listening_pids(port)
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
@@ -141,13 +159,14 @@ def start_temporary_server(timeout: float = STARTUP_TIMEOUT) -> tuple[subprocess
             code = proc.poll()
             if code is not None:
                 break
-            if answers(url, timeout=2.0):
+            if _ours_answers(proc, port):
                 return proc, url
             time.sleep(0.2)
         else:
             _stop(proc)
             raise ServerUnreachable(f"the temporary Prefect server did not answer within {timeout:.0f} s")
-        if code != _PORT_TAKEN:
+        # uvicorn exits 3 for any start-up failure; only a port someone else now holds is a race to retry
+        if code != _PORT_TAKEN or _port_free(port):
             raise ServerUnreachable(f"the temporary Prefect server exited with code {code} before it answered")
 
 
