@@ -151,7 +151,8 @@ def ensure_zombie_automation(after_seconds: int = 120) -> None:
 
 
 def crash_orphaned_runs() -> list[str]:
-    """Mark Crashed every deployment run left Pending or Running; returns their names.
+    """Mark Crashed every deployment run left Pending or Running, and their unfinished subflows;
+    returns their names.
 
     Only for a server whose workers are all new (``deployments.stack up``): the runs an earlier
     stack's workers had taken died with them, and nothing else would ever end them. The zombie
@@ -165,23 +166,38 @@ def crash_orphaned_runs() -> list[str]:
     from prefect.client.schemas.filters import (
         FlowRunFilter,
         FlowRunFilterDeploymentId,
+        FlowRunFilterParentFlowRunId,
         FlowRunFilterState,
         FlowRunFilterStateType,
     )
     from prefect.client.schemas.objects import StateType
     from prefect.states import Crashed
 
-    flt = FlowRunFilter(
-        deployment_id=FlowRunFilterDeploymentId(is_null_=False),
-        state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.PENDING, StateType.RUNNING])),
-    )
+    unfinished = FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.PENDING, StateType.RUNNING]))
     why = "its worker stopped with the previous stack (found unfinished when the stack started again)"
     crashed: dict[Any, str] = {}
-    with get_client(sync_client=True) as client:
-        while page := [r for r in client.read_flow_runs(flow_run_filter=flt, limit=200) if r.id not in crashed]:
+    seen: set[Any] = set()
+
+    def crash_all(flt: FlowRunFilter) -> list[Any]:
+        ended = []
+        while page := [r for r in client.read_flow_runs(flow_run_filter=flt, limit=200) if r.id not in seen]:
             for run in page:
-                client.set_flow_run_state(run.id, state=Crashed(message=why), force=True)
+                seen.add(run.id)
+                try:
+                    client.set_flow_run_state(run.id, state=Crashed(message=why), force=True)
+                except Exception as err:  # one refused run must not stop the stack from starting
+                    print(f"could not mark {run.name} Crashed: {type(err).__name__}: {err}", file=sys.stderr)
+                    continue
                 crashed[run.id] = run.name
+                ended.append(run.id)
+        return ended
+
+    with get_client(sync_client=True) as client:
+        ended = crash_all(FlowRunFilter(deployment_id=FlowRunFilterDeploymentId(is_null_=False), state=unfinished))
+        while ended:  # the subflows of those runs (an inline grid's cells), to any depth
+            ended = crash_all(
+                FlowRunFilter(parent_flow_run_id=FlowRunFilterParentFlowRunId(any_=ended), state=unfinished)
+            )
     return list(crashed.values())
 
 
