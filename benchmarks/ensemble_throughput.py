@@ -2,6 +2,7 @@
 
     python benchmarks/ensemble_throughput.py [--threads 2] [--steps 400] [--repeats 3]
     python benchmarks/ensemble_throughput.py --guard-data hopper-medium.hdf5 [--guard-epochs 20]
+    python benchmarks/ensemble_throughput.py --step-compare [--threads 1] [--rounds 9] [--steps 400]
 
 Compares ways to run one training step of a 7 x (4 x 400) Swish ensemble on a batch of 256 per
 member, hopper-sized (11 + 3 inputs, 11 + 1 outputs), each with ``fit_dynamics``'s own optimiser
@@ -21,6 +22,20 @@ random nonlinear teacher system of hopper's size (no dataset download needed).
 that D4RL-layout file (e.g. a rebuilt hopper-medium), forward direction, for ``--guard-epochs``
 epochs in fp32 and in bf16 from the same seed, and the elites' mean best hold-out MSE of each
 (the guard: bf16 within 2 % of fp32).
+
+``--step-compare`` times the bf16 + fused Adam step ``fit_dynamics`` takes (``_train_step``:
+autocast and autograd) against two candidates kept here as trials: a hand-written trunk
+(``hand_written_step``: bf16 weight copies and fp32 gradient buffers kept between steps, each
+layer cast just before its matmul, the trunk's backward written out, autograd only on the head's
+small output), and the same one member at a time (``per_member_pass``: a member's weights and
+activations stay in cache from layer to layer). Both run the current step's bf16 ops, so their
+weights must equal its bit for bit; the script checks that. All run in alternating windows in
+one process, the order flipped each round, so a machine shared with other work slows them
+alike. It prints each step's median samples/s and matmul GFLOP/s (counted by
+``torch.utils.flop_counter``) by wall clock and by process CPU time (less disturbed by other
+processes on the cores), their share of a bare bf16 ``bmm`` at the ensemble's hidden shape
+timed in the same rounds and clock, the median of the per-round ratios to the current step,
+and the hold-out MSE of each after ``--steps`` steps from the same weights on the same batches.
 """
 
 from __future__ import annotations
@@ -28,14 +43,27 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 import statistics
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from pathlib import Path
+from typing import cast
 
 import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
-from cabi_core.models.dynamics import DynamicsConfig, GaussianEnsemble, _make_optimiser, _train_step, ensemble_loss
+from cabi_core.hardware import detect
+from cabi_core.models.dynamics import (
+    DynamicsConfig,
+    EnsembleLinear,
+    GaussianEnsemble,
+    _make_optimiser,
+    _train_step,
+    ensemble_loss,
+)
 
 OBS, ACT = 11, 3
 
@@ -94,7 +122,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--guard-data", help="D4RL-layout HDF5 file for the real-data accuracy guard")
     parser.add_argument("--guard-epochs", type=int, default=20)
+    parser.add_argument("--step-compare", action="store_true", help="the bf16 CPU step against autocast")
+    parser.add_argument("--rounds", type=int, default=9, help="alternating windows for --step-compare")
     args = parser.parse_args()
+    if args.step_compare:
+        torch.set_num_threads(args.threads)
+        step_compare(args.rounds, args.timed_steps, args.steps)
+        return
     if args.guard_data:
         torch.set_num_threads(args.threads)
         real_data_guard(args.guard_data, args.guard_epochs)
@@ -185,6 +219,242 @@ def real_data_guard(path: str, epochs: int) -> None:
             f"(guard: within 2 %: {'pass' if abs(gap) <= 0.02 else 'FAIL'}), speed {speed:.2f}x"
         )
     print(json.dumps({"guard_data": path, "epochs": epochs, "results": out, "vs_fp32": summary}))
+
+
+StepFn = Callable[[torch.Tensor, torch.Tensor], float]
+BF16 = torch.bfloat16
+
+
+class Bf16Workspace:
+    """bf16 copies of an ensemble's layers and fp32 gradient buffers, kept between steps."""
+
+    def __init__(self, net: GaussianEnsemble) -> None:
+        self.layers: list[EnsembleLinear] = [*cast(list[EnsembleLinear], list(net.hidden)), net.head]
+        self.weights = [torch.empty_like(layer.weight, dtype=BF16) for layer in self.layers]
+        self.biases = [torch.empty_like(layer.bias, dtype=BF16) for layer in self.layers]
+        self.weight_grads = [torch.empty_like(layer.weight) for layer in self.layers]
+        self.bias_grads = [torch.empty_like(layer.bias) for layer in self.layers]
+
+    def refresh(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Layer ``i``'s bf16 (bias, weight), cast just before its matmul reads them."""
+        self.weights[i].copy_(self.layers[i].weight)
+        return self.biases[i].copy_(self.layers[i].bias), self.weights[i]
+
+
+@torch.no_grad()
+def hand_written_trunk(net: GaussianEnsemble, ws: Bf16Workspace, x: torch.Tensor):
+    """(head output, each layer's input, each hidden pre-activation), all bf16."""
+    h = ((x - net.input_mean) / net.input_std).to(BF16)
+    inputs, pre = [], []
+    for i in range(len(ws.layers) - 1):
+        inputs.append(h)
+        bias, weight = ws.refresh(i)
+        pre.append(torch.baddbmm(bias, h, weight))
+        h = nn.functional.silu(pre[-1])
+    inputs.append(h)
+    bias, weight = ws.refresh(len(ws.layers) - 1)
+    return torch.baddbmm(bias, h, weight), inputs, pre
+
+
+@torch.no_grad()
+def hand_written_backward(ws: Bf16Workspace, grad: torch.Tensor, inputs, pre) -> None:
+    """Each layer's gradients into ``ws``'s fp32 buffers: the bf16 ops, in the layouts, that
+    autograd runs through autocast (so the two steps agree bit for bit)."""
+    g = grad.to(BF16)
+    for i in range(len(ws.layers) - 1, -1, -1):
+        ws.weight_grads[i].copy_(torch.bmm(inputs[i].transpose(1, 2), g))
+        ws.bias_grads[i].copy_(g.sum(1, keepdim=True))
+        if i > 0:
+            g = torch.ops.aten.silu_backward(torch.bmm(g, ws.weights[i].transpose(1, 2)), pre[i - 1])
+    for layer, gw, gb in zip(ws.layers, ws.weight_grads, ws.bias_grads, strict=True):
+        layer.weight.grad, layer.bias.grad = gw, gb
+
+
+@torch.no_grad()
+def per_member_pass(net: GaussianEnsemble, ws: Bf16Workspace, x: torch.Tensor):
+    """The trunk one member at a time (cast, then every layer), so a member's bf16 weights and
+    activations (~2 MB) stay in cache from one layer to the next."""
+    outs, saved = [], []
+    for m in range(x.shape[0]):
+        w = [layer.weight[m].to(BF16) for layer in ws.layers]
+        b = [layer.bias[m, 0].to(BF16) for layer in ws.layers]
+        h = ((x[m] - net.input_mean) / net.input_std).to(BF16)
+        inputs, pre = [], []
+        for i in range(len(ws.layers) - 1):
+            inputs.append(h)
+            pre.append(torch.addmm(b[i], h, w[i]))
+            h = nn.functional.silu(pre[-1])
+        inputs.append(h)
+        outs.append(torch.addmm(b[-1], h, w[-1]))
+        saved.append((w, inputs, pre))
+    return torch.stack(outs), saved
+
+
+@torch.no_grad()
+def per_member_backward(ws: Bf16Workspace, grad: torch.Tensor, saved) -> None:
+    for m, (w, inputs, pre) in enumerate(saved):
+        g = grad[m].to(BF16)
+        for i in range(len(ws.layers) - 1, -1, -1):
+            ws.weight_grads[i][m].copy_(torch.mm(inputs[i].t(), g))
+            ws.bias_grads[i][m, 0].copy_(g.sum(0))
+            if i > 0:
+                g = torch.ops.aten.silu_backward(torch.mm(g, w[i].t()), pre[i - 1])
+    for layer, gw, gb in zip(ws.layers, ws.weight_grads, ws.bias_grads, strict=True):
+        layer.weight.grad, layer.bias.grad = gw, gb
+
+
+def hand_written_step(net: GaussianEnsemble, opt: torch.optim.Optimizer, cfg: DynamicsConfig, tiled: bool) -> StepFn:
+    ws = Bf16Workspace(net)
+
+    def step(x: torch.Tensor, y: torch.Tensor) -> float:
+        if tiled:
+            out, saved = per_member_pass(net, ws, x)
+        else:
+            out, inputs, pre = hand_written_trunk(net, ws, x)
+        opt.zero_grad(set_to_none=True)
+        head = out.float().requires_grad_()
+        mean, raw = head.chunk(2, dim=-1)
+        loss, _ = ensemble_loss(net, mean, net._bound(raw), y, cfg)
+        loss.backward()  # the log-std bounds' gradients, and the head output's
+        grad = cast(torch.Tensor, head.grad)
+        if tiled:
+            per_member_backward(ws, grad, saved)
+        else:
+            hand_written_backward(ws, grad, inputs, pre)
+        opt.step()
+        return float(loss.detach())
+
+    return step
+
+
+def bf16_step(net: GaussianEnsemble, name: str) -> StepFn:
+    cfg = DynamicsConfig(fused_adam=True)
+    opt = _make_optimiser(net, cfg)
+    if name != "current":
+        return hand_written_step(net, opt, cfg, tiled=name == "per-member")
+    return lambda x, y: _train_step(net, opt, x, y, cfg, "bf16")
+
+
+STEPS = ("current", "hand-written", "per-member")
+CLOCKS = ("wall clock", "process CPU time")
+
+
+def bmm_peak_window(window: int) -> tuple[float, float]:
+    """GFLOP/s of a bare bf16 bmm at the ensemble's hidden shape (7 x 256 x 400 x 400), by wall
+    clock and by process CPU time."""
+    a = torch.randn(7, 256, 400).bfloat16()
+    w = torch.randn(7, 400, 400).bfloat16()
+    n = 4 * window
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(n):
+        torch.bmm(a, w)
+    gflop = n * 2 * 7 * 256 * 400 * 400 / 1e9
+    return gflop / (time.perf_counter() - t0), gflop / (time.process_time() - c0)
+
+
+def counted_flops(step: StepFn, bx: torch.Tensor, by: torch.Tensor) -> float:
+    """Matmul FLOPs of one step, after a warm-up."""
+    for _ in range(3):
+        step(bx, by)
+    with FlopCounterMode(display=False) as counter:
+        step(bx, by)
+    return float(counter.get_total_flops())
+
+
+def alternating_rates(steps: dict[str, StepFn], data, rounds: int):
+    """Steps/s of each step by wall clock and by process CPU time, one window each per round
+    (order flipped every round), and the bare bmm's GFLOP/s in the same rounds."""
+    wall: dict[str, list[float]] = {name: [] for name in steps}
+    cpu: dict[str, list[float]] = {name: [] for name in steps}
+    peak: list[tuple[float, float]] = []
+    for r in range(rounds):
+        for name in list(steps) if r % 2 == 0 else list(reversed(steps)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            for sx, sy in data:
+                steps[name](sx, sy)
+            wall[name].append(len(data) / (time.perf_counter() - t0))
+            cpu[name].append(len(data) / (time.process_time() - c0))
+        peak.append(bmm_peak_window(len(data)))
+    return wall, cpu, {clock: statistics.median(p) for clock, p in zip(CLOCKS, zip(*peak, strict=True), strict=True)}
+
+
+def step_compare(rounds: int, window: int, guard_steps: int) -> None:
+    cfg = DynamicsConfig()
+    e, b = cfg.ensemble_size, cfg.batch_size
+    x, y = teacher_data(50_000)
+    x_hold, y_hold = teacher_data(1000, seed=1)
+    torch.manual_seed(0)
+    init = GaussianEnsemble(OBS + ACT, OBS + 1, cfg)
+    bx, by = next(batches(x, y, e, b, 1, seed=9))
+    steps = {name: bf16_step(copy.deepcopy(init), name) for name in STEPS}
+    flops = {name: counted_flops(step, bx, by) for name, step in steps.items()}
+    wall, cpu, peak = alternating_rates(steps, list(batches(x, y, e, b, window, seed=10)), rounds)
+    trained = {name: trained_net(init, name, x, y, guard_steps) for name in STEPS}
+    mse = {name: holdout_mse(net, x_hold, y_hold) for name, net in trained.items()}
+    ref = trained["current"].state_dict()
+    same = {name: all(torch.equal(ref[k], v) for k, v in net.state_dict().items()) for name, net in trained.items()}
+    print(f"{detect().summary()}; torch {torch.__version__}; load average {os.getloadavg()[0]:.1f}")
+    summary = {
+        clock: report_compare(cfg, clock, r, flops, peak[clock], mse, guard_steps)
+        for clock, r in zip(CLOCKS, (wall, cpu), strict=True)
+    }
+    print(f"weights after {guard_steps} steps bit for bit those of the current step: {same}")
+    print(
+        json.dumps(
+            {"hardware": detect().to_dict(), "bmm_gflops": peak, "flops_per_step": flops, "identical": same, **summary}
+        )
+    )
+
+
+def trained_net(init: GaussianEnsemble, name: str, x: torch.Tensor, y: torch.Tensor, n_steps: int) -> GaussianEnsemble:
+    """A copy of ``init`` after ``n_steps`` of one step kind on the fixed batches."""
+    cfg = DynamicsConfig()
+    net = copy.deepcopy(init)
+    step = bf16_step(net, name)
+    for bx, by in batches(x, y, cfg.ensemble_size, cfg.batch_size, n_steps, seed=123):
+        step(bx, by)
+    return net
+
+
+def holdout_mse(net: GaussianEnsemble, x_hold: torch.Tensor, y_hold: torch.Tensor) -> float:
+    with torch.no_grad():
+        mean, _ = net(x_hold.expand(net.head.weight.shape[0], -1, -1))
+    return float(((mean - y_hold) ** 2).mean())
+
+
+def report_compare(cfg, clock: str, rates, flops, peak: float, mse: dict[str, float], guard_steps: int) -> dict:
+    """One table: each step's median rate by ``clock``, against the first step's in the same rounds."""
+    samples = cfg.ensemble_size * cfg.batch_size
+    base = next(iter(rates))
+    print(
+        f"bf16 + fused Adam step, ensemble {cfg.ensemble_size} x ({cfg.hidden_layers} x {cfg.hidden_units}), "
+        f"batch {cfg.batch_size}/member; {len(rates[base])} alternating windows, medians by {clock}; "
+        f"bare bf16 bmm 7x256x400x400: {peak:.0f} GFLOP/s (same clock, median over the same rounds)"
+    )
+    print(
+        f"{'step':<14}{'samples/s':>11}{'GFLOP/s':>9}{'of bmm':>8}{'ratio':>7}"
+        f"{'hold-out MSE @' + str(guard_steps):>20}{'change':>10}"
+    )
+    out = {}
+    for name, r in rates.items():
+        steps_s = statistics.median(r)
+        gflops = steps_s * flops[name] / 1e9
+        ratio = statistics.median(a / b for a, b in zip(r, rates[base], strict=True))
+        change = mse[name] / mse[base] - 1
+        out[name] = {
+            "samples_per_s": steps_s * samples,
+            "gflops": gflops,
+            "share_of_bmm": gflops / peak,
+            "ratio": ratio,
+            "holdout_mse": mse[name],
+            "mse_change": change,
+            "steps_per_s": r,
+        }
+        print(
+            f"{name:<14}{steps_s * samples:>11.0f}{gflops:>9.0f}{gflops / peak:>7.0%}{ratio:>7.2f}"
+            f"{mse[name]:>20.6f}{change:>+9.3%}"
+        )
+    return out
 
 
 def _cpu_has(*flags: str) -> bool:
