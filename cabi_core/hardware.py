@@ -165,3 +165,10 @@ def device_info(device: torch.device) -> dict[str, str]:
 def autocast(device: torch.device, enabled: bool = True) -> torch.autocast:
     """bf16 autocast on ``device`` (CPU or CUDA): the one way every stage lowers its precision."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
+def host_randn(like: torch.Tensor) -> torch.Tensor:
+    """Standard normal noise shaped as ``like``, drawn from the CPU's generator and moved to its
+    device: a seed then makes the same draws on every device, and the checkpoint's RNG state (the
+    CPU's) is all a resumed run needs. On the CPU it is ``torch.randn_like`` draw for draw."""
+    return torch.randn(like.shape, dtype=like.dtype).to(like.device)

@@ -51,7 +51,7 @@ from cabi_core.agents.base import (
     twin_critic_loss,
 )
 from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
-from cabi_core.hardware import autocast
+from cabi_core.hardware import autocast, host_randn
 
 
 class BCQConfig(LearnerConfig):
@@ -133,12 +133,12 @@ class VAE(nn.Module):
         mean, log_std = self.encoder(torch.cat([obs, act], dim=-1)).chunk(2, dim=-1)
         log_std = log_std.clamp(-4.0, 15.0)
         std = log_std.exp()
-        z = mean + std * torch.randn_like(std)
+        z = mean + std * host_randn(std)
         return self.decode(obs, z), mean, std
 
     def decode(self, obs: torch.Tensor, z: torch.Tensor | None = None, bf16: bool = False) -> torch.Tensor:
         if z is None:
-            z = torch.randn(obs.shape[0], self.latent_dim, device=obs.device).clamp(-self.latent_clip, self.latent_clip)
+            z = torch.randn(obs.shape[0], self.latent_dim).to(obs.device).clamp(-self.latent_clip, self.latent_clip)
         return self.max_action * torch.tanh(mlp_forward(self.decoder, torch.cat([obs, z], dim=-1), bf16))
 
 

@@ -40,7 +40,7 @@ from cabi_core.agents.base import (
     twin_critic_loss,
 )
 from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
-from cabi_core.hardware import autocast
+from cabi_core.hardware import autocast, host_randn
 
 
 class TD3BCConfig(LearnerConfig):
@@ -135,7 +135,7 @@ class TD3BC(Learner):
         # Critic: clipped double-Q target with target-policy smoothing.
         with torch.no_grad():
             target_q = smoothed_target(
-                b, torch.randn_like(b.actions), self.actor_target, self.critic1_target, self.critic2_target, c
+                b, host_randn(b.actions), self.actor_target, self.critic1_target, self.critic2_target, c
             )
         q1 = self.critic1(b.observations, b.actions)
         q2 = self.critic2(b.observations, b.actions)

@@ -25,6 +25,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
+from cabi_core.hardware import host_randn
 from cabi_core.transitions import Transitions
 
 Direction = Literal["forward", "backward"]
@@ -88,7 +89,7 @@ class ConditionalVAE(nn.Module):
         """(total loss, reconstruction MSE) with the reparameterised latent."""
         mean, log_std = self.encode(cond, actions)
         std = log_std.exp()
-        z = mean + std * torch.randn_like(std)
+        z = mean + std * host_randn(std)
         recon = ((self.decode(cond, z) - actions) ** 2).mean()
         kl = -0.5 * (1 + 2 * log_std - mean**2 - std**2).mean()
         return recon + kl_weight * kl, recon
