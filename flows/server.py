@@ -28,6 +28,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import prefect
+from prefect.events.worker import EventsWorker
+from prefect.logging.handlers import APILogWorker
 from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
 
 from deployments import stack
@@ -187,8 +189,21 @@ def command_server() -> Iterator[str]:
         with temporary_settings(updates={PREFECT_API_URL: url}):
             yield url
     finally:
+        _drain_to(url)
         if previous is None:
             os.environ.pop("PREFECT_API_URL", None)
         else:
             os.environ["PREFECT_API_URL"] = previous
         _stop(proc)
+
+
+def _drain_to(url: str, timeout: float = 15.0) -> None:
+    """Send the logs and events still queued for ``url`` before its server stops: Prefect sends
+    them from background workers, which would otherwise find the server gone ("Error logging to
+    API")."""
+    with temporary_settings(updates={PREFECT_API_URL: url}):
+        for worker in (APILogWorker, EventsWorker):
+            try:
+                worker.drain_all(timeout=timeout)
+            except Exception as err:  # the run's own results are in; a lost log line is not worth failing for
+                print(f"warning: {worker.__name__} could not finish: {type(err).__name__}: {err}", file=sys.stderr)

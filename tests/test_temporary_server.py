@@ -48,8 +48,10 @@ from flows.server import command_server
 def double(x):
     return 2 * x
 
-@flow
+@flow(log_prints=True)
 def small(x):
+    for i in range(200):
+        print("line", i)
     return double(x)
 
 with command_server() as url:
@@ -73,6 +75,7 @@ def test_a_flow_runs_on_the_commands_own_temporary_server(tmp_path):
     assert url.startswith("http://127.0.0.1:") and client_url == url
     assert (result, runs) == ("42", "1")
     assert "Starting temporary server" not in out.stderr  # Prefect's own ephemeral server was not used
+    assert "Error logging to API" not in out.stderr  # queued logs were sent before the server stopped
 
 
 @pytest.mark.slow
