@@ -62,14 +62,14 @@ def train_flow(
     layout: str = "auto",
     precision: str = "auto",
 ) -> dict[str, Any] | list[dict[str, Any]]:
-    request = TrainRequest(
+    request = build_request(
         task=task,
         base=base,
         steps=steps,
         eta=eta,
         imagined=imagined,
-        learner_preset=preset,
-        learner_overrides=learner_overrides or {},
+        preset=preset,
+        learner_overrides=learner_overrides,
         eval_every=eval_every,
         eval_episodes=eval_episodes,
         last_evals=last_evals,
@@ -78,6 +78,12 @@ def train_flow(
         dataset_file=dataset_file,
     )
     return _train(request, seed, layout, precision, progress)
+
+
+def build_request(*, preset: str | None, learner_overrides: dict[str, Any] | None, **fields: Any) -> TrainRequest:
+    """The flow's parameters as the typed request; the command line validates with it before
+    any server starts, the flow again on whatever called it."""
+    return TrainRequest(learner_preset=preset, learner_overrides=learner_overrides or {}, **fields)
 
 
 def check_request(request: TrainRequest) -> None:
@@ -171,22 +177,23 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 3
     overrides = parse_settings(a.set)
+    params: dict[str, Any] = {
+        "task": a.task,
+        "base": a.base,
+        "steps": a.steps,
+        "eta": a.eta,
+        "imagined": a.imagined,
+        "preset": a.preset,
+        "learner_overrides": overrides or None,
+        "eval_every": a.eval_every,
+        "eval_episodes": a.eval_episodes,
+        "last_evals": a.last_evals,
+        "out": a.out,
+        "dataset_dir": a.dataset_dir,
+        "dataset_file": a.dataset_file,
+    }
     try:
-        request = TrainRequest(
-            task=a.task,
-            base=a.base,
-            steps=a.steps,
-            eta=a.eta,
-            imagined=a.imagined,
-            learner_preset=a.preset,
-            learner_overrides=overrides,
-            eval_every=a.eval_every,
-            eval_episodes=a.eval_episodes,
-            last_evals=a.last_evals,
-            out=a.out,
-            dataset_dir=a.dataset_dir,
-            dataset_file=a.dataset_file,
-        )
+        request = build_request(**params)
         check_request(request)
     except ValidationError as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
@@ -207,20 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with command_server():
             result = train_flow(
-                task=a.task,
-                base=a.base,
+                **params,
                 seed=a.seed[0] if len(a.seed) == 1 else a.seed,
-                steps=a.steps,
-                eta=a.eta,
-                imagined=a.imagined,
-                preset=a.preset,
-                learner_overrides=overrides or None,
-                eval_every=a.eval_every,
-                eval_episodes=a.eval_episodes,
-                last_evals=a.last_evals,
-                out=a.out,
-                dataset_dir=a.dataset_dir,
-                dataset_file=a.dataset_file,
                 progress=not a.no_progress,
                 layout=a.layout,
                 precision=a.precision,
