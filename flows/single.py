@@ -248,9 +248,10 @@ def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None, d
         "label": cfg.label,
     }
     name = f"results/{cell_id(cfg)}"
-    with stage_lease(scored.store, name):
+    with stage_lease(scored.store, name) as held:
         group = store.begin_group(store.open_root(scored.store), name)
         provenance = store.provenance(**device_info(torch.device(device)))
+        held.ensure_held()  # a lease lost meanwhile: the new holder's record stands
         store.commit_group(group, {"summary": summary, "cell": cfg, "provenance": provenance})
     return summary
 

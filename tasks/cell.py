@@ -33,7 +33,7 @@ from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.pipeline import stages, store
 from cabi_core.pipeline.layout import StageRef
-from cabi_core.pipeline.lease import stage_lease
+from cabi_core.pipeline.lease import Held, stage_lease
 from cabi_core.pipeline.train_stage import CellRun, drop_checkpoint, evaluate_cell, train_cells_stacked
 from tasks.cache import CommittedStage
 from tasks.run_log import run_logger, stage_progress
@@ -52,14 +52,18 @@ def run_stage(
     store.repair_parents(root, ref.group)  # a reused group must show up in listings (reports) too
     token = store.committed_token(root, ref.group, ref.key, verify=True)
     if token is None:
-        with stage_lease(ref.store, ref.group):  # one computer per group; waiters then reuse it
-            return _compute_stage(ref, root, compute, device)
+        with stage_lease(ref.store, ref.group) as held:  # one computer per group; waiters then reuse it
+            return _compute_stage(ref, root, compute, device, held)
     run_logger().info("%s: reusing the committed group %s", ref.stage, ref.group)
     return _summary(ref, root[ref.group].attrs, token)
 
 
 def _compute_stage(
-    ref: StageRef, root: zarr.Group, compute: Callable[[zarr.Group], dict[str, Any]], device: torch.device
+    ref: StageRef,
+    root: zarr.Group,
+    compute: Callable[[zarr.Group], dict[str, Any]],
+    device: torch.device,
+    held: Held,
 ) -> dict:
     root = store.open_root(ref.store)  # reopened: another process may have committed meanwhile
     token = store.committed_token(root, ref.group, ref.key, verify=True)
@@ -68,13 +72,17 @@ def _compute_stage(
         return _summary(ref, root[ref.group].attrs, token)
     group = store.begin_group(root, ref.group)
     started = time.time()
-    return _commit_computed(ref, group, compute(group), started, device)
+    return _commit_computed(ref, group, compute(group), started, device, held)
 
 
 def _commit_computed(
-    ref: StageRef, group: zarr.Group, attrs: dict[str, Any], started: float, device: torch.device
+    ref: StageRef, group: zarr.Group, attrs: dict[str, Any], started: float, device: torch.device, held: Held
 ) -> dict[str, Any]:
-    """Commit a computed group with the stage's bookkeeping (inputs, timings, provenance)."""
+    """Commit a computed group with the stage's bookkeeping (inputs, timings, provenance).
+
+    A lease lost meanwhile raises :class:`LeaseLost` instead: another holder may have wiped the
+    group and be writing it, so a commit now could seal it with arrays missing. The stage then
+    fails (no retry here) and the other holder's commit stands; a rerun reuses it."""
     attrs.update(
         stage=ref.stage,
         inputs=ref.inputs,
@@ -83,6 +91,7 @@ def _commit_computed(
         seconds=time.time() - started,
         provenance=store.provenance(torch_threads=torch.get_num_threads(), **device_info(device)),
     )
+    held.ensure_held()
     token = store.commit_stage(group, ref.key, attrs)
     return _summary(ref, group.attrs, token)
 
@@ -192,11 +201,12 @@ def train_agents_task(
         for r, d, im, c in zip(refs, datas, imagined, cells, strict=False)
     ]
     with ExitStack() as leases:
+        held: dict[tuple[str, str], Held] = {}  # by (store, group): seeds share group names
         for run in sorted(runs, key=lambda r: (r.ref.store, r.ref.group)):  # one order: no deadlock
-            leases.enter_context(stage_lease(run.ref.store, run.ref.group))
+            held[run.ref.store, run.ref.group] = leases.enter_context(stage_lease(run.ref.store, run.ref.group))
         todo = [r for r in runs if not _committed(r.ref)]
         if len(todo) >= 2:
-            return _train_stacked(todo, precision)
+            return _train_stacked(todo, precision, held)
     # nothing or one seed left: the cell's own stage does it (after the leases are let go)
     return [train_agent_task.fn(r.ref, r.data_ref, r.imagined_ref, r.cell, device) for r in todo]
 
@@ -205,13 +215,15 @@ def _committed(ref: StageRef) -> bool:
     return store.committed_token(store.open_root(ref.store), ref.group, ref.key, verify=True) is not None
 
 
-def _train_stacked(todo: list[CellRun], precision: str) -> list[dict]:
+def _train_stacked(todo: list[CellRun], precision: str, held: dict[tuple[str, str], Held]) -> list[dict]:
     groups = [store.begin_group(store.open_root(r.ref.store), r.ref.group) for r in todo]
     started = time.time()
     attrs = train_cells_stacked(todo, groups, precision, run_logger())
+    for run in todo:  # every lease checked before the first commit: none of them half-done
+        held[run.ref.store, run.ref.group].ensure_held()
     out = []
     for run, group, a in zip(todo, groups, attrs, strict=False):
-        out.append(_commit_computed(run.ref, group, a, started, run.device))
+        out.append(_commit_computed(run.ref, group, a, started, run.device, held[run.ref.store, run.ref.group]))
         drop_checkpoint(run.checkpoint)
     return out
 

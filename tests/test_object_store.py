@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from cabi_core.pipeline import objectstore, s3lease, store
-from cabi_core.pipeline.lease import stage_lease
+from cabi_core.pipeline.lease import LeaseLost, stage_lease
 from tests.helpers import REPO_ROOT, S3Server, cli_env
 
 
@@ -72,7 +72,8 @@ def test_a_second_taker_waits_and_the_holder_beats(root):
         with stage_lease(store_url, "g/1", poll=0.1):
             events.append("second in")
 
-    with stage_lease(store_url, "g/1", heartbeat=0.3) as url:
+    with stage_lease(store_url, "g/1", heartbeat=0.3) as held:
+        url = held.where
         lease = s3lease.ObjectLease(str(url))
         first = lease.look()
         t = threading.Thread(target=second)
@@ -212,3 +213,145 @@ def test_credentials_from_a_prefect_secret_block(s3, root, monkeypatch, prefect_
             objectstore.check_root(root)
     finally:
         objectstore.provided_credentials.cache_clear()
+
+
+def _client_error(code: str, status: int, operation: str = "PutObject") -> Exception:
+    from botocore.exceptions import ClientError
+
+    return ClientError({"Error": {"Code": code}, "ResponseMetadata": {"HTTPStatusCode": status}}, operation)
+
+
+def test_a_holder_taken_over_is_told_before_it_commits(root):
+    store_url = f"{root}/ds/seed0.zarr"
+    with stage_lease(store_url, "g/6", heartbeat=0.1) as held:
+        thief = s3lease.ObjectLease(str(held.where))
+        assert thief.take_over(thief.look())  # as a waiter that judged us stale does
+        assert held.lost.wait(5)  # the heartbeat's If-Match now fails: it says so
+        with pytest.raises(LeaseLost, match=r"stage group g/6: lease s3://.* lost .*took it over"):
+            held.ensure_held()
+    assert thief.look().etag == thief.etag  # our release left the new holder's lease alone
+
+
+def test_a_takeover_since_the_last_beat_is_seen_by_the_check_itself(root):
+    with stage_lease(f"{root}/ds/seed0.zarr", "g/7", heartbeat=60) as held:
+        thief = s3lease.ObjectLease(str(held.where))
+        assert thief.take_over(thief.look())
+        with pytest.raises(LeaseLost, match="took it over"):
+            held.ensure_held()
+
+
+def test_heartbeats_that_keep_failing_lose_the_lease_before_it_goes_stale(root, monkeypatch):
+    url = s3lease.lease_url(f"{root}/ds/seed0.zarr", "g/8")
+    with s3lease.object_lease(url, heartbeat=0.1, stale_after=0.6) as held:  # silent for 0.4 s at most
+        monkeypatch.setattr(s3lease.ObjectLease, "beat", lambda self: (_ for _ in ()).throw(OSError("down")))
+        assert held.lost.wait(5)
+        with pytest.raises(LeaseLost, match="no heartbeat succeeded"):
+            held.ensure_held()
+
+
+def test_a_held_object_lease_passes_the_check(root):
+    with stage_lease(f"{root}/ds/seed0.zarr", "g/9", heartbeat=0.1) as held:
+        time.sleep(0.4)
+        held.ensure_held()
+
+
+class _LostReply:
+    """A client whose PUT reaches the server but whose reply is lost: what botocore's retry
+    then sees (412: our own write changed the ETag) or a timeout after its last try."""
+
+    def __init__(self, client, error):
+        self._client, self.error = client, error
+
+    def put_object(self, **kwargs):
+        self._client.put_object(**kwargs)
+        raise self.error
+
+    def __getattr__(self, name):
+        return getattr(self._client, name)
+
+
+@pytest.mark.parametrize("error", ["412", "timeout"])
+def test_a_beat_whose_reply_was_lost_keeps_the_lease(root, error):
+    from botocore.exceptions import ReadTimeoutError
+
+    lease = s3lease.ObjectLease(s3lease.lease_url(f"{root}/ds/seed0.zarr", f"g/10-{error}"))
+    assert lease.try_take()
+    real = lease.client
+    failure = _client_error("PreconditionFailed", 412) if error == "412" else ReadTimeoutError(endpoint_url="x")
+    lease.client = _LostReply(real, failure)
+    assert lease.beat()  # our own write: not a takeover
+    assert lease.etag == lease.look().etag
+    lease.client = real
+    assert lease.beat()  # and the next beat's If-Match is right
+    lease.release()
+    assert lease.look() is None
+
+
+def test_a_take_whose_reply_was_lost_is_ours(root):
+    lease = s3lease.ObjectLease(s3lease.lease_url(f"{root}/ds/seed0.zarr", "g/11"))
+    lease.client = _LostReply(lease.client, _client_error("PreconditionFailed", 412))
+    assert lease.try_take()
+    assert lease.etag == lease.look().etag
+
+
+def test_one_lease_request_is_bounded_well_below_stale_after(root):
+    config = s3lease.ObjectLease(s3lease.lease_url(f"{root}/ds/seed0.zarr", "g/12")).client.meta.config
+    worst = config.retries["total_max_attempts"] * (config.connect_timeout + config.read_timeout)
+    assert worst == s3lease.MAX_REQUEST_S and worst < 90 / 4
+
+
+def test_a_release_after_a_beat_we_did_not_see_land_still_deletes(root):
+    lease = s3lease.ObjectLease(s3lease.lease_url(f"{root}/ds/seed0.zarr", "g/13"))
+    assert lease.try_take()
+    seen_by_us = lease.etag
+    assert lease.beat()  # it landed, but as if its reply had not reached us yet
+    lease.etag = seen_by_us
+    lease.release()
+    assert lease.look() is None  # not left to expire
+
+
+def test_a_failing_fallback_release_never_hides_the_blocks_error(root, monkeypatch):
+    url = s3lease.lease_url(f"{root}/ds/seed0.zarr", "g/14")
+    client = s3lease.ObjectLease(url).client  # shared by every lease of these settings
+    with pytest.raises(ValueError, match="the block's own"), s3lease.object_lease(url, heartbeat=60):
+        monkeypatch.setattr(
+            client, "delete_object", lambda **kw: (_ for _ in ()).throw(_client_error("NotImplemented", 501))
+        )
+        monkeypatch.setattr(
+            client, "get_object", lambda **kw: (_ for _ in ()).throw(_client_error("InternalError", 500))
+        )
+        raise ValueError("the block's own")
+
+
+@pytest.mark.parametrize("body", [b"[1, 2]", b'{"pid": "x", "machine": "MACHINE"}', b"not json"])
+def test_a_malformed_lease_object_is_taken_over_after_expiry(root, body):
+    url = s3lease.lease_url(f"{root}/ds/seed0.zarr", "g/15")
+    other = s3lease.ObjectLease(url)
+    body = body.replace(b"MACHINE", s3lease.machine_id().encode())
+    other.client.put_object(Bucket=other.bucket, Key=other.key, Body=body)
+    started = time.monotonic()
+    with s3lease.object_lease(url, stale_after=1, poll=0.2):
+        assert time.monotonic() - started >= 1
+    assert other.look() is None
+
+
+def test_a_lease_in_a_missing_bucket_is_one_line(s3, monkeypatch):
+    for name, value in s3.env().items():
+        monkeypatch.setenv(name, value)
+    with pytest.raises(s3lease.ObjectLeaseError) as err, s3lease.object_lease("s3://no-such-bucket/locks/x.lease"):
+        pass
+    (line,) = str(err.value).splitlines()
+    assert line.startswith("lease s3://no-such-bucket/locks/x.lease: bucket 'no-such-bucket' does not exist")
+
+
+def test_a_bucket_that_cannot_be_created_is_one_line_and_exit_2(s3, monkeypatch, capsys):
+    for name, value in s3.env().items():
+        monkeypatch.setenv(name, value)
+    client = objectstore.s3_client()
+    monkeypatch.setattr(
+        client, "create_bucket", lambda **kw: (_ for _ in ()).throw(_client_error("AccessDenied", 403, "CreateBucket"))
+    )
+    assert objectstore.main(["ensure-bucket", "s3://not-there-yet/x"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("error: artefact root s3://not-there-yet/x: bucket 'not-there-yet' cannot be created")
+    assert "AccessDenied" in line or "access denied" in line

@@ -78,7 +78,9 @@ class ObjectStoreSettings(BaseModel):
     credentials: Credentials | None = Field(None, description="None: botocore's own chain (environment, profile)")
     connect_timeout: float = Field(10.0, gt=0)
     read_timeout: float = Field(60.0, gt=0)
-    max_attempts: int = Field(5, ge=1, description="botocore's tries per request (transient errors)")
+    max_attempts: int = Field(
+        5, ge=1, description="botocore's retries per request after its first try (transient errors)"
+    )
 
     @classmethod
     def from_env(cls) -> ObjectStoreSettings:
@@ -218,6 +220,11 @@ def _explain(err: BaseException, bucket: str, where: str) -> str:
     return f"{name}: {text.splitlines()[0][:200] if text else 'unreadable'} (endpoint {where})"
 
 
+def explain(err: BaseException, bucket: str) -> str:
+    """One line saying why a request to ``bucket`` failed (for errors outside :func:`check_root`)."""
+    return _explain(err, bucket, _where())
+
+
 def glob(root: str, pattern: str) -> list[str]:
     """``root/pattern`` matches, sorted, as URLs for a remote root (with the scheme)."""
     fs = filesystem(root)
@@ -289,15 +296,29 @@ def ensure_bucket(url: str) -> str:
                 if region not in (None, "us-east-1")
                 else {}
             )
-            s3_client().create_bucket(Bucket=bucket, **where)
+            _create_bucket(url, bucket, where)
         else:
             raise RootError(f"artefact root {url}: {_explain(err, bucket, _where())}") from None
     return check_root(url)
 
 
+def _create_bucket(url: str, bucket: str, where: dict[str, Any]) -> None:
+    try:
+        s3_client().create_bucket(Bucket=bucket, **where)
+    except Exception as err:
+        if _code(err) in {"BucketAlreadyOwnedByYou"}:  # created meanwhile by another worker
+            return
+        raise RootError(
+            f"artefact root {url}: bucket {bucket!r} cannot be created ({_explain(err, bucket, _where())})"
+        ) from None
+
+
+def _code(err: Exception) -> str:
+    return str((getattr(err, "response", None) or {}).get("Error", {}).get("Code", ""))
+
+
 def _missing_bucket(err: Exception) -> bool:
-    code = str((getattr(err, "response", None) or {}).get("Error", {}).get("Code", ""))
-    return code in {"404", "NoSuchBucket", "NotFound"}
+    return _code(err) in {"404", "NoSuchBucket", "NotFound"}
 
 
 def _where() -> str:

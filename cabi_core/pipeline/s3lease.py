@@ -17,8 +17,14 @@ orchestrator, which ``cabi_core`` knows nothing of) and keeps the lease beside t
 - release: ``DELETE If-Match: <own ETag>``, so a holder that was taken over never deletes the
   new holder's lease.
 
-A holder whose heartbeat finds its lease taken over logs it loudly; its group is then computed
-twice at worst, never committed half-written (a commit is one final attrs update).
+A holder whose heartbeat finds its lease taken over, or that could not refresh it for nearly
+``stale_after``, marks it lost (:class:`~cabi_core.pipeline.leasehold.Held`); its stage checks
+that right before committing and fails instead, so the new holder's commit stands.
+
+Each lease body carries a random id: a conditional PUT whose reply was lost is retried by
+botocore and then answered 412 (our own write changed the ETag); reading the object back and
+finding our id tells that apart from a takeover. One request is bounded (short timeouts, two
+tries), so one beat never lasts anywhere near ``stale_after``.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import os
 import socket
 import threading
 import time
+import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from email.utils import parsedate_to_datetime
@@ -36,6 +43,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from cabi_core.pipeline import objectstore
+from cabi_core.pipeline.leasehold import Held
 
 log = logging.getLogger("cabi.lease")
 
@@ -43,8 +51,21 @@ PRECONDITION = {"PreconditionFailed", "412", "ConditionalRequestConflict", "409"
 MISSING = {"NoSuchKey", "404", "NotFound"}
 
 
+# one lease request: at most 2 tries (botocore's max_attempts counts retries) of 3 s to connect
+# and 5 s to read, far below stale_after: a beat that hangs must not outlast the lease
+LEASE_REQUESTS = {"connect_timeout": 3.0, "read_timeout": 5.0, "max_attempts": 1}
+MAX_REQUEST_S = (LEASE_REQUESTS["max_attempts"] + 1) * (
+    LEASE_REQUESTS["connect_timeout"] + LEASE_REQUESTS["read_timeout"]
+)
+
+
 class ObjectLeaseTimeout(TimeoutError):
     pass
+
+
+class ObjectLeaseError(objectstore.RootError):
+    """A lease request the store refused for a reason other than the lease itself (no bucket,
+    access denied, unreachable): one line naming the lease."""
 
 
 def lease_url(store: str, group: str) -> str:
@@ -68,8 +89,9 @@ def machine_id() -> str:
     return f"{socket.gethostname()}|{boot}|{namespace}"
 
 
-def _holder() -> dict[str, Any]:
+def _holder(lease_id: str) -> dict[str, Any]:
     return {
+        "id": lease_id,
         "host": socket.gethostname(),
         "machine": machine_id(),
         "pid": os.getpid(),
@@ -103,8 +125,13 @@ class ObjectLease:
     def __init__(self, url: str) -> None:
         self.url = url
         self.bucket, self.key = objectstore.split_url(url)
-        self.client = objectstore.s3_client()
+        settings = objectstore.ObjectStoreSettings.from_env().model_copy(update=LEASE_REQUESTS)
+        self.client = objectstore.s3_client(settings)
         self.etag: str | None = None
+        self.id = uuid.uuid4().hex  # in the body: tells our own writes from another holder's
+
+    def _error(self, err: Exception) -> ObjectLeaseError:
+        return ObjectLeaseError(f"lease {self.url}: {objectstore.explain(err, self.bucket)}")
 
     def try_take(self) -> bool:
         return self._put(IfNoneMatch="*")
@@ -113,31 +140,61 @@ class ObjectLease:
         return self._put(IfMatch=seen.etag)
 
     def _put(self, **condition: str) -> bool:
-        body = json.dumps(_holder()).encode()
+        body = json.dumps(_holder(self.id)).encode()
         try:
             out = self.client.put_object(Bucket=self.bucket, Key=self.key, Body=body, **condition)
         except Exception as err:
+            # a 412 may answer botocore's retry of our own PUT that landed (its reply lost), and
+            # an error may hide a PUT that landed too: the object's id says whose it is
+            if self._adopt():
+                return True
             if _is(err, PRECONDITION | MISSING):  # another holder, or it vanished before our If-Match
                 return False
-            raise
+            raise self._error(err) from None
         self.etag = out["ETag"]
+        return True
+
+    def _adopt(self) -> bool:
+        """Take the server's ETag as ours if the object there holds our id."""
+        try:
+            seen = self.look()
+        except ObjectLeaseError:
+            return False
+        if seen is None or not isinstance(seen.holder, dict) or seen.holder.get("id") != self.id:
+            return False
+        self.etag = seen.etag
         return True
 
     def look(self) -> Seen | None:
         """The lease as the server has it now, or None when nobody holds it."""
         try:
             out = self.client.get_object(Bucket=self.bucket, Key=self.key)
+            body = out["Body"].read()
         except Exception as err:
             if _is(err, MISSING):
                 return None
-            raise
+            raise self._error(err) from None
         served = out["ResponseMetadata"].get("HTTPHeaders", {}).get("date")
         now = parsedate_to_datetime(served).timestamp() if served else time.time()
         try:
-            holder = json.loads(out["Body"].read())
+            holder = json.loads(body)
         except ValueError:
             holder = None
-        return Seen(out["ETag"], now - out["LastModified"].timestamp(), holder)
+        return Seen(out["ETag"], now - out["LastModified"].timestamp(), holder if isinstance(holder, dict) else None)
+
+    def taken_by_another(self) -> str | None:
+        """Why the lease is no longer ours as the server has it now; None while it is ours, or
+        when the server cannot be asked (the heartbeats' silence decides then)."""
+        try:
+            seen = self.look()
+        except ObjectLeaseError as err:
+            log.warning("%s", err)
+            return None
+        if seen is None:
+            return "the lease object was deleted"
+        if (seen.holder or {}).get("id") != self.id:
+            return f"another holder took it over ({seen.holder})"
+        return None
 
     def beat(self) -> bool:
         """Rewrite our lease (Last-Modified moves on); False when it is no longer ours."""
@@ -149,19 +206,35 @@ class ObjectLease:
         if self.etag is None:
             return
         try:
-            self.client.delete_object(Bucket=self.bucket, Key=self.key, IfMatch=self.etag)
+            self._delete_if_ours()
         except Exception as err:
-            if _is(err, PRECONDITION | MISSING):
-                log.warning("%s was taken over by another holder before we released it", self.url)
-            elif _code(err) in {"NotImplemented", "501"}:  # a server without conditional deletes
+            if _code(err) in {"NotImplemented", "501"}:  # a server without conditional deletes
                 self._release_unconditionally()
             else:
                 log.warning("%s not released (%s); it expires after its last heartbeat", self.url, err)
 
+    def _delete_if_ours(self) -> None:
+        try:
+            self.client.delete_object(Bucket=self.bucket, Key=self.key, IfMatch=self.etag)
+            return
+        except Exception as err:
+            if not _is(err, PRECONDITION | MISSING):
+                raise
+        # our ETag is stale: a beat of ours may have landed unseen, or another holder took over
+        if self._adopt():
+            self.client.delete_object(Bucket=self.bucket, Key=self.key, IfMatch=self.etag)
+        else:
+            log.warning("%s was taken over by another holder before we released it", self.url)
+
     def _release_unconditionally(self) -> None:
-        seen = self.look()
-        if seen is not None and seen.etag == self.etag:
-            self.client.delete_object(Bucket=self.bucket, Key=self.key)
+        """Without conditional deletes: delete only what we see is ours (a small race remains);
+        a failure is logged, never raised over the block's own outcome."""
+        try:
+            seen = self.look()
+            if seen is not None and (seen.etag == self.etag or (seen.holder or {}).get("id") == self.id):
+                self.client.delete_object(Bucket=self.bucket, Key=self.key)
+        except Exception as err:
+            log.warning("%s not released (%s); it expires after its last heartbeat", self.url, err)
 
 
 def is_stale(seen: Seen, stale_after: float) -> bool:
@@ -171,12 +244,13 @@ def is_stale(seen: Seen, stale_after: float) -> bool:
     holder = seen.holder
     if holder is None:  # unreadable body: judge by age only
         return False
-    if holder.get("machine") != machine_id():
+    pid = holder.get("pid")
+    if holder.get("machine") != machine_id() or not isinstance(pid, int):  # malformed: by age only
         return False
     # why: lease imports this module; the local liveness check is read when a lease is judged
     from cabi_core.pipeline.lease import pid_alive
 
-    return not pid_alive(int(holder.get("pid", -1)))
+    return not pid_alive(pid)
 
 
 def waiting_message(url: str, seen: Seen, stale_after: float) -> str:
@@ -209,29 +283,44 @@ def _acquire(lease: ObjectLease, stale_after: float, timeout: float | None, poll
         time.sleep(poll)
 
 
-def _heartbeat(lease: ObjectLease, stop: threading.Event, every: float) -> None:
-    while not stop.wait(every):
-        try:
-            if not lease.beat():
-                log.error("%s was taken over by another holder (our heartbeats were late)", lease.url)
-                return
-        except Exception as err:  # the store busy or unreachable a moment: the next beat tries again
-            log.warning("heartbeat of %s failed: %s", lease.url, err)
+def _heartbeat(lease: ObjectLease, held: Held, stop: threading.Event, every: float) -> None:
+    try:
+        while not stop.wait(every) and _beat(lease, held):
+            pass
+    except BaseException as err:  # a heartbeat that dies must not leave its holder believing
+        held.lose(f"its heartbeat failed ({type(err).__name__}: {err})")
+        raise
+
+
+def _beat(lease: ObjectLease, held: Held) -> bool:
+    """One refresh; False once the lease is lost (taken over, or silent for too long)."""
+    try:
+        if not lease.beat():
+            held.lose("another holder took it over (our heartbeats were late)")
+            return False
+        held.ok()
+    except Exception as err:  # the store busy or unreachable a moment: the next beat tries again
+        log.warning("heartbeat of %s failed: %s", lease.url, err)
+    return held.check_silence()
 
 
 @contextmanager
 def object_lease(
     url: str, *, stale_after: float = 90.0, heartbeat: float = 15.0, timeout: float | None = None, poll: float = 1.0
-) -> Iterator[str]:
-    """Hold the lease object at ``url`` for the duration of the block (waiting for it if needed)."""
+) -> Iterator[Held]:
+    """Hold the lease object at ``url`` for the duration of the block (waiting for it if needed);
+    the handle's :meth:`~Held.ensure_held` says, before a commit, whether it is still ours."""
     lease = ObjectLease(url)
     _acquire(lease, stale_after, timeout, poll)
+    held = Held(url, stale_after=stale_after, heartbeat=heartbeat)
     stop = threading.Event()
-    beat = threading.Thread(target=_heartbeat, args=(lease, stop, heartbeat), daemon=True)
-    beat.start()
+    held.thread = threading.Thread(target=_heartbeat, args=(lease, held, stop, heartbeat), daemon=True)
+    held.confirm = lease.taken_by_another
+    held.thread.start()
     try:
-        yield url
+        yield held
     finally:
         stop.set()
-        beat.join(timeout=5)
+        # a beat in flight (bounded by the lease client's timeouts) lands before the release
+        held.thread.join(timeout=MAX_REQUEST_S + 5)
         lease.release()
