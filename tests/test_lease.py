@@ -122,6 +122,7 @@ def test_the_heartbeat_notices_a_removed_lease_file(tmp_path):
     with lease(path, heartbeat=0.05) as held:
         path.unlink()
         assert held.lost.wait(2)
+        held.thread.join(2)  # it sets the event just before it returns
         assert not held.thread.is_alive()  # it stops beating a lease that is not its own
     assert "removed" in held.why
 
