@@ -4,6 +4,8 @@ before anything starts, and the message names the setting."""
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 from pydantic import ValidationError
 
@@ -36,3 +38,17 @@ def one_line(err: ValidationError) -> str:
         what = e["msg"].removeprefix("Value error, ")
         parts.append(f"{'.'.join(str(p) for p in e['loc'])}: {what}" if e["loc"] else what)
     return "; ".join(parts)
+
+
+def error_line(err: ValueError) -> str:
+    """A refused setting as one line: pydantic's errors through :func:`one_line`, others as they say."""
+    return one_line(err) if isinstance(err, ValidationError) else str(err)
+
+
+def writable_folder(path: Path) -> None:
+    """Create ``path`` and write a probe there (OSError if either fails), so a bad output
+    folder is refused before any stage runs."""
+    path.mkdir(parents=True, exist_ok=True)
+    probe = path / f".write-test-{os.getpid()}"
+    probe.write_bytes(b"")
+    probe.unlink()

@@ -33,8 +33,8 @@ from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.pipeline.layout import stage_ref
 from flows.chain import fit_models, imagine, run_committed
-from flows.cli_types import non_negative_int, positive_int
-from flows.server import ServerUnreachable, command_server, which_server
+from flows.cli_types import error_line, non_negative_int, positive_int, writable_folder
+from flows.server import ServerUnreachable, command_server
 from tasks.riskworld import collect_dataset_task, report_task
 
 METHODS = ("forward", "reverse", "bomi", "cabi", "ev20")
@@ -118,14 +118,6 @@ def riskworld_flow(study: RiskWorldStudy) -> dict:
     return result
 
 
-def writable_folder(path: Path) -> None:
-    """Create ``path`` and write a probe there: a bad ``--out`` is refused before any stage runs."""
-    path.mkdir(parents=True, exist_ok=True)
-    probe = path / f".write-test-{os.getpid()}"
-    probe.write_bytes(b"")
-    probe.unlink()
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, type=Path, help="output folder")
@@ -148,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             dynamics = DynamicsConfig(**{**study.dynamics.model_dump(), "epochs": args.epochs})
             study = study.model_copy(update={"dynamics": dynamics})
     except ValidationError as err:
-        print(f"error: invalid settings: {err}", file=sys.stderr)
+        print(f"error: invalid settings: {error_line(err)}", file=sys.stderr)
         return 2
     try:
         writable_folder(args.out)
@@ -156,7 +148,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --out {args.out} is not a writable folder: {err.strerror or err}", file=sys.stderr)
         return 2
     try:
-        print(which_server(), file=sys.stderr)
         with command_server():
             result = riskworld_flow(study)
     except ServerUnreachable as err:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -33,7 +32,6 @@ from prefect.logging.handlers import APILogWorker
 from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
 
 from deployments import stack
-from deployments.stack import listening_pids
 
 
 class ServerUnreachable(RuntimeError):
@@ -86,12 +84,6 @@ _PORT_TAKEN = 3
 STARTUP_TIMEOUT = 240.0  # seconds; 10 to 80 s measured on a loaded 2-core machine
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _dies_with(parent: int) -> Callable[[], None] | None:
     """A ``preexec_fn`` that makes the child receive SIGTERM when ``parent`` dies (Linux only)."""
     if not sys.platform.startswith("linux"):
@@ -124,19 +116,10 @@ def _start_uvicorn(port: int) -> subprocess.Popen[bytes]:
     return subprocess.Popen(command, env=env, preexec_fn=_dies_with(os.getpid()), start_new_session=True)
 
 
-def _port_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def _ours_answers(proc: subprocess.Popen[bytes], port: int) -> bool:
     """Our server answers on ``port``: another command's server that drew the same port (while
     ours was still starting, before it binds) must not pass for it."""
-    return answers(f"http://127.0.0.1:{port}/api", timeout=2.0) and proc.pid in listening_pids(port)
+    return answers(f"http://127.0.0.1:{port}/api", timeout=2.0) and proc.pid in stack.listening_pids(port)
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
@@ -154,7 +137,7 @@ def start_temporary_server(timeout: float = STARTUP_TIMEOUT) -> tuple[subprocess
     :class:`ServerUnreachable` when it exits or does not answer within ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while True:
-        port = _free_port()
+        port = stack.free_port()
         proc = _start_uvicorn(port)
         url = f"http://127.0.0.1:{port}/api"
         while time.monotonic() < deadline:
@@ -168,16 +151,17 @@ def start_temporary_server(timeout: float = STARTUP_TIMEOUT) -> tuple[subprocess
             _stop(proc)
             raise ServerUnreachable(f"the temporary Prefect server did not answer within {timeout:.0f} s")
         # uvicorn exits 3 for any start-up failure; only a port someone else now holds is a race to retry
-        if code != _PORT_TAKEN or _port_free(port):
+        if code != _PORT_TAKEN or stack.port_holder(port) is None:
             raise ServerUnreachable(f"the temporary Prefect server exited with code {code} before it answered")
 
 
 @contextmanager
 def command_server() -> Iterator[str]:
-    """The Prefect API this command's runs go to, for the duration of the ``with`` block:
-    ``PREFECT_API_URL``'s server when set (it must answer), else a temporary server of our own
-    that stops with the block, or with this process however it dies. Call :func:`which_server`
-    first: it says which, and checks that a configured server answers."""
+    """The Prefect API this command's runs go to, for the duration of the ``with`` block, said
+    in one line on stderr first (:func:`which_server`): ``PREFECT_API_URL``'s server when set (it
+    must answer, or :class:`ServerUnreachable`), else a temporary server of our own that stops
+    with the block, or with this process however it dies."""
+    print(which_server(), file=sys.stderr)
     configured = configured_api_url()
     if configured:
         yield configured
@@ -187,9 +171,11 @@ def command_server() -> Iterator[str]:
     os.environ["PREFECT_API_URL"] = url  # for any process this command starts
     try:
         with temporary_settings(updates={PREFECT_API_URL: url}):
-            yield url
+            try:
+                yield url
+            finally:
+                _drain()
     finally:
-        _drain_to(url)
         if previous is None:
             os.environ.pop("PREFECT_API_URL", None)
         else:
@@ -197,13 +183,11 @@ def command_server() -> Iterator[str]:
         _stop(proc)
 
 
-def _drain_to(url: str, timeout: float = 15.0) -> None:
-    """Send the logs and events still queued for ``url`` before its server stops: Prefect sends
-    them from background workers, which would otherwise find the server gone ("Error logging to
-    API")."""
-    with temporary_settings(updates={PREFECT_API_URL: url}):
-        for worker in (APILogWorker, EventsWorker):
-            try:
-                worker.drain_all(timeout=timeout)
-            except Exception as err:  # the run's own results are in; a lost log line is not worth failing for
-                print(f"warning: {worker.__name__} could not finish: {type(err).__name__}: {err}", file=sys.stderr)
+def _drain(timeout: float = 15.0) -> None:
+    """Send the logs and events still queued before the server stops: Prefect sends them from
+    background workers, which would otherwise find the server gone ("Error logging to API")."""
+    for worker in (APILogWorker, EventsWorker):
+        try:
+            worker.drain_all(timeout=timeout)
+        except Exception as err:  # the run's own results are in; a lost log line is not worth failing for
+            print(f"warning: {worker.__name__} could not finish: {type(err).__name__}: {err}", file=sys.stderr)

@@ -24,7 +24,6 @@ import torch
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 from prefect.runtime import flow_run
-from pydantic import ValidationError
 
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.errors import DatasetError
@@ -38,8 +37,8 @@ from cabi_core.pipeline.lease import stage_lease
 from cabi_core.pipeline.stages import dataset_fingerprint
 from cabi_core.reporting.settings_page import cell_settings
 from flows.chain import fit_models, imagine, run_committed
-from flows.cli_types import non_negative_int, one_line, positive_int
-from flows.server import ServerUnreachable, command_server, which_server
+from flows.cli_types import error_line, non_negative_int, positive_int, writable_folder
+from flows.server import ServerUnreachable, command_server
 from flows.transient import with_retries
 from tasks.cache import stage_is_committed
 from tasks.cell import evaluate_task, import_dataset_task, train_agent_task, train_agents_task
@@ -61,10 +60,7 @@ def check_root(root: str) -> str:
         return objectstore.check_root(root)
     path = Path(root).expanduser()
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
+        writable_folder(path)
     except OSError as err:
         raise ValueError(f"artefact root {root!r} is not a writable folder: {err.strerror or err}") from None
     return str(path)
@@ -338,11 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         cfg = request.resolve()
         device = str(resolve_device(args.device))  # a device this machine lacks: one line, nothing started
-    except ValidationError as err:
-        print(f"error: {one_line(err)}", file=sys.stderr)
-        return 2
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {error_line(err)}", file=sys.stderr)
         return 2
     if args.show_settings:
         print(json.dumps(cell_settings(cfg), indent=2))
@@ -358,7 +351,6 @@ def main(argv: list[str] | None = None) -> int:
         # and no stage has written anything yet
         dataset_fingerprint(cfg.task, cfg.seed, args.dataset_dir, args.dataset_file)
         check_dataset(cfg.task, args.dataset_dir, args.dataset_file)
-        print(which_server(), file=sys.stderr)
         with command_server():
             summary = cell_flow(
                 cell=cfg, root=root, dataset_dir=args.dataset_dir, dataset_file=args.dataset_file, device=device

@@ -27,15 +27,14 @@ from typing import Any, cast
 
 import torch
 from prefect import flow
-from pydantic import ValidationError
 
 from cabi_core.agents import choose_learner, stackable, worth_stacking
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.hardware import PrecisionSetting, choose_precision
 from cabi_core.pipeline.train_stage import TrainRequest
-from flows.cli_types import non_negative_int, one_line, positive_int
-from flows.server import ServerUnreachable, command_server, which_server
+from flows.cli_types import error_line, non_negative_int, positive_int
+from flows.server import ServerUnreachable, command_server
 from flows.single import check_dataset
 from tasks.train import train_learner_task
 
@@ -195,22 +194,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         request = build_request(**params)
         check_request(request)
-    except ValidationError as err:
-        print(f"error: {one_line(err)}", file=sys.stderr)
-        return 2
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {error_line(err)}", file=sys.stderr)
         return 2
 
     torch.set_num_threads(a.threads)
-    try:
-        print(which_server(), file=sys.stderr)
-    except ServerUnreachable as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     try:
         with command_server():
             result = train_flow(

@@ -17,10 +17,9 @@ from typing import Any
 
 import numpy as np
 import torch
-import zarr
 
 from cabi_core.agents.base import Batch
-from cabi_core.pipeline import objectstore
+from cabi_core.pipeline import store
 from cabi_core.transitions import FIELDS, Transitions
 
 
@@ -98,8 +97,7 @@ def load_imagined(path: str | Path) -> Transitions:
     """Read an imagined buffer: a Zarr group with arrays observations, actions, rewards,
     next_observations, terminals (any other arrays in the group are ignored). A group whose
     attrs say ``complete: false`` (a stage that never committed) is refused."""
-    options = objectstore.storage_options(str(path))  # an s3:// buffer reached as the store roots are
-    group = zarr.open_group(str(path), mode="r", **({"storage_options": options} if options else {}))
+    group = store.open_root(path, mode="r")  # an s3:// buffer reached as the store roots are
     if group.attrs.get("complete") is False:
         raise ValueError(f"imagined buffer {path} is not committed (attrs complete: false)")
     missing = [name for name in FIELDS if name not in group]

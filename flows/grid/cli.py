@@ -26,18 +26,17 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal, Union, cast, get_args
 
 import pandas as pd
 import torch
-from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
 from cabi_core.pipeline import objectstore
 from cabi_core.pipeline.estimate import hours, plan, rates_cache, startup_seconds
 from cabi_core.pipeline.objectstore import StorePath
 from cabi_core.reporting.tables import cell_results
-from flows.cli_types import one_line
+from flows.cli_types import error_line
 from flows.grid.catalog import GRID_DEPLOYMENTS
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams
-from flows.server import ServerUnreachable, command_server, which_server
+from flows.server import ServerUnreachable, command_server
 from flows.single import default_root, parse_overrides
 
 if TYPE_CHECKING:
@@ -225,20 +224,12 @@ def main(argv: list[str] | None = None) -> int:
         params = params_from_args(a)
         if "://" in (params.root or default_root()):  # an unusable bucket is one line, before any server
             objectstore.check_root(params.root or default_root())
-    except ValidationError as err:
-        print(f"error: {one_line(err)}", file=sys.stderr)
-        return 2
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {error_line(err)}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
     if a.plan:
         return print_plan(params)
-    try:
-        print(which_server(), file=sys.stderr)
-    except ServerUnreachable as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     try:
         with command_server():
             state = cast("State[Any]", grid_flow(**params.model_dump(), return_state=True))
