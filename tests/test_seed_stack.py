@@ -239,6 +239,48 @@ def test_stacked_bcq_in_bf16_is_close_but_not_equal():
     assert torch.allclose(m32["critic_loss"], m16["critic_loss"], rtol=0.2, atol=1e-3)
 
 
+@pytest.mark.parametrize("base", ["td3_bc", "iql", "bcq"])
+def test_bf16_stack_runs_fused_adam_and_gives_each_seed_its_own_kernel(base):
+    """The bf16 stack's Adams run the fused kernel: the same update as the seeds' own Adam up to
+    float rounding (checked against the same stack with the kernel flags put back), while each
+    seed's state, and a single learner continuing it, keep the seed's own kernel."""
+    preset = BCQ_SMALL if base == "bcq" else {**SMALL, "reward_scaling": "none"} if base == "iql" else SMALL
+
+    def stack(kernel: str):
+        learners = [make_learner(base, 2, 1, preset, seed=s) for s in range(2)]
+        for learner in learners:
+            learner.prepare(REAL)
+        out = STACKED[base](learners, [torch.Generator().manual_seed(s) for s in range(2)], precision="bf16")
+        adams = [v for v in vars(out).values() if isinstance(v, torch.optim.Adam)]
+        assert adams and all(g["fused"] is True for opt in adams for g in opt.param_groups)
+        if kernel == "seeds'":
+            for opt in adams:
+                for group in opt.param_groups:
+                    group["fused"], group["foreach"] = None, None
+        return out
+
+    fused, plain = stack("fused"), stack("seeds'")
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        idx = [rng.integers(0, len(REAL), 64) for _ in range(2)]
+        batches = [Batch.from_transitions(REAL.take(i)) for i in idx]
+        fused.update(batches), plain.update(batches)
+    assert 0.0 <= rounding_gap(weights(fused.member(0)), weights(plain.member(0))) < 1e-3
+    seed_state = fused.member_state(0)
+    single = make_learner(base, 2, 1, preset, seed=0)
+    adams = {name: opt for name, opt in seed_state["optimizers"].items() if "param_groups" in opt}
+    own = {name: [g.get("fused") for g in getattr(single, name).param_groups] for name in adams}
+    assert {name: [g.get("fused") for g in opt["param_groups"]] for name, opt in adams.items()} == own
+    continued = fused.member(0)
+    assert all(g.get("fused") in (None, False) for name in own for g in getattr(continued, name).param_groups)
+    fp32 = STACKED[base](
+        [make_learner(base, 2, 1, preset, seed=s) for s in range(2)], [torch.Generator() for _ in range(2)]
+    )
+    assert not any(
+        g.get("fused") for v in vars(fp32).values() if isinstance(v, torch.optim.Adam) for g in v.param_groups
+    )
+
+
 def test_auto_layout_stacks_bcq_only_where_that_is_faster(tmp_path, prefect_harness):
     """flows.train's auto layout: BCQ's fp32 stack is slower than its seeds alone, so it trains
     them one by one; asked for explicitly, the stack runs (and lands where single runs look)."""

@@ -50,7 +50,7 @@ from cabi_core.agents.base import (
     soft_update,
     twin_critic_loss,
 )
-from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
+from cabi_core.agents.stacked import SeedStack, StackedMLP
 from cabi_core.hardware import autocast, host_randn
 
 
@@ -276,8 +276,7 @@ class BCQSeeds(SeedStack):
         self.vae_opt = torch.optim.Adam([*self.encoder.parameters(), *self.decoder.parameters()], lr=c.vae_lr)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
-        for name in ("vae_opt", "actor_opt", "critic_opt"):
-            stack_adam_states(getattr(self, name), [getattr(member, name).state_dict() for member in learners])
+        self._load_adams(learners, ("vae_opt", "actor_opt", "critic_opt"))
 
     def _net(self, net: StackedMLP, x: torch.Tensor, target: bool = False) -> torch.Tensor:
         if self.precision == "bf16":
@@ -369,4 +368,4 @@ class BCQSeeds(SeedStack):
         }
 
     def _member_optimizers(self, i: int) -> dict:
-        return {name: member_adam_state(getattr(self, name), i) for name in ("vae_opt", "actor_opt", "critic_opt")}
+        return self._member_adams(i, ("vae_opt", "actor_opt", "critic_opt"))

@@ -55,8 +55,6 @@ from cabi_core.agents.stacked import (
     SeedStack,
     StackedMLP,
     from_members,
-    member_adam_state,
-    stack_adam_states,
     to_member,
 )
 from cabi_core.hardware import autocast
@@ -246,8 +244,7 @@ class IQLSeeds(SeedStack):
         self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
         t_max = c.max_steps if c.actor_lr_schedule == "cosine" else 10**12
         self.actor_sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, T_max=max(1, t_max))
-        for name in ("actor_opt", "value_opt", "critic_opt"):
-            stack_adam_states(getattr(self, name), [getattr(member, name).state_dict() for member in learners])
+        self._load_adams(learners, ("actor_opt", "value_opt", "critic_opt"))
         self.actor_sched.load_state_dict(learners[0].actor_sched.state_dict())
 
     def _net(self, net: StackedMLP, x: torch.Tensor) -> torch.Tensor:
@@ -321,6 +318,6 @@ class IQLSeeds(SeedStack):
 
     def _member_optimizers(self, i: int) -> dict:
         return {
-            **{name: member_adam_state(getattr(self, name), i) for name in ("actor_opt", "value_opt", "critic_opt")},
+            **self._member_adams(i, ("actor_opt", "value_opt", "critic_opt")),
             "actor_sched": self.actor_sched.state_dict(),
         }

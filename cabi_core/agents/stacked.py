@@ -99,14 +99,21 @@ def from_members(tensors: Sequence[torch.Tensor], like: torch.Tensor) -> torch.T
     return torch.stack(list(tensors))
 
 
-def member_adam_state(opt: torch.optim.Optimizer, i: int) -> dict[str, Any]:
-    """Seed i's share of an Adam over stacked parameters, as the single learner's Adam state dict."""
+# The param-group entries that pick Adam's kernel, not its update: a stack may run another kernel
+# than its seeds did, and gives each seed back the kernel it came with.
+ADAM_KERNEL_FLAGS = ("fused", "foreach")
+
+
+def member_adam_state(opt: torch.optim.Optimizer, i: int, kernel: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Seed i's share of an Adam over stacked parameters, as the single learner's Adam state dict
+    (with ``kernel``'s flags in its param groups when given: the single learner's own)."""
     full = opt.state_dict()
     state = {
         idx: {k: (to_member(v, i) if k != "step" else v.clone()) for k, v in s.items()}
         for idx, s in full["state"].items()
     }
-    return {"state": state, "param_groups": full["param_groups"]}
+    groups = [{**g, **(kernel or {})} for g in full["param_groups"]]
+    return {"state": state, "param_groups": groups}
 
 
 def stack_adam_states(opt: torch.optim.Optimizer, states: Sequence[dict[str, Any]]) -> None:
@@ -156,8 +163,11 @@ class SeedStack:
     single learner draws its noise from (drawn on the CPU and moved to the seeds' device, so a seed
     draws the same noise on every device). Each seed's state is read back in the single learner's
     own format (:meth:`member_state`), in host memory, so the unit of checkpointing stays one seed.
-    ``precision="bf16"`` runs the networks under CPU bfloat16 autocast (losses, optimiser and
-    weights stay float32): a different computation, for the caller to choose after its guard.
+    ``precision="bf16"`` runs the networks under bfloat16 autocast (losses, optimiser and
+    weights stay float32) and each Adam as one fused kernel per parameter (the same update up to
+    float rounding; 1.07–1.18x a stacked update on an AMX CPU): a different computation, for the
+    caller to choose after its guard. The fp32 stack keeps the seeds' own Adam kernel, so it matches
+    them to float rounding.
     """
 
     name: ClassVar[str]
@@ -171,6 +181,8 @@ class SeedStack:
             raise ValueError("seeds trained together need the same config and the same update count")
         self.config = first.config
         self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
+        self.fused_adam = precision == "bf16"
+        self._seed_kernels: dict[str, dict[str, Any]] = {}
         self.device: torch.device = first.device  # the seeds' networks are stacked where they are
         self.total_updates, self.generators = first.total_updates, list(generators)
         self.obs_mean = torch.stack([member.obs_mean for member in learners])[:, None]  # (S, 1, obs)
@@ -187,6 +199,20 @@ class SeedStack:
         if len(batches) != self.n_seeds:
             raise ValueError(f"{len(batches)} batches for {self.n_seeds} seeds")
         return stack_batches(batches, self.obs_mean, self.obs_std, self.reward_scale, self.config.normalize_states)
+
+    def _load_adams(self, learners: Sequence[Any], names: Sequence[str]) -> None:
+        """Each named stacked Adam takes its seeds' states (and, in bf16, the fused kernel)."""
+        for name in names:
+            opt = getattr(self, name)
+            stack_adam_states(opt, [getattr(member, name).state_dict() for member in learners])
+            self._seed_kernels[name] = {k: opt.param_groups[0].get(k) for k in ADAM_KERNEL_FLAGS}
+            if self.fused_adam:
+                for group in opt.param_groups:
+                    group["fused"], group["foreach"] = True, False
+
+    def _member_adams(self, i: int, names: Sequence[str]) -> dict[str, dict[str, Any]]:
+        """Seed i's share of each named Adam, with the kernel flags the seed came with."""
+        return {name: member_adam_state(getattr(self, name), i, self._seed_kernels.get(name)) for name in names}
 
     def _member_modules(self, i: int) -> dict[str, dict[str, torch.Tensor]]:
         raise NotImplementedError

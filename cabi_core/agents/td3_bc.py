@@ -39,7 +39,7 @@ from cabi_core.agents.base import (
     soft_update,
     twin_critic_loss,
 )
-from cabi_core.agents.stacked import SeedStack, StackedMLP, member_adam_state, stack_adam_states
+from cabi_core.agents.stacked import SeedStack, StackedMLP
 from cabi_core.hardware import autocast, host_randn
 
 
@@ -186,8 +186,7 @@ class TD3BCSeeds(SeedStack):
         self.critic1_target, self.critic2_target = stack("critic1_target"), stack("critic2_target")
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
-        stack_adam_states(self.actor_opt, [member.actor_opt.state_dict() for member in learners])
-        stack_adam_states(self.critic_opt, [member.critic_opt.state_dict() for member in learners])
+        self._load_adams(learners, ("actor_opt", "critic_opt"))
 
     def _pi(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
         with autocast(self.device, enabled=self.precision == "bf16"):
@@ -253,4 +252,4 @@ class TD3BCSeeds(SeedStack):
         }
 
     def _member_optimizers(self, i: int) -> dict:
-        return {"actor_opt": member_adam_state(self.actor_opt, i), "critic_opt": member_adam_state(self.critic_opt, i)}
+        return self._member_adams(i, ("actor_opt", "critic_opt"))

@@ -48,7 +48,13 @@ OnEval = Callable[[dict[str, Any]], None]
 
 def stacked_layout(seeds: Sequence[int], precision: str) -> dict[str, Any]:
     """How seeds trained together were computed, stored with each seed's result."""
-    return {"layout": "stacked", "seeds_together": list(seeds), "precision": precision, "hardware": detect().to_dict()}
+    return {
+        "layout": "stacked",
+        "seeds_together": list(seeds),
+        "precision": precision,
+        "fused_adam": precision == "bf16",  # SeedStack's rule: the bf16 stack runs Adam's fused kernel
+        "hardware": detect().to_dict(),
+    }
 
 
 # ---- a cell's train stage --------------------------------------------------------------------
