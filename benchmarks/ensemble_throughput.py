@@ -3,6 +3,7 @@
     python benchmarks/ensemble_throughput.py [--threads 2] [--steps 400] [--repeats 3]
     python benchmarks/ensemble_throughput.py --guard-data hopper-medium.hdf5 [--guard-epochs 20]
     python benchmarks/ensemble_throughput.py --step-compare [--threads 1] [--rounds 9] [--steps 400]
+    python benchmarks/ensemble_throughput.py --breakdown [--threads 1] [--timed-steps 40]
 
 Compares ways to run one training step of a 7 x (4 x 400) Swish ensemble on a batch of 256 per
 member, hopper-sized (11 + 3 inputs, 11 + 1 outputs), each with ``fit_dynamics``'s own optimiser
@@ -36,6 +37,13 @@ alike. It prints each step's median samples/s and matmul GFLOP/s (counted by
 processes on the cores), their share of a bare bf16 ``bmm`` at the ensemble's hidden shape
 timed in the same rounds and clock, the median of the per-round ratios to the current step,
 and the hold-out MSE of each after ``--steps`` steps from the same weights on the same batches.
+
+``--breakdown`` says where the step ``fit_dynamics`` takes spends its time: the torch profiler's
+self time per op over ``--timed-steps`` steps, grouped (matmuls, casts and copies, Adam, the
+Swish activations, the rest: loss, bounds, autograd), scaled to the step's unprofiled wall time,
+beside two floors measured in the same run: the step's matmul FLOPs at a bare bf16 ``bmm``'s rate
+at the ensemble's hidden shape, and Adam's memory traffic (28 bytes per parameter: read parameter,
+gradient and both moments, write three) at the bandwidth of a large in-place add on this core.
 """
 
 from __future__ import annotations
@@ -124,7 +132,12 @@ def main() -> None:
     parser.add_argument("--guard-epochs", type=int, default=20)
     parser.add_argument("--step-compare", action="store_true", help="the bf16 CPU step against autocast")
     parser.add_argument("--rounds", type=int, default=9, help="alternating windows for --step-compare")
+    parser.add_argument("--breakdown", action="store_true", help="where the step's time goes, against its floors")
     args = parser.parse_args()
+    if args.breakdown:
+        torch.set_num_threads(args.threads)
+        breakdown(max(args.timed_steps, 20))
+        return
     if args.step_compare:
         torch.set_num_threads(args.threads)
         step_compare(args.rounds, args.timed_steps, args.steps)
@@ -455,6 +468,92 @@ def report_compare(cfg, clock: str, rates, flops, peak: float, mse: dict[str, fl
             f"{mse[name]:>20.6f}{change:>+9.3%}"
         )
     return out
+
+
+OP_GROUPS = {
+    "matmul": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
+    "casts and copies": ("aten::copy_", "aten::_to_copy"),
+    "Adam": ("aten::_fused_adam_", "aten::_foreach_add_", "aten::_foreach_mul_", "aten::_foreach_addcdiv_"),
+    "Swish": ("aten::silu", "aten::silu_backward"),
+}
+
+
+def stream_bandwidth(mib: int = 64) -> float:
+    """Bytes/s of an in-place fp32 add over two buffers far larger than the caches (read 2, write 1)."""
+    n = mib << 18
+    a, b = torch.ones(n), torch.ones(n)
+    a.add_(b)
+    t0 = time.perf_counter()
+    for _ in range(10):
+        a.add_(b)
+    return 10 * 12 * n / (time.perf_counter() - t0)
+
+
+def breakdown(steps: int) -> None:
+    from torch.profiler import ProfilerActivity, profile
+
+    from cabi_core.models.dynamics import training_precision
+
+    cfg = DynamicsConfig()
+    x, y = teacher_data(50_000)
+    torch.manual_seed(0)
+    net = GaussianEnsemble(OBS + ACT, OBS + 1, cfg)
+    opt, precision = _make_optimiser(net, cfg), training_precision(cfg)
+    data = list(batches(x, y, cfg.ensemble_size, cfg.batch_size, steps, seed=10))
+
+    def step(bx: torch.Tensor, by: torch.Tensor) -> float:
+        return _train_step(net, opt, bx, by, cfg, precision)
+
+    flops = counted_flops(step, *data[0])
+    walls = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for bx, by in data:
+            step(bx, by)
+        walls.append((time.perf_counter() - t0) / steps)
+    wall = statistics.median(walls)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for bx, by in data:
+            step(bx, by)
+    self_us = {e.key: e.self_cpu_time_total for e in prof.key_averages()}
+    total = sum(self_us.values())
+    groups = {name: sum(self_us.get(op, 0.0) for op in ops) for name, ops in OP_GROUPS.items()}
+    groups["the rest (loss, bounds, autograd, Python)"] = total - sum(groups.values())
+    peak = statistics.median(bmm_peak_window(steps)[0] for _ in range(3)) * 1e9
+    n_params = sum(p.numel() for p in net.parameters())
+    bandwidth = stream_bandwidth()
+    floors = {"matmul": flops / peak, "Adam": 28 * n_params / bandwidth}
+    print(f"{detect().summary()}; torch {torch.__version__}; load average {os.getloadavg()[0]:.1f}")
+    print(
+        f"the {precision} + fused Adam step of fit_dynamics, ensemble {cfg.ensemble_size} x ({cfg.hidden_layers} x "
+        f"{cfg.hidden_units}), batch {cfg.batch_size}/member: {wall * 1e3:.2f} ms/step "
+        f"({cfg.ensemble_size * cfg.batch_size / wall:.0f} samples/s); bare bf16 bmm {peak / 1e9:.0f} GFLOP/s, "
+        f"in-place add {bandwidth / 1e9:.1f} GB/s"
+    )
+    print(f"{'part':<42}{'ms/step':>9}{'share':>8}{'floor ms':>10}")
+    out = {}
+    for name, us in groups.items():
+        ms = wall * 1e3 * us / total
+        floor = floors.get(name)
+        out[name] = {"ms": ms, "share": us / total, "floor_ms": None if floor is None else floor * 1e3}
+        print(f"{name:<42}{ms:>9.2f}{us / total:>8.0%}" + (f"{floor * 1e3:>10.2f}" if floor is not None else ""))
+    print(
+        f"matmul floor {floors['matmul'] * 1e3:.2f} ms = {floors['matmul'] / wall:.0%} of the step; "
+        f"with Adam's memory floor {(floors['matmul'] + floors['Adam']) * 1e3:.2f} ms = "
+        f"{(floors['matmul'] + floors['Adam']) / wall:.0%}"
+    )
+    print(
+        json.dumps(
+            {
+                "hardware": detect().to_dict(),
+                "ms_per_step": wall * 1e3,
+                "flops_per_step": flops,
+                "bmm_gflops": peak / 1e9,
+                "bandwidth_gbs": bandwidth / 1e9,
+                "parts": out,
+            }
+        )
+    )
 
 
 def _cpu_has(*flags: str) -> bool:

@@ -42,7 +42,6 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from cabi_core.allocator import keep_freed_memory
 from cabi_core.methods import DEFAULT_KEEP_PERCENT, KEEP_ALL_METHODS, Method, method_label
 from cabi_core.models.cvae import RolloutPolicy
 from cabi_core.models.dynamics import DynamicsModel
@@ -159,7 +158,6 @@ def imagine(
     """
     config = config or ImaginationConfig()
     models.require(config)
-    keep_freed_memory()
     gen = torch.Generator().manual_seed(seed)
     parts: list[Transitions] = []
     total = config.effective_rounds()

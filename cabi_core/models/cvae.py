@@ -25,7 +25,6 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from cabi_core.allocator import keep_freed_memory
 from cabi_core.hardware import host_randn
 from cabi_core.transitions import Transitions
 
@@ -167,7 +166,6 @@ def fit_rollout_policy(
     and the batches' rows are drawn on the CPU, the same on every device."""
     config = config or CVAEConfig()
     device = device or torch.device("cpu")
-    keep_freed_memory()
     if len(data) < 2:
         raise ValueError(f"need at least 2 transitions to fit a CVAE, got {len(data)}")
     gen = torch.Generator().manual_seed(seed)

@@ -26,7 +26,6 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
-from cabi_core.allocator import keep_freed_memory
 from cabi_core.hardware import autocast, choose_precision
 from cabi_core.transitions import Transitions
 
@@ -373,7 +372,6 @@ def fit_dynamics(
     """
     config = config or DynamicsConfig()
     device = device or torch.device("cpu")
-    keep_freed_memory()
     if len(data) < 2:
         raise ValueError(f"need at least 2 transitions to fit dynamics, got {len(data)}")
     train, hold = split_holdout(data, config, seed)

@@ -261,7 +261,6 @@ def provenance(**extra: Any) -> dict[str, Any]:
     # why: torch (also under cabi_core.hardware) only when an artefact is committed; the reports and the stack's commands read stores without it
     import torch
 
-    from cabi_core.allocator import allocator_settings
     from cabi_core.hardware import detect
 
     info = {
@@ -274,7 +273,6 @@ def provenance(**extra: Any) -> dict[str, Any]:
         "host": socket.gethostname(),
         "torch_threads": torch.get_num_threads(),
         "hardware": detect().to_dict(),  # which fast paths this CPU allows (cabi_core.hardware)
-        "allocator": allocator_settings(),  # freed memory kept for reuse (cabi_core.allocator)
     }
     info.update(extra)
     return _jsonable(info)

@@ -44,7 +44,6 @@ import torch
 from tqdm.auto import tqdm
 
 from cabi_core.agents import STACKED, Learner, LearnerConfig, make_learner, resolve_config
-from cabi_core.allocator import keep_freed_memory
 from cabi_core.pipeline.faults import fault_point
 from cabi_core.training.checkpoint import (
     UnreadableCheckpoint,
@@ -303,7 +302,6 @@ def _loop(
     restart_stale: bool,
 ) -> list[TrainResult]:
     """Run (or continue) every seed to ``configs[0].steps`` updates; one TrainResult per seed."""
-    keep_freed_memory()
     n, c0 = len(configs), configs[0]
     run_ids = [run_id(c, info) for c, info in zip(configs, infos, strict=False)]
     states = None
