@@ -3,6 +3,11 @@ ensemble step, eager against compiled, and each learner's update, eager against 
 against compiled networks with fused Adam; hopper's shapes, on ``--threads`` threads.
 
     .venv/bin/python benchmarks/compile_trial.py [--what ensemble td3_bc iql bcq] [--rounds 9]
+    .venv/bin/python benchmarks/compile_trial.py --stacked-bf16 [--what td3_bc iql bcq]
+
+``--stacked-bf16`` times each learner's 5-seed bf16 stack as training runs it (Adam's fused
+kernel) against the same stack with the seeds' own Adam kernel, and with compiled networks
+(BCQ at door's shapes, the others at hopper's).
 
 The variants of one item are built in one process and timed in alternating windows, so a machine
 shared with other work slows them alike; each ratio is the median over rounds of a variant's rate
@@ -85,15 +90,49 @@ def learner_steps(base: str) -> dict[str, Callable[[], Any]]:
     return steps
 
 
+def stacked_bf16_steps(base: str, seeds: int = 5) -> dict[str, Callable[[], Any]]:
+    """The bf16 seed stack as training runs it (Adam's fused kernel), against the same stack with
+    the seeds' own Adam kernel put back, and with its networks compiled (inductor)."""
+    import numpy as np
+    from benchmarks.gpu_cell import synthetic
+
+    from cabi_core.agents import STACKED, make_learner
+    from cabi_core.agents.stacked import StackedMLP
+    from cabi_core.training.mixing import MixedSampler
+
+    obs, act = (39, 28) if base == "bcq" else (11, 3)
+    real, imagined = synthetic(obs, act, 100_000, 0), synthetic(obs, act, 50_000, 1)
+
+    def build(variant: str) -> Callable[[], Any]:
+        agents = [make_learner(base, obs, act, "cabi_code" if base == "bcq" else None, seed=s) for s in range(seeds)]
+        for agent in agents:
+            agent.prepare(real, episode_returns=np.array([0.0, 1000.0]))
+        samplers = [MixedSampler(real, imagined, eta=0.5, batch_size=256, seed=s) for s in range(seeds)]
+        stack = STACKED[base](agents, [torch.Generator().manual_seed(s) for s in range(seeds)], precision="bf16")
+        for value in vars(stack).values():
+            if variant == "seeds' Adam" and isinstance(value, torch.optim.Adam):
+                for group in value.param_groups:
+                    group["fused"], group["foreach"] = None, None
+            if variant == "compiled" and isinstance(value, StackedMLP):
+                value.compile()
+        return lambda: stack.update([sampler.sample() for sampler in samplers])
+
+    return {variant: build(variant) for variant in ("fused Adam (kept)", "seeds' Adam", "compiled")}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--what", nargs="+", default=["ensemble", "td3_bc", "iql", "bcq"])
     p.add_argument("--rounds", type=int, default=9)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--stacked-bf16", action="store_true", help="the learners' 5-seed bf16 stacks instead")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     for what in args.what:
-        if what == "ensemble":
+        if args.stacked_bf16 and what != "ensemble":
+            steps = stacked_bf16_steps(what)
+            n = 4 if what == "bcq" else 20
+        elif what == "ensemble":
             steps = {"eager": ensemble_step(False), "compiled": ensemble_step(True)}
             n = 25
         else:
