@@ -51,8 +51,8 @@ def unit_step(item: str) -> tuple[Callable[[], object], int, str]:
     from cabi_core.agents import STACKED, make_learner
     from cabi_core.models.dynamics import DynamicsConfig, GaussianEnsemble, _make_optimiser, _train_step
     from cabi_core.models.dynamics import training_precision as dynamics_precision
+    from cabi_core.pipeline.estimate import _synthetic
     from cabi_core.training.mixing import MixedSampler
-    from cabi_core.transitions import Transitions
 
     if item == "ensemble":
         cfg = DynamicsConfig()
@@ -60,18 +60,7 @@ def unit_step(item: str) -> tuple[Callable[[], object], int, str]:
         opt, precision = _make_optimiser(net, cfg), dynamics_precision(cfg)
         x, y = torch.randn(7, 256, OBS + ACT), torch.randn(7, 256, OBS + 1)
         return (lambda: _train_step(net, opt, x, y, cfg, precision)), 1, f"steps/s ({precision})"
-    rng = np.random.default_rng(0)
-
-    def buf(n: int) -> Transitions:
-        return Transitions(
-            rng.standard_normal((n, OBS)),
-            rng.uniform(-1, 1, (n, ACT)),
-            rng.standard_normal(n),
-            rng.standard_normal((n, OBS)),
-            (rng.random(n) < 0.01).astype(np.float32),
-        )
-
-    real, imagined = buf(100_000), buf(50_000)
+    real, imagined = _synthetic(OBS, ACT, 100_000, 0), _synthetic(OBS, ACT, 50_000, 1)
     base, seeds = ("td3_bc", 5) if item == "td3_bc_stack5" else (item, 1)
     agents = [make_learner(base, OBS, ACT, None, seed=s) for s in range(seeds)]
     for agent in agents:
