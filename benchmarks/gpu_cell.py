@@ -9,9 +9,10 @@ Timed, each on every device asked for (``--device``, default: the first GPU and 
 paper-size ensemble training step (7 members, 4 x 400, batch 256, in the precision the fit takes
 there, fused Adam), a paper-size CVAE step (750 x 2), one imagination round (the dataset's horizons,
 k = 20 double check; 60k start states per direction on a GPU as the paper rolls out, 10k on a CPU
-scaled linearly to 60k), and each learner's update alone and with ``--stack`` seeds stacked. On
-CUDA the learner updates are also timed with fused Adam and with their networks compiled (``torch.compile``, which captures CUDA
-graphs in ``reduce-overhead`` mode), the small networks' steps being launch-bound there; each
+scaled linearly to 60k), and each learner's update alone and with ``--stack`` seeds stacked. On a
+device with bf16 the stack is also timed in bf16 (the grid's ``--seed-precision bf16``, with the
+stack's fused Adam); on CUDA the learner updates are also timed with fused Adam and with their
+networks compiled (``torch.compile``, which captures CUDA graphs in ``reduce-overhead`` mode), the small networks' steps being launch-bound there; each
 variant is kept in the table only if it ran, and the fastest sets the price beside the eager one.
 The pipeline itself trains eagerly, so the eager price is what a cell costs today.
 
@@ -220,12 +221,12 @@ def learner_rates(
     """Updates/s of one learner and seed-updates/s of ``stack`` seeds stacked: eager, and on CUDA
     with fused Adam and with compiled networks (while ``deadline`` allows)."""
     out: dict[str, Any] = {}
-    variants = ["eager"] + (["fused", "compiled"] if device.type == "cuda" else [])
-    for variant in variants:
+    for variant in learner_variants(device):
         if variant == "compiled" and time.time() > deadline:
             out["skipped"] = "compile trials skipped: --budget spent"
             break
-        for layout, n in (("single", 1), ("stacked", stack)):
+        # bf16 is a layout of the stack only (the grid's --seed-precision bf16)
+        for layout, n in (("single", 1), ("stacked", stack)) if variant != "bf16" else (("stacked", stack),):
             try:
                 step = _learner_step(device, base, shape, n if layout == "stacked" else 0, variant)
                 rate = timed(step, device, seconds, repeats) * (n if layout == "stacked" else 1)
@@ -234,6 +235,18 @@ def learner_rates(
                 continue
             out[f"{layout}_{variant}"] = rate
     return out
+
+
+def learner_variants(device: Any) -> list[str]:
+    """eager everywhere; the bf16 stack (with its fused Adam) where the device has bf16; on CUDA
+    also fused Adam and compiled networks."""
+    from cabi_core.hardware import choose_precision
+
+    try:
+        bf16 = choose_precision("bf16", guard_passed=True, device=device) == "bf16"
+    except ValueError:  # no bf16 on this device
+        bf16 = False
+    return ["eager", *(["bf16"] if bf16 else []), *(["fused", "compiled"] if device.type == "cuda" else [])]
 
 
 def _learner_step(device: Any, base: str, shape: tuple[int, int], stack: int, variant: str) -> Callable[[], Any]:
@@ -254,7 +267,8 @@ def _learner_step(device: Any, base: str, shape: tuple[int, int], stack: int, va
     samplers = [MixedSampler(real, imagined, eta=0.5, batch_size=256, seed=s, device=device) for s in seeds]
     trainee: Any = agents[0]
     if stack:
-        trainee = STACKED[base](agents, [torch.Generator().manual_seed(s) for s in seeds])
+        precision = "bf16" if variant == "bf16" else "fp32"
+        trainee = STACKED[base](agents, [torch.Generator().manual_seed(s) for s in seeds], precision=precision)
     if variant in ("fused", "compiled"):
         _fuse_adams(trainee)
     if variant == "compiled":
@@ -363,7 +377,9 @@ def price(measured: dict, device: str, variant: str, stack: int, slots: int) -> 
     cells = GridParams(device="cpu").cells()
     single = [sum(cell_seconds(c).values()) for c in cells]
     out["grid"] = {"cells": len(cells), "days": makespan(single, slots) / 86400, "slots": slots}
-    units = GridParams(device="cpu", seed_layout="stacked").units()
+    # the bf16 variant prices the grid's --seed-precision bf16, which also stacks BCQ's seeds
+    precision = "bf16" if variant == "bf16" else "fp32"
+    units = GridParams(device="cpu", seed_layout="stacked", seed_precision=precision).units()
     stacked = [sum(sum(cell_seconds(c, stacked=len(u) > 1).values()) for c in u) for u in units]
     out["grid stacked seeds"] = {"units": len(units), "days": makespan(stacked, slots) / 86400, "slots": slots}
     return out
@@ -484,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     if not {"td3_bc", "bcq"} <= set(args.learners):
         sys.exit("pricing needs the paper's learners: --learners td3_bc bcq [iql]")
     for device in devices:
-        for variant in ["eager"] + (["fused", "compiled"] if device.type == "cuda" else []):
+        for variant in learner_variants(device):
             result["prices"][f"{device} {variant}"] = price(
                 result["measured"], str(device), variant, args.stack, args.slots
             )
