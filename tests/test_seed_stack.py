@@ -97,11 +97,13 @@ def test_single_run_continues_a_stacked_seed(tmp_path):
     assert rounding_gap(weights(continued), weights(alone)) < 1e-4
 
 
-def test_stop_and_resume_is_bitwise_identical(tmp_path):
-    full, full_res, _ = train_stacked(tmp_path / "full")
-    _part, part_res, _ = train_stacked(tmp_path / "part", stop_after=20)
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_stop_and_resume_is_bitwise_identical(tmp_path, precision):
+    """Also in bf16, whose fused Adam is re-armed on the seeds' checkpoints (saved with their own kernel)."""
+    full, full_res, _ = train_stacked(tmp_path / "full", precision=precision)
+    _part, part_res, _ = train_stacked(tmp_path / "part", stop_after=20, precision=precision)
     assert not part_res[0].completed and part_res[0].steps == 20
-    resumed, res, _ = train_stacked(tmp_path / "part")
+    resumed, res, _ = train_stacked(tmp_path / "part", precision=precision)
     assert res[0].resumed_from == 20
     for i in range(len(SEEDS)):
         assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0

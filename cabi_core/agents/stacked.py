@@ -209,6 +209,10 @@ class SeedStack:
             if self.fused_adam:
                 for group in opt.param_groups:
                     group["fused"], group["foreach"] = True, False
+                    for param in group["params"]:  # the fused kernel keeps its step count beside the parameter
+                        state = opt.state.get(param, {})
+                        if "step" in state:
+                            state["step"] = state["step"].to(device=param.device, dtype=torch.float32)
 
     def _member_adams(self, i: int, names: Sequence[str]) -> dict[str, dict[str, Any]]:
         """Seed i's share of each named Adam, with the kernel flags the seed came with."""
