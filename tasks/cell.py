@@ -35,7 +35,7 @@ from cabi_core.pipeline import stages, store
 from cabi_core.pipeline.layout import StageRef
 from cabi_core.pipeline.lease import Held, stage_lease
 from cabi_core.pipeline.train_stage import CellRun, drop_checkpoint, evaluate_cell, train_cells_stacked
-from tasks.cache import CommittedStage
+from tasks.cache import CommittedStage, stage_is_committed
 from tasks.run_log import run_logger, stage_progress
 
 STAGE_TASK: dict[str, Any] = {"cache_policy": CommittedStage(), "persist_result": True, "result_serializer": "json"}
@@ -204,15 +204,11 @@ def train_agents_task(
         held: dict[tuple[str, str], Held] = {}  # by (store, group): seeds share group names
         for run in sorted(runs, key=lambda r: (r.ref.store, r.ref.group)):  # one order: no deadlock
             held[run.ref.store, run.ref.group] = leases.enter_context(stage_lease(run.ref.store, run.ref.group))
-        todo = [r for r in runs if not _committed(r.ref)]
+        todo = [r for r in runs if not stage_is_committed(r.ref)]
         if len(todo) >= 2:
             return _train_stacked(todo, precision, held)
     # nothing or one seed left: the cell's own stage does it (after the leases are let go)
     return [train_agent_task.fn(r.ref, r.data_ref, r.imagined_ref, r.cell, device) for r in todo]
-
-
-def _committed(ref: StageRef) -> bool:
-    return store.committed_token(store.open_root(ref.store), ref.group, ref.key, verify=True) is not None
 
 
 def _train_stacked(todo: list[CellRun], precision: str, held: dict[tuple[str, str], Held]) -> list[dict]:
