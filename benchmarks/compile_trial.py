@@ -31,7 +31,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
-from benchmarks.gpu_cell import _learner_step
+from benchmarks.gpu_cell import _learner_step, learner_trainee
 
 from cabi_core.models.dynamics import (
     DynamicsConfig,
@@ -93,29 +93,19 @@ def learner_steps(base: str) -> dict[str, Callable[[], Any]]:
 def stacked_bf16_steps(base: str, seeds: int = 5) -> dict[str, Callable[[], Any]]:
     """The bf16 seed stack as training runs it (Adam's fused kernel), against the same stack with
     the seeds' own Adam kernel put back, and with its networks compiled (inductor)."""
-    import numpy as np
-    from benchmarks.gpu_cell import synthetic
-
-    from cabi_core.agents import STACKED, make_learner
     from cabi_core.agents.stacked import StackedMLP
-    from cabi_core.training.mixing import MixedSampler
 
-    obs, act = (39, 28) if base == "bcq" else (11, 3)
-    real, imagined = synthetic(obs, act, 100_000, 0), synthetic(obs, act, 50_000, 1)
+    shape = (39, 28) if base == "bcq" else (11, 3)
 
     def build(variant: str) -> Callable[[], Any]:
-        agents = [make_learner(base, obs, act, "cabi_code" if base == "bcq" else None, seed=s) for s in range(seeds)]
-        for agent in agents:
-            agent.prepare(real, episode_returns=np.array([0.0, 1000.0]))
-        samplers = [MixedSampler(real, imagined, eta=0.5, batch_size=256, seed=s) for s in range(seeds)]
-        stack = STACKED[base](agents, [torch.Generator().manual_seed(s) for s in range(seeds)], precision="bf16")
+        stack, step = learner_trainee(CPU, base, shape, seeds, "bf16")
         for value in vars(stack).values():
             if variant == "seeds' Adam" and isinstance(value, torch.optim.Adam):
                 for group in value.param_groups:
                     group["fused"], group["foreach"] = None, None
             if variant == "compiled" and isinstance(value, StackedMLP):
                 value.compile()
-        return lambda: stack.update([sampler.sample() for sampler in samplers])
+        return step
 
     return {variant: build(variant) for variant in ("fused Adam (kept)", "seeds' Adam", "compiled")}
 

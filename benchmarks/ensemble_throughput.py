@@ -61,6 +61,7 @@ from typing import cast
 
 import torch
 from torch import nn
+from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from cabi_core.hardware import detect
@@ -71,9 +72,20 @@ from cabi_core.models.dynamics import (
     _make_optimiser,
     _train_step,
     ensemble_loss,
+    training_precision,
 )
 
 OBS, ACT = 11, 3
+
+
+def teacher_setup() -> tuple[DynamicsConfig, GaussianEnsemble, tuple[torch.Tensor, ...]]:
+    """The paper's ensemble config, the initial weights every variant starts from (torch seed 0),
+    and the teacher system's training rows and hold-out rows (x, y, x_hold, y_hold)."""
+    cfg = DynamicsConfig()
+    x, y = teacher_data(50_000)
+    x_hold, y_hold = teacher_data(1000, seed=1)
+    torch.manual_seed(0)
+    return cfg, GaussianEnsemble(OBS + ACT, OBS + 1, cfg), (x, y, x_hold, y_hold)
 
 
 def teacher_data(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -147,12 +159,8 @@ def main() -> None:
         real_data_guard(args.guard_data, args.guard_epochs)
         return
     torch.set_num_threads(args.threads)
-    cfg = DynamicsConfig()
+    cfg, init, (x, y, x_hold, y_hold) = teacher_setup()
     e, b = cfg.ensemble_size, cfg.batch_size
-    x, y = teacher_data(50_000)
-    x_hold, y_hold = teacher_data(1000, seed=1)
-    torch.manual_seed(0)
-    init = GaussianEnsemble(OBS + ACT, OBS + 1, cfg)
     bf16_ok = torch.backends.mkldnn.is_available() and _cpu_has("amx_bf16", "avx512_bf16")
     variants = [("loop", "fp32", False), ("batched", "fp32", False), ("batched", "fp32", True)]
     if bf16_ok:
@@ -392,12 +400,8 @@ def alternating_rates(steps: dict[str, StepFn], data, rounds: int):
 
 
 def step_compare(rounds: int, window: int, guard_steps: int) -> None:
-    cfg = DynamicsConfig()
+    cfg, init, (x, y, x_hold, y_hold) = teacher_setup()
     e, b = cfg.ensemble_size, cfg.batch_size
-    x, y = teacher_data(50_000)
-    x_hold, y_hold = teacher_data(1000, seed=1)
-    torch.manual_seed(0)
-    init = GaussianEnsemble(OBS + ACT, OBS + 1, cfg)
     bx, by = next(batches(x, y, e, b, 1, seed=9))
     steps = {name: bf16_step(copy.deepcopy(init), name) for name in STEPS}
     flops = {name: counted_flops(step, bx, by) for name, step in steps.items()}
@@ -490,14 +494,7 @@ def stream_bandwidth(mib: int = 64) -> float:
 
 
 def breakdown(steps: int) -> None:
-    from torch.profiler import ProfilerActivity, profile
-
-    from cabi_core.models.dynamics import training_precision
-
-    cfg = DynamicsConfig()
-    x, y = teacher_data(50_000)
-    torch.manual_seed(0)
-    net = GaussianEnsemble(OBS + ACT, OBS + 1, cfg)
+    cfg, net, (x, y, _, _) = teacher_setup()
     opt, precision = _make_optimiser(net, cfg), training_precision(cfg)
     data = list(batches(x, y, cfg.ensemble_size, cfg.batch_size, steps, seed=10))
 

@@ -250,6 +250,24 @@ def learner_variants(device: Any) -> list[str]:
 
 
 def _learner_step(device: Any, base: str, shape: tuple[int, int], stack: int, variant: str) -> Callable[[], Any]:
+    import torch
+
+    trainee, step = learner_trainee(device, base, shape, stack, "bf16" if variant == "bf16" else "fp32")
+    if variant in ("fused", "compiled"):
+        _fuse_adams(trainee)
+    if variant == "compiled":
+        mode = "reduce-overhead" if device.type == "cuda" else "default"  # CUDA graphs on a GPU
+        for module in vars(trainee).values():
+            if isinstance(module, torch.nn.Module):
+                module.compile(mode=mode)
+    return step
+
+
+def learner_trainee(
+    device: Any, base: str, shape: tuple[int, int], stack: int, precision: str = "fp32"
+) -> tuple[Any, Callable[[], Any]]:
+    """A learner (``stack`` 0) or ``stack`` seeds stacked in ``precision``, on synthetic rows of
+    ``shape``, and one update of it on fresh batches."""
     import numpy as np
     import torch
 
@@ -265,35 +283,22 @@ def _learner_step(device: Any, base: str, shape: tuple[int, int], stack: int, va
         agent.prepare(real, episode_returns=np.array([0.0, 1000.0]))
         agent.to(device)
     samplers = [MixedSampler(real, imagined, eta=0.5, batch_size=256, seed=s, device=device) for s in seeds]
-    trainee: Any = agents[0]
-    if stack:
-        precision = "bf16" if variant == "bf16" else "fp32"
-        trainee = STACKED[base](agents, [torch.Generator().manual_seed(s) for s in seeds], precision=precision)
-    if variant in ("fused", "compiled"):
-        _fuse_adams(trainee)
-    if variant == "compiled":
-        mode = "reduce-overhead" if device.type == "cuda" else "default"  # CUDA graphs on a GPU
-        for module in vars(trainee).values():
-            if isinstance(module, torch.nn.Module):
-                module.compile(mode=mode)
-    if stack:
-        return lambda: trainee.update([s.sample() for s in samplers])
-    return lambda: trainee.update(samplers[0].sample())
+    if not stack:
+        learner = agents[0]
+        return learner, lambda: learner.update(samplers[0].sample())
+    stacked = STACKED[base](agents, [torch.Generator().manual_seed(s) for s in seeds], precision=precision)
+    return stacked, lambda: stacked.update([s.sample() for s in samplers])
 
 
 def _fuse_adams(trainee: Any) -> None:
-    """Each Adam of ``trainee`` replaced by a fused one over the same parameters (fresh state:
-    a throughput probe only)."""
+    """Each Adam of ``trainee`` switched to the fused kernel in place (as the bf16 stack does)."""
     import torch
 
-    for name, opt in list(vars(trainee).items()):
+    from cabi_core.agents.stacked import use_fused_kernel
+
+    for opt in vars(trainee).values():
         if isinstance(opt, torch.optim.Adam):
-            groups = [{k: v for k, v in g.items() if k in ("params", "lr")} for g in opt.param_groups]
-            fused = torch.optim.Adam(groups, fused=True)
-            setattr(trainee, name, fused)
-            for sched in vars(trainee).values():  # IQL's schedule follows its optimiser
-                if isinstance(sched, torch.optim.lr_scheduler.LRScheduler) and sched.optimizer is opt:
-                    sched.optimizer = fused
+            use_fused_kernel(opt)
 
 
 def env_rate(task: str, fallback: float | None, other: dict | None) -> dict:

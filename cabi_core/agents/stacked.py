@@ -104,6 +104,23 @@ def from_members(tensors: Sequence[torch.Tensor], like: torch.Tensor) -> torch.T
 ADAM_KERNEL_FLAGS = ("fused", "foreach")
 
 
+def runs_fused_adam(precision: str) -> bool:
+    """Whether a stack in ``precision`` runs Adam's fused kernel: in bf16, whose rounding already
+    differs from the seeds alone; fp32 keeps the seeds' kernel, to match them to float rounding."""
+    return precision == "bf16"
+
+
+def use_fused_kernel(opt: torch.optim.Optimizer) -> None:
+    """Switch ``opt`` to Adam's fused kernel, its step counts beside their parameters (where the
+    fused kernel keeps them; CUDA's needs them on the device)."""
+    for group in opt.param_groups:
+        group["fused"], group["foreach"] = True, False
+        for param in group["params"]:
+            state = opt.state.get(param, {})
+            if "step" in state:
+                state["step"] = state["step"].to(device=param.device, dtype=torch.float32)
+
+
 def member_adam_state(opt: torch.optim.Optimizer, i: int, kernel: dict[str, Any] | None = None) -> dict[str, Any]:
     """Seed i's share of an Adam over stacked parameters, as the single learner's Adam state dict
     (with ``kernel``'s flags in its param groups when given: the single learner's own)."""
@@ -165,9 +182,8 @@ class SeedStack:
     own format (:meth:`member_state`), in host memory, so the unit of checkpointing stays one seed.
     ``precision="bf16"`` runs the networks under bfloat16 autocast (losses, optimiser and
     weights stay float32) and each Adam as one fused kernel per parameter (the same update up to
-    float rounding; 1.07–1.18x a stacked update on an AMX CPU): a different computation, for the
-    caller to choose after its guard. The fp32 stack keeps the seeds' own Adam kernel, so it matches
-    them to float rounding.
+    float rounding; 1.03–1.16x a stacked update on an AMX CPU): a different computation, for the
+    caller to choose after its guard (:func:`runs_fused_adam`).
     """
 
     name: ClassVar[str]
@@ -181,7 +197,7 @@ class SeedStack:
             raise ValueError("seeds trained together need the same config and the same update count")
         self.config = first.config
         self.obs_dim, self.act_dim, self.precision = first.obs_dim, first.act_dim, precision
-        self.fused_adam = precision == "bf16"
+        self.fused_adam = runs_fused_adam(precision)
         self._seed_kernels: dict[str, dict[str, Any]] = {}
         self.device: torch.device = first.device  # the seeds' networks are stacked where they are
         self.total_updates, self.generators = first.total_updates, list(generators)
@@ -207,12 +223,7 @@ class SeedStack:
             stack_adam_states(opt, [getattr(member, name).state_dict() for member in learners])
             self._seed_kernels[name] = {k: opt.param_groups[0].get(k) for k in ADAM_KERNEL_FLAGS}
             if self.fused_adam:
-                for group in opt.param_groups:
-                    group["fused"], group["foreach"] = True, False
-                    for param in group["params"]:  # the fused kernel keeps its step count beside the parameter
-                        state = opt.state.get(param, {})
-                        if "step" in state:
-                            state["step"] = state["step"].to(device=param.device, dtype=torch.float32)
+                use_fused_kernel(opt)
 
     def _member_adams(self, i: int, names: Sequence[str]) -> dict[str, dict[str, Any]]:
         """Seed i's share of each named Adam, with the kernel flags the seed came with."""

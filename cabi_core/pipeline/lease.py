@@ -146,15 +146,12 @@ def lease(
             raise LeaseTimeout(f"lease {path} still held by {_read(path)} after {timeout:.0f} s")
         time.sleep(poll)
     held = Held(path, stale_after=stale_after, heartbeat=heartbeat)
-    stop = threading.Event()
-    held.thread = threading.Thread(target=_heartbeat, args=(path, lease_id, held, stop, heartbeat), daemon=True)
     held.confirm = lambda: None if _ours(path, lease_id) else "the lease file was removed or rewritten by another taker"
-    held.thread.start()
+    held.start_heartbeat(lambda: _beat(path, lease_id, held))
     try:
         yield held
     finally:
-        stop.set()
-        held.thread.join()  # a utime takes no time; after it no beat touches the file
+        held.stop_heartbeat()  # a utime takes no time; after it no beat touches the file
         if _ours(path, lease_id):  # never remove a lease a breaker has given to another holder
             with suppress(FileNotFoundError):
                 path.unlink()
@@ -172,15 +169,6 @@ def _break(path: Path, judged: dict | None) -> None:
         os.replace(tomb, path)
     else:
         tomb.unlink(missing_ok=True)
-
-
-def _heartbeat(path: Path, lease_id: str, held: Held, stop: threading.Event, every: float) -> None:
-    try:
-        while not stop.wait(every) and _beat(path, lease_id, held):
-            pass
-    except BaseException as err:  # a heartbeat that dies must not leave its holder believing
-        held.lose(f"its heartbeat failed ({type(err).__name__}: {err})")
-        raise
 
 
 def _beat(path: Path, lease_id: str, held: Held) -> bool:

@@ -35,7 +35,9 @@ class Held:
         # a waiter breaks the lease after stale_after without a refresh: give up well before it,
         # leaving two heartbeats of margin (a beat in flight, clocks that differ a little)
         self.silence = max(stale_after - 2 * heartbeat, heartbeat)
+        self.every = heartbeat
         self.thread: threading.Thread | None = None
+        self._stop = threading.Event()
         # asks the store itself whose the lease is now (None: ours): a breaker may have struck
         # since the last beat, and a commit takes a moment, not a heartbeat's interval
         self.confirm: Callable[[], str | None] | None = None
@@ -44,6 +46,26 @@ class Held:
     def none(cls) -> Held:
         """No lease taken (a root without one): :meth:`ensure_held` never raises."""
         return cls(None)
+
+    def start_heartbeat(self, beat: Callable[[], bool]) -> None:
+        """Call ``beat`` (one refresh; False once the lease is lost) every ``heartbeat`` s from a
+        daemon thread until :meth:`stop_heartbeat`."""
+        self.thread = threading.Thread(target=self._beat_until_stopped, args=(beat,), daemon=True)
+        self.thread.start()
+
+    def stop_heartbeat(self, timeout: float | None = None) -> None:
+        """Stop beating and wait (at most ``timeout`` s) for a beat in flight to land."""
+        self._stop.set()
+        if self.thread is not None:
+            self.thread.join(timeout)
+
+    def _beat_until_stopped(self, beat: Callable[[], bool]) -> None:
+        try:
+            while not self._stop.wait(self.every) and beat():
+                pass
+        except BaseException as err:  # a heartbeat that dies must not leave its holder believing
+            self.lose(f"its heartbeat failed ({type(err).__name__}: {err})")
+            raise
 
     def ok(self) -> None:
         self.last_ok = time.monotonic()

@@ -283,15 +283,6 @@ def _acquire(lease: ObjectLease, stale_after: float, timeout: float | None, poll
         time.sleep(poll)
 
 
-def _heartbeat(lease: ObjectLease, held: Held, stop: threading.Event, every: float) -> None:
-    try:
-        while not stop.wait(every) and _beat(lease, held):
-            pass
-    except BaseException as err:  # a heartbeat that dies must not leave its holder believing
-        held.lose(f"its heartbeat failed ({type(err).__name__}: {err})")
-        raise
-
-
 def _beat(lease: ObjectLease, held: Held) -> bool:
     """One refresh; False once the lease is lost (taken over, or silent for too long)."""
     try:
@@ -313,14 +304,11 @@ def object_lease(
     lease = ObjectLease(url)
     _acquire(lease, stale_after, timeout, poll)
     held = Held(url, stale_after=stale_after, heartbeat=heartbeat)
-    stop = threading.Event()
-    held.thread = threading.Thread(target=_heartbeat, args=(lease, held, stop, heartbeat), daemon=True)
     held.confirm = lease.taken_by_another
-    held.thread.start()
+    held.start_heartbeat(lambda: _beat(lease, held))
     try:
         yield held
     finally:
-        stop.set()
         # a beat in flight (bounded by the lease client's timeouts) lands before the release
-        held.thread.join(timeout=MAX_REQUEST_S + 5)
+        held.stop_heartbeat(timeout=MAX_REQUEST_S + 5)
         lease.release()

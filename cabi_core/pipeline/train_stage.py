@@ -26,6 +26,7 @@ import zarr
 from pydantic import Field
 
 from cabi_core.agents import LEARNERS, Learner, LearnerConfig, choose_learner, make_learner
+from cabi_core.agents.stacked import runs_fused_adam
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
@@ -52,7 +53,7 @@ def stacked_layout(seeds: Sequence[int], precision: str) -> dict[str, Any]:
         "layout": "stacked",
         "seeds_together": list(seeds),
         "precision": precision,
-        "fused_adam": precision == "bf16",  # SeedStack's rule: the bf16 stack runs Adam's fused kernel
+        "fused_adam": runs_fused_adam(precision),
         "hardware": detect().to_dict(),
     }
 
