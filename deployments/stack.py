@@ -1,10 +1,17 @@
-"""Bring the local stack up and down: Prefect server (127.0.0.1, SQLite), the process work pool,
-the deployments, the zombie-run automation, and a worker.
+"""Bring the local stack up and down: Prefect server (127.0.0.1; SQLite, or PostgreSQL), the
+process work pool, the deployments, the zombie-run automation, and a worker.
 
     python -m deployments.stack up   [--port 4200] [--workers 1] [--state-dir .cabi-stack]
+                                     [--database sqlite|postgres] [--database-url URL]
     python -m deployments.stack down [--state-dir .cabi-stack]
     python -m deployments.stack status
-    python -m deployments.stack restart server|worker-N   # after a crash
+    python -m deployments.stack restart server|postgres|worker-N   # after a crash
+
+``--database postgres`` runs the server on a PostgreSQL cluster of this machine's binaries, kept
+in the state folder (:mod:`deployments.postgres`: created on first use, 127.0.0.1 and a port of
+its own, a generated password in a 0600 file); ``--database-url`` points the server at a database
+you run instead (the URL is kept in a 0600 file of the state folder, so a restarted server finds
+it). SQLite, in the state folder, is the default.
 
 ``up`` on a machine with nothing running starts everything and prints the dashboard URL and the
 ``PREFECT_API_URL`` to export; a port that something else listens on is refused before anything
@@ -35,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from cabi_core.pipeline.lease import pid_alive
+from deployments import postgres
 from deployments.register import POOL, REPO, setup
 
 HEARTBEAT_SECONDS = 30
@@ -134,15 +142,25 @@ class StackError(RuntimeError):
     """A stack that cannot start as asked (port taken, already running): one line for the user."""
 
 
+DATABASES = ("sqlite", "postgres")
+
+
 def up(
     state: Path = DEFAULT_STATE,
     port: int | None = 4200,
     workers: int = 1,
     pool: str = POOL,
     worker_env: dict[str, str] | None = None,
+    database: str = "sqlite",
+    database_url: str | None = None,
 ) -> dict[str, Any]:
-    """Start server, pool, deployments, automation and workers; returns the recorded stack."""
+    """Start the database (``postgres``), server, pool, deployments, automation and workers;
+    returns the recorded stack."""
     state = state.resolve()
+    if database not in DATABASES:
+        raise StackError(f"--database is one of {', '.join(DATABASES)}, not {database!r}")
+    if database_url is not None and not database_url.startswith("postgresql+asyncpg://"):
+        raise StackError("--database-url must be a postgresql+asyncpg://USER:PASSWORD@HOST:PORT/DATABASE URL")
     previous = read_stack(state)
     running = [name for name in previous.get("pids", {}) if owned(state, previous, name)]
     if running:
@@ -163,10 +181,15 @@ def up(
         "pids": {},
         "processes": {},
         "started_at": time.time(),
+        "database": _database_record(state, previous, database, database_url),
     }
-    record_process(record, "server", start_server(state, port))
     _write_stack(state, record)
     try:
+        if record["database"]["kind"] == "postgres":
+            record_process(record, "postgres", _start_postgres(state, record))
+            _write_stack(state, record)
+        record_process(record, "server", start_server(state, port, database_url_of(state, record)))
+        _write_stack(state, record)
         wait_healthy(api_url, pid=record["pids"]["server"])
         _check_listener(port, record["pids"]["server"])
         record["crashed_on_start"] = _setup_in_subprocess(state, api_url, pool)
@@ -196,11 +219,53 @@ def record_process(record: dict[str, Any], name: str, pid: int) -> None:
         record.setdefault("processes", {})[name] = identity
 
 
-def start_server(state: Path, port: int) -> int:
-    """The Prefect server on 127.0.0.1; its SQLite database lives in the state folder, so a
-    restarted server has the same history."""
+def _database_record(state: Path, previous: dict[str, Any], database: str, url: str | None) -> dict[str, Any]:
+    """What ``stack.json`` says of the database: its kind and, for the stack's own cluster, its
+    port (kept from the last ``up`` when still free). No password: an external URL is kept in a
+    0600 file beside it."""
+    if url is not None:
+        _write_secret(state / "database-url", url)
+        return {"kind": "external", "url": postgres.redacted(url)}
+    if database == "sqlite":
+        return {"kind": "sqlite"}
+    kept = previous.get("database", {}).get("port") if previous.get("database", {}).get("kind") == "postgres" else None
+    return {"kind": "postgres", "port": kept if kept and port_holder(int(kept)) is None else free_port()}
+
+
+def _write_secret(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as out:
+        out.write(text)
+    path.chmod(0o600)  # an older file keeps its mode through O_TRUNC
+
+
+def _start_postgres(state: Path, record: dict[str, Any]) -> int:
+    try:
+        return postgres.start(state, int(record["database"]["port"]))
+    except postgres.DatabaseError as err:
+        with contextlib.suppress(postgres.DatabaseError):  # started, then failed: not left running unrecorded
+            postgres.stop(state, "fast")
+        raise StackError(str(err)) from None
+
+
+def database_url_of(state: Path, record: dict[str, Any]) -> str | None:
+    """The server's database URL (None: SQLite in the state folder)."""
+    kind = record.get("database", {}).get("kind", "sqlite")
+    if kind == "external":
+        return (state / "database-url").read_text().strip()
+    if kind == "postgres":
+        return postgres.connection_url("127.0.0.1", int(record["database"]["port"]), postgres.password(state))
+    return None
+
+
+def start_server(state: Path, port: int, database_url: str | None = None) -> int:
+    """The Prefect server on 127.0.0.1; its database is ``database_url`` (PostgreSQL, set as
+    compose sets it) or SQLite in the state folder, so a restarted server has the same history."""
     api_url = f"http://127.0.0.1:{port}/api"
     env = prefect_env(state, None, PREFECT_UI_API_URL=api_url)
+    if database_url is not None:
+        env[postgres.DATABASE_URL_SETTING] = database_url
     return _spawn(
         [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port)],
         env,
@@ -214,15 +279,19 @@ def restart(state: Path, name: str, worker_env: dict[str, str] | None = None) ->
     record = read_stack(state)
     if not record:
         raise StackError(f"no stack was started from {state}: start one with python -m deployments.stack up")
-    if name != "server" and not re.fullmatch(r"worker-\d+", name):
-        raise StackError(f"cannot restart {name!r}: name server or worker-N")
+    if name not in ("server", "postgres") and not re.fullmatch(r"worker-\d+", name):
+        raise StackError(f"cannot restart {name!r}: name server, postgres or worker-N")
+    if name == "postgres" and record.get("database", {}).get("kind") != "postgres":
+        raise StackError("this stack runs no PostgreSQL of its own (up --database postgres starts one)")
     if name in record.get("pids", {}) and owned(state, record, name):
         raise StackError(f"{name} is still running (pid {record['pids'][name]})")
-    if name == "server":
+    if name == "postgres":
+        pid = _start_postgres(state, record)
+    elif name == "server":
         holder = port_holder(int(record["port"]))
         if holder is not None:
             raise StackError(f"port {record['port']} is already in use by {holder}")
-        pid = start_server(state, int(record["port"]))
+        pid = start_server(state, int(record["port"]), database_url_of(state, record))
         wait_healthy(record["api_url"], pid=pid)
         _check_listener(int(record["port"]), pid)
     else:
@@ -317,13 +386,25 @@ def down(state: Path = DEFAULT_STATE) -> list[int]:
     state = state.resolve()
     record = read_stack(state)
     pids = record.get("pids", {})
-    order = [n for n in sorted(pids, key=lambda name: name == "server") if owned(state, record, n)]  # server last
+    last = {"server": 1, "postgres": 2}  # workers, then the server, then its database
+    order = [n for n in sorted(pids, key=lambda name: last.get(name, 0)) if owned(state, record, n)]
     for name in order:
-        stop_pid(int(pids[name]))
+        if name == "postgres":
+            stop_postgres(state, int(pids[name]))
+        else:
+            stop_pid(int(pids[name]))
     if record:
         record["pids"], record["processes"], record["stopped_at"] = {}, {}, time.time()
         _write_stack(state, record)
     return [int(pids[n]) for n in order]
+
+
+def stop_postgres(state: Path, pid: int) -> None:
+    """A clean shutdown (``pg_ctl stop -m fast``); the process tree is signalled if that fails."""
+    try:
+        postgres.stop(state, "fast")
+    except (postgres.DatabaseError, subprocess.TimeoutExpired):
+        stop_pid(pid)
 
 
 def status(state: Path = DEFAULT_STATE) -> dict[str, Any]:
@@ -467,6 +548,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--port", type=_port, default=4200, help="0: a free port")
     p.add_argument("--workers", type=_workers, default=1)
     p.add_argument("--pool", default=POOL)
+    p.add_argument(
+        "--database",
+        choices=DATABASES,
+        default="sqlite",
+        help="up: the server's database; postgres: a cluster of this machine's PostgreSQL in the state folder",
+    )
+    p.add_argument("--database-url", help="up: an existing postgresql+asyncpg:// database for the server instead")
     a = p.parse_args(argv)
     try:
         return _command(p, a)
@@ -488,10 +576,16 @@ def dataset_dir_note() -> str:
 
 def _command(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     if a.command == "up":
-        record = up(a.state_dir, a.port or None, a.workers, a.pool)
+        record = up(a.state_dir, a.port or None, a.workers, a.pool, database=a.database, database_url=a.database_url)
         for line in record.get("crashed_on_start", []):
             print(f"marked Crashed: {line}")
-        print(f"dashboard: {record['ui_url']}\nexport PREFECT_API_URL={record['api_url']}\n{dataset_dir_note()}")
+        database = record["database"]
+        where = {"sqlite": "SQLite in the state folder", "external": database.get("url")}.get(
+            database["kind"],
+            f"PostgreSQL on 127.0.0.1:{database.get('port')} (files in {postgres.folder(a.state_dir)})",
+        )
+        print(f"dashboard: {record['ui_url']}\nexport PREFECT_API_URL={record['api_url']}\ndatabase: {where}")
+        print(dataset_dir_note())
     elif a.command == "down":
         reused = status(a.state_dir)["not_ours"]
         print(f"stopped: {down(a.state_dir)}")

@@ -4,6 +4,7 @@ Prefect server and its address, and a store with one committed group."""
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,8 @@ from tests.helpers import REPO_ROOT
 
 torch.set_num_threads(1)
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")  # no telemetry from test servers
+# what commands keep in the user's cache (the plan's measured rates) goes to a folder of this session
+os.environ.setdefault("XDG_CACHE_HOME", tempfile.mkdtemp(prefix="cabi-test-cache-"))
 
 SHARED = Path(os.environ.get("CABI_SHARED_DIR", REPO_ROOT.parent / "shared"))
 
@@ -34,6 +37,40 @@ def prefect_harness():
 
     with prefect_test_harness(server_startup_timeout=120):
         yield
+
+
+@pytest.fixture(scope="session")
+def postgres_stack(tmp_path_factory):
+    """The local stack on a real PostgreSQL cluster (this machine's binaries, in the state
+    folder) with one worker, for the session; stopped and its cluster removed at the end."""
+    from deployments import postgres, stack
+
+    try:
+        postgres.binaries()
+    except postgres.DatabaseError as err:
+        pytest.skip(str(err))
+    state = tmp_path_factory.mktemp("pg-stack")
+    record = stack.up(state, port=None, workers=1, worker_env={"CABI_DOWNLOAD": "0"}, database="postgres")
+    try:
+        yield state, record
+    finally:
+        stopped = stack.down(state)
+        postgres.remove(state)
+        assert not [pid for pid in stopped if stack.pid_alive(pid)], "a process survived `down`"
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def prefect_server(request):
+    """Prefect's client pointed at a server on SQLite (the throw-away harness) or on PostgreSQL
+    (:func:`postgres_stack`): tests of what the server stores run on both databases."""
+    if request.param == "sqlite":
+        yield request.getfixturevalue("prefect_harness")
+        return
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    _, record = request.getfixturevalue("postgres_stack")
+    with temporary_settings({PREFECT_API_URL: record["api_url"]}):
+        yield record
 
 
 @pytest.fixture(scope="module")

@@ -150,3 +150,17 @@ def test_the_services_commands_exist(compose):
         assert help_out.returncode == 0
         for flag in (a for a in args[2:] if a.startswith("--") and a != "--help"):
             assert flag in help_out.stdout, (args[:2], flag)
+
+
+def test_the_servers_database_settings_are_the_local_postgres_paths(compose):
+    """The compose server and `stack up --database postgres` give the server the same setting,
+    the same driver, user and database; only host, port and password differ."""
+    from deployments import postgres
+
+    server_env = compose["services"]["server"]["environment"]
+    compose_url = interpolate(server_env[postgres.DATABASE_URL_SETTING], {"CABI_DB_PASSWORD": "s3cret"})
+    ours = postgres.connection_url("postgres", 5432, "s3cret")
+    assert compose_url == ours
+    db = compose["services"]["postgres"]["environment"]
+    assert (db["POSTGRES_USER"], db["POSTGRES_DB"]) == (postgres.USER, postgres.DATABASE)
+    assert postgres.redacted(ours) == "postgresql+asyncpg://prefect:***@postgres:5432/prefect"

@@ -1,6 +1,6 @@
 """A stack started again ends the deployment runs its previous workers left unfinished, the grid
 run included (the dispatcher's heartbeat check covers only the cell runs it adopts), and leaves
-queued runs and command-line runs alone."""
+queued runs and command-line runs alone; on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def cell_call() -> None:
     """The task run an inline grid's cell subflow hangs from."""
 
 
-def test_unfinished_deployment_runs_end_crashed_and_the_others_stay(prefect_harness):
+def test_unfinished_deployment_runs_end_crashed_and_the_others_stay(prefect_server):
     with get_client(sync_client=True) as client:
         flow_id = client.create_flow(orphan_probe)
         deployment = client.create_deployment(flow_id=flow_id, name="orphans")

@@ -235,7 +235,22 @@ def test_a_run_stuck_pending_after_its_worker_died_is_given_up_and_created_again
     assert not dispatch.stuck_pending(SimpleNamespace(state=fresh), 600)  # a run just taken is not stuck
 
 
-def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(monkeypatch, prefect_harness):
+def send_event(name: str, resource: str) -> None:
+    """One event to the server the client settings name now (the process's own events worker
+    keeps the server it first connected to, so a test that changes servers sends its own)."""
+    import asyncio
+
+    from prefect.events import Event
+    from prefect.events.clients import PrefectEventsClient
+
+    async def send() -> None:
+        async with PrefectEventsClient() as events:
+            await events.emit(Event(event=name, resource={"prefect.resource.id": resource}))
+
+    asyncio.run(send())
+
+
+def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(monkeypatch, prefect_server):
     """The machine (and its Prefect server) stopped under a running cell; restarted, the server
     still shows it Running, and the zombie automation never fires on heartbeats that stopped
     before it came up. A re-triggered grid marks that run Crashed and creates its cell again
@@ -244,7 +259,6 @@ def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(mo
     import time
 
     from prefect.client.orchestration import get_client
-    from prefect.events import emit_event
     from prefect.events.filters import EventFilter, EventNameFilter, EventResourceFilter
     from prefect.states import Running
 
@@ -276,7 +290,7 @@ def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(mo
         started = time.monotonic()
         time.sleep(lost_seconds / 2)
         beat = f"prefect.flow-run.{beating.id}"
-        emit_event(event=dispatch.HEARTBEAT_EVENT, resource={"prefect.resource.id": beat})
+        send_event(dispatch.HEARTBEAT_EVENT, beat)
         for _ in range(100):  # the server stores events a moment after they arrive
             heard = EventFilter(
                 event=EventNameFilter(name=[dispatch.HEARTBEAT_EVENT]), resource=EventResourceFilter(id=[beat])
@@ -284,6 +298,8 @@ def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(mo
             if client.read_events(filter=heard, limit=1).events:
                 break
             time.sleep(0.1)
+        else:
+            raise AssertionError("the server never stored the heartbeat")
         time.sleep(max(0.0, started + lost_seconds + 0.5 - time.monotonic()))  # both Running for longer
         fresh = running("door-human")  # started a moment ago: no heartbeat due yet
 
