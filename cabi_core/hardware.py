@@ -75,13 +75,18 @@ def _static() -> tuple[str, bool, bool, str]:
     return model, "avx512_bf16" in flags, "amx_bf16" in flags, capability
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask, which a container or ``taskset``
+    narrows below the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def detect() -> Hardware:
     model, avx512_bf16, amx, capability = _static()
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return Hardware(model, cores, torch.get_num_threads(), avx512_bf16, amx, capability)
+    return Hardware(model, usable_cores(), torch.get_num_threads(), avx512_bf16, amx, capability)
 
 
 def choose_precision(

@@ -60,7 +60,7 @@ DIRECTION_CODES = {"forward": 0, "backward": 1}
 class ImaginationConfig(BaseModel):
     """Rollout amounts and the filter; defaults are the authors' code."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     method: Method = "cabi"
     keep_percent: float = Field(DEFAULT_KEEP_PERCENT, ge=0, le=100, description="k: share kept per step (cabi, ev)")

@@ -9,6 +9,9 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from cabi_core.hardware import usable_cores
+from cabi_core.training.settings import SEED_MAX
+
 
 def positive_int(text: str) -> int:
     value = _int(text)
@@ -21,6 +24,23 @@ def non_negative_int(text: str) -> int:
     value = _int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
+def seed_int(text: str) -> int:
+    value = non_negative_int(text)
+    if value > SEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be at most {SEED_MAX} (2**31 - 1), got {value}")
+    return value
+
+
+def thread_count(text: str) -> int:
+    """Torch threads: more than the cores this process may run on only oversubscribe them (each
+    thread spins on a core another needs), so such a count is refused rather than run slowly."""
+    value = positive_int(text)
+    cores = usable_cores()
+    if value > cores:
+        raise argparse.ArgumentTypeError(f"must be at most {cores}, the cores this process may use; got {value}")
     return value
 
 

@@ -21,7 +21,7 @@ from prefect import flow
 
 from cabi_core.datasets.rebuilding import recipes
 from cabi_core.datasets.registry import get_spec
-from flows.cli_types import non_negative_int, positive_int
+from flows.cli_types import positive_int, seed_int
 from tasks.rebuild import cloned_stage, collect_stage, medium_expert_stage, medium_replay_stage
 
 
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--expert-policy", help="expert mlp-policy/1 .npz for medium-expert")
     p.add_argument("--human-file", help="D4RL human HDF5 for the cloned recipe")
     p.add_argument("--steps", type=positive_int, help="rows to collect (default: D4RL's size)")
-    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--out", help="output directory")
     p.add_argument("--sac-steps", type=positive_int, help="medium-replay: SAC environment steps (default: D4RL's size)")
     p.add_argument(

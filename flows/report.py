@@ -13,7 +13,8 @@ defines it: each ensemble's one-step error against the dataset, alone and on the
 check admits), ``model_error.csv``/``.md`` (our true-simulator analog: one-step error of the kept
 imagined samples against the simulator, MuJoCo and RiskWorld), ``data_sources.csv``,
 ``imagined_stats.csv`` (per buffer, direction and step: samples, disagreement, variance),
-``cells.csv`` (every cell result) and ``learning_curves.png`` / ``learning_curves.csv``.
+``cells.csv`` (every cell result), ``learning_curves.png`` / ``learning_curves.csv`` and, where
+cells recorded an episode (``--record-episode``), ``episodes/*.gif`` with ``episodes/episodes.md``.
 ``--export STEM`` writes the study's results as data: ``STEM-cells.csv`` (per cell: settings,
 final score, data source, the elites' hold-out MSE, code version, hardware) and
 ``STEM-evaluations.csv`` (per evaluation); ``--from-files STEM --results FILE`` writes the study's
@@ -33,7 +34,7 @@ from pathlib import Path
 import pandas as pd
 
 from cabi_core.pipeline import objectstore
-from cabi_core.reporting import beside_paper, study_data, tables
+from cabi_core.reporting import beside_paper, cell_page, study_data, tables
 from cabi_core.reporting.results_page import write_results
 
 
@@ -51,6 +52,11 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
         if not root.is_dir():
             raise FileNotFoundError(f"artefact root {root} does not exist")
         out = Path(out) if out else root / "report"
+    if next(iter(tables.iter_cell_stores(root)), None) is None:
+        raise FileNotFoundError(
+            f"{root} holds no cell store (no <dataset>/seed<N>.zarr below it): give the --root that "
+            "flows.single or the grid wrote to"
+        )
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, str] = {}
     results = tables.cell_results(root)
@@ -76,6 +82,9 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
     figure = tables.plot_learning_curves(curves, out / "learning_curves.png")
     if figure:
         written["learning_curves"] = str(figure)
+    episodes = cell_page.write_episodes(results, out / "episodes")
+    if episodes:
+        written["episodes"] = str(episodes)
     return written
 
 

@@ -32,8 +32,9 @@ from cabi_core.methods import parse_method
 from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.pipeline.layout import stage_ref
+from cabi_core.training.settings import Seed
 from flows.chain import fit_models, imagine, run_committed
-from flows.cli_types import error_line, non_negative_int, positive_int, writable_folder
+from flows.cli_types import error_line, positive_int, seed_int, thread_count, writable_folder
 from flows.server import ServerUnreachable, command_server
 from tasks.riskworld import collect_dataset_task, report_task
 
@@ -44,10 +45,10 @@ DIRECTIONS = ("forward", "backward")
 class RiskWorldStudy(BaseModel):
     """Everything the study depends on; ``paper`` values by default."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     out: Path
-    seed: int = Field(0, ge=0)
+    seed: Seed = 0
     dataset_steps: int = Field(10_000, ge=100)
     samples: int = Field(10_000, ge=1, description="imagined transitions kept per method")
     horizon: int = Field(3, ge=1, description="forward and backward horizon (appendix A: 3)")
@@ -126,10 +127,10 @@ def riskworld_flow(study: RiskWorldStudy) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, type=Path, help="output folder")
-    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--seed", type=seed_int, default=0)
     parser.add_argument("--preset", choices=["paper", "quick"], default="paper")
     parser.add_argument("--epochs", type=positive_int, help="override the dynamics epochs")
-    parser.add_argument("--threads", type=positive_int, help="torch threads (default: min(2, cores))")
+    parser.add_argument("--threads", type=thread_count, help="torch threads (default: min(2, cores))")
     parser.add_argument("--boundary", choices=["clip", "stay"], help="RiskWorld edge rule")
     parser.add_argument("--reward-on", choices=["next", "current"], help="RiskWorld reward rule")
     args = parser.parse_args(argv)

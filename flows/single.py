@@ -28,7 +28,7 @@ from prefect.runtime import flow_run
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
-from cabi_core.envs import make_env
+from cabi_core.envs.recording import FRAME_SIZE, MAX_FRAMES, RecordingUnavailable, check_recordable
 from cabi_core.hardware import device_info, resolve_device
 from cabi_core.pipeline import objectstore, store
 from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest, DeviceSetting
@@ -38,11 +38,11 @@ from cabi_core.pipeline.stages import dataset_fingerprint
 from cabi_core.reporting.cell_page import cell_page, terminal_summary
 from cabi_core.reporting.settings_page import cell_settings
 from flows.chain import fit_models, imagine, run_committed
-from flows.cli_types import error_line, non_negative_int, positive_int, writable_folder
+from flows.cli_types import error_line, seed_int, thread_count, writable_folder
 from flows.server import ServerUnreachable, command_server
 from flows.transient import with_retries
 from tasks.cache import stage_is_committed
-from tasks.cell import evaluate_task, import_dataset_task, train_agent_task, train_agents_task
+from tasks.cell import evaluate_task, import_dataset_task, record_episode_task, train_agent_task, train_agents_task
 from tasks.run_log import artifact_key, run_logger
 
 
@@ -91,12 +91,8 @@ def _directions(cfg: CellConfig) -> list[str]:
 
 
 def _max_action(task: str) -> list[float]:
-    env = make_env(task)
-    try:
-        space: Any = env.action_space  # a Box
-        return [float(x) for x in space.high]
-    finally:
-        env.close()
+    spec = get_spec(task)
+    return [spec.max_action] * spec.act_dim
 
 
 @flow(name="cabi-cell", flow_run_name=_cell_run_name, log_prints=True)
@@ -106,12 +102,17 @@ def cell_flow(
     dataset_dir: str | None = None,
     dataset_file: str | None = None,
     device: DeviceSetting = "auto",
+    record_episode: bool = False,
 ) -> dict[str, Any]:
     """Every stage of one cell, on ``device`` (resolved here, on the machine that runs the cell);
-    returns the evaluate stage's summary plus the store location."""
+    returns the evaluate stage's summary plus the store location. ``record_episode`` renders one
+    episode of the final evaluation; it is checked here, before the first stage, so a machine
+    that cannot render refuses it before training rather than after."""
     cfg = CellConfig.model_validate(cell)
+    if record_episode:
+        check_recordable(cfg.task)
     where = run_device(device)
-    return finish_cell(cfg, prepare_cell(cfg, root, dataset_dir, dataset_file, where), where)
+    return finish_cell(cfg, prepare_cell(cfg, root, dataset_dir, dataset_file, where), where, record_episode)
 
 
 def run_device(setting: str) -> str:
@@ -161,8 +162,9 @@ def prepare_cell(
     return Prepared(data, imagined, train)
 
 
-def finish_cell(cfg: CellConfig, prepared: Prepared, device: str = "cpu") -> dict[str, Any]:
-    """The agent (reused when a stacked-seed stage has trained it), the evaluation and the record."""
+def finish_cell(cfg: CellConfig, prepared: Prepared, device: str = "cpu", record: bool = False) -> dict[str, Any]:
+    """The agent (reused when a stacked-seed stage has trained it), the evaluation, the recorded
+    episode if asked for, and the record."""
     data, imagined = prepared.data, prepared.imagined
     trained = run_committed(
         train_agent_task,
@@ -184,7 +186,25 @@ def finish_cell(cfg: CellConfig, prepared: Prepared, device: str = "cpu") -> dic
         cfg.model_dump(mode="json"),
         device,
     )
-    summary = _record_cell(cfg, scored.ref, imagined.ref.group if imagined else None, device)
+    episode = (
+        run_committed(
+            record_episode_task,
+            stage_ref(
+                "episode",
+                prepared.train.store,
+                {"size": FRAME_SIZE, "max_frames": MAX_FRAMES, "seed": cfg.seed},
+                {"train": trained, "evaluate": scored},
+            ),
+            trained.ref,
+            scored.ref,
+            cfg.model_dump(mode="json"),
+        )
+        if record
+        else None
+    )
+    summary = _record_cell(
+        cfg, scored.ref, imagined.ref.group if imagined else None, device, episode.ref.group if episode else None
+    )
     _score_artifact(cfg, summary)
     _page_artifact(cfg, summary)
     return {**summary, "run_url": flow_run.ui_url}
@@ -201,6 +221,7 @@ def seeds_flow(
     dataset_dir: str | None = None,
     precision: str = "fp32",
     device: DeviceSetting = "auto",
+    record_episode: bool = False,
 ) -> list[dict[str, Any]]:
     """Cells that differ only in their seed, their agents trained together (one stacked
     computation, ``cabi_core.agents.stacked``). Each cell keeps its own stages and groups, so the
@@ -209,12 +230,14 @@ def seeds_flow(
     cfgs = [CellConfig.model_validate(c) for c in cells]
     if len({c.model_copy(update={"seed": 0}).model_dump_json() for c in cfgs}) != 1:
         raise ValueError("seeds_flow takes cells that differ only in their seed")
+    if record_episode:
+        check_recordable(cfgs[0].task)
     where = run_device(device)
     prepared = [prepare_cell(c, root, dataset_dir, device=where) for c in cfgs]
     if sum(not stage_is_committed(p.train) for p in prepared) >= 2:
         # a re-run of finished cells shows only Cached stages, not an empty stacked task
         _train_together(cfgs, prepared, precision, where)
-    return [finish_cell(c, p, where) for c, p in zip(cfgs, prepared, strict=True)]
+    return [finish_cell(c, p, where, record_episode) for c, p in zip(cfgs, prepared, strict=True)]
 
 
 def _train_together(cfgs: list[CellConfig], prepared: list[Prepared], precision: str, device: str) -> None:
@@ -232,7 +255,9 @@ def _train_together(cfgs: list[CellConfig], prepared: list[Prepared], precision:
     )
 
 
-def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None, device: str) -> dict[str, Any]:
+def _record_cell(
+    cfg: CellConfig, scored: StageRef, imagine_group: str | None, device: str, episode_group: str | None
+) -> dict[str, Any]:
     """The cell's result as a committed group ``results/<cell id>`` in its store (for reports)."""
     group_attrs = store.open_root(scored.store, mode="r")[scored.group].attrs
     summary = {
@@ -243,6 +268,7 @@ def _record_cell(cfg: CellConfig, scored: StageRef, imagine_group: str | None, d
         "eta": cfg.train.eta,
         "evaluate_group": scored.group,
         "imagine_group": imagine_group,
+        "episode_group": episode_group,
         "label": cfg.label,
     }
     name = f"results/{cell_id(cfg)}"
@@ -280,7 +306,7 @@ def _page_artifact(cfg: CellConfig, summary: dict[str, Any]) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flows.single", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. pen-human, hopper-medium, riskworld-random")
-    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--seed", type=seed_int, default=0)
     p.add_argument("--base", choices=["td3_bc", "bcq", "iql"], help="default: BCQ on Adroit, TD3_BC otherwise")
     p.add_argument("--preset", choices=list(PRESETS), default="paper")
     p.add_argument("--method", default="cabi", help=METHODS_HELP)
@@ -297,12 +323,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default=None, help="artefact root (default: $CABI_ROOT or ~/.local/share/cabi)")
     p.add_argument("--dataset-dir", help="folder with D4RL files")
     p.add_argument("--dataset-file", help="an explicit dataset file")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=thread_count, default=1, help="torch threads (default 1)")
     p.add_argument(
         "--device",
         default="auto",
         help="where the models and the learner compute: auto (a CUDA GPU when torch sees one, else the CPU), "
         "cpu, cuda or cuda:N (default auto)",
+    )
+    p.add_argument(
+        "--record-episode",
+        action="store_true",
+        help="render one episode of the final evaluation as a GIF (MuJoCo and Adroit; needs EGL or OSMesa)",
     )
     p.add_argument(
         "--show-settings",
@@ -349,7 +380,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         cfg = request.resolve()
         device = str(resolve_device(args.device))  # a device this machine lacks: one line, nothing started
-    except ValueError as err:
+        if args.record_episode:
+            check_recordable(cfg.task)
+    except (ValueError, RecordingUnavailable) as err:
         print(f"error: {error_line(err)}", file=sys.stderr)
         return 2
     if args.show_settings:
@@ -368,7 +401,12 @@ def main(argv: list[str] | None = None) -> int:
         check_dataset(cfg.task, args.dataset_dir, args.dataset_file)
         with command_server():
             summary = cell_flow(
-                cell=cfg, root=root, dataset_dir=args.dataset_dir, dataset_file=args.dataset_file, device=device
+                cell=cfg,
+                root=root,
+                dataset_dir=args.dataset_dir,
+                dataset_file=args.dataset_file,
+                device=device,
+                record_episode=args.record_episode,
             )
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -21,19 +21,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any, cast
 
 import torch
 from prefect import flow
+from prefect.runtime import flow_run
 
 from cabi_core.agents import choose_learner, stackable, worth_stacking
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.hardware import PrecisionSetting, choose_precision
 from cabi_core.pipeline.train_stage import TrainRequest
-from flows.cli_types import error_line, non_negative_int, positive_int
+from cabi_core.reporting.cell_page import train_summary
+from flows.cli_types import error_line, positive_int, seed_int, thread_count
 from flows.server import ServerUnreachable, command_server
 from flows.single import check_dataset
 from tasks.train import train_learner_task
@@ -76,7 +79,11 @@ def train_flow(
         dataset_dir=dataset_dir,
         dataset_file=dataset_file,
     )
-    return _train(request, seed, layout, precision, progress)
+    result = _train(request, seed, layout, precision, progress)
+    url = flow_run.ui_url
+    if isinstance(result, list):
+        return [{**r, "run_url": url} for r in result]
+    return {**result, "run_url": url}
 
 
 def build_request(*, preset: str | None, learner_overrides: dict[str, Any] | None, **fields: Any) -> TrainRequest:
@@ -134,9 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert or door-human")
     p.add_argument("--base", required=True, choices=BASES)
-    p.add_argument(
-        "--seed", type=non_negative_int, nargs="+", required=True, help="one seed, or several to train together"
-    )
+    p.add_argument("--seed", type=seed_int, nargs="+", required=True, help="one seed, or several to train together")
     p.add_argument(
         "--layout",
         choices=("auto", "single", "stacked"),
@@ -163,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-every", type=positive_int, default=5000)
     p.add_argument("--eval-episodes", type=positive_int, default=10)
     p.add_argument("--last-evals", type=positive_int, default=10)
-    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=thread_count, default=1, help="torch threads (default 1)")
     p.add_argument("--out", default="runs/train")
     p.add_argument("--dataset-dir")
     p.add_argument("--dataset-file")
@@ -215,6 +220,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(json.dumps(result, indent=2, default=str))
+    # a person's summary on stderr; a temporary server's link dies with the command
+    results = result if isinstance(result, list) else [result]
+    lasting = os.environ.get("PREFECT_API_URL")
+    print(train_summary(results, results[0].get("run_url") if lasting else None), file=sys.stderr)
     return 0
 
 

@@ -34,7 +34,13 @@ from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.pipeline import stages, store
 from cabi_core.pipeline.layout import StageRef
 from cabi_core.pipeline.lease import Held, stage_lease
-from cabi_core.pipeline.train_stage import CellRun, drop_checkpoint, evaluate_cell, train_cells_stacked
+from cabi_core.pipeline.train_stage import (
+    CellRun,
+    drop_checkpoint,
+    evaluate_cell,
+    record_cell_episode,
+    train_cells_stacked,
+)
 from tasks.cache import CommittedStage, stage_is_committed
 from tasks.run_log import run_logger, stage_progress
 
@@ -229,3 +235,9 @@ def evaluate_task(ref: StageRef, train: StageRef, cell: dict, device: str = "cpu
     """A fresh seeded evaluation of the final policy: the cell's normalised score."""
     where = torch.device(device)
     return run_stage(ref, lambda group: evaluate_cell(group, train, cell, run_logger(), where), where)
+
+
+@task(name="record-episode", **STAGE_TASK)
+def record_episode_task(ref: StageRef, train: StageRef, evaluation: StageRef, cell: dict) -> dict:
+    """One episode of the final evaluation, rendered: what the cell's score looks like."""
+    return run_stage(ref, lambda group: record_cell_episode(group, train, evaluation, cell, run_logger()))

@@ -58,7 +58,9 @@ def test_an_unreadable_checkpoint_is_set_aside_and_training_starts_over(tmp_path
         load_checkpoint(ckpt)
     with caplog.at_level(logging.WARNING, logger="cabi.checkpoint"):
         again, res = train_tiny("td3_bc", ckpt)
-    assert f"checkpoint {ckpt}" in warnings_of(caplog) and f"set aside as {ckpt}.unreadable" in warnings_of(caplog)
+    said = warnings_of(caplog)
+    assert said.startswith(f"{ckpt} ") and f"set aside as {ckpt}.unreadable" in said and "from step 0" in said
+    assert "weights_only" not in said  # torch's advice to load unsafely is not passed on
     assert (tmp_path / "c.pt.unreadable").exists()
     assert res.resumed_from is None and res.evals == full_res.evals
     assert_bitwise_equal(full, again)
@@ -70,7 +72,7 @@ def test_a_stacked_seed_resumes_from_its_other_generation(tmp_path, caplog):
     paths[1].write_bytes(b"\0" * 100)  # seed 4's step 40 is lost
     with caplog.at_level(logging.WARNING, logger="cabi.checkpoint"):
         resumed, res, _ = train_stacked(tmp_path / "part")
-    assert f"checkpoint {paths[1]} cannot be read" in warnings_of(caplog)
+    assert f"{paths[1]} is not a checkpoint" in warnings_of(caplog)
     assert res[0].resumed_from == 20  # the newest step every seed still has
     for i in range(len(SEEDS)):
         assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0

@@ -172,6 +172,22 @@ def test_nan_values(tmp_path):
     assert "NaN/inf" in msg and "'observations'" in msg and "[5]" in msg
 
 
+def test_actions_outside_the_action_space(tmp_path):
+    def m(a):
+        a["actions"] = np.clip(a["actions"], -1, 1)
+        a["actions"][3, 1] = 3.0  # e.g. actions scaled by 3: every learner squashes into [-1, 1]
+
+    msg = _bad(tmp_path, m)
+    assert "1 rows hold actions outside hopper-medium's action space [-1, 1]" in msg and "first rows: [3]" in msg
+
+
+def test_actions_at_the_bound_after_float32_rounding_are_taken(tmp_path):
+    arrays = mujoco_v0_arrays()
+    arrays["actions"] = np.clip(arrays["actions"], -1, 1).astype(np.float32)
+    arrays["actions"][0, 0] = np.float32(1.0000001)
+    assert load_dataset("hopper-medium", file=write_h5(tmp_path / "edge.hdf5", arrays)).transitions.act_dim == 3
+
+
 def test_inf_reward(tmp_path):
     def m(a):
         a["rewards"] = a["rewards"].copy()

@@ -93,18 +93,20 @@ def test_cells_that_share_a_seeds_models_pay_for_fitting_them_once(tmp_path):
     assert all(e.stages["imagine"] > 0 for e in out["cells"])
 
 
-def test_grid_plan_cli_runs_without_a_server(tmp_path, capsys):
+def test_grid_plan_cli_runs_without_a_server_and_writes_nothing_under_its_root(tmp_path, capsys, monkeypatch):
     from flows.grid import main
 
-    assert (
-        main(["--plan", "--datasets", "riskworld-random", "--seeds", "0", "--preset", "quick", "--root", str(tmp_path)])
-        == 0
-    )
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    root = tmp_path / "root"
+    args = ["--plan", "--datasets", "riskworld-random", "--seeds", "0", "--preset", "quick", "--root", str(root)]
+    assert main(args) == 0
     out = capsys.readouterr().out
     assert "riskworld-random/td3_bc/cabi/seed0" in out and "to run" in out
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["cells"] == 1 and summary["wall_seconds"] > 0
-    assert (tmp_path / "estimates" / "rates.json").exists()
+    cache = tmp_path / "cache" / "cabi" / "estimates" / "rates.json"
+    assert cache.exists() and f"kept in {cache}" in out
+    assert not root.exists()  # a dry run: the root is neither created nor written
 
 
 def test_grid_cli_starts_from_a_deployment_and_takes_per_dataset_learners(tmp_path, capsys):

@@ -39,6 +39,23 @@ def test_prefect_refuses_a_bad_parameter_before_the_run_body():
     assert grid_flow.validate_parameters({"mode": "dispatch"})["mode"] == "dispatch"
 
 
+@pytest.mark.parametrize(
+    "params, needle",
+    [
+        ({"seeds": [2**63]}, "less than or equal to 2147483647"),
+        ({"seeds": [1e20]}, "seeds.0"),
+        ({"k": [float("nan")]}, "finite number"),
+        ({"eta": [float("nan")]}, "finite number"),
+    ],
+)
+def test_seeds_are_bounded_and_nan_is_no_number_in_the_grids_parameters(params, needle):
+    from prefect.exceptions import ParameterTypeError
+
+    with pytest.raises(ParameterTypeError, match=needle):
+        grid_flow.validate_parameters(params)
+    assert grid_flow.parameters.model_dump()["properties"]["seeds"]["items"]["maximum"] == 2**31 - 1
+
+
 def test_every_field_has_a_flag_and_the_flags_give_the_same_params():
     parser = build_parser()
     dests = {a.dest for a in parser._actions}
@@ -138,3 +155,12 @@ def test_set_adds_to_a_deployments_parameters_and_is_refused_like_flows_single(c
 def test_every_named_grid_validates():
     for _, params in GRID_DEPLOYMENTS.values():
         GridParams.model_validate(params)
+
+
+def test_recording_is_a_grid_flag_and_refused_for_a_dataset_without_a_renderer():
+    parser = build_parser()
+    on = params_from_args(parser.parse_args(["--datasets", "door-human", "--record-episode"]))
+    assert on.record_episode is True
+    assert params_from_args(parser.parse_args(["--datasets", "door-human"])).record_episode is False
+    with pytest.raises(ValueError, match="riskworld-random has no renderer"):
+        GridParams(datasets=["riskworld-random"], record_episode=True)

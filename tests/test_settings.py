@@ -102,3 +102,17 @@ def test_a_finished_command_says_the_score_beside_the_papers():
     ]
     riskworld = CellRequest(task="riskworld-random").resolve()
     assert "no paper score" in terminal_summary(riskworld, {"score": 1.0, "store": "s"}, None)
+
+
+def test_a_finished_learner_run_says_each_seeds_score_beside_the_papers_learner_alone():
+    from cabi_core.reporting.cell_page import train_summary
+
+    seed = {"dataset": "door-human", "base": "iql", "seed": 2, "imagined": None, "out": "/o/seed2"}
+    text = train_summary([{**seed, "final_score": 4.04, "last_mean_score": 3.96}], "http://h/runs/flow-run/9")
+    assert text.splitlines() == [
+        "iql on door-human seed 2: final score 4.0, mean of the last evaluations 4.0 (the paper's 3.3)",
+        "  results: /o/seed2",
+        "run: http://h/runs/flow-run/9",
+    ]
+    with_buffer = {**seed, "imagined": "/b/imagine", "final_score": 9.0, "last_mean_score": 8.0}
+    assert "paper" not in train_summary([with_buffer], None)  # a buffer of ours: not the paper's arm

@@ -40,6 +40,12 @@ def run_single(args: list[str], env: dict[str, str], timeout: float = 300) -> su
         (["--task", "hopper-medium", "--set", "dynamics.epochs"], "SECTION.KEY=VALUE"),
         (["--task", "hopper-medium", "--set", "dynamics.epochs=-3"], "greater than or equal to 1"),
         (["--task", "../../etc"], "../../etc"),
+        (["--task", "hopper-medium", "--seed", "9223372036854775808"], "at most 2147483647"),
+        (["--task", "hopper-medium", "--seed", "1e20"], "must be an integer"),
+        (["--task", "hopper-medium", "--eta", "nan"], "eta: Input should be a finite number"),
+        (["--task", "hopper-medium", "--k", "nan"], "k: Input should be a finite number"),
+        (["--task", "hopper-medium", "--set", "train.eta=NaN"], "Input should be a finite number"),
+        (["--task", "hopper-medium", "--threads", "999"], "the cores this process may use"),
     ],
 )
 def test_bad_input_exits_2_with_the_problem_named(tmp_path, args, needle):
@@ -294,3 +300,21 @@ def test_a_dataset_file_that_is_a_folder_says_so(tmp_path):
 
     with pytest.raises(DatasetNotFoundError, match="is a folder, not a file"):
         locate(get_spec("door-human"), file=tmp_path, download=False)
+
+
+@pytest.mark.parametrize(
+    "module, args, needle",
+    [
+        ("flows.train", ["--task", "hopper-medium", "--seed", "2147483648"], "at most 2147483647"),
+        ("flows.train", ["--task", "hopper-medium", "--seed", "0", "--threads", "999"], "cores this process may use"),
+        ("flows.rebuild", ["--task", "hopper-random", "--seed", "2147483648"], "at most 2147483647"),
+        ("flows.riskworld", ["--seed", "2147483648"], "at most 2147483647"),
+        ("flows.riskworld", ["--threads", "999"], "cores this process may use"),
+    ],
+)
+def test_the_other_commands_bound_seeds_and_threads_where_they_parse_them(module, args, needle, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as exc:
+        importlib.import_module(module).main(args)
+    assert exc.value.code == 2 and needle in capsys.readouterr().err

@@ -36,12 +36,26 @@ def test_a_garbage_group_zarr_json_is_wiped_and_the_stage_recomputed(committed, 
     path, token = committed
     (path / "stage" / "slot" / "zarr.json").write_bytes(os.urandom(64))
     with caplog.at_level(logging.WARNING, logger="cabi.store"):
-        assert store.committed_token(reopen(path), "stage/slot", "k1", verify=True) is None
+        for _ in range(3):  # the cache's check, the lease holder's re-check, a later stage's parent check
+            assert store.committed_token(reopen(path), "stage/slot", "k1", verify=True) is None
         new = recommit(path)  # below zarr: zarr's own delete parses the garbage and raises
-    assert "stage/slot cannot be read" in warnings_of(caplog)
-    assert "stage/slot: its zarr.json is unreadable" in warnings_of(caplog)
+    said = warnings_of(caplog).splitlines()
+    assert len(said) == 1 and "stage/slot cannot be read" in said[0]  # one damaged group, one warning
     assert new != token and store.committed_token(reopen(path), "stage/slot", "k1", verify=True) == new
     assert not (path / "stage" / "slot" / "weights").exists()  # the old arrays went with the wipe
+    caplog.clear()
+    (path / "stage" / "slot" / "zarr.json").write_bytes(os.urandom(64))  # damaged again after the rewrite
+    with caplog.at_level(logging.WARNING, logger="cabi.store"):
+        assert store.committed_token(reopen(path), "stage/slot", "k1") is None
+    assert "stage/slot cannot be read" in warnings_of(caplog)
+
+
+def test_a_group_wiped_without_being_asked_about_says_why(committed, caplog):
+    path, _ = committed
+    (path / "stage" / "slot" / "zarr.json").write_bytes(os.urandom(64))
+    with caplog.at_level(logging.WARNING, logger="cabi.store"):
+        recommit(path)
+    assert "stage/slot: its zarr.json is unreadable" in warnings_of(caplog)
 
 
 def test_a_deleted_group_zarr_json_is_named_and_recomputed(committed, caplog):

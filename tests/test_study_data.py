@@ -74,3 +74,18 @@ def test_the_page_is_rebuilt_from_the_files_alone(tmp_path):
 def test_a_missing_file_is_one_error(tmp_path):
     with pytest.raises(FileNotFoundError):
         study_data.read_study(tmp_path / "absent")
+
+
+@pytest.mark.parametrize("layout", ["empty", "not-a-store"])
+def test_a_report_of_a_folder_that_holds_no_store_is_refused_and_writes_nothing(tmp_path, layout, capsys):
+    from flows.report import main
+
+    root = tmp_path / "root"
+    root.mkdir()
+    if layout == "not-a-store":
+        (root / "notes.txt").write_text("a folder, but not an artefact root")
+        (root / "hopper-medium").mkdir()
+    assert main(["--root", str(root)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {root} holds no cell store") and len(err.strip().splitlines()) == 1
+    assert not (root / "report").exists()

@@ -69,7 +69,7 @@ class Batch:
 class LearnerConfig(BaseModel):
     """Settings every learner has. Subclasses add their own; unknown keys are an error."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     discount: float = 0.99
     tau: float = 0.005

@@ -144,6 +144,7 @@ def load_file(
     """Read one file (D4RL layout, or Minari ``main_data.hdf5``) as the dataset ``spec``; a file
     with fewer usable transitions than a cell needs is refused with the count."""
     loaded = _read_file(spec, Path(path), kind, found_by)
+    _check_action_bound(spec, loaded)
     if len(loaded.transitions) < MIN_TRANSITIONS:
         raise DatasetFormatError(
             loaded.path,
@@ -151,6 +152,25 @@ def load_file(
             f"each episode's last row have no next observation); a cell needs at least {MIN_TRANSITIONS}",
         )
     return loaded
+
+
+# Slack for actions stored at the bound after a float32 round trip.
+ACTION_BOUND_SLACK = 1e-5
+
+
+def _check_action_bound(spec: DatasetSpec, loaded: LoadedDataset) -> None:
+    """Refuse actions outside the env's action space: the learners' actors and the rollout
+    policies squash into it, so such rows would be imitated by nothing and score nothing."""
+    actions = loaded.transitions.actions
+    outside = np.abs(actions) > spec.max_action * (1 + ACTION_BOUND_SLACK)
+    if outside.any():
+        rows = np.unique(np.nonzero(outside)[0])
+        raise DatasetFormatError(
+            loaded.path,
+            f"{len(rows)} rows hold actions outside {spec.name}'s action space [-{spec.max_action:g}, "
+            f"{spec.max_action:g}] (range seen {float(actions.min()):.4g} to {float(actions.max()):.4g}; "
+            f"first rows: {rows[:5].tolist()})",
+        )
 
 
 def _read_file(spec: DatasetSpec, path: Path, kind: str | None, found_by: str) -> LoadedDataset:

@@ -178,6 +178,10 @@ class DatasetSpec:
     learner_settings: Mapping[str, LearnerSettings] = field(default_factory=dict, hash=False)
     minari_id: str | None = None  # e.g. 'D4RL/door/human-v2' (not byte-identical to v0)
     rebuild: str = ""  # how it can be rebuilt offline ('' when it cannot)
+    # The action space is [-max_action, max_action] in every dimension: 1 for every MuJoCo and
+    # Adroit env (D4RL's Adroit human files were clipped to it); the models, rollout policies and
+    # learners squash into it, and a dataset outside it is refused.
+    max_action: float = 1.0
 
     # Convenience accessors for Table 7 -------------------------------------------------------
     def settings(self, learner: str) -> LearnerSettings:
@@ -295,6 +299,7 @@ def _riskworld_spec() -> DatasetSpec:
             act_dim = int(np.prod(env.action_space.shape))
             spec_limit = getattr(getattr(env, "spec", None), "max_episode_steps", None)
             cfg = getattr(env, "config", None)
+            max_action = float(np.max(env.action_space.high))  # type: ignore[attr-defined]
             horizon = int(
                 spec_limit
                 or getattr(cfg, "horizon", None)
@@ -320,6 +325,7 @@ def _riskworld_spec() -> DatasetSpec:
             ref_min=float(rw.RISKWORLD_REF_MIN),
             ref_max=float(rw.RISKWORLD_REF_MAX),
             learner_settings=_table7(RISKWORLD_NAME),
+            max_action=max_action,
             rebuild="generated on the fly (cabi_core.datasets.riskworld.collect_random_dataset)",
         )
     return _TOY_CACHE[RISKWORLD_NAME]

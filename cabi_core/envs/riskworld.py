@@ -40,7 +40,7 @@ GOAL_REWARD = 1.0
 class RiskWorldConfig(BaseModel):
     """The appendix's rules, with our readings of its silences as visible settings."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     max_steps: int = Field(300, ge=1, description="episode length (appendix A: 300)")
     boundary: Literal["clip", "stay"] = "clip"

@@ -39,7 +39,7 @@ Direction = Literal["forward", "backward"]
 class CVAEConfig(BaseModel):
     """Rollout-policy settings; architecture and loss as the authors' code."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     hidden_units: int = Field(750, ge=1)
     hidden_layers: int = Field(2, ge=1)

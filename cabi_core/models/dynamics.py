@@ -35,7 +35,7 @@ Direction = Literal["forward", "backward"]
 class DynamicsConfig(BaseModel):
     """Ensemble settings; defaults are CABI's (the paper's appendix, and the authors' code where it is silent)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     ensemble_size: int = Field(7, ge=1)
     num_elites: int = Field(5, ge=1)

@@ -27,7 +27,7 @@ from cabi_core.imagination import ImaginationConfig
 from cabi_core.methods import METHOD_NAMES, names_own_k, parse_method
 from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
-from cabi_core.training.settings import TrainSettings
+from cabi_core.training.settings import Seed, TrainSettings
 
 Base = Literal["td3_bc", "bcq", "iql"]
 Preset = Literal["paper", "study", "quick"]
@@ -45,10 +45,10 @@ DeviceSetting = Annotated[
 class CellConfig(BaseModel):
     """One cell, fully resolved; what the stage keys hash."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     task: str
-    seed: int = Field(0, ge=0)
+    seed: Seed = 0
     base: Base
     method: str = "cabi"
     preset: Preset = "paper"
@@ -132,10 +132,10 @@ class CellRequest(BaseModel):
     "train": {"steps": 50000}}``); the named arguments win over it.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     task: str
-    seed: int = Field(0, ge=0)
+    seed: Seed = 0
     base: Base | None = None
     method: str = "cabi"
     preset: Preset = "paper"

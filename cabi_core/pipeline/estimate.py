@@ -259,14 +259,12 @@ def measured_rates(
     return out
 
 
-def rates_cache(root: str | Path) -> Path:
-    """Where measured rates are kept: ``<root>/estimates/rates.json`` for a local root; for an
-    object-store root a local file (``$XDG_CACHE_HOME/cabi/estimates/<digest of the root>/``),
-    since rates describe this machine, not the store."""
-    if "://" not in str(root):
-        return Path(root) / "estimates" / "rates.json"
+def rates_cache() -> Path:
+    """Where measured rates are kept: ``$XDG_CACHE_HOME/cabi/estimates/rates.json`` (default
+    ``~/.cache``). Rates describe this machine (each is keyed by its CPU, threads and the cell's
+    shapes), not a store, so one file serves every root and a plan writes nothing under its root."""
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "cabi" / "estimates" / digest(str(root)) / "rates.json"
+    return base / "cabi" / "estimates" / "rates.json"
 
 
 # What a dispatched run's process loads before its first stage: the cell flow's imports.

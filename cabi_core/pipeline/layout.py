@@ -32,6 +32,7 @@ STAGE_VERSIONS: dict[str, str] = {
     "imagine": "2",
     "train": "3",
     "evaluate": "1",
+    "episode": "1",
 }
 
 _SAFE = re.compile(r"^[a-z0-9][a-z0-9._-]*$")

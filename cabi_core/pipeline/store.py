@@ -65,7 +65,7 @@ def begin_group(root: zarr.Group, name: str) -> zarr.Group:
     repair_parents(root, name)
     store, prefix = root.store, _key(root, name)
     problem = _meta_damage(store, prefix)
-    if problem:
+    if not _forget_damage(f"{root.store}/{name}") and problem:
         log.warning("%s/%s: its %s is %s; wiping the group at the storage level", root.store, name, META, problem)
     sync(store.delete_dir(prefix))
     group = root.require_group(name)
@@ -90,25 +90,43 @@ def committed_token(root: zarr.Group, name: str, key: str, verify: bool = False)
     altered chunk, a missing array or unreadable attrs make the group count as not done, with a
     warning that names it (the caller then recomputes it).
     """
+    where = f"{root.store}/{name}"
     try:
         if name not in root:
             if _has_keys(root.store, _key(root, name)):  # arrays left without their group's zarr.json
-                log.warning(
-                    "%s/%s has files but no group metadata (%s missing): treated as not done", root.store, name, META
-                )
+                _report_damage(where, f"has files but no group metadata ({META} missing)")
             return None
         attrs = dict(root[name].attrs)
     except Exception as err:  # unparsable zarr.json, unreadable folder
-        log.warning("%s/%s cannot be read (%s: %s): treated as not done", root.store, name, type(err).__name__, err)
+        _report_damage(where, f"cannot be read ({type(err).__name__}: {err})")
         return None
     if not attrs.get("complete", False) or attrs.get("key") != key:
         return None
     if verify:
         problem = verify_checksums(root[name], attrs.get("checksums"))
         if problem:
-            log.warning("%s/%s is corrupt (%s): treated as not done", root.store, name, problem)
+            _report_damage(where, f"is corrupt ({problem})")
             return None
     return attrs.get("token")
+
+
+# Groups found damaged and reported, until their stage rewrites them: the stage cache asks about a
+# group several times (the cache check, the lease holder's re-check, the chain's parents) before
+# its stage runs, and one damaged group is one warning.
+_reported_damage: set[str] = set()
+
+
+def _report_damage(where: str, what: str) -> None:
+    if where not in _reported_damage:
+        _reported_damage.add(where)
+        log.warning("%s %s: treated as not done", where, what)
+
+
+def _forget_damage(where: str) -> bool:
+    """Whether ``where`` was reported damaged; from now on it is not (its stage is rewriting it)."""
+    known = where in _reported_damage
+    _reported_damage.discard(where)
+    return known
 
 
 def damaged_parents(root: zarr.Group, name: str) -> list[str]:

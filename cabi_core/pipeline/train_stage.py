@@ -30,13 +30,14 @@ from cabi_core.agents.stacked import runs_fused_adam
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
+from cabi_core.envs.recording import record_episode
 from cabi_core.hardware import PrecisionSetting, choose_precision, detect
 from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import StageRef, digest
 from cabi_core.pipeline.stages import committed_group
 from cabi_core.training.checkpoint import previous_generation
-from cabi_core.training.evaluation import evaluate
+from cabi_core.training.evaluation import episode_seeds, evaluate
 from cabi_core.training.loop import TrainResult, derive_seed, save_results, train_offline, train_offline_seeds
 from cabi_core.training.mixing import load_imagined
 from cabi_core.training.settings import TrainConfig, TrainSettings
@@ -280,6 +281,29 @@ def evaluate_cell(
     }
     log.info("%s: normalised score %.1f over %d episodes", cfg.label, result.score, episodes)
     return {"cell": cfg, "evaluation": result.to_dict(), "summary": summary}
+
+
+def record_cell_episode(
+    group: zarr.Group, train: StageRef | dict, evaluation: StageRef | dict, cell: dict, log: Log = log
+) -> dict[str, Any]:
+    """The final evaluation's first episode of the trained policy as a GIF (``gif``: its bytes),
+    its return beside the one the evaluation recorded for that episode."""
+    cfg = CellConfig.model_validate(cell)
+    learner, _ = load_learner(train, cell)  # rendering is on the CPU: so is the policy's one row a step
+    seed = derive_seed(cfg.seed, 7)  # the evaluate stage's seed
+    recording = record_episode(learner.act, cfg.task, episode_seeds(seed, 1)[0], seed)
+    store.write_arrays(group, {"gif": np.frombuffer(recording.gif, np.uint8)})
+    evaluated = committed_group(evaluation)
+    summary = {**recording.summary(), "evaluation_return": float(np.asarray(evaluated["returns"][0]))}
+    log.info(
+        "%s: recorded an episode (return %.1f; the evaluation's %.1f), %d frames, %.0f kB",
+        cfg.label,
+        recording.episode_return,
+        summary["evaluation_return"],
+        recording.frames,
+        len(recording.gif) / 1024,
+    )
+    return {"cell": cfg, "summary": summary}
 
 
 # ---- a learner alone (flows.train) ------------------------------------------------------------

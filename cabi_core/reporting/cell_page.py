@@ -2,7 +2,8 @@
 
 ``cell_page(cfg, summary)`` is the Markdown a cell run carries on the dashboard and what
 ``flows.single`` prints a line of when it ends: the score beside the paper's, the learning curve
-(the paper's final score as a line where the paper has one), the elites' hold-out MSE of both
+(the paper's final score as a line where the paper has one), the recorded episode where the run
+was asked for one, the elites' hold-out MSE of both
 ensembles, the imagined buffer's size, admitted share and double-check deviation, and every
 setting beside the paper's or the authors' code's value (``settings_page.cell_setting_rows``),
 grouped by stage, deviations marked. Everything is read from the cell's committed groups.
@@ -91,6 +92,45 @@ def _data_uri(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
 
 
+def episode_gif(group: Any) -> bytes:
+    """The GIF bytes a record-episode group holds."""
+    return np.asarray(group["gif"][...], np.uint8).tobytes()
+
+
+def episode_caption(summary: dict[str, Any]) -> str:
+    """One line under a recorded episode: what it shows, beside the evaluation it belongs to."""
+    return (
+        f"The final evaluation's first episode: return {summary['return']:.1f} over {summary['length']} steps "
+        f"(the evaluation's own run of it: {summary['evaluation_return']:.1f}); {summary['frames']} frames, "
+        f"one every {summary['every']} steps, rendered with {summary['backend']}."
+    )
+
+
+def write_episodes(results: pd.DataFrame, out: Path) -> Path | None:
+    """Every recorded episode among ``results`` (``tables.cell_results``) as a GIF file under
+    ``out``, with ``out/episodes.md`` showing them; None when no cell recorded one."""
+    recorded = results[results["episode_group"].notna()] if "episode_group" in results else results.iloc[:0]
+    if recorded.empty:
+        return None
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["# Recorded episodes", ""]
+    for row in recorded.sort_values(["task", "base", "method", "seed"]).itertuples():
+        episode = store.open_root(row.store, mode="r")[row.episode_group]
+        name = f"{row.task}-{row.base}-{row.method}-seed{row.seed}-{row.cell_id[:8]}.gif"
+        (out / name).write_bytes(episode_gif(episode))
+        lines += [f"## {row.label}", "", f"![{row.label}]({name})", "", episode_caption(episode.attrs["summary"]), ""]
+    (out / "episodes.md").write_text("\n".join(lines))
+    return out / "episodes.md"
+
+
+def episode_lines(cell: Any, summary: dict[str, Any]) -> list[str]:
+    episode = _group(cell, summary.get("episode_group"))
+    if episode is None:
+        return []
+    uri = "data:image/gif;base64," + base64.b64encode(episode_gif(episode)).decode()
+    return ["### An episode", "", f"![recorded episode]({uri})", "", episode_caption(episode.attrs["summary"]), ""]
+
+
 def cell_page(cfg: CellConfig, summary: dict[str, Any]) -> str:
     """The cell's page as Markdown (its figure embedded), from its committed groups."""
     cell = store.open_root(summary["store"], mode="r")
@@ -118,6 +158,7 @@ def cell_page(cfg: CellConfig, summary: dict[str, Any]) -> str:
                 Path(tmp) / "curve.png",
             )
             lines += ["### Learning curve", "", f"![learning curve]({_data_uri(figure)})", ""]
+    lines += episode_lines(cell, summary)
     lines += [
         "### Settings beside the paper's",
         "",
@@ -134,6 +175,25 @@ def terminal_summary(cfg: CellConfig, summary: dict[str, Any], run_url: str | No
         + (f" (the paper's {paper:.1f})" if paper is not None else " (no paper score for this cell)"),
         f"artefacts: {summary['store']}",
     ]
+    if run_url:
+        lines.append(f"run: {run_url}")
+    return "\n".join(lines)
+
+
+def train_summary(results: list[dict[str, Any]], run_url: str | None) -> str:
+    """The few lines ``flows.train`` prints for a person: each seed's score beside the paper's
+    score for the learner alone (where the paper has one: it trained on the real data), and
+    where each seed's results are."""
+    lines = []
+    for r in results:
+        paper = paper_results.SCORES.get((r["dataset"], r["base"]))
+        alone = paper is not None and r.get("imagined") is None
+        lines.append(
+            f"{r['base']} on {r['dataset']} seed {r['seed']}: final score {r['final_score']:.1f}, "
+            f"mean of the last evaluations {r['last_mean_score']:.1f}"
+            + (f" (the paper's {paper.base:.1f})" if alone and paper is not None else "")
+        )
+        lines.append(f"  results: {r['out']}")
     if run_url:
         lines.append(f"run: {run_url}")
     return "\n".join(lines)

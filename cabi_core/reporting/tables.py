@@ -76,6 +76,7 @@ def cell_results(root: str | Path) -> pd.DataFrame:
         "cell_id",
         "store",
         "label",
+        "episode_group",
     ]
     return pd.DataFrame(rows, columns=columns)
 

@@ -20,8 +20,10 @@ import hashlib
 import io
 import logging
 import os
+import pickle  # only for its exception class: nothing here unpickles
 import random
 import tempfile
+import warnings
 from pathlib import Path
 from typing import IO, Any, cast
 
@@ -90,8 +92,13 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
             raise UnreadableCheckpoint(f"{path} does not match its checksum")
         data = data[:-trailer]
     try:
-        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as err:  # truncated zip, garbage, a pickle weights_only refuses to run
+        with warnings.catch_warnings():  # torch warns about a foreign pickle's protocol before refusing it
+            warnings.simplefilter("ignore")
+            state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        # torch's message advises loading with weights_only=False, which would run the file's code
+        raise UnreadableCheckpoint(f"{path} is not a checkpoint (its bytes are not plain tensors and numbers)") from err
+    except Exception as err:  # a truncated zip, a missing record
         first = (str(err).strip().splitlines() or [""])[0][:200]  # torch's messages run to paragraphs
         raise UnreadableCheckpoint(f"{path} cannot be read ({type(err).__name__}: {first})") from err
     if not isinstance(state, dict):
@@ -105,12 +112,13 @@ def previous_generation(path: str | Path) -> Path:
     return path.with_name(path.name + ".prev")
 
 
-def set_aside(path: Path, reason: str, why: str) -> Path:
-    """Rename a checkpoint that must not be continued to ``<file>.<reason>``, with a warning;
-    it stays for inspection (one per generation and reason: a later one replaces it)."""
+def set_aside(path: Path, reason: str, why: str, then: str = "") -> Path:
+    """Rename a checkpoint that must not be continued to ``<file>.<reason>``, with a warning
+    saying why and ``then``, what the run does instead; it stays for inspection (one per
+    generation and reason: a later one replaces it)."""
     aside = path.with_name(f"{path.name}.{reason}")
     os.replace(path, aside)
-    log.warning("%s: set aside as %s", why, aside)
+    log.warning("%s: set aside as %s%s", why, aside, f"; {then}" if then else "")
     return aside
 
 

@@ -138,7 +138,12 @@ def usable_checkpoints(path: Path, run: dict[str, Any], restart_stale: bool = Fa
         try:
             state = load_run_checkpoint(candidate, run)
         except UnreadableCheckpoint as err:
-            set_aside(candidate, "unreadable", f"checkpoint {err}")
+            set_aside(
+                candidate,
+                "unreadable",
+                str(err),
+                "training goes on from the other generation if it is usable, else from step 0",
+            )
             continue
         except CheckpointMismatch as err:
             if not restart_stale:

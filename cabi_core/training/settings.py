@@ -11,9 +11,15 @@ checked through the learner's own config) never orphans a checkpoint.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
+
+# A run's seed reaches torch's, NumPy's and the simulators' generators, some after an offset
+# (an evaluation episode's, a rebuilt dataset's second policy's); below 2**31 every one of them
+# takes it, so a seed is bounded where it is parsed rather than failing after the data are written.
+SEED_MAX = 2**31 - 1
+Seed = Annotated[int, Field(ge=0, le=SEED_MAX, description=f"0 to {SEED_MAX}")]
 
 # the settings the training loop reads; with the seed, a checkpoint's run id
 LOOP_FIELDS = ("steps", "batch_size", "eta", "eval_every", "eval_episodes", "last_evals")
@@ -22,7 +28,7 @@ LOOP_FIELDS = ("steps", "batch_size", "eta", "eval_every", "eval_episodes", "las
 class TrainSettings(BaseModel):
     """The base learner's run: budget, evaluation, and the learner preset with overrides."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     steps: int = Field(1_000_000, ge=1, description="gradient steps (paper: 1M)")
     batch_size: int = Field(256, ge=1)
@@ -47,7 +53,7 @@ class TrainSettings(BaseModel):
 class TrainConfig(TrainSettings):
     """One seed's run of :class:`TrainSettings`: what the training loop takes."""
 
-    seed: int = 0
+    seed: Seed = 0
 
     def run_fields(self) -> dict[str, Any]:
         """The loop's settings and the seed: a checkpoint's run id and a run's stored summary."""

@@ -129,7 +129,9 @@ def field_argument(name: str, field: FieldInfo) -> tuple[str, dict[str, Any]]:
     shown = "" if default is None or default == {} else f"(default: {_shown(default)})"
     help_text = " ".join(part for part in (field.description, shown) if part) or None
     keywords: dict[str, Any] = {"dest": name, "default": None, "help": help_text}
-    if get_origin(annotation) is list:
+    if annotation is bool:  # --record-episode / --no-record-episode; neither: the deployment's value
+        keywords.update(action=argparse.BooleanOptionalAction)
+    elif get_origin(annotation) is list:
         item = _unwrap(get_args(annotation)[0])
         keywords.update(nargs="+", type=_scalar(item, name))  # names are checked by the model (aliases, groups)
     elif get_origin(annotation) is Literal:
@@ -192,12 +194,13 @@ def params_from_args(a: argparse.Namespace) -> GridParams:
 
 
 def print_plan(params: GridParams) -> int:
-    """The ``--plan`` dry run: no server, no stage; rates cached under the root."""
+    """The ``--plan`` dry run: no server, no stage, nothing under the root; the rates it measures
+    are kept in the machine's cache (:func:`rates_cache`), named on the last line of text."""
     root = params.root or default_root()
     done = set(cell_results(root)["cell_id"]) if _store_exists(root) else set()
     # inline runs one cell at a time unless told otherwise; dispatched cells go as wide as the workers
     slots = params.parallelism or (1 if params.mode == "inline" else (os.cpu_count() or 1))
-    cache = rates_cache(root)
+    cache = rates_cache()
     result = plan(
         params.cells(),
         parallelism=slots,
@@ -231,6 +234,7 @@ def print_plan(params: GridParams) -> int:
         f"to the server and workers) → about {hours(result['one_machine_wall_seconds'])}; at the speed of this "
         f"{result['hardware']['cpu']}"
     )
+    print(f"stage rates measured on this machine are kept in {cache}")
     print(
         json.dumps(
             {

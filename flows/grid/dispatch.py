@@ -78,13 +78,22 @@ def inline_all(
 def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outcome) -> list[dict[str, Any]]:
     def run() -> list[dict[str, Any]]:
         if len(unit) == 1:
-            return [cell_flow(cell=unit[0], root=root, dataset_dir=params.dataset_dir, device=params.device)]
+            return [
+                cell_flow(
+                    cell=unit[0],
+                    root=root,
+                    dataset_dir=params.dataset_dir,
+                    device=params.device,
+                    record_episode=params.record_episode,
+                )
+            ]
         return seeds_flow(
             cells=unit,
             root=root,
             dataset_dir=params.dataset_dir,
             precision=params.seed_precision,
             device=params.device,
+            record_episode=params.record_episode,
         )
 
     def count() -> None:
@@ -148,6 +157,8 @@ class Dispatcher:
         parameters.update(root=self.root, dataset_dir=self.params.dataset_dir)
         if self.params.device != "auto":  # auto is the flows' default: earlier grids' runs stay adoptable
             parameters["device"] = self.params.device
+        if self.params.record_episode:  # likewise: runs without a recording keep their parameters
+            parameters["record_episode"] = True
         return name, parameters
 
     def submit(self, unit: list[CellConfig], attempt: int) -> None:

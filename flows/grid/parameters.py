@@ -25,14 +25,14 @@ from cabi_core.hardware import resolve_device
 from cabi_core.methods import split_method, takes_k
 from cabi_core.pipeline.config import Base, CellConfig, CellRequest, DeviceSetting, Preset
 from cabi_core.pipeline.train_stage import cell_learner_config
+from cabi_core.training.settings import Seed
 
 DATASET_GROUPS = ("paper", "mujoco", "adroit")
 DATASET_CHOICES: tuple[str, ...] = (*DATASET_GROUPS, *valid_names())
 
 DatasetName = Literal[DATASET_CHOICES]  # type: ignore[valid-type]
-Seed = Annotated[int, Field(ge=0)]
-KeepPercent = Annotated[float, Field(ge=0, le=100)]
-RealRatio = Annotated[float, Field(gt=0, le=1)]
+KeepPercent = Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)]
+RealRatio = Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
 
 
 def _known_method(name: str) -> str:
@@ -46,8 +46,8 @@ Method = Annotated[str, AfterValidator(_known_method)]
 Horizon = Annotated[int, Field(ge=1)]
 Slots = Annotated[int, Field(ge=1)]
 Retries = Annotated[int, Field(ge=0)]
-PollSeconds = Annotated[float, Field(gt=0, le=600)]
-StuckSeconds = Annotated[float, Field(gt=0)]
+PollSeconds = Annotated[float, Field(gt=0, le=600, allow_inf_nan=False)]
+StuckSeconds = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
 
 class GridError(Exception):
@@ -82,7 +82,7 @@ def expand_datasets(names: list[str]) -> list[str]:
 class GridParams(BaseModel):
     """The grid's parameters, validated together before any cell starts."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     datasets: list[DatasetName] = Field(["paper"], min_length=1, description="names or groups: paper, mujoco, adroit")
     seeds: list[Seed] = Field([0, 1, 2, 3, 4], min_length=1)
@@ -136,6 +136,9 @@ class GridParams(BaseModel):
     device: DeviceSetting = Field(
         "auto", description="where each cell computes: auto (a CUDA GPU when its machine has one), cpu, cuda[:N]"
     )
+    record_episode: bool = Field(
+        False, description="render one episode of each cell's final evaluation as a GIF (MuJoCo and Adroit cells)"
+    )
 
     @field_validator("datasets", mode="before")
     @classmethod
@@ -163,6 +166,15 @@ class GridParams(BaseModel):
         starts; a dispatched grid's cells resolve the setting on the workers that take them."""
         if self.mode == "inline":
             resolve_device(self.device)
+        return self
+
+    @model_validator(mode="after")
+    def _recordable(self) -> GridParams:
+        """A dataset without a renderer is refused here; whether a machine renders is each
+        cell's run's first check, on the machine that takes it."""
+        toys = [d for d in expand_datasets(self.datasets) if get_spec(d).domain == "toy"]
+        if self.record_episode and toys:
+            raise ValueError(f"record_episode: {', '.join(toys)} has no renderer (MuJoCo and Adroit cells only)")
         return self
 
     @model_validator(mode="after")

@@ -55,9 +55,7 @@ class GridProgress:
     ) -> GridProgress:
         already = _already_done([c for u in units for c in u], root)
         planned = _safe(
-            lambda: cached_unit_seconds(
-                units, rates_cache(root), params.dataset_dir, params.seed_precision, done=already
-            )
+            lambda: cached_unit_seconds(units, rates_cache(), params.dataset_dir, params.seed_precision, done=already)
         )
         return cls(units, parallelism, artifact_key("grid-progress", name), planned, already)
 
