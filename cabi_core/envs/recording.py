@@ -149,7 +149,7 @@ def record_episode(
         with torch.random.fork_rng(devices=[], device_type="cuda"):
             torch.manual_seed(policy_seed)
             obs, _ = env.reset(seed=reset_seed)
-            frames.append(env.render())
+            frames.append(_frame(env))
             done = False
             while not done:
                 action = np.asarray(policy(np.asarray(obs, np.float32)[None]))[0]
@@ -158,13 +158,18 @@ def record_episode(
                 steps += 1
                 done = bool(terminated or truncated) or steps >= spec.horizon
                 if steps % every == 0 or done:
-                    frames.append(env.render())
+                    frames.append(_frame(env))
         dt = float(getattr(env.unwrapped, "dt", 0.01))
     finally:
         env.close()
     fps = min(MAX_FPS, 1.0 / (dt * every))
     gif, thinned = encode_gif(frames, fps, max_bytes)
     return Recording(gif, len(frames[::thinned]), every * thinned, fps / thinned, total, steps, reset_seed, backend)
+
+
+def _frame(env: Any) -> np.ndarray:
+    """The env's current picture (``render_mode="rgb_array"``: an (H, W, 3) uint8 array)."""
+    return np.asarray(env.render(), np.uint8)
 
 
 def encode_gif(frames: list[np.ndarray], fps: float, max_bytes: int = MAX_BYTES) -> tuple[bytes, int]:
