@@ -10,9 +10,11 @@
 #
 # Ports are published on ${CABI_PUBLISH_ADDRESS}, 127.0.0.1 by default (this machine only). For
 # workers on other machines, publish on an address they reach (CABI_PUBLISH_ADDRESS=0.0.0.0 or a
-# LAN address, and CABI_UI_API_URL=http://THAT_ADDRESS:4200/api for the dashboard); the server
-# then logs a warning, since Prefect's API has no authentication. On each other machine, with the
-# same checkout: CABI_SERVER_HOST=THAT_ADDRESS docker compose --profile remote up -d remote-worker
+# LAN address, and CABI_UI_API_URL=http://THAT_ADDRESS:4200/api for the dashboard). The server then
+# refuses to start without CABI_API_AUTH_STRING=user:password (Prefect's basic authentication:
+# every client and worker sends it) or with a default CABI_DB_PASSWORD or CABI_S3_SECRET_KEY. On
+# each other machine, with the same checkout and the same CABI_API_AUTH_STRING:
+#   CABI_SERVER_HOST=THAT_ADDRESS docker compose --profile remote up -d remote-worker
 # The image tag of the server matches the Prefect pin in pyproject.toml (tests check it).
 
 name: cabi
@@ -29,6 +31,7 @@ x-cabi-env: &cabi-env
   CABI_DATASET_DIR: /datasets
   CABI_CHECKPOINT_DIR: /checkpoints
   OMP_NUM_THREADS: "1"
+  PREFECT_API_AUTH_STRING: ${CABI_API_AUTH_STRING:-}
 
 services:
   postgres:
@@ -52,13 +55,22 @@ services:
       - sh
       - -c
       - |
+        refuse() { echo "error: the stack would be reachable on $$CABI_PUBLISH_ADDRESS:4200: $$1" >&2; exit 1; }
         case "$$CABI_PUBLISH_ADDRESS" in
           127.*|localhost|::1|"") ;;
-          *) echo "WARNING: the Prefect API and dashboard are published on $$CABI_PUBLISH_ADDRESS:4200 and reachable from other machines; Prefect's API has no authentication, so publish it only on a network you trust" >&2 ;;
+          *)
+            case "$$CABI_API_AUTH_STRING" in ?*:*) ;; *) refuse "set CABI_API_AUTH_STRING=user:password" ;; esac
+            case "$${CABI_API_AUTH_STRING#*:}" in prefect|password|admin|"") refuse "CABI_API_AUTH_STRING needs a password of your own" ;; esac
+            case "$$CABI_DB_PASSWORD" in prefect|postgres|password|"") refuse "set CABI_DB_PASSWORD to a password of your own" ;; esac
+            case "$$CABI_S3_SECRET_KEY" in cabi-secret|minioadmin|"") refuse "set CABI_S3_SECRET_KEY to a secret of your own" ;; esac ;;
         esac
+        if [ -n "$$CABI_API_AUTH_STRING" ]; then export PREFECT_SERVER_API_AUTH_STRING="$$CABI_API_AUTH_STRING"; fi
         exec prefect server start --host 0.0.0.0 --port 4200
     environment:
       CABI_PUBLISH_ADDRESS: ${CABI_PUBLISH_ADDRESS:-127.0.0.1}
+      CABI_API_AUTH_STRING: ${CABI_API_AUTH_STRING:-}
+      CABI_DB_PASSWORD: ${CABI_DB_PASSWORD:-prefect}
+      CABI_S3_SECRET_KEY: ${CABI_S3_SECRET_KEY:-cabi-secret}
       PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://prefect:${CABI_DB_PASSWORD:-prefect}@postgres:5432/prefect
       PREFECT_SERVER_ANALYTICS_ENABLED: "false"
       PREFECT_UI_API_URL: ${CABI_UI_API_URL:-http://127.0.0.1:4200/api}
@@ -115,7 +127,7 @@ services:
   worker:
     build: .
     image: cabi:0.1.0
-    command: ["prefect", "worker", "start", "--pool", "cabi", "--type", "process", "--limit", "3"]
+    command: ["python", "-m", "deployments.worker", "--pool", "cabi", "--limit", "3"]
     environment: *cabi-env
     volumes:
       - ${CABI_DATASETS:-./datasets}:/datasets:ro
@@ -134,7 +146,7 @@ services:
     profiles: ["remote"]
     build: .
     image: cabi:0.1.0
-    command: ["prefect", "worker", "start", "--pool", "cabi", "--type", "process", "--limit", "3"]
+    command: ["python", "-m", "deployments.worker", "--pool", "cabi", "--limit", "3"]
     environment:
       <<: *cabi-env
       PREFECT_API_URL: http://${CABI_SERVER_HOST:-127.0.0.1}:4200/api

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from cabi_core.pipeline.lease import pid_alive
-from deployments import postgres
+from deployments import postgres, publish
 from deployments.register import POOL, REPO, setup
 
 HEARTBEAT_SECONDS = 30
@@ -66,8 +66,17 @@ def prefect_env(state: Path, api_url: str | None = None, **extra: str) -> dict[s
     )
     if api_url:
         env["PREFECT_API_URL"] = api_url
+    auth = auth_file(state)
+    if auth.exists():  # the server requires it: every client of the stack sends it
+        env[publish.CLIENT_AUTH] = auth.read_text()
     env.update(extra)
     return env
+
+
+def auth_file(state: Path) -> Path:
+    """The API's auth string when the stack has one (0600): read by the server and every client
+    the stack starts, so a restarted server is as protected as the first."""
+    return state / "api-auth"
 
 
 def _spawn(args: list[str], env: dict[str, str], log: Path) -> int:
@@ -153,10 +162,19 @@ def up(
     worker_env: dict[str, str] | None = None,
     database: str = "sqlite",
     database_url: str | None = None,
+    host: str = "127.0.0.1",
 ) -> dict[str, Any]:
     """Start the database (``postgres``), server, pool, deployments, automation and workers;
-    returns the recorded stack."""
+    returns the recorded stack. Published beyond loopback (``host``, ``CABI_PUBLISH_ADDRESS``),
+    it first requires what :mod:`deployments.publish` lists."""
     state = state.resolve()
+    address = publish.published_address(host)
+    auth = os.environ.get(publish.SERVER_AUTH)
+    if address is not None:
+        try:
+            auth = publish.check_exposure(address, database_url)
+        except publish.ExposureError as err:
+            raise StackError(str(err)) from None
     if database not in DATABASES:
         raise StackError(f"--database is one of {', '.join(DATABASES)}, not {database!r}")
     if database_url is not None and not database_url.startswith("postgresql+asyncpg://"):
@@ -169,15 +187,22 @@ def up(
             "stop it with: python -m deployments.stack down)"
         )
     port = port or free_port()
-    holder = port_holder(port)
+    holder = port_holder(port, host)
     if holder is not None:
         raise StackError(f"port {port} is already in use by {holder}: stop it, or pick another port with --port")
-    api_url = f"http://127.0.0.1:{port}/api"
+    local = "127.0.0.1" if host in ("0.0.0.0", "::") else host  # how this machine's clients reach it
+    api_url = f"http://{local}:{port}/api"
+    if auth:
+        _write_secret(auth_file(state), auth)
+    else:
+        auth_file(state).unlink(missing_ok=True)
     record: dict[str, Any] = {
         "api_url": api_url,
-        "ui_url": f"http://127.0.0.1:{port}",
+        "ui_url": f"http://{local}:{port}",
         "pool": pool,
         "port": port,
+        "host": host,
+        "auth": bool(auth),
         "pids": {},
         "processes": {},
         "started_at": time.time(),
@@ -188,7 +213,7 @@ def up(
         if record["database"]["kind"] == "postgres":
             record_process(record, "postgres", _start_postgres(state, record))
             _write_stack(state, record)
-        record_process(record, "server", start_server(state, port, database_url_of(state, record)))
+        record_process(record, "server", start_server(state, port, database_url_of(state, record), host))
         _write_stack(state, record)
         wait_healthy(api_url, pid=record["pids"]["server"])
         _check_listener(port, record["pids"]["server"])
@@ -259,15 +284,19 @@ def database_url_of(state: Path, record: dict[str, Any]) -> str | None:
     return None
 
 
-def start_server(state: Path, port: int, database_url: str | None = None) -> int:
-    """The Prefect server on 127.0.0.1; its database is ``database_url`` (PostgreSQL, set as
-    compose sets it) or SQLite in the state folder, so a restarted server has the same history."""
-    api_url = f"http://127.0.0.1:{port}/api"
-    env = prefect_env(state, None, PREFECT_UI_API_URL=api_url)
+def start_server(state: Path, port: int, database_url: str | None = None, host: str = "127.0.0.1") -> int:
+    """The Prefect server on ``host`` (127.0.0.1 by default); its database is ``database_url``
+    (PostgreSQL, set as compose sets it) or SQLite in the state folder, so a restarted server has
+    the same history; with the stack's auth string when it has one."""
+    local = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    ui_api = os.environ.get("CABI_UI_API_URL") or f"http://{local}:{port}/api"
+    env = prefect_env(state, None, PREFECT_UI_API_URL=ui_api)
     if database_url is not None:
         env[postgres.DATABASE_URL_SETTING] = database_url
+    if auth_file(state).exists():
+        env[publish.SERVER_AUTH] = auth_file(state).read_text()
     return _spawn(
-        [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port)],
+        [sys.executable, "-m", "prefect", "server", "start", "--host", host, "--port", str(port)],
         env,
         state / "logs" / "server.log",
     )
@@ -288,10 +317,11 @@ def restart(state: Path, name: str, worker_env: dict[str, str] | None = None) ->
     if name == "postgres":
         pid = _start_postgres(state, record)
     elif name == "server":
-        holder = port_holder(int(record["port"]))
+        host = record.get("host", "127.0.0.1")
+        holder = port_holder(int(record["port"]), host)
         if holder is not None:
             raise StackError(f"port {record['port']} is already in use by {holder}")
-        pid = start_server(state, int(record["port"]), database_url_of(state, record))
+        pid = start_server(state, int(record["port"]), database_url_of(state, record), host)
         wait_healthy(record["api_url"], pid=pid)
         _check_listener(int(record["port"]), pid)
     else:
@@ -513,12 +543,13 @@ def describe(pid: int) -> str:
     return f"pid {pid} ({cmd[:160]})"
 
 
-def port_holder(port: int) -> str | None:
-    """None when a server could bind 127.0.0.1:``port``; else who holds it, as far as /proc says."""
-    with socket.socket() as probe:
+def port_holder(port: int, host: str = "127.0.0.1") -> str | None:
+    """None when a server could bind ``host``:``port``; else who holds it, as far as /proc says."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds: TIME_WAIT is no holder
         try:
-            probe.bind(("127.0.0.1", port))
+            probe.bind((host, port))
             return None
         except OSError:
             pass
@@ -555,6 +586,11 @@ def main(argv: list[str] | None = None) -> int:
         help="up: the server's database; postgres: a cluster of this machine's PostgreSQL in the state folder",
     )
     p.add_argument("--database-url", help="up: an existing postgresql+asyncpg:// database for the server instead")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="up: the address the server listens on (default 127.0.0.1; any other needs PREFECT_SERVER_API_AUTH_STRING)",
+    )
     a = p.parse_args(argv)
     try:
         return _command(p, a)
@@ -576,7 +612,15 @@ def dataset_dir_note() -> str:
 
 def _command(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     if a.command == "up":
-        record = up(a.state_dir, a.port or None, a.workers, a.pool, database=a.database, database_url=a.database_url)
+        record = up(
+            a.state_dir,
+            a.port or None,
+            a.workers,
+            a.pool,
+            database=a.database,
+            database_url=a.database_url,
+            host=a.host,
+        )
         for line in record.get("crashed_on_start", []):
             print(f"marked Crashed: {line}")
         database = record["database"]
@@ -585,6 +629,8 @@ def _command(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
             f"PostgreSQL on 127.0.0.1:{database.get('port')} (files in {postgres.folder(a.state_dir)})",
         )
         print(f"dashboard: {record['ui_url']}\nexport PREFECT_API_URL={record['api_url']}\ndatabase: {where}")
+        if record.get("auth"):
+            print(f"the API requires its auth string: export {publish.CLIENT_AUTH} (the server's string) in each shell")
         print(dataset_dir_note())
     elif a.command == "down":
         reused = status(a.state_dir)["not_ours"]

@@ -4,7 +4,7 @@ a warning in the server's log), the artefact root in the MinIO bucket, the datas
 .dockerignore that keeps the venv and runs out of the build context, and commands that exist.
 
 The commands themselves run for real elsewhere: `prefect server start` and `prefect worker start
---pool cabi --type process --limit N` in tests/test_stack_e2e.py, `python -m deployments.stack
+--pool cabi --type process --limit N` in tests/test_stack_e2e.py (the worker's API check in tests/test_stack_auth.py), `python -m deployments.stack
 setup` below against the stack's own code path, the bucket step against a real S3-compatible
 server in tests/test_object_store.py, the server's publish-address check below in sh."""
 
@@ -98,17 +98,49 @@ def server_script(compose) -> str:
     return interpolate(command[2])
 
 
-@pytest.mark.parametrize("address, warned", [("127.0.0.1", False), ("0.0.0.0", True), ("192.168.1.20", True)])
-def test_the_server_warns_when_published_beyond_loopback(compose, tmp_path, address, warned):
-    """The server's start script, run in sh with a stand-in ``prefect`` that records its arguments."""
+OWN = {"CABI_API_AUTH_STRING": "ops:a-long-secret", "CABI_DB_PASSWORD": "db-secret", "CABI_S3_SECRET_KEY": "s3-secret"}
+
+
+@pytest.mark.parametrize(
+    "address, settings, refused",
+    [
+        ("127.0.0.1", {}, None),
+        ("0.0.0.0", {}, "CABI_API_AUTH_STRING"),
+        ("192.168.1.20", {**OWN, "CABI_API_AUTH_STRING": "ops"}, "CABI_API_AUTH_STRING"),
+        ("192.168.1.20", {**OWN, "CABI_API_AUTH_STRING": "ops:admin"}, "CABI_API_AUTH_STRING"),
+        ("192.168.1.20", {**OWN, "CABI_DB_PASSWORD": "prefect"}, "CABI_DB_PASSWORD"),
+        ("192.168.1.20", {**OWN, "CABI_S3_SECRET_KEY": "cabi-secret"}, "CABI_S3_SECRET_KEY"),
+        ("192.168.1.20", OWN, None),
+        ("127.0.0.1", OWN, None),
+    ],
+)
+def test_a_server_published_beyond_loopback_needs_auth_and_passwords_of_its_own(
+    compose, tmp_path, address, settings, refused
+):
+    """The server's start script, run in sh with a stand-in ``prefect`` that records its
+    arguments and the auth string it was given; the service's own defaults as compose fills them."""
     fake = tmp_path / "prefect"
-    fake.write_text(f'#!/bin/sh\necho "$@" > {tmp_path}/args\n')
+    fake.write_text(
+        f'#!/bin/sh\necho "$@" > {tmp_path}/args\necho "$PREFECT_SERVER_API_AUTH_STRING" > {tmp_path}/auth\n'
+    )
     fake.chmod(0o755)
-    env = {**os.environ, "PATH": f"{tmp_path}:{os.environ['PATH']}", "CABI_PUBLISH_ADDRESS": address}
+    service = {k: interpolate(str(v), settings) for k, v in compose["services"]["server"]["environment"].items()}
+    env = {**os.environ, **service, "PATH": f"{tmp_path}:{os.environ['PATH']}", "CABI_PUBLISH_ADDRESS": address}
     out = subprocess.run(["sh", "-c", server_script(compose)], env=env, capture_output=True, text=True, timeout=30)
+    if refused:
+        assert out.returncode == 1 and refused in out.stderr and len(out.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "args").exists()  # nothing started
+        return
     assert out.returncode == 0, out.stderr
-    assert ("WARNING" in out.stderr and address in out.stderr) is warned, out.stderr
     assert (tmp_path / "args").read_text().split() == ["server", "start", "--host", "0.0.0.0", "--port", "4200"]
+    assert (tmp_path / "auth").read_text().strip() == settings.get("CABI_API_AUTH_STRING", "")
+
+
+def test_every_client_and_worker_sends_the_auth_string_and_workers_check_it_first(compose):
+    shared = compose["x-cabi-env"]
+    assert interpolate(shared["PREFECT_API_AUTH_STRING"], OWN) == OWN["CABI_API_AUTH_STRING"]
+    for name in ("worker", "remote-worker"):
+        assert compose["services"][name]["command"][:3] == ["python", "-m", "deployments.worker"]
 
 
 def test_dockerignore_keeps_the_venv_and_runs_out_but_not_what_the_image_copies():
@@ -140,10 +172,14 @@ def test_the_services_commands_exist(compose):
     assert out.returncode == 0 and "ensure-bucket" in out.stdout
     worker = compose["services"]["worker"]["command"]
     assert worker == compose["services"]["remote-worker"]["command"]
-    assert worker[:3] == ["prefect", "worker", "start"] and worker[worker.index("--pool") + 1] == "cabi"
+    assert worker[:3] == ["python", "-m", "deployments.worker"] and worker[worker.index("--pool") + 1] == "cabi"
+    out = subprocess.run(
+        [sys.executable, *worker[1:], "--help"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0 and all(f in out.stdout for f in worker[3:] if f.startswith("--"))
     server = server_script(compose).split("exec ", 1)[1].split()
     assert server[:3] == ["prefect", "server", "start"]
-    for args in ([*server[1:], "--help"], [*worker[1:], "--help"]):
+    for args in ([*server[1:], "--help"],):
         help_out = subprocess.run(
             [sys.executable, "-m", "prefect", args[0], args[1], "--help"], capture_output=True, text=True, timeout=60
         )
