@@ -50,7 +50,11 @@ def postgres_stack(tmp_path_factory):
     except postgres.DatabaseError as err:
         pytest.skip(str(err))
     state = tmp_path_factory.mktemp("pg-stack")
-    record = stack.up(state, port=None, workers=1, worker_env={"CABI_DOWNLOAD": "0"}, database="postgres")
+    try:
+        record = stack.up(state, port=None, workers=1, worker_env={"CABI_DOWNLOAD": "0"}, database="postgres")
+    except BaseException:
+        postgres.remove(state)  # a cluster made before the failure does not outlive the session
+        raise
     try:
         yield state, record
     finally:

@@ -154,7 +154,7 @@ def test_flow_medium_expert_end_to_end(tmp_path, shared_dir):
     from flows.rebuild import rebuild_flow
 
     med, exp = _policy(shared_dir, "hopper-a2c.npz"), _policy(shared_dir, "hopper-tqc.npz")
-    with prefect_test_harness():
+    with prefect_test_harness(server_startup_timeout=120):  # a loaded machine starts it slowly
         ref = rebuild_flow(
             task="hopper-medium-expert", policy=str(med), expert_policy=str(exp), steps=300, out=str(tmp_path)
         )
