@@ -190,7 +190,7 @@ def up(
     holder = port_holder(port, host)
     if holder is not None:
         raise StackError(f"port {port} is already in use by {holder}: stop it, or pick another port with --port")
-    local = "127.0.0.1" if host in ("0.0.0.0", "::") else host  # how this machine's clients reach it
+    local = local_address(host)
     api_url = f"http://{local}:{port}/api"
     if auth:
         _write_secret(auth_file(state), auth)
@@ -284,12 +284,16 @@ def database_url_of(state: Path, record: dict[str, Any]) -> str | None:
     return None
 
 
+def local_address(host: str) -> str:
+    """How this machine's clients reach a server listening on ``host`` (all interfaces: loopback)."""
+    return "127.0.0.1" if host in ("0.0.0.0", "::") else host
+
+
 def start_server(state: Path, port: int, database_url: str | None = None, host: str = "127.0.0.1") -> int:
     """The Prefect server on ``host`` (127.0.0.1 by default); its database is ``database_url``
     (PostgreSQL, set as compose sets it) or SQLite in the state folder, so a restarted server has
     the same history; with the stack's auth string when it has one."""
-    local = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-    ui_api = os.environ.get("CABI_UI_API_URL") or f"http://{local}:{port}/api"
+    ui_api = os.environ.get("CABI_UI_API_URL") or f"http://{local_address(host)}:{port}/api"
     env = prefect_env(state, None, PREFECT_UI_API_URL=ui_api)
     if database_url is not None:
         env[postgres.DATABASE_URL_SETTING] = database_url
