@@ -83,6 +83,7 @@ def test_a_cell_that_cannot_record_is_refused_before_anything_is_written(tmp_pat
     assert not any(tmp_path.glob("riskworld-random*"))
 
 
+@pytest.mark.slow  # minutes: a grid or a cell end to end
 def test_a_cell_records_its_episode_shows_it_and_reuses_it(tmp_path, shared_dir):
     data = shared_dir / "data" / "d4rl"
     if not (data / "door-v0_demos_clipped.hdf5").is_file():

@@ -143,6 +143,7 @@ def test_the_events_websocket_wants_the_string_too(auth_stack):
     assert handshake(AUTH, None) == "refused 403"  # the old protocol, without the auth message
 
 
+@pytest.mark.slow  # minutes: a grid or a cell end to end
 def test_the_stacks_worker_sends_the_string_and_runs_a_cell_to_completed(auth_stack, tmp_path):
     state, record = auth_stack
     params = ["--param", 'datasets=["riskworld-random"]', "--param", f"root={tmp_path / 'root'}"]

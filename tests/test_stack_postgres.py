@@ -11,6 +11,8 @@ import json
 import stat
 import time
 
+import pytest
+
 from deployments import postgres, stack
 from tests.helpers import client_for, prefect_cli
 from tests.test_stack_e2e import OVERRIDES, latest_cell_task_states
@@ -43,6 +45,7 @@ def test_the_cluster_lives_in_the_state_folder_and_holds_the_servers_tables(post
     assert count[0] == 1
 
 
+@pytest.mark.slow  # minutes: a grid or a cell end to end
 def test_the_smoke_grid_completes_twice_on_postgres_the_second_all_cached(postgres_stack, tmp_path):
     state, record = postgres_stack
     api_url = record["api_url"]
