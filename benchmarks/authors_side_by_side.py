@@ -5,8 +5,8 @@ A numerical check against the authors' release (dmksjfl/CABI, python package ``o
 by hand after a component changes; no test depends on it, and none of the authors' code enters
 this repository: pass a checkout of it.
 
-    git --git-dir=<mirror of dmksjfl/CABI> archive HEAD | tar -x -C /tmp/authors-cabi
-    python benchmarks/authors_side_by_side.py --authors /tmp/authors-cabi --commit <sha> [--out report.md]
+    git clone https://github.com/dmksjfl/CABI AUTHORS_DIR
+    python benchmarks/authors_side_by_side.py --authors AUTHORS_DIR --commit <sha> [--out report.md]
 
 ``--out`` gets the table as markdown, or as JSON when the path ends in ``.json``; ``--commit``
 names the checkout's commit when it is not a git work tree.

@@ -57,7 +57,7 @@ NEEDED = ["pydantic", "numpy", "h5py", "zarr", "tqdm", "gymnasium"]  # gymnasium
 
 def ensure_imports(wheels: str | None) -> None:
     """Our packages from the checkout; their dependencies installed offline from ``wheels`` into a
-    temporary folder when this Python lacks them (a borrowed GPU machine has torch only)."""
+    temporary folder when this Python lacks them (a GPU machine may have torch only)."""
     sys.path.insert(0, str(REPO))
     missing = [name for name in NEEDED if _missing(name)]
     if not missing:

@@ -40,7 +40,7 @@ import zarr
 
 from cabi_core.pipeline import store
 from deployments import postgres, stack
-from deployments.soak import _client_states, _flow_run_id, _prefect
+from deployments.soak import flow_run_id, flow_run_states, prefect_command
 
 TINY = {"dynamics": {"epochs": 3}, "cvae": {"max_steps": 200}, "train": {"steps": 300, "eval_every": 150}}
 UNFINISHED = {"Pending", "Running", "Scheduled", "Late", "AwaitingRetry", "Retrying"}
@@ -94,16 +94,16 @@ class Driver:
         self.counts: Counter[str] = Counter()
 
     def trigger(self) -> None:
-        out = _prefect(
+        out = prefect_command(
             self.state, self.api_url, "deployment", "run", "cabi/full-grid", *grid_parameters(self.seeds, self.root)
         )
         if out.returncode != 0:
             raise RuntimeError(out.stdout + out.stderr)
-        self.grid_runs.append(_flow_run_id(out.stdout))
+        self.grid_runs.append(flow_run_id(out.stdout))
 
     def grid_state(self) -> str | None:
         try:
-            return _client_states(self.api_url).get(self.grid_runs[-1], [None, None])[1]
+            return flow_run_states(self.api_url).get(self.grid_runs[-1], [None, None])[1]
         except RuntimeError:  # the server down or busy: unknown for now
             return None
 
@@ -138,7 +138,7 @@ class Driver:
         return final
 
     def close(self) -> dict[str, Any]:
-        states = _client_states(self.api_url)
+        states = flow_run_states(self.api_url)
         stack.down(self.state)
         postgres.remove(self.state)
         return states

@@ -36,7 +36,7 @@ from flows.grid import expand_datasets
 TERMINAL = {"Completed", "Failed", "Crashed", "Cancelled"}
 
 
-def _prefect(state: Path, api_url: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+def prefect_command(state: Path, api_url: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "prefect", *args],
         env=stack.prefect_env(state, api_url),
@@ -47,14 +47,14 @@ def _prefect(state: Path, api_url: str, *args: str, timeout: float = 120) -> sub
     )
 
 
-def _flow_run_id(stdout: str) -> str:
+def flow_run_id(stdout: str) -> str:
     for line in stdout.splitlines():
         if "UUID:" in line:
             return line.split("UUID:")[1].strip()
     raise RuntimeError(f"no flow-run id in:\n{stdout}")
 
 
-def _client_states(api_url: str) -> dict[str, Any]:
+def flow_run_states(api_url: str) -> dict[str, Any]:
     out = subprocess.run(
         [
             sys.executable,
@@ -109,10 +109,10 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
         while attempts < args.attempts:
             attempts += 1
             done_before = _cells_in_store(root)
-            out = _prefect(state, api_url, "deployment", "run", "cabi/full-grid", *params)
+            out = prefect_command(state, api_url, "deployment", "run", "cabi/full-grid", *params)
             if out.returncode != 0:
                 raise RuntimeError(out.stdout + out.stderr)
-            grid_id = _flow_run_id(out.stdout)
+            grid_id = flow_run_id(out.stdout)
             last_kill = last_report = time.monotonic()
             while True:
                 time.sleep(5)
@@ -125,7 +125,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
                         flush=True,
                     )
                 try:
-                    final = _client_states(api_url).get(grid_id, [None, None])[1]
+                    final = flow_run_states(api_url).get(grid_id, [None, None])[1]
                 except RuntimeError:  # the server busy for a moment: ask again at the next poll
                     continue
                 if final in TERMINAL:
@@ -144,7 +144,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
     except KeyboardInterrupt:  # stopped by hand: still report what was reached
         interrupted = True
     finally:
-        states = _client_states(api_url)
+        states = flow_run_states(api_url)
         stack.down(state)
     expected = len(args.datasets_expanded) * len(args.seeds)
     done = _cells_in_store(root)

@@ -60,7 +60,7 @@ def one_line(err: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def error_line(err: ValueError) -> str:
+def error_line(err: Exception) -> str:
     """A refused setting as one line: pydantic's errors through :func:`one_line`, others as they say."""
     return one_line(err) if isinstance(err, ValidationError) else str(err)
 

@@ -383,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.record_episode:
             check_recordable(cfg.task)
     except (ValueError, RecordingUnavailable) as err:
-        print(f"error: {error_line(err) if isinstance(err, ValueError) else err}", file=sys.stderr)
+        print(f"error: {error_line(err)}", file=sys.stderr)
         return 2
     if args.show_settings:
         print(json.dumps(cell_settings(cfg), indent=2))

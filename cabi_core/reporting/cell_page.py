@@ -42,12 +42,6 @@ def _group(root: Any, name: str | None) -> Any:
     return root[name] if name and name in root else None
 
 
-def _by_token(root: Any, family: str, token: str | None) -> Any:
-    if token is None:
-        return None
-    return next((g for _, g in tables.committed_groups(root, family) if g.attrs.get("token") == token), None)
-
-
 def model_lines(cell: Any, summary: dict[str, Any]) -> list[str]:
     """The elites' hold-out MSE of each ensemble and the imagined buffer's admitted share."""
     imagine = _group(cell, summary.get("imagine_group"))
@@ -56,7 +50,7 @@ def model_lines(cell: Any, summary: dict[str, Any]) -> list[str]:
     inputs, config = dict(imagine.attrs.get("inputs") or {}), dict(imagine.attrs.get("config") or {})
     lines = []
     for direction in ("forward", "backward"):
-        elites = _by_token(cell, f"elites-{direction}", inputs.get(f"elites-{direction}"))
+        elites = tables.committed_group_by_token(cell, f"elites-{direction}", inputs.get(f"elites-{direction}"))
         if elites is not None:
             s = elites.attrs["summary"]
             lines.append(f"- {direction} ensemble: elites {s['elites']}, mean hold-out MSE {s['elite_mse']:.4g}")
@@ -147,7 +141,11 @@ def cell_page(cfg: CellConfig, summary: dict[str, Any]) -> str:
         "",
     ]
     evaluate = _group(cell, summary.get("evaluate_group"))
-    train = _by_token(cell, "train", dict(evaluate.attrs.get("inputs") or {}).get("train")) if evaluate else None
+    train = (
+        tables.committed_group_by_token(cell, "train", dict(evaluate.attrs.get("inputs") or {}).get("train"))
+        if evaluate
+        else None
+    )
     if train is not None and "eval_step" in train:
         with tempfile.TemporaryDirectory() as tmp:
             figure = plot_curve(

@@ -122,10 +122,12 @@ def _elite_mse(cell: Any, summary: dict[str, Any]) -> dict[str, float | None]:
     found through its groups' input tokens (evaluate → train → imagine → elites)."""
     out: dict[str, float | None] = {"elite_mse_forward": None, "elite_mse_backward": None}
     evaluate = _group(cell, summary.get("evaluate_group"))
-    train = _by_token(cell, "train", _inputs(evaluate).get("train"))
-    imagine = _by_token(cell, "imagine", _inputs(train).get("imagined"))
+    train = tables.committed_group_by_token(cell, "train", _inputs(evaluate).get("train"))
+    imagine = tables.committed_group_by_token(cell, "imagine", _inputs(train).get("imagined"))
     for direction in ("forward", "backward"):
-        elites = _by_token(cell, f"elites-{direction}", _inputs(imagine).get(f"elites-{direction}"))
+        elites = tables.committed_group_by_token(
+            cell, f"elites-{direction}", _inputs(imagine).get(f"elites-{direction}")
+        )
         if elites is not None:
             out[f"elite_mse_{direction}"] = float(elites.attrs["summary"]["elite_mse"])
     return out
@@ -137,12 +139,6 @@ def _group(cell: Any, name: str | None) -> Any:
 
 def _inputs(group: Any) -> dict[str, Any]:
     return dict(group.attrs.get("inputs") or {}) if group is not None else {}
-
-
-def _by_token(cell: Any, family: str, token: str | None) -> Any:
-    if token is None:
-        return None
-    return next((g for _, g in tables.committed_groups(cell, family) if g.attrs.get("token") == token), None)
 
 
 # -- the page, from the files alone ------------------------------------------------------------

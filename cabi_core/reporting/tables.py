@@ -45,6 +45,14 @@ def committed_groups(group: Any, family: str) -> Iterator[tuple[str, Any]]:
             yield name, member
 
 
+def committed_group_by_token(group: Any, family: str, token: str | None) -> Any:
+    """The committed group of ``family`` whose commit token is ``token`` (what a later stage
+    records as its input), or None."""
+    if token is None:
+        return None
+    return next((g for _, g in committed_groups(group, family) if g.attrs.get("token") == token), None)
+
+
 def cell_results(root: str | Path) -> pd.DataFrame:
     """One row per committed cell result (task, seed, base, method, k, η, score, …)."""
     rows = []
