@@ -18,6 +18,9 @@ import h5py
 import numpy as np
 import torch
 
+from cabi_core.datasets.errors import DatasetNotFoundError
+from cabi_core.datasets.locate import locate
+from cabi_core.datasets.registry import get_spec
 from cabi_core.datasets.riskworld import collect_random_dataset
 from cabi_core.models.cvae import CVAEConfig, fit_rollout_policy
 from cabi_core.transitions import Transitions
@@ -39,7 +42,10 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=20_000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
-        "--door", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/d4rl/door-v0_demos_clipped.hdf5"
+        "--door",
+        type=Path,
+        default=None,
+        help="door-human's D4RL file (default: found as every command finds it, e.g. in $CABI_DATASET_DIR)",
     )
     parser.add_argument("--sets", default="riskworld-random,door-human", help="comma-separated")
     parser.add_argument("--directions", default="forward,backward", help="comma-separated")
@@ -49,8 +55,12 @@ def main() -> None:
     sets = {}
     if "riskworld-random" in wanted:
         sets["riskworld-random"] = (collect_random_dataset(10_000, seed=0), 0.5)
-    if "door-human" in wanted and args.door.exists():
-        sets["door-human"] = (door_transitions(args.door), 1.0)
+    if "door-human" in wanted:
+        try:
+            door = args.door or locate(get_spec("door-human"), download=False).path
+            sets["door-human"] = (door_transitions(door), 1.0)
+        except DatasetNotFoundError as err:
+            print(f"door-human left out: {str(err).splitlines()[0]}")
     ladder = [s for s in LADDER if s <= args.max_steps]
     for name, (data, max_action) in sets.items():
         for direction in args.directions.split(","):

@@ -303,7 +303,7 @@ def _fuse_adams(trainee: Any) -> None:
 
 def env_rate(task: str, fallback: float | None, other: dict | None) -> dict:
     """Environment steps/s on the CPU with a random policy (the learner's act is timed apart).
-    Where the environment cannot be made (gymnasium-robotics, 26 MB, left at home), the rate is
+    Where the environment cannot be made (gymnasium-robotics, 26 MB, is not among the wheels sent), the rate is
     ``--env-steps`` or else the other task's measured one; evaluations are a small share of a cell."""
     try:
         from cabi_core.envs import make_env

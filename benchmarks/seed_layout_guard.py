@@ -2,7 +2,7 @@
 implementation) and stacked (fp32, bf16), on real data, and whether their scores differ.
 
     .venv/bin/python benchmarks/seed_layout_guard.py --task hopper-medium \
-        --dataset-file /work/data/soak/hopper-medium.hdf5 [--base td3_bc] [--seeds 0 1 2 3 4] \
+        --dataset-file DIR/hopper-medium.hdf5 [--base td3_bc] [--seeds 0 1 2 3 4] \
         [--steps 20000] [--eval-every 5000] [--eval-episodes 5] [--precision fp32 bf16] [--threads 1] \
         [--jobs 1]
 

@@ -91,7 +91,10 @@ def cell_results(root: str | Path) -> pd.DataFrame:
 
 def score_table(results: pd.DataFrame, by: tuple[str, ...] | None = None, score: str = "score") -> pd.DataFrame:
     """Tables 11–14: one row per dataset, one column per (learner, method), 'mean ± std' over
-    seeds, a 'seeds' count, and a Total row summing the per-dataset means.
+    seeds, a 'seeds' count, and a Total row summing the per-dataset means of every column that
+    has all the table's datasets (a column with gaps gets no total: its sum would be over other
+    datasets than its neighbours', so the two could not be compared; with no full column there is
+    no Total row).
 
     By default the columns are learner/method, plus k and η where one learner/method holds
     several values of them (a sweep is never averaged into one column)."""
@@ -115,8 +118,13 @@ def score_table(results: pd.DataFrame, by: tuple[str, ...] | None = None, score:
     table = stats.pivot(index="task", columns="column", values="cell")
     seeds = stats.pivot(index="task", columns="column", values="count").max(axis=1)
     totals = stats.groupby("column")["mean"].sum()
-    table.loc["Total"] = [f"{totals[c]:.1f}" for c in table.columns]
-    table["seeds"] = [*list(seeds.astype(int)), ""]
+    full = table.notna().all()
+    seeds_column = list(seeds.astype(int))
+    table = table.fillna("")
+    if full.any():
+        table.loc["Total"] = [f"{totals[c]:.1f}" if full[c] else "" for c in table.columns]
+        seeds_column.append("")
+    table["seeds"] = seeds_column
     table.index.name = "dataset"
     return table
 
