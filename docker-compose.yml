@@ -107,7 +107,7 @@ services:
   bucket:
     build: .
     image: cabi:0.1.0
-    command: ["python", "-m", "cabi_core.pipeline.objectstore", "ensure-bucket"]
+    command: ["python", "-m", "cabi_core.storage.objectstore", "ensure-bucket"]
     environment: *cabi-env
     depends_on:
       minio:

@@ -51,8 +51,8 @@ def unit_step(item: str) -> tuple[Callable[[], object], int, str]:
     from cabi_core.agents import STACKED, make_learner
     from cabi_core.models.dynamics import DynamicsConfig, GaussianEnsemble, _make_optimiser, _train_step
     from cabi_core.models.dynamics import training_precision as dynamics_precision
-    from cabi_core.pipeline.estimate import _synthetic
     from cabi_core.training.mixing import MixedSampler
+    from flows.grid.pricing import _synthetic
 
     if item == "ensemble":
         cfg = DynamicsConfig()

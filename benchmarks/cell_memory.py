@@ -68,8 +68,8 @@ def stacked_train_peak(args: argparse.Namespace, spec) -> None:
     import torch
 
     from cabi_core.agents import STACKED, default_preset, make_learner
-    from cabi_core.pipeline.estimate import _synthetic
     from cabi_core.training.mixing import MixedSampler
+    from flows.grid.pricing import _synthetic
 
     torch.set_num_threads(args.threads)
     base = args.base or ("bcq" if spec.domain == "adroit" else "td3_bc")

@@ -14,7 +14,7 @@ engineering or of hardware is decided by arithmetic, not by tuning. This script
 2. measures this CPU's peak matmul rate on ``--threads`` threads, fp32 and bf16 (the best of a few
    square ``mm`` sizes, the most favourable case for the hardware);
 3. multiplies the counts by the cell's budgets exactly as ``--plan`` does
-   (``cabi_core.pipeline.estimate.stage_seconds``) and prints each stage's floor at the fp32 and the bf16
+   (``flows.grid.pricing.stage_seconds``) and prints each stage's floor at the fp32 and the bf16
    peak, and the cell's total against the 4-hour target.
 
 Environment steps (evaluations) are not matmul work and count zero here. Prints a table and one
@@ -53,12 +53,12 @@ def peak_gflops(dtype: torch.dtype, seconds: float = 1.5) -> float:
 
 
 def stage_flops(cfg, stack: int) -> dict[str, float]:
-    """FLOPs per unit of each stage, with the units ``estimate.stage_seconds`` counts in."""
+    """FLOPs per unit of each stage, with the units ``pricing.stage_seconds`` counts in."""
     from cabi_core.datasets.registry import get_spec
     from cabi_core.imagination import ImaginationModels, imagine
     from cabi_core.models.cvae import fit_rollout_policy
     from cabi_core.models.dynamics import GaussianEnsemble, _make_optimiser, _train_step, fit_dynamics
-    from cabi_core.pipeline.estimate import _one_step, _synthetic, probe_learners
+    from flows.grid.pricing import _one_step, _synthetic, probe_learners
 
     spec = get_spec(cfg.task)
     o, a = spec.obs_dim, spec.act_dim
@@ -98,7 +98,7 @@ def stage_flops(cfg, stack: int) -> dict[str, float]:
 
 def floor_seconds(cfg, rows: int, flops: dict[str, float], gflops: float) -> dict[str, float]:
     """Each stage's matmul work at ``gflops``, in the stage layout ``--plan`` prints."""
-    from cabi_core.pipeline.estimate import Rates, stage_seconds
+    from flows.grid.pricing import Rates, stage_seconds
 
     peak = gflops * 1e9
 
@@ -126,8 +126,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(a.threads)
     from cabi_core.hardware import detect
-    from cabi_core.pipeline.estimate import dataset_rows
     from flows.grid import GridParams
+    from flows.grid.pricing import dataset_rows
 
     cfg = GridParams(datasets=[a.task], seeds=[0], preset=a.preset).cells()[0]
     rows = a.rows or dataset_rows(a.task)[0]

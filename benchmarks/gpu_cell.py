@@ -16,8 +16,8 @@ networks compiled (``torch.compile``, which captures CUDA graphs in ``reduce-ove
 variant is kept in the table only if it ran, and the fastest sets the price beside the eager one.
 The pipeline itself trains eagerly, so the eager price is what a cell costs today.
 
-Pricing is :func:`cabi_core.pipeline.estimate.stage_seconds` (budgets of the paper's configs over
-the measured rates, evaluation episodes at full length) and :func:`~cabi_core.pipeline.estimate.makespan`
+Pricing is :func:`flows.grid.pricing.stage_seconds` (budgets of the paper's configs over
+the measured rates, evaluation episodes at full length) and :func:`~flows.grid.pricing.makespan`
 for the grid: a hopper-medium CABI+TD3_BC cell with hopper's shapes, a door-human CABI+BCQ cell
 with door's, and the 135-cell grid (27 datasets x 5 seeds, CABI, the paper's learner per domain),
 each MuJoCo cell at the hopper-shaped rates and each Adroit cell at the door-shaped ones (on a
@@ -110,7 +110,7 @@ def timed(step: Callable[[], Any], device: Any, seconds: float, repeats: int, wa
 
 
 def synthetic(obs_dim: int, act_dim: int, n: int, seed: int = 0) -> Any:
-    from cabi_core.pipeline.estimate import _synthetic
+    from flows.grid.pricing import _synthetic
 
     return _synthetic(obs_dim, act_dim, n, seed)
 
@@ -343,9 +343,9 @@ def act_rate(device: Any, base: str, shape: tuple[int, int], seconds: float, rep
 
 
 def rates_for(measured: dict, device: str, task: str, base: str, variant: str, stack: int) -> Any:
-    """:class:`~cabi_core.pipeline.estimate.Rates` of ``task``'s shape on ``device`` with the
+    """:class:`~flows.grid.pricing.Rates` of ``task``'s shape on ``device`` with the
     learner ``variant``'s rate (eager when that variant did not run)."""
-    from cabi_core.pipeline.estimate import Rates
+    from flows.grid.pricing import Rates
 
     m = measured[device][task]
     learner = m["learners"][base]
@@ -367,8 +367,8 @@ def rates_for(measured: dict, device: str, task: str, base: str, variant: str, s
 def price(measured: dict, device: str, variant: str, stack: int, slots: int) -> dict:
     from cabi_core.datasets.registry import get_spec
     from cabi_core.pipeline.config import CellRequest
-    from cabi_core.pipeline.estimate import dataset_rows, makespan, stage_seconds
     from flows.grid.parameters import GridParams
+    from flows.grid.pricing import dataset_rows, makespan, stage_seconds
 
     def cell_seconds(cfg: Any, stacked: bool = False) -> dict[str, float]:
         shape_task = "door-human" if get_spec(cfg.task).domain == "adroit" else "hopper-medium"

@@ -38,7 +38,7 @@ from typing import Any
 
 import zarr
 
-from cabi_core.pipeline import store
+from cabi_core.storage import store
 from deployments import postgres, stack
 from deployments.soak import flow_run_id, flow_run_states, prefect_command
 

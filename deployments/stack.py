@@ -32,7 +32,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -41,18 +40,12 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-from cabi_core.pipeline.lease import pid_alive
+from cabi_core.processes import describe, free_port, listening_pids, pid_alive, port_holder, process_identity
 from deployments import postgres, publish
 from deployments.register import POOL, REPO, setup
+from flows.stack_record import DEFAULT_STATE, owned, read_stack
 
 HEARTBEAT_SECONDS = 30
-DEFAULT_STATE = REPO / ".cabi-stack"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def prefect_env(state: Path, api_url: str | None = None, **extra: str) -> dict[str, str]:
@@ -351,11 +344,6 @@ def _setup_in_subprocess(state: Path, api_url: str, pool: str) -> list[str]:
     return [line.removeprefix("crashed: ") for line in out.stderr.splitlines() if line.startswith("crashed: ")]
 
 
-def read_stack(state: Path = DEFAULT_STATE) -> dict[str, Any]:
-    path = state / "stack.json"
-    return json.loads(path.read_text()) if path.exists() else {}
-
-
 def _write_stack(state: Path, record: dict[str, Any]) -> None:
     state.mkdir(parents=True, exist_ok=True)
     tmp = state / "stack.json.tmp"
@@ -452,115 +440,6 @@ def status(state: Path = DEFAULT_STATE) -> dict[str, Any]:
 
 
 # ---- which process is which (Linux /proc) -------------------------------------------------------
-
-
-def _boot_id() -> str:
-    try:
-        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-    except OSError:
-        return ""
-
-
-def process_identity(pid: int) -> dict[str, Any] | None:
-    """A live process's pid, command line and start time (clock ticks after boot, with the boot
-    id): together they name one process, whereas a pid is reused once its process is gone."""
-    try:
-        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
-        for _ in range(100):  # a process still inside exec (just spawned) shows an empty one for a moment
-            if cmdline:
-                break
-            time.sleep(0.01)
-            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    if fields[0] == "Z":
-        return None
-    return {
-        "pid": pid,
-        "cmdline": [part.decode(errors="replace") for part in cmdline.split(b"\0") if part],
-        "start_ticks": int(fields[19]),
-        "boot_id": _boot_id(),
-    }  # stat field 22 is starttime
-
-
-def owned(state: Path, record: dict[str, Any], name: str) -> bool:
-    """Whether ``record``'s process ``name`` still runs as the one this stack started."""
-    pid = record.get("pids", {}).get(name)
-    now = process_identity(int(pid)) if pid is not None else None
-    if now is None:
-        return False
-    known = record.get("processes", {}).get(name)
-    if known is not None:
-        return all(known.get(k) == now[k] for k in ("cmdline", "start_ticks", "boot_id"))
-    return _started_by(state, record, name, now)
-
-
-def _started_by(state: Path, record: dict[str, Any], name: str, now: dict[str, Any]) -> bool:
-    """For records written before identities were kept: the command this stack runs for ``name``
-    and this state folder's PREFECT_HOME in the process's environment."""
-    cmd = " ".join(now["cmdline"])
-    if name == "server":
-        role = "prefect server start" in cmd and f"--port {record.get('port')}" in cmd
-    else:
-        role = "prefect worker start" in cmd and f"--name cabi-{name}" in cmd
-    try:
-        environ = Path(f"/proc/{now['pid']}/environ").read_bytes().split(b"\0")
-    except OSError:
-        return False
-    return role and f"PREFECT_HOME={state / 'prefect-home'}".encode() in environ
-
-
-def _listening_inodes(port: int) -> set[str]:
-    """Socket inodes listening on TCP ``port`` (any address, IPv4 or IPv6)."""
-    inodes = set()
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = Path(table).read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            fields = line.split()
-            if int(fields[1].rsplit(":", 1)[1], 16) == port and fields[3] == "0A":  # 0A: LISTEN
-                inodes.add(fields[9])
-    return inodes
-
-
-def listening_pids(port: int) -> set[int]:
-    """The processes (of this user; others' are unreadable) with a socket listening on ``port``."""
-    wanted = {f"socket:[{inode}]" for inode in _listening_inodes(port)}
-    found: set[int] = set()
-    if not wanted:
-        return found
-    for fd_dir in Path("/proc").glob("[0-9]*/fd"):
-        try:
-            if any(os.readlink(fd) in wanted for fd in fd_dir.iterdir()):
-                found.add(int(fd_dir.parent.name))
-        except OSError:  # gone, or another user's
-            continue
-    return found
-
-
-def describe(pid: int) -> str:
-    identity = process_identity(pid)
-    cmd = " ".join(identity["cmdline"]) if identity else "?"
-    return f"pid {pid} ({cmd[:160]})"
-
-
-def port_holder(port: int, host: str = "127.0.0.1") -> str | None:
-    """None when a server could bind ``host``:``port``; else who holds it, as far as /proc says."""
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family) as probe:
-        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds: TIME_WAIT is no holder
-        try:
-            probe.bind((host, port))
-            return None
-        except OSError:
-            pass
-    pids = listening_pids(port)
-    if pids:
-        return ", ".join(describe(pid) for pid in sorted(pids))
-    return "a process this user cannot see (another user's, or another network namespace)"
 
 
 def _port(text: str) -> int:

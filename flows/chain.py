@@ -26,8 +26,8 @@ from typing import Any
 from pydantic import BaseModel
 
 from cabi_core.imagination import ImaginationConfig
-from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import Committed, StageRef, stage_ref
+from cabi_core.storage import store
 from flows.transient import with_retries
 from tasks.cell import fit_cvae_task, fit_dynamics_task, imagine_task, select_elites_task
 from tasks.run_log import run_logger

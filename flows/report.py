@@ -33,9 +33,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from cabi_core.pipeline import objectstore
 from cabi_core.reporting import beside_paper, cell_page, study_data, tables
 from cabi_core.reporting.results_page import write_results
+from cabi_core.storage import objectstore
 
 
 def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, str]:

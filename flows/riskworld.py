@@ -10,7 +10,7 @@ errors per method) and DIR/artefacts.zarr (every dataset, model and buffer, with
 The models are fitted by the cells' own chain (:mod:`flows.chain`) with its seed rule: for
 ``--seed S`` the forward models use seeds 1000·S (dynamics, elites) and 1000·S + 1 (CVAE), the
 backward ones 1000·S + 10 and 1000·S + 11; the imagination uses S. The figure and the table are
-the ones the grid draws for its RiskWorld cells (:func:`tasks.riskworld.figure_and_table`).
+the ones the grid draws for its RiskWorld cells (:func:`cabi_core.reporting.riskworld.figure_and_table`).
 """
 
 from __future__ import annotations

@@ -31,7 +31,8 @@ from prefect.events.worker import EventsWorker
 from prefect.logging.handlers import APILogWorker
 from prefect.settings import PREFECT_API_URL, get_current_settings, temporary_settings
 
-from deployments import stack
+from cabi_core import processes
+from flows import stack_record
 
 
 class ServerUnreachable(RuntimeError):
@@ -54,8 +55,8 @@ def answers(api_url: str, timeout: float = 5.0) -> bool:
 
 def _local_stack_url() -> str | None:
     """The API of this checkout's default stack (``.cabi-stack``) when its server still runs."""
-    record = stack.read_stack(stack.DEFAULT_STATE)
-    if not record or not stack.owned(stack.DEFAULT_STATE, record, "server"):
+    record = stack_record.read_stack(stack_record.DEFAULT_STATE)
+    if not record or not stack_record.owned(stack_record.DEFAULT_STATE, record, "server"):
         return None
     return record.get("api_url")
 
@@ -119,7 +120,7 @@ def _start_uvicorn(port: int) -> subprocess.Popen[bytes]:
 def _ours_answers(proc: subprocess.Popen[bytes], port: int) -> bool:
     """Our server answers on ``port``: another command's server that drew the same port (while
     ours was still starting, before it binds) must not pass for it."""
-    return answers(f"http://127.0.0.1:{port}/api", timeout=2.0) and proc.pid in stack.listening_pids(port)
+    return answers(f"http://127.0.0.1:{port}/api", timeout=2.0) and proc.pid in processes.listening_pids(port)
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
@@ -137,7 +138,7 @@ def start_temporary_server(timeout: float = STARTUP_TIMEOUT) -> tuple[subprocess
     :class:`ServerUnreachable` when it exits or does not answer within ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while True:
-        port = stack.free_port()
+        port = processes.free_port()
         proc = _start_uvicorn(port)
         url = f"http://127.0.0.1:{port}/api"
         while time.monotonic() < deadline:
@@ -151,7 +152,7 @@ def start_temporary_server(timeout: float = STARTUP_TIMEOUT) -> tuple[subprocess
             _stop(proc)
             raise ServerUnreachable(f"the temporary Prefect server did not answer within {timeout:.0f} s")
         # uvicorn exits 3 for any start-up failure; only a port someone else now holds is a race to retry
-        if code != _PORT_TAKEN or stack.port_holder(port) is None:
+        if code != _PORT_TAKEN or processes.port_holder(port) is None:
             raise ServerUnreachable(f"the temporary Prefect server exited with code {code} before it answered")
 
 

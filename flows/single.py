@@ -17,7 +17,6 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
@@ -25,46 +24,25 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.runtime import flow_run
 
-from cabi_core.datasets import load_dataset
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs.recording import FRAME_SIZE, MAX_FRAMES, RecordingUnavailable, check_recordable
 from cabi_core.hardware import device_info, resolve_device
-from cabi_core.pipeline import objectstore, store
 from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest, DeviceSetting
 from cabi_core.pipeline.layout import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
-from cabi_core.pipeline.lease import stage_lease
 from cabi_core.pipeline.stages import dataset_fingerprint
 from cabi_core.reporting.cell_page import cell_page, terminal_summary
 from cabi_core.reporting.settings_page import cell_settings
+from cabi_core.storage import store
+from cabi_core.storage.lease import stage_lease
 from flows.chain import fit_models, imagine, run_committed
-from flows.cli_types import error_line, seed_int, thread_count, writable_folder
+from flows.cli_types import error_line, seed_int, thread_count
+from flows.command_line import check_dataset, check_root, default_root, parse_overrides
 from flows.server import ServerUnreachable, command_server
 from flows.transient import with_retries
 from tasks.cache import stage_is_committed
 from tasks.cell import evaluate_task, import_dataset_task, record_episode_task, train_agent_task, train_agents_task
 from tasks.run_log import artifact_key, run_logger
-
-
-def default_root() -> str:
-    """``$CABI_ROOT``, else the user's data folder (``$XDG_DATA_HOME/cabi`` or ~/.local/share/cabi)."""
-    if os.environ.get("CABI_ROOT"):
-        return os.environ["CABI_ROOT"]
-    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
-    return str(Path(base) / "cabi")
-
-
-def check_root(root: str) -> str:
-    """A local root must be a folder we can write (created if missing); an ``s3://`` root a
-    bucket we can write (probed: raises one line naming the problem); other URLs are left to fsspec."""
-    if "://" in root:
-        return objectstore.check_root(root)
-    path = Path(root).expanduser()
-    try:
-        writable_folder(path)
-    except OSError as err:
-        raise ValueError(f"artefact root {root!r} is not a writable folder: {err.strerror or err}") from None
-    return str(path)
 
 
 def cell_run_name(cell: CellConfig | dict[str, Any]) -> str:
@@ -341,27 +319,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="print the cell's fully resolved settings as one JSON object and exit (runs nothing)",
     )
     return p
-
-
-def check_dataset(task: str, dataset_dir: str | None, dataset_file: str | None) -> None:
-    """Read the dataset with every check of its reader (raises the data layer's DatasetError)."""
-    if get_spec(task).domain != "toy" or dataset_file is not None:
-        load_dataset(task, dataset_dir=dataset_dir, file=dataset_file, progress=False)
-
-
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        path, sep, value = item.partition("=")
-        section, dot, key = path.partition(".")
-        if not sep or not dot or not key:
-            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. dynamics.epochs=20")
-        try:
-            parsed = json.loads(value)
-        except json.JSONDecodeError:
-            parsed = value
-        out.setdefault(section, {})[key] = parsed
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,8 +37,8 @@ from cabi_core.hardware import PrecisionSetting, choose_precision
 from cabi_core.pipeline.train_stage import TrainRequest
 from cabi_core.reporting.cell_page import train_summary
 from flows.cli_types import error_line, positive_int, seed_int, thread_count
+from flows.command_line import check_dataset
 from flows.server import ServerUnreachable, command_server
-from flows.single import check_dataset
 from tasks.train import train_learner_task
 
 BASES = ("td3_bc", "bcq", "iql")

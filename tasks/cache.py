@@ -20,8 +20,8 @@ from typing import Any
 
 from prefect.cache_policies import CachePolicy
 
-from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef, digest
+from cabi_core.storage import store
 from tasks import storage as s3_credentials  # registers the Prefect block as a source of S3 credentials
 
 __all__ = ["CommittedStage", "s3_credentials", "stage_is_committed"]

@@ -31,9 +31,8 @@ from cabi_core.hardware import device_info
 from cabi_core.imagination import ImaginationConfig
 from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
-from cabi_core.pipeline import stages, store
+from cabi_core.pipeline import stages
 from cabi_core.pipeline.layout import StageRef
-from cabi_core.pipeline.lease import Held, stage_lease
 from cabi_core.pipeline.train_stage import (
     CellRun,
     drop_checkpoint,
@@ -41,6 +40,8 @@ from cabi_core.pipeline.train_stage import (
     record_cell_episode,
     train_cells_stacked,
 )
+from cabi_core.storage import store
+from cabi_core.storage.lease import Held, stage_lease
 from tasks.cache import CommittedStage, stage_is_committed
 from tasks.run_log import run_logger, stage_progress
 

@@ -1,55 +1,19 @@
-"""Prefect tasks specific to the RiskWorld study (collect the dataset, report), and the study's
-figure and table, built here once for both the study flow and the grid's RiskWorld cells."""
+"""Prefect tasks specific to the RiskWorld study: collect the dataset, report its figure and table."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
 
-import pandas as pd
 from prefect import task
 from prefect.cache_policies import NONE
 
 from cabi_core.datasets.riskworld import collect_random_dataset
 from cabi_core.envs.riskworld import RiskWorldConfig
-from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef
 from cabi_core.pipeline.stages import committed_group
-from cabi_core.reporting.figures import riskworld_figure
-from cabi_core.reporting.metrics import riskworld_stats
-from cabi_core.transitions import Transitions
+from cabi_core.reporting.riskworld import figure_and_table
+from cabi_core.storage import store
 from tasks.cell import STAGE_TASK, run_stage
-
-TABLE_COLUMNS = [
-    "method",
-    "samples",
-    "danger_share",
-    "outside_share",
-    "true_state_error",
-    "true_reward_error",
-    "gen_danger_share",
-    "gen_outside_share",
-    "seed",
-]
-#: Figure 4's panels, left to right; ``dataset`` is the real data, the others imagination methods
-PANELS = ("dataset", "forward", "reverse", "bomi", "cabi")
-
-
-def figure_and_table(
-    buffers_by_seed: Mapping[int, Mapping[str, Transitions]], out: Path, env: RiskWorldConfig | None = None
-) -> tuple[Path, pd.DataFrame]:
-    """Figure 4 from the lowest seed's buffers as ``out/riskworld.png`` (the real data's panel
-    when a ``dataset`` buffer is given), and the table: one row per seed and imagination method,
-    in the order given (region shares and true one-step errors against RiskWorld's dynamics)."""
-    rows = [
-        {"method": label, **riskworld_stats(buffer, env), "seed": seed}
-        for seed, buffers in sorted(buffers_by_seed.items())
-        for label, buffer in buffers.items()
-        if label != "dataset"
-    ]
-    first = buffers_by_seed[min(buffers_by_seed)]
-    figure = riskworld_figure({k: first[k] for k in PANELS if k in first}, Path(out) / "riskworld.png")
-    return figure, pd.DataFrame(rows, columns=TABLE_COLUMNS)
 
 
 @task(name="collect-riskworld-random", **STAGE_TASK)

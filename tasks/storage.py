@@ -8,7 +8,7 @@ the block is read when an ``s3://`` root is first reached and ``AWS_ACCESS_KEY_I
     prefect block create secret   # or, in Python:
     Secret(value={"aws_access_key_id": "…", "aws_secret_access_key": "…"}).save("cabi-s3")
 
-Importing this module registers the provider with :mod:`cabi_core.pipeline.objectstore`, which
+Importing this module registers the provider with :mod:`cabi_core.storage.objectstore`, which
 knows nothing of Prefect; ``tasks.cache`` (imported by every stage task and flow) imports it.
 """
 
@@ -18,7 +18,7 @@ import json
 import os
 from typing import Any, cast
 
-from cabi_core.pipeline.objectstore import Credentials, RootError, register_credentials
+from cabi_core.storage.objectstore import Credentials, RootError, register_credentials
 
 BLOCK_VARIABLE = "CABI_S3_CREDENTIALS_BLOCK"
 

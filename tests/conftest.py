@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.pipeline import store
+from cabi_core.storage import store
 from tests.helpers import REPO_ROOT
 
 torch.set_num_threads(1)

@@ -16,8 +16,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellRequest
+from cabi_core.storage import store
 from cabi_core.training.loop import train_offline, train_offline_seeds
 from cabi_core.training.settings import TrainConfig
 from cabi_core.transitions import Transitions

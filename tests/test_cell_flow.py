@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import Committed, StageRef, stage_ref
+from cabi_core.storage import store
 from tests.helpers import CELL_OVERRIDES, STAGES, run_cell, task_states, tiny_cell
 
 

@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import pytest
 
-from cabi_core.pipeline import store
+from cabi_core.storage import store
 from tests.helpers import cli_env, committed_groups, damage, last_json, run_quick_cell
 
 CELL = Path("riskworld-random")

@@ -20,8 +20,9 @@ from cabi_core.agents.base import to_host
 from cabi_core.hardware import DeviceUnavailable, device_info, resolve_device
 from cabi_core.models.cvae import ConditionalVAE, CVAEConfig, RolloutPolicy
 from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, GaussianEnsemble
-from cabi_core.pipeline import stages, store, train_stage
+from cabi_core.pipeline import stages, train_stage
 from cabi_core.pipeline.config import CellRequest
+from cabi_core.storage import store
 from cabi_core.training.mixing import MixedSampler
 from tests.helpers import REPO_ROOT, bandit_data, cli_env
 

@@ -15,11 +15,11 @@ import torch
 from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
 from cabi_core.models.cvae import ConditionalVAE, CVAEConfig, RolloutPolicy
 from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, GaussianEnsemble
-from cabi_core.pipeline import store
 from cabi_core.reporting import paper_results
 from cabi_core.reporting.beside_paper import disagreement_beside_paper
 from cabi_core.reporting.metrics import bidirectional_disagreement, d2_terms
 from cabi_core.reporting.tables import disagreement_d2_stats, disagreement_table, imagined_stats
+from cabi_core.storage import store
 from cabi_core.transitions import Transitions
 from tests.helpers import linear_gaussian
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import json
 
-from cabi_core.pipeline.estimate import Rates, cached_unit_seconds, rates_key
 from cabi_core.pipeline.layout import cell_id
 from flows.grid import GridParams, GridProgress
+from flows.grid.pricing import Rates, cached_unit_seconds, rates_key
 
 RATES = Rates(ensemble_steps=100.0, cvae_steps=100.0, imagination_step_s=0.01, learner_updates=100.0, env_steps=1000.0)
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core.pipeline import store
+from cabi_core.storage import store
 from tests.helpers import cli_env, committed_groups, last_json, run_quick_cell
 
 QUICK = ["commit:5", "checkpoint:1", "update:200", "array:40"]

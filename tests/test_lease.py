@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from cabi_core.pipeline.lease import LeaseTimeout, lease, lease_path
+from cabi_core.storage.lease import LeaseTimeout, lease, lease_path
 
 
 def test_a_second_taker_waits_for_the_first(tmp_path):
@@ -101,8 +101,8 @@ def test_a_holder_whose_lease_was_broken_commits_nothing(tmp_path):
     group holding only w1 (the checksums would cover w1 alone and verify)."""
     import numpy as np
 
-    from cabi_core.pipeline import store
-    from cabi_core.pipeline.lease import LeaseLost, stage_lease
+    from cabi_core.storage import store
+    from cabi_core.storage.lease import LeaseLost, stage_lease
 
     path = str(tmp_path / "ds" / "seed0.zarr")
     with stage_lease(path, "stage/slot") as held:
@@ -128,8 +128,8 @@ def test_the_heartbeat_notices_a_removed_lease_file(tmp_path):
 
 
 def test_a_heartbeat_that_keeps_failing_loses_the_lease_before_it_goes_stale(tmp_path, monkeypatch):
-    from cabi_core.pipeline import lease as lease_module
-    from cabi_core.pipeline.lease import LeaseLost
+    from cabi_core.storage import lease as lease_module
+    from cabi_core.storage.lease import LeaseLost
 
     path = tmp_path / "x.lease"
     with lease(path, heartbeat=0.05, stale_after=0.4) as held:  # silent for 0.3 s at most
@@ -140,8 +140,8 @@ def test_a_heartbeat_that_keeps_failing_loses_the_lease_before_it_goes_stale(tmp
 
 
 def test_a_dead_heartbeat_thread_is_a_lost_lease(tmp_path, monkeypatch):
-    from cabi_core.pipeline import lease as lease_module
-    from cabi_core.pipeline.lease import LeaseLost
+    from cabi_core.storage import lease as lease_module
+    from cabi_core.storage.lease import LeaseLost
 
     def crash(*args):
         raise RuntimeError("boom")
@@ -155,7 +155,7 @@ def test_a_dead_heartbeat_thread_is_a_lost_lease(tmp_path, monkeypatch):
 
 
 def test_a_heartbeat_thread_gone_without_a_word_is_a_lost_lease(tmp_path):
-    from cabi_core.pipeline.lease import LeaseLost
+    from cabi_core.storage.lease import LeaseLost
 
     with lease(tmp_path / "x.lease", heartbeat=60) as held:
         held.thread = threading.Thread(target=lambda: None)  # as if it had ended
@@ -172,7 +172,7 @@ def test_a_held_lease_passes_the_check(tmp_path):
 
 
 def test_roots_without_leases_get_a_handle_that_never_raises():
-    from cabi_core.pipeline.lease import stage_lease
+    from cabi_core.storage.lease import stage_lease
 
     with stage_lease("memory://bucket/ds/seed0.zarr", "stage/slot") as held:
         held.ensure_held()
@@ -199,9 +199,9 @@ def test_a_stage_whose_lease_was_taken_over_fails_and_the_new_holders_commit_sta
     commits; A's attempt raises LeaseLost instead of committing over B, and a rerun reuses B's."""
     import numpy as np
 
-    from cabi_core.pipeline import store
     from cabi_core.pipeline.layout import StageRef
-    from cabi_core.pipeline.lease import LeaseLost
+    from cabi_core.storage import store
+    from cabi_core.storage.lease import LeaseLost
     from tasks.cell import run_stage
 
     path = str(tmp_path / "ds" / "seed0.zarr")
@@ -233,9 +233,9 @@ def test_stacked_training_commits_no_cell_when_one_cells_lease_was_lost(tmp_path
     import torch
 
     import tasks.cell as cell
-    from cabi_core.pipeline import store
     from cabi_core.pipeline.layout import StageRef
-    from cabi_core.pipeline.lease import LeaseLost, stage_lease
+    from cabi_core.storage import store
+    from cabi_core.storage.lease import LeaseLost, stage_lease
 
     refs = [StageRef(stage="t", store=str(tmp_path / f"seed{i}.zarr"), group="t/slot", key="k") for i in range(2)]
     runs = [SimpleNamespace(ref=r, device=torch.device("cpu"), checkpoint=None) for r in refs]

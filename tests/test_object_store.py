@@ -17,8 +17,9 @@ import uuid
 import numpy as np
 import pytest
 
-from cabi_core.pipeline import objectstore, s3lease, store
-from cabi_core.pipeline.lease import LeaseLost, stage_lease
+from cabi_core import processes
+from cabi_core.storage import objectstore, s3lease, store
+from cabi_core.storage.lease import LeaseLost, stage_lease
 from tests.helpers import REPO_ROOT, S3Server, cli_env
 
 
@@ -101,7 +102,7 @@ def test_a_dead_holder_on_this_machine_is_taken_over_at_once(root):
     url = s3lease.lease_url(f"{root}/ds/seed0.zarr", "g/3")
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     lease = s3lease.ObjectLease(url)
-    holder = {"host": "me", "machine": s3lease.machine_id(), "pid": int(dead.stdout)}
+    holder = {"host": "me", "machine": processes.machine_id(), "pid": int(dead.stdout)}
     lease.client.put_object(Bucket=lease.bucket, Key=lease.key, Body=json.dumps(holder).encode())
     started = time.monotonic()
     with s3lease.object_lease(url, stale_after=3600):
@@ -125,8 +126,8 @@ RACE = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from cabi_core.pipeline import store
-    from cabi_core.pipeline.lease import stage_lease
+    from cabi_core.storage import store
+    from cabi_core.storage.lease import stage_lease
     path, name = sys.argv[1], "stage/slot"
     with stage_lease(path, name, poll=0.1):
         root = store.open_root(path)
@@ -327,7 +328,7 @@ def test_a_failing_fallback_release_never_hides_the_blocks_error(root, monkeypat
 def test_a_malformed_lease_object_is_taken_over_after_expiry(root, body):
     url = s3lease.lease_url(f"{root}/ds/seed0.zarr", "g/15")
     other = s3lease.ObjectLease(url)
-    body = body.replace(b"MACHINE", s3lease.machine_id().encode())
+    body = body.replace(b"MACHINE", processes.machine_id().encode())
     other.client.put_object(Bucket=other.bucket, Key=other.key, Body=body)
     started = time.monotonic()
     with s3lease.object_lease(url, stale_after=1, poll=0.2):

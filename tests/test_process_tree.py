@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 
-from cabi_core.pipeline.lease import pid_alive
+from cabi_core.processes import pid_alive
 from deployments import stack
 
 # a parent in its own session (as the stack starts a worker) whose child starts a session of its

@@ -5,9 +5,9 @@ import pandas as pd
 import pytest
 
 from cabi_core.methods import method_label
-from cabi_core.pipeline import store
+from cabi_core.reporting.riskworld import TABLE_COLUMNS
+from cabi_core.storage import store
 from flows.riskworld import main, quick_preset, riskworld_flow
-from tasks.riskworld import TABLE_COLUMNS
 
 
 @pytest.fixture(scope="module")

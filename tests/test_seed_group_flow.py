@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.pipeline import store
+from cabi_core.storage import store
 from flows.grid import GridParams, can_stack
 from tests.helpers import CELL_OVERRIDES, STAGES, run_cell, task_states, tiny_cell
 

@@ -182,7 +182,7 @@ def test_two_runs_of_the_same_cell_at_once_compute_each_stage_once(tmp_path, api
     # each fit ran in exactly one of the two processes (the other waited, then reused the group)
     assert logs.count("forward ensemble:") == 1 and logs.count("backward ensemble:") == 1, logs[-4000:]
     assert logs.count("imagined transitions") == 1 and logs.count("normalised score") == 1
-    from cabi_core.pipeline import store
+    from cabi_core.storage import store
 
     root = store.open_root(last_json(outs[0][0])["store"], mode="r")
     for stage in ("dynamics-forward", "cvae-backward", "imagine", "train", "evaluate"):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core.pipeline import store
+from cabi_core.storage import store
 from deployments import stack
 from tests.helpers import client_for, prefect_cli
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from cabi_core.pipeline.lease import pid_alive
+from cabi_core.processes import pid_alive
 from deployments import stack
 from tests.helpers import REPO_ROOT
 

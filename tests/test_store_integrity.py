@@ -7,7 +7,7 @@ import logging
 
 import pytest
 
-from cabi_core.pipeline import store
+from cabi_core.storage import store
 
 
 def reopen(path):

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef
+from cabi_core.storage import store
 from tasks.cache import stage_is_committed
 
 

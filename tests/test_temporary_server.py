@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from cabi_core.pipeline.lease import pid_alive
+from cabi_core.storage.lease import pid_alive
 from deployments import stack
 from tests.helpers import REPO_ROOT, cli_env, last_json, run_quick_cell
 

@@ -21,7 +21,7 @@ from cabi_core.datasets.errors import (
     DatasetNotFoundError,
     DownloadError,
 )
-from cabi_core.datasets.locate import locate
+from cabi_core.datasets.locate import file_identity, locate
 from cabi_core.datasets.minari import read_minari_metadata, read_minari_transitions
 from cabi_core.datasets.registry import (
     PAPER_DATASETS,
@@ -30,7 +30,7 @@ from cabi_core.datasets.registry import (
     get_spec,
     normalized_score,
 )
-from cabi_core.transitions import Transitions
+from cabi_core.transitions import FIELDS, Transitions
 
 __all__ = [
     "PAPER_DATASETS",
@@ -142,8 +142,25 @@ def load_file(
     spec: DatasetSpec, path: str | os.PathLike, *, kind: str | None = None, found_by: str = "file"
 ) -> LoadedDataset:
     """Read one file (D4RL layout, or Minari ``main_data.hdf5``) as the dataset ``spec``; a file
-    with fewer usable transitions than a cell needs is refused with the count."""
-    loaded = _read_file(spec, Path(path), kind, found_by)
+    with fewer usable transitions than a cell needs is refused with the count.
+
+    The last file read is kept (one entry, its arrays read-only): a command reads its dataset
+    with every check before its flow starts, and the flow's import stage then takes the same
+    rows instead of reading the file a second time. A file changed since is read again."""
+    key = (spec.name, kind, found_by, file_identity(path))
+    if _LAST_READ and _LAST_READ[0] == key:
+        return _LAST_READ[1]
+    loaded = _checked_read(spec, Path(path), kind, found_by)
+    _LAST_READ[:] = [key, loaded]
+    return loaded
+
+
+#: the last (key, dataset) :func:`load_file` read
+_LAST_READ: list[Any] = []
+
+
+def _checked_read(spec: DatasetSpec, path: Path, kind: str | None, found_by: str) -> LoadedDataset:
+    loaded = _read_file(spec, path, kind, found_by)
     _check_action_bound(spec, loaded)
     if len(loaded.transitions) < MIN_TRANSITIONS:
         raise DatasetFormatError(
@@ -151,6 +168,8 @@ def load_file(
             f"{len(loaded.transitions)} usable transitions from {loaded.rows} rows (timeout rows and "
             f"each episode's last row have no next observation); a cell needs at least {MIN_TRANSITIONS}",
         )
+    for name in FIELDS:
+        getattr(loaded.transitions, name).flags.writeable = False
     return loaded
 
 

@@ -209,12 +209,29 @@ def _not_found_message(spec: DatasetSpec, tried: list[str]) -> str:
 # ---- download --------------------------------------------------------------------------------
 
 
+def file_identity(path: str | os.PathLike) -> tuple[str, int, int, int, int]:
+    """What says a file is still the one read before: its resolved path, device, inode, size and
+    modification time. A file rewritten or replaced in place changes one of them."""
+    p = Path(path).resolve()
+    st = p.stat()
+    return str(p), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
+_DIGESTS: dict[tuple[str, int, int, int, int], str] = {}
+
+
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
+    """The file's sha256, computed once per process for an unchanged file: a command checks its
+    dataset before its flow starts and the flow keys the dataset stage by the same digest, and a
+    D4RL file of 10^6 rows takes seconds to hash."""
+    identity = file_identity(path)
+    if identity not in _DIGESTS:
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(chunk), b""):
+                h.update(block)
+        _DIGESTS[identity] = h.hexdigest()
+    return _DIGESTS[identity]
 
 
 def _total_from_headers(resp, offset: int) -> int | None:

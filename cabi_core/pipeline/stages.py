@@ -33,8 +33,8 @@ from cabi_core.models.dynamics import (
     reselect_elites,
     split_holdout,
 )
-from cabi_core.pipeline import store
 from cabi_core.pipeline.layout import StageRef
+from cabi_core.storage import store
 
 log = logging.getLogger("cabi.stages")
 

@@ -32,10 +32,10 @@ from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
 from cabi_core.envs.recording import record_episode
 from cabi_core.hardware import PrecisionSetting, choose_precision, detect
-from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import StageRef, digest
 from cabi_core.pipeline.stages import committed_group
+from cabi_core.storage import store
 from cabi_core.training.checkpoint import previous_generation
 from cabi_core.training.evaluation import episode_seeds, evaluate
 from cabi_core.training.loop import TrainResult, derive_seed, save_results, train_offline, train_offline_seeds

@@ -19,10 +19,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.reporting import paper_results, tables
 from cabi_core.reporting.settings_page import cell_setting_rows
+from cabi_core.storage import store
 
 
 def paper_score(cfg: CellConfig) -> float | None:

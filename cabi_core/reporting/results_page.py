@@ -15,8 +15,8 @@ from typing import Any
 
 import pandas as pd
 
-from cabi_core.pipeline import store
 from cabi_core.reporting import beside_paper, tables
+from cabi_core.storage import store
 
 
 def _group_attrs(root: str | Path) -> Iterator[tuple[str, dict[str, Any]]]:

@@ -25,8 +25,8 @@ import numpy as np
 import pandas as pd
 
 from cabi_core.methods import method_label
-from cabi_core.pipeline import store
 from cabi_core.reporting import beside_paper, tables
+from cabi_core.storage import store
 
 CELL_COLUMNS = [
     "cell_id",

@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from cabi_core.pipeline import objectstore, store
-from cabi_core.pipeline.objectstore import StorePath
+from cabi_core.storage import objectstore, store
+from cabi_core.storage.objectstore import StorePath
 
 if TYPE_CHECKING:
     from cabi_core.reporting.metrics import Step1Reward

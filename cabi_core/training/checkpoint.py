@@ -30,7 +30,7 @@ from typing import IO, Any, cast
 import numpy as np
 import torch
 
-from cabi_core.pipeline.faults import fault_point
+from cabi_core.storage.faults import fault_point
 
 log = logging.getLogger("cabi.checkpoint")
 

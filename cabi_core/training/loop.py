@@ -44,7 +44,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cabi_core.agents import STACKED, Learner, LearnerConfig, make_learner, resolve_config
-from cabi_core.pipeline.faults import fault_point
+from cabi_core.storage.faults import fault_point
 from cabi_core.training.checkpoint import (
     UnreadableCheckpoint,
     global_rng_state,

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from cabi_core.agents.base import Batch
-from cabi_core.pipeline import store
+from cabi_core.storage import store
 from cabi_core.transitions import FIELDS, Transitions
 
 

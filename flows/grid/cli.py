@@ -28,16 +28,16 @@ import pandas as pd
 import torch
 from pydantic.fields import FieldInfo
 
-from cabi_core.pipeline import objectstore
-from cabi_core.pipeline.estimate import hours, plan, rates_cache, startup_seconds
-from cabi_core.pipeline.objectstore import StorePath
 from cabi_core.reporting.tables import cell_results
+from cabi_core.storage import objectstore
+from cabi_core.storage.objectstore import StorePath
 from flows.cli_types import error_line
+from flows.command_line import default_root, parse_overrides
 from flows.grid.catalog import GRID_DEPLOYMENTS
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams
+from flows.grid.pricing import hours, plan, rates_cache, startup_seconds
 from flows.server import ServerUnreachable, command_server
-from flows.single import default_root, parse_overrides
 
 if TYPE_CHECKING:
     from prefect.states import State

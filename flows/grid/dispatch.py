@@ -41,9 +41,9 @@ from prefect.exceptions import ObjectNotFound
 from prefect.runtime import flow_run
 from prefect.states import Crashed, State
 
-from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import cell_id, cell_store
+from cabi_core.storage import store
 from flows.grid.parameters import GridParams
 from flows.grid.progress import Outcome, unit_label
 from flows.single import cell_flow, cell_run_name, seeds_flow, seeds_run_name

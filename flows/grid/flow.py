@@ -39,11 +39,11 @@ from pydantic import ValidationError
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import cell_id, digest
 from flows.cli_types import one_line
+from flows.command_line import check_root, default_root
 from flows.grid.dispatch import dispatch_all, inline_all
 from flows.grid.parameters import GridError, GridParams, flow_signature
 from flows.grid.progress import GridProgress, Outcome
 from flows.grid.publishing import Publication, publish_figures, publish_paper_layout, publish_scores
-from flows.single import check_root, default_root
 from tasks.run_log import artifact_key, run_logger
 
 

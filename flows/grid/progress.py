@@ -10,12 +10,12 @@ from typing import Any
 
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
-from cabi_core.pipeline import store
 from cabi_core.pipeline.config import CellConfig
-from cabi_core.pipeline.estimate import cached_unit_seconds, hours, makespan, rates_cache
 from cabi_core.pipeline.layout import cell_id, cell_store
-from cabi_core.pipeline.objectstore import StorePath
+from cabi_core.storage import store
+from cabi_core.storage.objectstore import StorePath
 from flows.grid.parameters import GridParams
+from flows.grid.pricing import cached_unit_seconds, hours, makespan, rates_cache
 from tasks.run_log import artifact_key, run_logger
 
 

@@ -19,11 +19,11 @@ import pandas as pd
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from cabi_core.methods import method_label
-from cabi_core.pipeline import objectstore, store
 from cabi_core.pipeline.layout import join
-from cabi_core.pipeline.objectstore import StorePath
 from cabi_core.reporting import study_data, tables
-from tasks.riskworld import figure_and_table
+from cabi_core.reporting.riskworld import figure_and_table
+from cabi_core.storage import objectstore, store
+from cabi_core.storage.objectstore import StorePath
 from tasks.run_log import artifact_key, run_logger
 
 
@@ -177,7 +177,7 @@ def _draw_figures(
 
 
 def riskworld_study(summaries: list[dict[str, Any]], out: Path) -> tuple[Path, pd.DataFrame]:
-    """The RiskWorld study's figure and table (:func:`tasks.riskworld.figure_and_table`) from the
+    """The RiskWorld study's figure and table (:func:`cabi_core.reporting.riskworld.figure_and_table`) from the
     grid's RiskWorld cells: the panels of the lowest seed, the table's mean per method over seeds."""
     data_root = store.open_root(str(StorePath(summaries[0]["store"]).parent / "data.zarr"), mode="r")
     dataset = next(

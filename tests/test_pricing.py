@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from cabi_core.pipeline.config import CellRequest
-from cabi_core.pipeline.estimate import Rates, dataset_rows, makespan, measured_rates, plan, stage_seconds
 from cabi_core.pipeline.layout import cell_id
+from flows.grid.pricing import Rates, dataset_rows, makespan, measured_rates, plan, stage_seconds
 
 DOOR = Path(__file__).resolve().parents[2] / "shared" / "data" / "d4rl"
 
@@ -154,7 +154,7 @@ def test_a_stacked_unit_is_priced_with_the_stacked_rate_and_scheduled_as_one_job
 
 
 def test_runs_on_the_servers_machine_share_its_cores_with_the_orchestration():
-    from cabi_core.pipeline.estimate import makespan, shared_machine_wall
+    from flows.grid.pricing import makespan, shared_machine_wall
 
     jobs = [100.0, 100.0, 100.0, 100.0]
     # two runs on four cores: each keeps a whole core, the server fits beside them

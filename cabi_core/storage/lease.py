@@ -7,10 +7,10 @@ a lease whose holder is a dead process on this host, or whose mtime is older tha
 seconds (a crashed machine), is broken by the next taker. A waiter polls until the lease is free,
 then takes it itself and re-checks the store: whoever waited usually finds the group committed
 and reuses it. A holder whose file was broken, or whose heartbeat stopped or went silent, is
-told by :meth:`~cabi_core.pipeline.leasehold.Held.ensure_held` before it commits.
+told by :meth:`~cabi_core.storage.leasehold.Held.ensure_held` before it commits.
 
 On an ``s3://`` root the lease is an object beside the store, taken by the object store's own
-conditional write (:mod:`cabi_core.pipeline.s3lease`), so it holds across machines that share
+conditional write (:mod:`cabi_core.storage.s3lease`), so it holds across machines that share
 nothing but the bucket. For other fsspec URLs :func:`stage_lease` is a no-op and says so once in
 the log.
 """
@@ -29,8 +29,9 @@ from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
-from cabi_core.pipeline import objectstore, s3lease
-from cabi_core.pipeline.leasehold import Held, LeaseLost
+from cabi_core.processes import pid_alive
+from cabi_core.storage import objectstore, s3lease
+from cabi_core.storage.leasehold import Held, LeaseLost
 
 __all__ = ["Held", "LeaseLost", "LeaseTimeout", "lease", "lease_path", "stage_lease"]
 
@@ -65,21 +66,6 @@ def _read(path: Path) -> dict | None:
     except (OSError, ValueError):
         return None
     return holder if isinstance(holder, dict) else {}
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` runs on this host (a zombie, exited but not yet reaped, is gone)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
 
 
 def is_stale(path: Path, stale_after: float) -> bool:

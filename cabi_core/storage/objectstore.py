@@ -326,12 +326,12 @@ def _where() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m cabi_core.pipeline.objectstore ensure-bucket|check [URL]`` (default ``$CABI_ROOT``):
+    """``python -m cabi_core.storage.objectstore ensure-bucket|check [URL]`` (default ``$CABI_ROOT``):
     what the compose stack runs before its workers start."""
     import argparse
     import sys
 
-    p = argparse.ArgumentParser(prog="python -m cabi_core.pipeline.objectstore", description=main.__doc__)
+    p = argparse.ArgumentParser(prog="python -m cabi_core.storage.objectstore", description=main.__doc__)
     p.add_argument("command", choices=["ensure-bucket", "check"])
     p.add_argument("url", nargs="?", default=os.environ.get("CABI_ROOT"))
     a = p.parse_args(argv)

@@ -18,7 +18,7 @@ orchestrator, which ``cabi_core`` knows nothing of) and keeps the lease beside t
   new holder's lease.
 
 A holder whose heartbeat finds its lease taken over, or that could not refresh it for nearly
-``stale_after``, marks it lost (:class:`~cabi_core.pipeline.leasehold.Held`); its stage checks
+``stale_after``, marks it lost (:class:`~cabi_core.storage.leasehold.Held`); its stage checks
 that right before committing and fails instead, so the new holder's commit stands.
 
 Each lease body carries a random id: a conditional PUT whose reply was lost is retried by
@@ -39,11 +39,11 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from email.utils import parsedate_to_datetime
-from pathlib import Path
 from typing import Any, NamedTuple
 
-from cabi_core.pipeline import objectstore
-from cabi_core.pipeline.leasehold import Held
+from cabi_core.processes import machine_id, pid_alive
+from cabi_core.storage import objectstore
+from cabi_core.storage.leasehold import Held
 
 log = logging.getLogger("cabi.lease")
 
@@ -72,21 +72,6 @@ def lease_url(store: str, group: str) -> str:
     """``s3://…/<dataset>/locks/<store name>/<group with '/' as '-'>.lease``: outside the Zarr store."""
     path = objectstore.StorePath(store)
     return str(path.parent / "locks" / path.stem / f"{group.replace('/', '-')}.lease")
-
-
-def machine_id() -> str:
-    """What tells two machines apart even under one hostname: the kernel's boot id and this
-    process's pid namespace (containers on one kernel have their own). A pid is judged alive or
-    dead only by a process with the same machine id."""
-    try:
-        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-    except OSError:
-        boot = "?"
-    try:
-        namespace = os.readlink("/proc/self/ns/pid")
-    except OSError:
-        namespace = "?"
-    return f"{socket.gethostname()}|{boot}|{namespace}"
 
 
 def _holder(lease_id: str) -> dict[str, Any]:
@@ -247,9 +232,6 @@ def is_stale(seen: Seen, stale_after: float) -> bool:
     pid = holder.get("pid")
     if holder.get("machine") != machine_id() or not isinstance(pid, int):  # malformed: by age only
         return False
-    # why: lease imports this module; the local liveness check is read when a lease is judged
-    from cabi_core.pipeline.lease import pid_alive
-
     return not pid_alive(pid)
 
 

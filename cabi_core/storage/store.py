@@ -34,8 +34,8 @@ from zarr.core.sync import sync
 from zarr.storage import FsspecStore, LocalStore
 
 import cabi_core
-from cabi_core.pipeline import objectstore
-from cabi_core.pipeline.faults import fault_point
+from cabi_core.storage import objectstore
+from cabi_core.storage.faults import fault_point
 from cabi_core.transitions import Transitions
 
 log = logging.getLogger("cabi.store")
@@ -48,7 +48,7 @@ META = "zarr.json"
 
 def open_root(path: str | Path | objectstore.StorePath, mode: str = "a") -> zarr.Group:
     """The root group of a store; a local path or an fsspec URL (``s3://``: reached as
-    :mod:`cabi_core.pipeline.objectstore` says). Opened for writing, a store whose root metadata
+    :mod:`cabi_core.storage.objectstore` says). Opened for writing, a store whose root metadata
     is missing or unreadable has it rewritten first (with a warning)."""
     if mode in ("a", "r+"):
         _repair_meta(_raw_store(str(path)), "", str(path))
