@@ -24,6 +24,7 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.runtime import flow_run
 
+from cabi_core.agents import LEARNER_NAMES
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs.recording import FRAME_SIZE, MAX_FRAMES, RecordingUnavailable, check_recordable
@@ -285,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flows.single", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. pen-human, hopper-medium, riskworld-random")
     p.add_argument("--seed", type=seed_int, default=0)
-    p.add_argument("--base", choices=["td3_bc", "bcq", "iql"], help="default: BCQ on Adroit, TD3_BC otherwise")
+    p.add_argument("--base", choices=LEARNER_NAMES, help="default: BCQ on Adroit, TD3_BC otherwise")
     p.add_argument("--preset", choices=list(PRESETS), default="paper")
     p.add_argument("--method", default="cabi", help=METHODS_HELP)
     p.add_argument("--k", type=float, help="double-check keep percentage (default 20)")

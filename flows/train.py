@@ -30,7 +30,7 @@ import torch
 from prefect import flow
 from prefect.runtime import flow_run
 
-from cabi_core.agents import choose_learner, stackable, worth_stacking
+from cabi_core.agents import LEARNER_NAMES, choose_learner, stackable, worth_stacking
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.hardware import PrecisionSetting, choose_precision
@@ -40,8 +40,6 @@ from flows.cli_types import error_line, positive_int, seed_int, thread_count
 from flows.command_line import check_dataset
 from flows.server import ServerUnreachable, command_server
 from tasks.train import train_learner_task
-
-BASES = ("td3_bc", "bcq", "iql")
 
 
 @flow(name="cabi-train")
@@ -140,7 +138,7 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m flows.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert or door-human")
-    p.add_argument("--base", required=True, choices=BASES)
+    p.add_argument("--base", required=True, choices=LEARNER_NAMES)
     p.add_argument("--seed", type=seed_int, nargs="+", required=True, help="one seed, or several to train together")
     p.add_argument(
         "--layout",

@@ -7,8 +7,10 @@
     state = learner.state_dict()                         # everything needed to continue exactly
 
 ``config`` may be a preset name (see ``PRESETS``), a dict of overrides on the default config,
-a config object, or None for the default. One module per learner: td3_bc, bcq, iql; each also
-has a stacked form (``TD3BCSeeds`` …) that trains several seeds as one computation.
+a config object, or None for the default. One module per learner (td3_bc, bcq, iql), each ending
+with its :class:`~cabi_core.agents.spec.LearnerSpec`: its classes, presets, stacked form
+(``TD3BCSeeds`` …, several seeds as one computation) and defaults. ``SPECS`` below is the one list
+of learners every other part of the library reads.
 
 :func:`choose_learner` is the one rule for which preset and settings a run trains with, shared by
 the cell config (which writes the choice into its key) and the learner-alone flow.
@@ -23,32 +25,20 @@ import torch
 
 from cabi_core.agents import bcq, iql, td3_bc
 from cabi_core.agents.base import Batch, Learner, LearnerConfig
-from cabi_core.agents.bcq import BCQ, BCQConfig, BCQSeeds
-from cabi_core.agents.iql import IQL, IQLConfig, IQLSeeds
-from cabi_core.agents.td3_bc import TD3BC, TD3BCConfig, TD3BCSeeds
+from cabi_core.agents.bcq import BCQ, BCQConfig
+from cabi_core.agents.iql import IQL, IQLConfig
+from cabi_core.agents.spec import LearnerSpec
+from cabi_core.agents.td3_bc import TD3BC, TD3BCConfig
 
-LEARNERS: dict[str, tuple[type[Learner], type[LearnerConfig]]] = {
-    "td3_bc": (TD3BC, TD3BCConfig),
-    "bcq": (BCQ, BCQConfig),
-    "iql": (IQL, IQLConfig),
-}
+#: every base learner, by name: the one registration a new learner's module needs
+SPECS: dict[str, LearnerSpec] = {spec.name: spec for spec in (td3_bc.SPEC, bcq.SPEC, iql.SPEC)}
+LEARNER_NAMES: tuple[str, ...] = tuple(SPECS)
 
-PRESETS: dict[str, Mapping[str, LearnerConfig]] = {
-    "td3_bc": td3_bc.PRESETS,
-    "bcq": bcq.PRESETS,
-    "iql": iql.PRESETS,
-}
-
-DEFAULT_PRESET = {"td3_bc": "cabi_code", "bcq": "cabi_code", "iql": "mujoco"}
-
-# learner name → its stacked implementation (several seeds as one computation)
-STACKED: dict[str, type] = {"td3_bc": TD3BCSeeds, "iql": IQLSeeds, "bcq": BCQSeeds}
-
-# Learners whose stacked update beats their plain layout in fp32 too. BCQ's matmuls are already
-# large (B·n candidate rows through 750-wide layers), and its fp32 stack measured 0.76-0.84x the
-# plain layout (benchmarks/learner_throughput.py --learners bcq --obs-dim 39 --act-dim 28): only
-# its bf16 stack is faster (1.7-1.9x).
-FASTER_STACKED_IN_FP32 = frozenset({"td3_bc", "iql"})
+LEARNERS: dict[str, tuple[type[Learner], type[LearnerConfig]]] = {n: (s.learner, s.config) for n, s in SPECS.items()}
+PRESETS: dict[str, Mapping[str, LearnerConfig]] = {n: s.presets for n, s in SPECS.items()}
+DEFAULT_PRESET = {n: s.default_preset("*") for n, s in SPECS.items()}
+#: learner name → its stacked implementation (several seeds as one computation)
+STACKED: dict[str, type] = {n: s.stacked for n, s in SPECS.items() if s.stacked is not None}
 
 
 def stackable(name: str) -> bool:
@@ -57,26 +47,21 @@ def stackable(name: str) -> bool:
 
 def worth_stacking(name: str, precision: str) -> bool:
     """Whether training this learner's seeds stacked in ``precision`` is faster than alone."""
-    return stackable(name) and (precision == "bf16" or name in FASTER_STACKED_IN_FP32)
+    return stackable(name) and (precision == "bf16" or SPECS[name].faster_stacked_in_fp32)
 
 
 def default_preset(base: str, domain: str) -> str:
-    """The learner preset a CABI cell trains with when none is named.
+    """The learner preset a CABI cell trains with when none is named (the spec's, per domain).
 
-    TD3_BC and BCQ: the authors' CABI release, which produced the paper's CABI+X numbers; a plain
-    learner (method none, k = 0) takes the same preset, so X and CABI+X differ by the imagined
-    data alone (the TD3_BC paper's networks stay the named preset ``paper``). IQL (not in the
-    authors' code): the official config of the domain (Adroit's temperature and dropout differ).
+    A plain learner (method none, k = 0) takes the same preset as its CABI cells, so X and CABI+X
+    differ by the imagined data alone.
     """
-    if base == "iql":
-        return "adroit" if domain == "adroit" else "mujoco"
-    return DEFAULT_PRESET[base]
+    return SPECS[base].default_preset(domain)
 
 
 def dataset_overrides(base: str, preset: str, task: str) -> dict[str, Any]:
     """Settings a preset's source changes for one dataset (e.g. the authors' KL weight on pen-human)."""
-    per_task = {"bcq": bcq.DATASET_OVERRIDES}.get(base, {}).get(preset, {})
-    return dict(per_task.get(task, {}))
+    return dict(SPECS[base].dataset_overrides.get(preset, {}).get(task, {}))
 
 
 def learner_overrides_for(
@@ -146,7 +131,9 @@ __all__ = [
     "DEFAULT_PRESET",
     "IQL",
     "LEARNERS",
+    "LEARNER_NAMES",
     "PRESETS",
+    "SPECS",
     "STACKED",
     "TD3BC",
     "BCQConfig",
@@ -154,6 +141,7 @@ __all__ = [
     "IQLConfig",
     "Learner",
     "LearnerConfig",
+    "LearnerSpec",
     "TD3BCConfig",
     "choose_learner",
     "dataset_overrides",

@@ -50,6 +50,7 @@ from cabi_core.agents.base import (
     soft_update,
     twin_critic_loss,
 )
+from cabi_core.agents.spec import LearnerSpec
 from cabi_core.agents.stacked import SeedStack, StackedMLP
 from cabi_core.hardware import autocast, host_randn
 
@@ -369,3 +370,21 @@ class BCQSeeds(SeedStack):
 
     def _member_optimizers(self, i: int) -> dict:
         return self._member_adams(i, ("vae_opt", "actor_opt", "critic_opt"))
+
+
+SPEC = LearnerSpec(
+    name="bcq",
+    label="BCQ",
+    learner=BCQ,
+    config=BCQConfig,
+    presets=PRESETS,
+    # the authors' CABI release, which produced the paper's CABI+BCQ numbers
+    default_presets={"*": "cabi_code"},
+    stacked=BCQSeeds,
+    # its matmuls are already large (B·n candidate rows through 750-wide layers): the fp32 stack
+    # measured 0.76-0.84x the plain layout (benchmarks/learner_throughput.py --learners bcq
+    # --obs-dim 39 --act-dim 28); only its bf16 stack is faster (1.7-1.9x)
+    faster_stacked_in_fp32=False,
+    quick_overrides={"vae_hidden": [64, 64], "actor_hidden": [64, 64], "critic_hidden": [64, 64]},
+    dataset_overrides=DATASET_OVERRIDES,
+)

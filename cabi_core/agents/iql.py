@@ -51,6 +51,7 @@ from cabi_core.agents.base import (
     mlp,
     soft_update,
 )
+from cabi_core.agents.spec import LearnerSpec
 from cabi_core.agents.stacked import (
     SeedStack,
     StackedMLP,
@@ -321,3 +322,16 @@ class IQLSeeds(SeedStack):
             **self._member_adams(i, ("actor_opt", "value_opt", "critic_opt")),
             "actor_sched": self.actor_sched.state_dict(),
         }
+
+
+SPEC = LearnerSpec(
+    name="iql",
+    label="IQL",
+    learner=IQL,
+    config=IQLConfig,
+    presets=PRESETS,
+    # not in the authors' code: the official config of the domain (Adroit's temperature and dropout differ)
+    default_presets={"*": "mujoco", "adroit": "adroit"},
+    stacked=IQLSeeds,
+    faster_stacked_in_fp32=True,
+)

@@ -44,6 +44,7 @@ from cabi_core.agents.base import (
     soft_update,
     twin_critic_loss,
 )
+from cabi_core.agents.spec import LearnerSpec
 from cabi_core.agents.stacked import SeedStack, StackedMLP
 from cabi_core.hardware import autocast, host_randn
 
@@ -267,3 +268,16 @@ class TD3BCSeeds(SeedStack):
 
     def _member_optimizers(self, i: int) -> dict:
         return self._member_adams(i, ("actor_opt", "critic_opt"))
+
+
+SPEC = LearnerSpec(
+    name="td3_bc",
+    label="TD3_BC",
+    learner=TD3BC,
+    config=TD3BCConfig,
+    presets=PRESETS,
+    # the authors' CABI release, which produced the paper's CABI+TD3_BC numbers
+    default_presets={"*": "cabi_code"},
+    stacked=TD3BCSeeds,
+    faster_stacked_in_fp32=True,
+)

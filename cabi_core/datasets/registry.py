@@ -20,7 +20,6 @@ MUJOCO_TASKS = ("halfcheetah", "hopper", "walker2d")
 MUJOCO_KINDS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 ADROIT_TASKS = ("pen", "door", "relocate", "hammer")
 ADROIT_KINDS = ("human", "cloned", "expert")
-BASE_LEARNERS = ("td3_bc", "bcq", "iql")
 
 # D4RL reference returns (d4rl/infos.py, REF_MIN_SCORE / REF_MAX_SCORE; identical for every
 # dataset of a task). Kept even where a random policy here does not reproduce REF_MIN (hopper).

@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from cabi_core.agents import default_preset, learner_overrides_for, resolve_config
+from cabi_core.agents import LEARNER_NAMES, SPECS, default_preset, learner_overrides_for, resolve_config
 from cabi_core.datasets.registry import canonical_name, get_spec
 from cabi_core.hardware import DEVICE_PATTERN
 from cabi_core.imagination import ImaginationConfig
@@ -29,7 +29,7 @@ from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
 from cabi_core.training.settings import Seed, TrainSettings
 
-Base = Literal["td3_bc", "bcq", "iql"]
+Base = Literal[LEARNER_NAMES]  # type: ignore[valid-type]
 Preset = Literal["paper", "study", "quick"]
 PRESETS: tuple[str, ...] = get_args(Preset)
 METHODS_HELP = " | ".join([*METHOD_NAMES, "ev<K> (e.g. ev20)", "none"])
@@ -105,11 +105,7 @@ def _study_parts(domain: str) -> dict[str, Any]:
 
 
 def _quick_parts(base: str) -> dict[str, Any]:
-    small = {
-        "bcq": {"vae_hidden": [64, 64], "actor_hidden": [64, 64], "critic_hidden": [64, 64]},
-        "td3_bc": {},
-        "iql": {},
-    }[base]
+    small = dict(SPECS[base].quick_overrides)
     return {
         "dynamics": DynamicsConfig(ensemble_size=4, num_elites=3, hidden_layers=2, hidden_units=64, epochs=5),
         "cvae": CVAEConfig(hidden_units=64, max_steps=300, eval_every=100),

@@ -18,7 +18,7 @@ import logging
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -32,7 +32,7 @@ from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
 from cabi_core.envs.recording import record_episode
 from cabi_core.hardware import PrecisionSetting, choose_precision, detect
-from cabi_core.pipeline.config import CellConfig
+from cabi_core.pipeline.config import Base, CellConfig
 from cabi_core.pipeline.layout import StageRef, digest
 from cabi_core.pipeline.stages import committed_group
 from cabi_core.storage import store
@@ -324,7 +324,7 @@ class TrainRequest(TrainSettings):
     η may be left open: 1 without an imagined buffer, Table 7's with one."""
 
     task: str
-    base: Literal["td3_bc", "bcq", "iql"]
+    base: Base
     eta: float | None = Field(None, gt=0, le=1, description="None: 1, or Table 7's with an imagined buffer")  # type: ignore[assignment]  # open here, resolved before training
     imagined: str | None = None
     out: str = "runs/train"

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cabi_core.agents import resolve_config
+from cabi_core.agents import LEARNER_NAMES, resolve_config
 from cabi_core.datasets.registry import PAPER_DATASETS, TABLE7, TABLE7_SOURCE, get_spec
 from cabi_core.models.dynamics import training_precision
 from cabi_core.pipeline.config import CellConfig, CellRequest
@@ -322,7 +322,7 @@ def _kinds(cfg: CellConfig, learner_row: bool) -> tuple[str, ...]:
         return ("adroit", "mujoco") if adroit else ("mujoco",)
     if cfg.base == "iql" and adroit:
         return ("iql-adroit", "iql")
-    return _LEARNER_KINDS[cfg.base]
+    return _LEARNER_KINDS.get(cfg.base, ())
 
 
 def cell_setting_rows(cfg: CellConfig) -> list[dict[str, str]]:
@@ -377,7 +377,7 @@ def table7_rows() -> list[dict[str, str]]:
     rows = []
     for name in PAPER_DATASETS:
         spec = get_spec(name)
-        for base in ("td3_bc", "bcq", "iql"):
+        for base in LEARNER_NAMES:
             cfg = cell_settings(CellRequest(task=name, base=base).resolve())
             rows.append(
                 {
