@@ -23,13 +23,13 @@ import torch
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.runtime import flow_run
+from pydantic import Field
 
-from cabi_core.agents import LEARNER_NAMES
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs.recording import FRAME_SIZE, MAX_FRAMES, RecordingUnavailable, check_recordable
 from cabi_core.hardware import device_info, resolve_device
-from cabi_core.pipeline.config import METHODS_HELP, PRESETS, CellConfig, CellRequest, DeviceSetting
+from cabi_core.pipeline.config import CellConfig, CellRequest, DeviceSetting
 from cabi_core.pipeline.layout import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from cabi_core.pipeline.stages import dataset_fingerprint
 from cabi_core.reporting.cell_page import cell_page, terminal_summary
@@ -39,6 +39,7 @@ from cabi_core.storage.lease import stage_lease
 from flows.chain import fit_models, imagine, run_committed
 from flows.cli_types import error_line, seed_int, thread_count
 from flows.command_line import check_dataset, check_root, default_root, parse_overrides
+from flows.model_cli import MappingFlag, add_model_flags, given_fields
 from flows.server import ServerUnreachable, command_server
 from flows.transient import with_retries
 from tasks.cache import stage_is_committed
@@ -282,38 +283,42 @@ def _page_artifact(cfg: CellConfig, summary: dict[str, Any]) -> None:
         run_logger().warning("%s: the cell's page was not published (%s)", cfg.label, err)
 
 
+class CellJob(CellRequest):
+    """A one-cell command whole: the cell asked for, where its artefacts and data are, where it
+    computes and whether it records an episode. The command line's flags are generated from
+    these fields; the cell itself reaches the flow resolved, as :class:`CellConfig`."""
+
+    root: str | None = Field(None, description="artefact root (default: $CABI_ROOT or ~/.local/share/cabi)")
+    dataset_dir: str | None = Field(None, description="folder with D4RL files")
+    dataset_file: str | None = Field(None, description="an explicit dataset file")
+    device: DeviceSetting = Field(
+        "auto",
+        description="where the models and the learner compute: auto (a CUDA GPU when torch sees one, else the "
+        "CPU), cpu, cuda or cuda:N",
+    )
+    record_episode: bool = Field(
+        False,
+        description="render one episode of the final evaluation as a GIF (MuJoCo and Adroit; needs EGL or OSMesa)",
+    )
+
+    def request(self) -> CellRequest:
+        return CellRequest.model_validate(self.model_dump(include=set(CellRequest.model_fields)))
+
+
+MAPPING_FLAGS = {
+    "overrides": MappingFlag(
+        "--set",
+        "SECTION.KEY=JSON",
+        "override a setting, e.g. --set dynamics.epochs=20 --set train.steps=50000",
+        parse_overrides,
+    )
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flows.single", description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", required=True, help="dataset name, e.g. pen-human, hopper-medium, riskworld-random")
-    p.add_argument("--seed", type=seed_int, default=0)
-    p.add_argument("--base", choices=LEARNER_NAMES, help="default: BCQ on Adroit, TD3_BC otherwise")
-    p.add_argument("--preset", choices=list(PRESETS), default="paper")
-    p.add_argument("--method", default="cabi", help=METHODS_HELP)
-    p.add_argument("--k", type=float, help="double-check keep percentage (default 20)")
-    p.add_argument("--eta", type=float, help="real data ratio (default: Table 7)")
-    p.add_argument("--horizon", type=int, help="forward and backward horizon (default: Table 7)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=JSON",
-        help="override a setting, e.g. --set dynamics.epochs=20 --set train.steps=50000",
-    )
-    p.add_argument("--root", default=None, help="artefact root (default: $CABI_ROOT or ~/.local/share/cabi)")
-    p.add_argument("--dataset-dir", help="folder with D4RL files")
-    p.add_argument("--dataset-file", help="an explicit dataset file")
+    add_model_flags(p, CellJob, MAPPING_FLAGS, types={"seed": seed_int})
     p.add_argument("--threads", type=thread_count, default=1, help="torch threads (default 1)")
-    p.add_argument(
-        "--device",
-        default="auto",
-        help="where the models and the learner compute: auto (a CUDA GPU when torch sees one, else the CPU), "
-        "cpu, cuda or cuda:N (default auto)",
-    )
-    p.add_argument(
-        "--record-episode",
-        action="store_true",
-        help="render one episode of the final evaluation as a GIF (MuJoCo and Adroit; needs EGL or OSMesa)",
-    )
     p.add_argument(
         "--show-settings",
         action="store_true",
@@ -325,20 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        request = CellRequest(
-            task=args.task,
-            seed=args.seed,
-            base=args.base,
-            method=args.method,
-            preset=args.preset,
-            k=args.k,
-            eta=args.eta,
-            horizon=args.horizon,
-            overrides=parse_overrides(args.set),
-        )
-        cfg = request.resolve()
-        device = str(resolve_device(args.device))  # a device this machine lacks: one line, nothing started
-        if args.record_episode:
+        job = CellJob(**given_fields(args, CellJob, MAPPING_FLAGS))
+        cfg = job.resolve()
+        device = str(resolve_device(job.device))  # a device this machine lacks: one line, nothing started
+        if job.record_episode:
             check_recordable(cfg.task)
     except (ValueError, RecordingUnavailable) as err:
         print(f"error: {error_line(err)}", file=sys.stderr)
@@ -348,23 +343,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     torch.set_num_threads(args.threads)
     try:
-        root = check_root(args.root or default_root())
+        root = check_root(job.root or default_root())
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     try:
         # before any Prefect server starts: missing or bad data is the data layer's one clear line,
         # and no stage has written anything yet
-        dataset_fingerprint(cfg.task, cfg.seed, args.dataset_dir, args.dataset_file)
-        check_dataset(cfg.task, args.dataset_dir, args.dataset_file)
+        dataset_fingerprint(cfg.task, cfg.seed, job.dataset_dir, job.dataset_file)
+        check_dataset(cfg.task, job.dataset_dir, job.dataset_file)
         with command_server():
             summary = cell_flow(
                 cell=cfg,
                 root=root,
-                dataset_dir=args.dataset_dir,
-                dataset_file=args.dataset_file,
+                dataset_dir=job.dataset_dir,
+                dataset_file=job.dataset_file,
                 device=device,
-                record_episode=args.record_episode,
+                record_episode=job.record_episode,
             )
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -24,70 +24,63 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Literal
 
 import torch
 from prefect import flow
 from prefect.runtime import flow_run
+from pydantic import Field, field_validator
 
-from cabi_core.agents import LEARNER_NAMES, choose_learner, stackable, worth_stacking
+from cabi_core.agents import choose_learner, stackable, worth_stacking
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
-from cabi_core.hardware import PrecisionSetting, choose_precision
+from cabi_core.hardware import choose_precision
 from cabi_core.pipeline.train_stage import TrainRequest
 from cabi_core.reporting.cell_page import train_summary
-from flows.cli_types import error_line, positive_int, seed_int, thread_count
+from cabi_core.training.settings import Seed
+from flows.cli_types import error_line, seed_int, thread_count
 from flows.command_line import check_dataset
+from flows.model_cli import MappingFlag, add_model_flags, flow_signature, given_fields
 from flows.server import ServerUnreachable, command_server
 from tasks.train import train_learner_task
 
 
-@flow(name="cabi-train")
-def train_flow(
-    task: str,
-    base: str,
-    seed: int | list[int],
-    steps: int = 1_000_000,
-    eta: float | None = None,
-    imagined: str | None = None,
-    preset: str | None = None,
-    learner_overrides: dict[str, Any] | None = None,
-    eval_every: int = 5000,
-    eval_episodes: int = 10,
-    last_evals: int = 10,
-    out: str = "runs/train",
-    dataset_dir: str | None = None,
-    dataset_file: str | None = None,
-    progress: bool = True,
-    layout: str = "auto",
-    precision: str = "auto",
-) -> dict[str, Any] | list[dict[str, Any]]:
-    request = build_request(
-        task=task,
-        base=base,
-        steps=steps,
-        eta=eta,
-        imagined=imagined,
-        preset=preset,
-        learner_overrides=learner_overrides,
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        last_evals=last_evals,
-        out=out,
-        dataset_dir=dataset_dir,
-        dataset_file=dataset_file,
+class TrainJob(TrainRequest):
+    """A learner-alone command whole: the training request (data, learner, budget, evaluation,
+    folder), its seeds and how they train. The flow's parameters and the command line's flags are
+    both generated from these fields."""
+
+    seed: list[Seed] = Field(min_length=1, description="one seed, or several to train together")
+    layout: Literal["auto", "single", "stacked"] = Field(
+        "auto", description="several seeds: stacked in one computation (auto: where that is faster) or one by one"
     )
-    result = _train(request, seed, layout, precision, progress)
+    precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto", description="stacked seeds' arithmetic (auto: fp32 until the bf16 guard passes)"
+    )
+    progress: bool = True
+
+    @field_validator("seed", mode="before")
+    @classmethod
+    def _one_seed(cls, seed: Any) -> Any:
+        return [seed] if isinstance(seed, int) else seed
+
+    def request(self) -> TrainRequest:
+        """The part the training task takes: what one seed's run is."""
+        return TrainRequest.model_validate(self.model_dump(include=set(TrainRequest.model_fields)))
+
+
+def train_flow(**parameters: Any) -> dict[str, Any] | list[dict[str, Any]]:
+    """One learner alone; one seed's summary, or a list of them for several seeds."""
+    job = TrainJob(**parameters)
+    result = _train(job)
     url = flow_run.ui_url
     if isinstance(result, list):
         return [{**r, "run_url": url} for r in result]
     return {**result, "run_url": url}
 
 
-def build_request(*, preset: str | None, learner_overrides: dict[str, Any] | None, **fields: Any) -> TrainRequest:
-    """The flow's parameters as the typed request; the command line validates with it before
-    any server starts, the flow again on whatever called it."""
-    return TrainRequest(learner_preset=preset, learner_overrides=learner_overrides or {}, **fields)
+train_flow.__signature__ = flow_signature(TrainJob)  # type: ignore[attr-defined]
+train_flow = flow(name="cabi-train", validate_parameters=True)(train_flow)
 
 
 def check_request(request: TrainRequest) -> None:
@@ -99,13 +92,15 @@ def check_request(request: TrainRequest) -> None:
     check_dataset(request.task, request.dataset_dir, request.dataset_file)
 
 
-def _train(
-    request: TrainRequest, seed: int | list[int], layout: str, precision: str, progress: bool
-) -> dict[str, Any] | list[dict[str, Any]]:
-    base = request.base
-    seeds = [seed] if isinstance(seed, int) else list(seed)
-    if layout not in ("auto", "single", "stacked"):
-        raise ValueError(f"layout must be auto, single or stacked, not {layout!r}")
+def _train(job: TrainJob) -> dict[str, Any] | list[dict[str, Any]]:
+    request, base, seeds, layout, precision, progress = (
+        job.request(),
+        job.base,
+        list(job.seed),
+        job.layout,
+        job.precision,
+        job.progress,
+    )
     if layout == "stacked" and not stackable(base):
         raise ValueError(f"{base} has no stacked implementation yet; use --layout single")
     # auto stacks only where it is faster: BCQ's fp32 stack is slower than its seeds alone
@@ -113,14 +108,11 @@ def _train(
         len(seeds) > 1
         and layout != "single"
         and stackable(base)
-        and (
-            layout == "stacked"
-            or worth_stacking(base, choose_precision(cast(PrecisionSetting, precision), guard_passed=False))
-        )
+        and (layout == "stacked" or worth_stacking(base, choose_precision(precision, guard_passed=False)))
     ):
         return train_learner_task(request, seeds, precision=precision, progress=progress)
     results = [train_learner_task(request, [s], progress=progress)[0] for s in seeds]
-    return results[0] if isinstance(seed, int) else results
+    return results[0] if len(seeds) == 1 else results
 
 
 def parse_settings(items: list[str]) -> dict[str, Any]:
@@ -135,68 +127,31 @@ def parse_settings(items: list[str]) -> dict[str, Any]:
     return overrides
 
 
-def main(argv: list[str] | None = None) -> int:
+MAPPING_FLAGS = {
+    "learner_overrides": MappingFlag(
+        "--set", "KEY=VALUE", "override one learner setting (JSON value), e.g. --set alpha=5", parse_settings
+    )
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flows.train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", required=True, help="dataset name, e.g. hopper-expert or door-human")
-    p.add_argument("--base", required=True, choices=LEARNER_NAMES)
-    p.add_argument("--seed", type=seed_int, nargs="+", required=True, help="one seed, or several to train together")
-    p.add_argument(
-        "--layout",
-        choices=("auto", "single", "stacked"),
-        default="auto",
-        help="several seeds: stacked in one computation (auto: where that is faster) or one by one",
-    )
-    p.add_argument(
-        "--precision",
-        choices=("auto", "fp32", "bf16"),
-        default="auto",
-        help="stacked seeds' arithmetic (auto: fp32 until the bf16 guard passes)",
-    )
-    p.add_argument("--steps", type=positive_int, default=1_000_000)
-    p.add_argument("--eta", type=float, help="real fraction of each batch (default: 1, or Table 7 with --imagined)")
-    p.add_argument("--imagined", help="Zarr group of imagined transitions")
-    p.add_argument("--preset", help="learner preset (td3_bc/bcq: paper|cabi_code; iql: mujoco|adroit)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one learner setting (JSON value), e.g. --set alpha=5 --set n_hidden=3",
-    )
-    p.add_argument("--eval-every", type=positive_int, default=5000)
-    p.add_argument("--eval-episodes", type=positive_int, default=10)
-    p.add_argument("--last-evals", type=positive_int, default=10)
+    add_model_flags(p, TrainJob, MAPPING_FLAGS, types={"seed": seed_int}, aliases={"learner_preset": "--preset"})
     p.add_argument("--threads", type=thread_count, default=1, help="torch threads (default 1)")
-    p.add_argument("--out", default="runs/train")
-    p.add_argument("--dataset-dir")
-    p.add_argument("--dataset-file")
-    p.add_argument("--no-progress", action="store_true")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     if a.imagined and "://" not in a.imagined and not Path(a.imagined).exists():
         print(
             f"error: --imagined {a.imagined}: no such Zarr group (expected ROOT/DATASET/seedS.zarr/imagine/SLOT)",
             file=sys.stderr,
         )
         return 3
-    overrides = parse_settings(a.set)
-    params: dict[str, Any] = {
-        "task": a.task,
-        "base": a.base,
-        "steps": a.steps,
-        "eta": a.eta,
-        "imagined": a.imagined,
-        "preset": a.preset,
-        "learner_overrides": overrides or None,
-        "eval_every": a.eval_every,
-        "eval_episodes": a.eval_episodes,
-        "last_evals": a.last_evals,
-        "out": a.out,
-        "dataset_dir": a.dataset_dir,
-        "dataset_file": a.dataset_file,
-    }
     try:
-        request = build_request(**params)
-        check_request(request)
+        job = TrainJob(**given_fields(a, TrainJob, MAPPING_FLAGS))
+        check_request(job)
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
@@ -207,13 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     try:
         with command_server():
-            result = train_flow(
-                **params,
-                seed=a.seed[0] if len(a.seed) == 1 else a.seed,
-                progress=not a.no_progress,
-                layout=a.layout,
-                precision=a.precision,
-            )
+            result = train_flow(**job.model_dump())
     except ServerUnreachable as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

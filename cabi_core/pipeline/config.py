@@ -130,15 +130,17 @@ class CellRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    task: str
+    task: str = Field(description="dataset name, e.g. pen-human, hopper-medium, riskworld-random")
     seed: Seed = 0
-    base: Base | None = None
-    method: str = "cabi"
-    preset: Preset = "paper"
+    base: Base | None = Field(None, description="the base learner (default: BCQ on Adroit, TD3_BC otherwise)")
+    method: str = Field("cabi", description=METHODS_HELP)
+    preset: Preset = Field("paper", description="paper: the paper's budgets; study and quick: smaller ones")
     k: float | None = Field(None, ge=0, le=100, description="double-check keep percentage")
     eta: float | None = Field(None, gt=0, le=1, description="real ratio (default: Table 7)")
     horizon: int | None = Field(None, ge=1, description="forward and backward horizon (default: Table 7)")
-    overrides: dict[str, Any] = Field(default_factory=dict)
+    overrides: dict[str, Any] = Field(
+        default_factory=dict, description="settings over the preset, {section: {key: value}}"
+    )
 
     @field_validator("method")
     @classmethod

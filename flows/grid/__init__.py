@@ -28,7 +28,6 @@ _EXPORTS = {
     "known_dataset": "parameters",
     "DATASET_GROUPS": "parameters",
     "DATASET_CHOICES": "parameters",
-    "flow_signature": "parameters",
     "GRID_DEPLOYMENTS": "catalog",
     "grid_flow": "flow",
     "run_grid": "flow",

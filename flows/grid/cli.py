@@ -19,14 +19,11 @@ import argparse
 import json
 import os
 import sys
-import types
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Union, cast, get_args, get_origin
+from typing import TYPE_CHECKING, Any, cast
 
 import pandas as pd
 import torch
-from pydantic.fields import FieldInfo
 
 from cabi_core.reporting.tables import cell_results
 from cabi_core.storage import objectstore
@@ -37,6 +34,7 @@ from flows.grid.catalog import GRID_DEPLOYMENTS
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams
 from flows.grid.pricing import hours, plan, rates_cache, startup_seconds
+from flows.model_cli import MappingFlag, add_model_flags, given_fields
 from flows.server import ServerUnreachable, command_server
 
 if TYPE_CHECKING:
@@ -79,13 +77,6 @@ def _dataset_settings(items: list[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
-class MappingFlag:
-    """The flag of a mapping field: repeated ``--flag ITEM``, the items parsed into the mapping."""
-
-    def __init__(self, flag: str, metavar: str, help: str, parse: Callable[[list[str]], dict[str, Any]]) -> None:
-        self.flag, self.metavar, self.help, self.parse = flag, metavar, help, parse
-
-
 MAPPING_FLAGS = {
     "learners": MappingFlag(
         "--learner", "DATASET=BASE", "a dataset's own base learner, e.g. door-human=iql", _learner_pairs
@@ -108,51 +99,6 @@ MAPPING_FLAGS = {
 }
 
 
-def _unwrap(annotation: Any) -> Any:
-    """The type under ``Annotated[...]`` and ``X | None``."""
-    while True:
-        if get_origin(annotation) is Annotated:
-            annotation = get_args(annotation)[0]
-        elif get_origin(annotation) in (Union, types.UnionType):
-            args = [a for a in get_args(annotation) if a is not type(None)]
-            if len(args) != 1:
-                return annotation
-            annotation = args[0]
-        else:
-            return annotation
-
-
-def field_argument(name: str, field: FieldInfo) -> tuple[str, dict[str, Any]]:
-    """The argparse flag and keywords of one GridParams field."""
-    annotation = _unwrap(field.annotation)
-    default = field.get_default(call_default_factory=True)
-    shown = "" if default is None or default == {} else f"(default: {_shown(default)})"
-    help_text = " ".join(part for part in (field.description, shown) if part) or None
-    keywords: dict[str, Any] = {"dest": name, "default": None, "help": help_text}
-    if annotation is bool:  # --record-episode / --no-record-episode; neither: the deployment's value
-        keywords.update(action=argparse.BooleanOptionalAction)
-    elif get_origin(annotation) is list:
-        item = _unwrap(get_args(annotation)[0])
-        keywords.update(nargs="+", type=_scalar(item, name))  # names are checked by the model (aliases, groups)
-    elif get_origin(annotation) is Literal:
-        keywords.update(choices=list(get_args(annotation)))
-    else:
-        keywords.update(type=_scalar(annotation, name))
-    return f"--{name.replace('_', '-')}", keywords
-
-
-def _scalar(annotation: Any, name: str) -> type:
-    if get_origin(annotation) is Literal:
-        return str
-    if annotation in (int, float, str):
-        return annotation
-    raise TypeError(f"GridParams.{name}: no command-line form for {annotation!r}; give it a MappingFlag")
-
-
-def _shown(default: Any) -> str:
-    return " ".join(str(v) for v in default) if isinstance(default, list) else str(default)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m flows.grid", description=DESCRIPTION)
     p.add_argument(
@@ -160,13 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=sorted(GRID_DEPLOYMENTS),
         help="start from that deployment's parameters (the flags below change them)",
     )
-    for name, field in GridParams.model_fields.items():
-        if name in MAPPING_FLAGS:
-            spec = MAPPING_FLAGS[name]
-            p.add_argument(spec.flag, action="append", dest=name, metavar=spec.metavar, help=spec.help)
-        else:
-            flag, keywords = field_argument(name, field)
-            p.add_argument(flag, **keywords)
+    add_model_flags(p, GridParams, MAPPING_FLAGS)
     p.add_argument(
         "--plan",
         action="store_true",
@@ -179,12 +119,7 @@ def params_from_args(a: argparse.Namespace) -> GridParams:
     """The deployment's parameters (if any), then every flag given; raises ValidationError or
     ValueError on a bad value."""
     start = dict(GRID_DEPLOYMENTS[a.deployment][1]) if a.deployment else {}
-    given: dict[str, Any] = {}
-    for name in GridParams.model_fields:
-        value = getattr(a, name)
-        if value is None:
-            continue
-        given[name] = MAPPING_FLAGS[name].parse(value) if name in MAPPING_FLAGS else value
+    given = given_fields(a, GridParams, MAPPING_FLAGS)
     if "overrides" in given:  # --set adds to the deployment's overrides, setting by setting
         merged = {section: dict(values) for section, values in start.get("overrides", {}).items()}
         for section, values in given["overrides"].items():

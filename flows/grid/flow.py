@@ -22,7 +22,7 @@ artifacts or figures (``<root>/figures/<grid>/``). A grid with a failed cell fai
 its partial results on its own run only, so the last complete table of the same grid stays.
 
 The flow's parameters are :class:`flows.grid.parameters.GridParams`' fields, one flow parameter
-each; its signature is generated from the model (:func:`flows.grid.parameters.flow_signature`).
+each; its signature is generated from the model (:func:`flows.model_cli.flow_signature`).
 """
 
 from __future__ import annotations
@@ -41,9 +41,10 @@ from cabi_core.pipeline.layout import cell_id, digest
 from flows.cli_types import one_line
 from flows.command_line import check_root, default_root
 from flows.grid.dispatch import dispatch_all, inline_all
-from flows.grid.parameters import GridError, GridParams, flow_signature
+from flows.grid.parameters import GridError, GridParams
 from flows.grid.progress import GridProgress, Outcome
 from flows.grid.publishing import Publication, publish_figures, publish_paper_layout, publish_scores
+from flows.model_cli import flow_signature
 from tasks.run_log import artifact_key, run_logger
 
 

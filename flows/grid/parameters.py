@@ -1,6 +1,6 @@
 """The grid's parameters: one pydantic model, :class:`GridParams`, the only place they are written.
 
-The Prefect flow's signature (:func:`flow_signature`) and the command line
+The Prefect flow's signature (:func:`flows.model_cli.flow_signature`) and the command line
 (:mod:`flows.grid.cli`) are both generated from its fields, so a field added here is a flow
 parameter, a deployment parameter and a flag at once, with the same type, bounds and default.
 The field types are what Prefect publishes as a deployment's parameter schema (enum, minimum,
@@ -13,7 +13,6 @@ deployment table against it without an import cycle.
 
 from __future__ import annotations
 
-import inspect
 import itertools
 from typing import Annotated, Any, Literal
 
@@ -262,23 +261,3 @@ def can_stack(cell: CellConfig, precision: str = "fp32") -> bool:
     if not worth_stacking(cell.base, precision):
         return False
     return getattr(cell_learner_config(cell, get_spec(cell.task).domain), "actor_dropout", 0.0) == 0.0
-
-
-def flow_signature(model: type[BaseModel] = GridParams) -> inspect.Signature:
-    """One keyword parameter per field of ``model``, with the field's type, constraints,
-    description and default: what Prefect reads to validate a run's parameters and to publish a
-    deployment's parameter schema. Each field is its own flow parameter, so ``prefect deployment
-    run cabi/smoke --param seeds='[0, 1]'`` changes only the seeds."""
-    parameters = []
-    for name, field in model.model_fields.items():
-        metadata = [*field.metadata, *([Field(description=field.description)] if field.description else [])]
-        annotation = Annotated[(field.annotation, *metadata)] if metadata else field.annotation
-        parameters.append(
-            inspect.Parameter(
-                name,
-                inspect.Parameter.KEYWORD_ONLY,
-                annotation=annotation,
-                default=field.get_default(call_default_factory=True),
-            )
-        )
-    return inspect.Signature(parameters)
