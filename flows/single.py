@@ -27,7 +27,6 @@ from pydantic import Field
 
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
-from cabi_core.envs.recording import FRAME_SIZE, MAX_FRAMES, RecordingUnavailable, check_recordable
 from cabi_core.hardware import device_info, resolve_device
 from cabi_core.pipeline.config import CellConfig, CellRequest, DeviceSetting
 from cabi_core.pipeline.layout import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
@@ -36,6 +35,7 @@ from cabi_core.reporting.cell_page import cell_page, terminal_summary
 from cabi_core.reporting.settings_page import cell_settings
 from cabi_core.storage import store
 from cabi_core.storage.lease import stage_lease
+from cabi_core.training.recording import FRAME_SIZE, MAX_FRAMES, RecordingUnavailable, check_recordable
 from flows.chain import fit_models, imagine, run_committed
 from flows.cli_types import error_line, seed_int, thread_count
 from flows.command_line import check_dataset, check_root, default_root, parse_overrides

@@ -8,10 +8,11 @@
 
 from __future__ import annotations
 
+import re
+
 import gymnasium as gym
 import numpy as np
 
-from cabi_core.datasets.registry import canonical_name, get_spec
 from cabi_core.envs.adroit import ADROIT_ENV_IDS, make_adroit_env
 from cabi_core.envs.mujoco import MUJOCO_ENV_IDS, make_mujoco_env
 from cabi_core.envs.riskworld import RiskWorldEnv
@@ -23,25 +24,22 @@ _ENV_ID_TO_TASK = {v.lower(): k for k, v in {**MUJOCO_ENV_IDS, **ADROIT_ENV_IDS}
 
 
 def resolve_task(name_or_task: str) -> str:
-    """'hopper', 'hopper-medium', 'hopper-medium-v0', 'Hopper-v4', 'riskworld-random' → task."""
+    """'hopper', 'hopper-medium', 'hopper-medium-v0', 'Hopper-v4', 'riskworld-random' → task.
+
+    A dataset is named ``<task>-<kind>`` (D4RL's ids add ``-v0``), so its task is read off the
+    name; which kinds exist is the dataset registry's business, and the registry, not this
+    module, refuses an unknown dataset."""
     key = str(name_or_task).strip().lower()
     if key in _ENV_ID_TO_TASK:
         return _ENV_ID_TO_TASK[key]
-    if key in TASKS:
-        return key
-
-    key = canonical_name(key)
-    if key in TASKS:
-        return key
-    if key.startswith("riskworld"):
-        return "riskworld"
-    try:
-        return get_spec(key).task
-    except ValueError:
-        raise ValueError(
-            f"unknown task or dataset {name_or_task!r}; tasks: {', '.join(TASKS)} "
-            "(dataset names like 'hopper-medium' and D4RL ids are accepted too)"
-        ) from None
+    key = re.sub(r"-v\d+$", "", key.replace("_", "-"))
+    for task in sorted(TASKS, key=len, reverse=True):
+        if key == task or key.startswith(f"{task}-"):
+            return task
+    raise ValueError(
+        f"unknown task or dataset {name_or_task!r}; tasks: {', '.join(TASKS)} "
+        "(dataset names like 'hopper-medium' and D4RL ids are accepted too)"
+    )
 
 
 def make_env(name_or_task: str, seed: int | None = None, **kwargs) -> gym.Env:

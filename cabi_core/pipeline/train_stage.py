@@ -30,7 +30,6 @@ from cabi_core.agents.stacked import runs_fused_adam
 from cabi_core.datasets import load_dataset
 from cabi_core.datasets.registry import get_spec
 from cabi_core.envs import make_env
-from cabi_core.envs.recording import record_episode
 from cabi_core.hardware import PrecisionSetting, choose_precision, detect
 from cabi_core.pipeline.config import Base, CellConfig
 from cabi_core.pipeline.layout import StageRef, digest
@@ -40,6 +39,7 @@ from cabi_core.training.checkpoint import previous_generation
 from cabi_core.training.evaluation import episode_seeds, evaluate
 from cabi_core.training.loop import TrainResult, derive_seed, save_results, train_offline, train_offline_seeds
 from cabi_core.training.mixing import load_imagined
+from cabi_core.training.recording import record_episode
 from cabi_core.training.settings import TrainConfig, TrainSettings
 
 log = logging.getLogger("cabi.train")
