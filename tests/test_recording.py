@@ -14,7 +14,8 @@ import pytest
 import zarr
 from PIL import Image
 
-from cabi_core.envs import make_env, recording
+from cabi_core.envs import make_env
+from cabi_core.training import recording
 from cabi_core.training.evaluation import episode_seeds, evaluate
 from cabi_core.training.recording import RecordingUnavailable, check_recordable, encode_gif, record_episode
 from tests.helpers import CLI_TINY, REPO_ROOT, cli_env
