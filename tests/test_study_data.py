@@ -89,3 +89,22 @@ def test_a_report_of_a_folder_that_holds_no_store_is_refused_and_writes_nothing(
     err = capsys.readouterr().err
     assert err.startswith(f"error: {root} holds no cell store") and len(err.strip().splitlines()) == 1
     assert not (root / "report").exists()
+
+
+def test_an_arm_run_twice_for_a_seed_counts_the_seed_once():
+    """BOMI as the method and as CABI at k = 100 for the same seeds: two seeds, not four."""
+    base = {"task": "halfcheetah-random", "base": "td3_bc", "eta": 0.7, "data_source": "rebuilt", "data_rows": 10}
+    cells = pd.DataFrame(
+        [
+            {**base, "seed": 0, "method": "bomi", "k": np.nan, "score": 3.0},
+            {**base, "seed": 1, "method": "bomi", "k": np.nan, "score": 5.0},
+            {**base, "seed": 0, "method": "cabi", "k": 100.0, "score": 3.5},
+            {**base, "seed": 1, "method": "cabi", "k": 100.0, "score": 5.5},
+            {**base, "seed": 0, "method": "cabi", "k": 0.0, "score": 1.0},
+            {**base, "seed": 1, "method": "cabi", "k": 0.0, "score": 2.0},
+        ]
+    )
+    row = study_data.arms_table(cells).loc["halfcheetah-random"]
+    assert row["seeds"] == "2 / 0 / 2"
+    assert row["BOMI+X"] == beside_paper.mean_std(np.array([3.0, 5.0]))  # the method's own cells
+    assert row["X"] == beside_paper.mean_std(np.array([1.0, 2.0]))

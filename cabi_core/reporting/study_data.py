@@ -173,6 +173,16 @@ def _arm_of(row: pd.Series) -> str:
     return f"{method_label(row['method'], k)}+X"
 
 
+def one_cell_per_seed(frame: pd.DataFrame) -> pd.DataFrame:
+    """One cell per seed of an arm. A grid may run one arm twice for a seed: BOMI as the method
+    ``bomi`` and as CABI at k = 100, the plain learner as ``none`` and as CABI at k = 0. Counting
+    both would count a seed twice in the mean, the spread and the permutation test, so the cell of
+    the arm's own method is kept (``bomi``, ``none``), else the first."""
+    own = frame["method"].isin(("bomi", "none"))
+    ranked = frame.assign(_own=~own).sort_values("_own", kind="stable")
+    return ranked.drop_duplicates(["task", "base", "arm", "seed"]).drop(columns="_own").sort_index()
+
+
 def arms_table(cells: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.DataFrame:
     """Tables 11 and 14 as rows: per dataset and learner, X, CABI+X and BOMI+X (mean ± std over
     seeds) and any other method or k the cells ran, CABI's Δ and its exact permutation p against
@@ -180,7 +190,7 @@ def arms_table(cells: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.D
     the cells' own columns). No total: the paper totals whole domains only."""
     if cells.empty:
         return pd.DataFrame()
-    frame = cells.assign(arm=cells.apply(_arm_of, axis=1))
+    frame = one_cell_per_seed(cells.assign(arm=cells.apply(_arm_of, axis=1)))
     sources = _sources(cells) if sources is None else sources
     others = sorted(set(frame["arm"]) - set(PAPER_ARMS))
     rows = []
