@@ -5,9 +5,13 @@
 
 Writes ``dashboard-runs.png`` (the runs list), ``dashboard-grid.png`` (the grid's run page with
 its log: per-cell scores, done/total and the ETA), ``dashboard-progress.png`` (its progress
-artifact), ``dashboard-scores.png`` (the score table), ``dashboard-figures.png`` (the figures
-with their legends) and, for a grid with RiskWorld cells, ``dashboard-riskworld.png``. The
-artifacts are found through the API by the run's id, so no page has to be clicked through.
+artifact), ``dashboard-paper.png`` (the scores in the paper's layout) and
+``dashboard-table6.png`` (its Table 6 section, where the grid swept k),
+``dashboard-scores.png`` (the score table), ``dashboard-figures.png`` (the figures with their
+legends), for a grid with RiskWorld cells ``dashboard-riskworld.png``, and with ``--cell KEY``
+a cell's page: ``dashboard-cell.png`` (its top: score, models, learning curve) and
+``dashboard-episode.png`` (its recorded episode). The artifacts are found through the API by
+the run's id (a cell's page by its key's prefix), so no page has to be clicked through.
 Prefect's first-visit dialog is dismissed on the first page. Not part of the tests or of the
 package: a helper for keeping docs/ in step with the dashboard.
 """
@@ -24,6 +28,7 @@ from typing import Any
 #: artifact key prefix (the grid adds its own name after it) → screenshot file
 ARTIFACT_SHOTS = {
     "grid-progress": "dashboard-progress.png",
+    "grid-paper": "dashboard-paper.png",
     "grid-scores": "dashboard-scores.png",
     "grid-figures": "dashboard-figures.png",
     "riskworld-study": "dashboard-riskworld.png",
@@ -33,7 +38,16 @@ FIRST_VISIT_BUTTONS = ("Skip", "Not now", "Close", "Dismiss", "No thanks")
 
 def run_artifacts(ui: str, run_id: str) -> list[dict[str, Any]]:
     """The run's artifacts (newest first) from the REST API the dashboard itself reads."""
-    body = json.dumps({"artifacts": {"flow_run_id": {"any_": [run_id]}}, "sort": "CREATED_DESC", "limit": 200}).encode()
+    return _artifacts(ui, {"flow_run_id": {"any_": [run_id]}})
+
+
+def keyed_artifacts(ui: str, prefix: str) -> list[dict[str, Any]]:
+    """The artifacts whose key starts with ``prefix``, newest first (of any run)."""
+    return _artifacts(ui, {"key": {"like_": f"{prefix}%"}})
+
+
+def _artifacts(ui: str, where: dict[str, Any]) -> list[dict[str, Any]]:
+    body = json.dumps({"artifacts": where, "sort": "CREATED_DESC", "limit": 200}).encode()
     request = urllib.request.Request(
         f"{ui}/api/artifacts/filter", data=body, headers={"Content-Type": "application/json"}
     )
@@ -70,15 +84,34 @@ def dismiss_first_visit(driver: Any) -> bool:
     return False
 
 
-def shoot(driver: Any, url: str, out: Path, settle: float = 6.0) -> Path:
+def shoot(driver: Any, url: str, out: Path, settle: float = 6.0, at: str | None = None) -> Path:
+    """Screenshot ``url``; with ``at``, first scroll the first element whose text starts with it
+    to the top of the window (a section further down a long artifact)."""
     driver.get(url)
     time.sleep(settle)
+    if at is not None and not scroll_to(driver, at):
+        print(f"(no {at!r} on {url}: {out.name} shows the page's top)")
     driver.save_screenshot(str(out))
     print(f"{out}  ←  {url}")
     return out
 
 
-def screenshot_set(ui: str, run_id: str, out_dir: Path, width: int = 1500, height: int = 1250) -> list[Path]:
+def scroll_to(driver: Any, text: str) -> bool:
+    from selenium.webdriver.common.by import By
+
+    found = driver.find_elements(
+        By.XPATH, f"//*[self::h1 or self::h2 or self::h3 or self::p][starts-with(normalize-space(.), {text!r})]"
+    )
+    if not found:
+        return False
+    driver.execute_script("arguments[0].scrollIntoView({block: 'start'});", found[0])
+    time.sleep(1.5)
+    return True
+
+
+def screenshot_set(
+    ui: str, run_id: str, out_dir: Path, cell: str | None = None, width: int = 1500, height: int = 1250
+) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     artifacts = run_artifacts(ui, run_id)
     driver = _driver(width, height)
@@ -95,6 +128,18 @@ def screenshot_set(ui: str, run_id: str, out_dir: Path, width: int = 1500, heigh
                 written.append(shoot(driver, f"{ui}/artifacts/artifact/{match['id']}", out_dir / name))
             else:
                 print(f"(no {prefix} artifact on run {run_id}: {name} not retaken)")
+        paper = next((a for a in artifacts if (a.get("key") or "").startswith("grid-paper")), None)
+        if paper is not None and "k sweep" in str(paper.get("data")):
+            url = f"{ui}/artifacts/artifact/{paper['id']}"
+            written.append(shoot(driver, url, out_dir / "dashboard-table6.png", at="The k sweep"))
+        if cell is not None:
+            pages = keyed_artifacts(ui, cell)
+            if not pages:
+                print(f"(no artifact key starts with {cell!r}: the cell's page not taken)")
+            else:
+                url = f"{ui}/artifacts/artifact/{pages[0]['id']}"
+                written.append(shoot(driver, url, out_dir / "dashboard-cell.png"))
+                written.append(shoot(driver, url, out_dir / "dashboard-episode.png", at="An episode"))
     finally:
         driver.quit()
     return written
@@ -105,8 +150,11 @@ def main() -> None:
     p.add_argument("--ui", default="http://127.0.0.1:4200", help="the dashboard's address (no /api)")
     p.add_argument("--run", required=True, help="the grid's flow-run id")
     p.add_argument("--out-dir", type=Path, default=Path("docs"))
+    p.add_argument(
+        "--cell", help="a cell page's artifact key, or its start (e.g. cell-page-door-human-td3_bc-cabi-seed0)"
+    )
     a = p.parse_args()
-    screenshot_set(a.ui.rstrip("/"), a.run, a.out_dir)
+    screenshot_set(a.ui.rstrip("/"), a.run, a.out_dir, a.cell)
 
 
 if __name__ == "__main__":
