@@ -40,6 +40,34 @@ def test_a_short_episode_is_recorded_as_a_gif_of_its_frames():
     assert rec.episode_return == pytest.approx(evaluated.returns[0], rel=1e-6)
 
 
+def _body_pixels(frame: np.ndarray) -> int:
+    """Pixels of the runner's brown limbs: red well above green and blue (the floor is a grey-green check)."""
+    r, g, b = (frame[..., i].astype(int) for i in range(3))
+    return int(((r > g + 40) & (r > b + 40)).sum())
+
+
+@pytest.mark.parametrize("follow", [False, True])
+def test_the_camera_follows_a_runner_that_moves_away(follow):
+    """A hopper 6 m down the track is out of the free camera's picture and in the tracking one's."""
+    recording.headless_backend()  # as record_episode does: the OpenGL backend before the first render
+    env = make_env("hopper-medium", render_mode="rgb_array", width=96, height=96)
+    try:
+        env.reset(seed=0)
+        if follow:
+            recording.follow_body(env)
+        sim = env.unwrapped
+        seen = []
+        for x in (0.0, 6.0):
+            qpos = sim.data.qpos.copy()
+            qpos[0] = x
+            sim.set_state(qpos, sim.data.qvel)
+            seen.append(_body_pixels(np.asarray(env.render())))
+    finally:
+        env.close()
+    assert seen[0] > 20
+    assert (seen[1] > 20) == follow
+
+
 def test_frames_are_thinned_until_the_gif_fits_its_bound():
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 255, (48, 48, 3), dtype=np.uint8) for _ in range(16)]  # noise barely compresses

@@ -32,7 +32,7 @@ STAGE_VERSIONS: dict[str, str] = {
     "imagine": "2",
     "train": "3",
     "evaluate": "1",
-    "episode": "1",
+    "episode": "2",  # 2: the camera follows a MuJoCo runner
 }
 
 _SAFE = re.compile(r"^[a-z0-9][a-z0-9._-]*$")

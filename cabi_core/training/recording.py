@@ -143,6 +143,8 @@ def record_episode(
     spec = get_spec(task)
     every = max(1, math.ceil(spec.horizon / max_frames))
     env = make_env(spec.name, render_mode="rgb_array", width=size, height=size)
+    if spec.domain == "mujoco":
+        follow_body(env)
     frames: list[np.ndarray] = []
     total, steps = 0.0, 0
     try:
@@ -165,6 +167,21 @@ def record_episode(
     fps = min(MAX_FPS, 1.0 / (dt * every))
     gif, thinned = encode_gif(frames, fps, max_bytes)
     return Recording(gif, len(frames[::thinned]), every * thinned, fps / thinned, total, steps, reset_seed, backend)
+
+
+def follow_body(env: Any) -> None:
+    """Point the off-screen camera at the runner's torso and keep it there. Gymnasium's v4
+    locomotion envs name a body to track in their camera settings but leave the camera free, so a
+    hopper that hops away leaves a picture of the empty floor. Adroit's scenes stand still and
+    keep their fixed camera."""
+    import mujoco  # why: only a MuJoCo env's recording needs the camera types
+
+    renderer = env.unwrapped.mujoco_renderer
+    viewer = renderer._get_viewer("rgb_array")  # gymnasium 1.x: the viewer that render() draws with
+    viewer.cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    viewer.cam.trackbodyid = int((renderer.default_cam_config or {}).get("trackbodyid", 1))
+    # camera_id -1 makes every render() set the camera free again; None leaves the camera as set
+    renderer.camera_id = None
 
 
 def _frame(env: Any) -> np.ndarray:
