@@ -153,8 +153,10 @@ def main() -> None:
     p.add_argument(
         "--cell", help="a cell page's artifact key, or its start (e.g. cell-page-door-human-td3_bc-cabi-seed0)"
     )
+    p.add_argument("--width", type=int, default=1500, help="the window's width in pixels (wide tables need more)")
+    p.add_argument("--height", type=int, default=1250)
     a = p.parse_args()
-    screenshot_set(a.ui.rstrip("/"), a.run, a.out_dir, a.cell)
+    screenshot_set(a.ui.rstrip("/"), a.run, a.out_dir, a.cell, a.width, a.height)
 
 
 if __name__ == "__main__":
