@@ -5,9 +5,8 @@
 
 Writes ``dashboard-runs.png`` (the runs list), ``dashboard-grid.png`` (the grid's run page with
 its log: per-cell scores, done/total and the ETA), ``dashboard-progress.png`` (its progress
-artifact), ``dashboard-paper.png`` (the scores in the paper's layout) and
-``dashboard-table6.png`` (its Table 6 section, where the grid swept k),
-``dashboard-scores.png`` (the score table), ``dashboard-figures.png`` (the figures with their
+artifact), ``dashboard-paper.png`` (the scores in the paper's layout, with Table 6's layout
+below where the grid swept k), ``dashboard-scores.png`` (the score table), ``dashboard-figures.png`` (the figures with their
 legends), for a grid with RiskWorld cells ``dashboard-riskworld.png``, and with ``--cell KEY``
 a cell's page: ``dashboard-cell.png`` (its top: score, models, learning curve) and
 ``dashboard-episode.png`` (its recorded episode). The artifacts are found through the API by
@@ -128,10 +127,6 @@ def screenshot_set(
                 written.append(shoot(driver, f"{ui}/artifacts/artifact/{match['id']}", out_dir / name))
             else:
                 print(f"(no {prefix} artifact on run {run_id}: {name} not retaken)")
-        paper = next((a for a in artifacts if (a.get("key") or "").startswith("grid-paper")), None)
-        if paper is not None and "k sweep" in str(paper.get("data")):
-            url = f"{ui}/artifacts/artifact/{paper['id']}"
-            written.append(shoot(driver, url, out_dir / "dashboard-table6.png", at="The k sweep"))
         if cell is not None:
             pages = keyed_artifacts(ui, cell)
             if not pages:
