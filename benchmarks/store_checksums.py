@@ -1,7 +1,7 @@
 """Run a fixed set of quick cells through the command line and record what they commit.
 
-    python benchmarks/store_checksums.py run --root /tmp/before --out before.json
-    python benchmarks/store_checksums.py scan --root /tmp/before --out before.json
+    python benchmarks/store_checksums.py run --root BEFORE_ROOT --out before.json
+    python benchmarks/store_checksums.py scan --root BEFORE_ROOT --out before.json
     python benchmarks/store_checksums.py compare before.json after.json
 
 A refactor that claims "behaviour unchanged" must leave every committed group of the same cells

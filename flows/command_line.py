@@ -49,9 +49,13 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
         section, dot, key = path.partition(".")
         if not sep or not dot or not key:
             raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. dynamics.epochs=20")
-        try:
-            parsed = json.loads(value)
-        except json.JSONDecodeError:
-            parsed = value
-        out.setdefault(section, {})[key] = parsed
+        out.setdefault(section, {})[key] = json_or_text(value)
     return out
+
+
+def json_or_text(value: str) -> Any:
+    """A flag's value as JSON where it parses (``20``, ``[64, 64]``, ``true``), else the text itself."""
+    try:
+        return json.loads(value)
+    except json.JSONDecodeError:
+        return value

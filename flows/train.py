@@ -39,7 +39,7 @@ from cabi_core.pipeline.train_stage import TrainRequest
 from cabi_core.reporting.cell_page import train_summary
 from cabi_core.training.settings import Seed
 from flows.cli_types import error_line, seed_int, thread_count
-from flows.command_line import check_dataset
+from flows.command_line import check_dataset, json_or_text
 from flows.model_cli import MappingFlag, add_model_flags, flow_signature, given_fields
 from flows.server import ServerUnreachable, command_server
 from tasks.train import train_learner_task
@@ -93,38 +93,24 @@ def check_request(request: TrainRequest) -> None:
 
 
 def _train(job: TrainJob) -> dict[str, Any] | list[dict[str, Any]]:
-    request, base, seeds, layout, precision, progress = (
-        job.request(),
-        job.base,
-        list(job.seed),
-        job.layout,
-        job.precision,
-        job.progress,
-    )
-    if layout == "stacked" and not stackable(base):
-        raise ValueError(f"{base} has no stacked implementation yet; use --layout single")
+    request, seeds = job.request(), list(job.seed)
+    if job.layout == "stacked" and not stackable(job.base):
+        raise ValueError(f"{job.base} has no stacked implementation yet; use --layout single")
     # auto stacks only where it is faster: BCQ's fp32 stack is slower than its seeds alone
     if (
         len(seeds) > 1
-        and layout != "single"
-        and stackable(base)
-        and (layout == "stacked" or worth_stacking(base, choose_precision(precision, guard_passed=False)))
+        and job.layout != "single"
+        and stackable(job.base)
+        and (job.layout == "stacked" or worth_stacking(job.base, choose_precision(job.precision, guard_passed=False)))
     ):
-        return train_learner_task(request, seeds, precision=precision, progress=progress)
-    results = [train_learner_task(request, [s], progress=progress)[0] for s in seeds]
+        return train_learner_task(request, seeds, precision=job.precision, progress=job.progress)
+    results = [train_learner_task(request, [s], progress=job.progress)[0] for s in seeds]
     return results[0] if len(seeds) == 1 else results
 
 
 def parse_settings(items: list[str]) -> dict[str, Any]:
     """``KEY=VALUE`` learner overrides; VALUE is JSON when it parses, else a plain string."""
-    overrides: dict[str, Any] = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        try:
-            overrides[key] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[key] = value
-    return overrides
+    return {key: json_or_text(value) for key, _, value in (item.partition("=") for item in items)}
 
 
 MAPPING_FLAGS = {
