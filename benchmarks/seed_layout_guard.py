@@ -48,7 +48,7 @@ def _train_layout(a: argparse.Namespace, layout: str) -> dict:
     from cabi_core.agents import default_preset
     from cabi_core.datasets import load_dataset
     from cabi_core.envs import make_env
-    from cabi_core.training.loop import train_offline, train_offline_seeds
+    from cabi_core.training.job import TrainingJob, train_offline, train_offline_seeds
     from cabi_core.training.settings import TrainConfig
 
     data = load_dataset(a.task, file=a.dataset_file, dataset_dir=a.dataset_dir, progress=False)
@@ -56,23 +56,23 @@ def _train_layout(a: argparse.Namespace, layout: str) -> dict:
     config = TrainConfig(
         steps=a.steps, eval_every=a.eval_every, eval_episodes=a.eval_episodes, last_evals=a.last_evals, seed=a.seeds[0]
     )
-    common = {
+    shared = {
         "env_factory": lambda: make_env(spec.name),
         "learner_config": default_preset(a.base, spec.domain),
-        "episode_returns": data.episode_returns,
         "normalizer": spec.normalized_score,
         "progress": False,
     }
+
+    def job(seeds: list[int], **fields: object) -> TrainingJob:
+        return TrainingJob.on_data(
+            a.base, data.transitions, config, seeds, episode_returns=data.episode_returns, **shared, **fields
+        )
+
     started = time.perf_counter()
     if layout == "single":
-        results = [
-            train_offline(a.base, data.transitions, train_config=config.model_copy(update={"seed": s}), **common)[1]
-            for s in a.seeds
-        ]
+        results = [train_offline(job([s]))[1] for s in a.seeds]
     else:
-        _, results = train_offline_seeds(
-            a.base, data.transitions, a.seeds, train_config=config, precision=layout.removeprefix("stacked-"), **common
-        )
+        _, results = train_offline_seeds(job(a.seeds, precision=layout.removeprefix("stacked-")))
     return {
         "seconds": time.perf_counter() - started,
         "rows": len(data.transitions),

@@ -18,7 +18,7 @@ import torch
 
 from cabi_core.pipeline.config import CellRequest
 from cabi_core.storage import store
-from cabi_core.training.loop import train_offline, train_offline_seeds
+from cabi_core.training.job import TrainingJob, train_offline, train_offline_seeds
 from cabi_core.training.settings import TrainConfig
 from cabi_core.transitions import Transitions
 from deployments import stack
@@ -85,19 +85,19 @@ REAL, IMAGINED = bandit_data(500, 0), bandit_data(300, 1)
 def train_tiny(base: str, ckpt: Path | None, steps: int = 60, stop_after: int | None = None, seed: int = 3):
     """A fresh process-like start: new learner and sampler objects each call."""
     cfg = TrainConfig(steps=steps, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3, last_evals=2, seed=seed)
-    return train_offline(
+    job = TrainingJob.on_data(
         base,
         REAL,
-        env_factory=Bandit,
-        train_config=cfg,
-        learner_config=TINY_LEARNERS[base],
+        cfg,
         imagined=IMAGINED,
         episode_returns=np.array([-3.0, -1.0]),
+        checkpoints=[ckpt],
+        env_factory=Bandit,
+        learner_config=TINY_LEARNERS[base],
         normalizer=lambda r: 100 * (r + 1),
-        checkpoint_path=ckpt,
-        stop_after=stop_after,
         progress=False,
     )
+    return train_offline(job, stop_after=stop_after)
 
 
 def weights(learner) -> dict[str, torch.Tensor]:
@@ -126,34 +126,32 @@ SEEDS = [3, 4, 5]
 
 def train_stacked(tmp_path, steps=60, stop_after=None, seeds=SEEDS, precision="fp32"):
     paths = [tmp_path / f"seed{s}.pt" for s in seeds]
-    stack, results = train_offline_seeds(
-        "td3_bc",
-        REAL,
-        seeds,
-        env_factory=Bandit,
-        train_config=STACK_TRAIN.model_copy(update={"steps": steps}),
-        learner_config=SMALL,
-        imagined=IMAGINED,
-        normalizer=lambda r: 100 * (r + 1),
-        checkpoint_paths=paths,
-        precision=precision,
-        stop_after=stop_after,
-        progress=False,
+    job = bandit_job(
+        "td3_bc", STACK_TRAIN.model_copy(update={"steps": steps}), seeds, checkpoints=paths, precision=precision
     )
+    stack, results = train_offline_seeds(job, stop_after=stop_after)
     return stack, results, paths
 
 
 def train_one_seed(seed, ckpt=None, steps=60):
     return train_offline(
-        "td3_bc",
+        bandit_job("td3_bc", STACK_TRAIN.model_copy(update={"steps": steps, "seed": seed}), checkpoints=[ckpt])
+    )
+
+
+def bandit_job(base: str, train: TrainConfig, seeds=None, learner_config=SMALL, **fields) -> TrainingJob:
+    """A job on the bandit's real and imagined data (``fields``: the job's or ``on_data``'s)."""
+    return TrainingJob.on_data(
+        base,
         REAL,
-        env_factory=Bandit,
-        train_config=STACK_TRAIN.model_copy(update={"steps": steps, "seed": seed}),
-        learner_config=SMALL,
+        train,
+        seeds,
         imagined=IMAGINED,
+        env_factory=Bandit,
+        learner_config=learner_config,
         normalizer=lambda r: 100 * (r + 1),
-        checkpoint_path=ckpt,
         progress=False,
+        **fields,
     )
 
 

@@ -125,3 +125,26 @@ def test_presets_hidden_depth():
     assert (cfg.discount, cfg.tau, cfg.actor_lr, cfg.normalize_states) == (0.99, 0.005, 3e-4, True)
     with pytest.raises(ValidationError):
         TD3BCConfig(alhpa=1.0)  # typos are errors
+
+
+def test_an_optimiser_step_takes_its_own_parameters_gradient_alone():
+    """``agents.base.step`` (every learner's step): the optimiser's parameters move exactly as a
+    zero_grad / backward / step would move them, and the network the loss runs through (a critic
+    under an actor's loss) gets no gradient, where backward leaves it one."""
+    from torch import nn
+
+    from cabi_core.agents.base import step
+
+    torch.manual_seed(0)
+    actor, critic = nn.Linear(3, 2), nn.Linear(2, 1)
+    twin = nn.Linear(3, 2)
+    twin.load_state_dict(actor.state_dict())
+    x = torch.randn(8, 3)
+    step(torch.optim.Adam(actor.parameters(), lr=0.1), critic(actor(x)).mean())
+    assert all(p.grad is None for p in critic.parameters())
+    opt = torch.optim.Adam(twin.parameters(), lr=0.1)
+    opt.zero_grad()
+    critic(twin(x)).mean().backward()
+    opt.step()
+    assert all(torch.equal(a, b) for a, b in zip(actor.parameters(), twin.parameters(), strict=True))
+    assert critic.weight.grad is not None

@@ -22,17 +22,14 @@ from cabi_core.training.checkpoint import (
     previous_generation,
     save_checkpoint,
 )
-from cabi_core.training.loop import train_offline
+from cabi_core.training.job import train_offline
 from cabi_core.training.settings import TrainConfig
 from tests.helpers import (
-    IMAGINED,
-    REAL,
     SEEDS,
-    SMALL,
     STACK_TRAIN,
     TINY_LEARNERS,
-    Bandit,
     assert_bitwise_equal,
+    bandit_job,
     damage,
     max_gap,
     train_one_seed,
@@ -89,19 +86,15 @@ def test_a_single_run_continues_the_previous_generation(tmp_path):
 def retrain(ckpt: Path, seed: int, restart_stale: bool):
     """``tests.test_resume.run``'s td3_bc run, with the stale-checkpoint policy chosen."""
     cfg = TrainConfig(steps=60, batch_size=32, eta=0.5, eval_every=20, eval_episodes=3, last_evals=2, seed=seed)
-    return train_offline(
+    job = bandit_job(
         "td3_bc",
-        REAL,
-        env_factory=Bandit,
-        train_config=cfg,
+        cfg,
         learner_config=TINY_LEARNERS["td3_bc"],
-        imagined=IMAGINED,
         episode_returns=np.array([-3.0, -1.0]),
-        normalizer=lambda r: 100 * (r + 1),
-        checkpoint_path=ckpt,
-        progress=False,
+        checkpoints=[ckpt],
         restart_stale=restart_stale,
     )
+    return train_offline(job)
 
 
 def test_a_stale_checkpoint_is_set_aside_where_the_caller_owns_the_path(tmp_path, caplog):
@@ -119,7 +112,7 @@ def test_a_stale_checkpoint_is_set_aside_where_the_caller_owns_the_path(tmp_path
 
 
 def test_seeds_without_a_common_step_restart_together_when_asked(tmp_path, caplog):
-    from cabi_core.training.loop import train_offline_seeds
+    from cabi_core.training.job import train_offline_seeds
 
     full, _, _ = train_stacked(tmp_path / "full", seeds=[3, 4])
     _, _, paths = train_stacked(tmp_path / "part", stop_after=20, seeds=[3, 4])
@@ -128,17 +121,7 @@ def test_seeds_without_a_common_step_restart_together_when_asked(tmp_path, caplo
         train_stacked(tmp_path / "part", seeds=[3, 4])
     with caplog.at_level(logging.WARNING, logger="cabi.training"):
         again, res = train_offline_seeds(
-            "td3_bc",
-            REAL,
-            [3, 4],
-            env_factory=Bandit,
-            train_config=STACK_TRAIN,
-            learner_config=SMALL,
-            imagined=IMAGINED,
-            normalizer=lambda r: 100 * (r + 1),
-            checkpoint_paths=paths,
-            progress=False,
-            restart_stale=True,
+            bandit_job("td3_bc", STACK_TRAIN, [3, 4], checkpoints=paths, restart_stale=True)
         )
     assert "share no step" in warnings_of(caplog) and res[0].resumed_from is None
     for i in range(2):

@@ -18,9 +18,9 @@ import pytest
 import torch
 
 from cabi_core.training.checkpoint import load_checkpoint, save_checkpoint
-from cabi_core.training.loop import train_offline
+from cabi_core.training.job import train_offline
 from cabi_core.training.settings import TrainConfig
-from tests.helpers import IMAGINED, REAL, Bandit, assert_bitwise_equal, train_tiny, weights
+from tests.helpers import assert_bitwise_equal, bandit_job, train_tiny, weights
 
 torch.set_num_threads(1)
 
@@ -114,16 +114,7 @@ def test_sigkill_and_restart(tmp_path):
 def _worker(ckpt: str, out: str) -> None:
     torch.set_num_threads(1)
     cfg = TrainConfig(steps=600, batch_size=32, eta=0.5, eval_every=25, eval_episodes=2, seed=11)
-    learner, res = train_offline(
-        "td3_bc",
-        REAL,
-        env_factory=Bandit,
-        train_config=cfg,
-        learner_config={"hidden_dim": 32},
-        imagined=IMAGINED,
-        checkpoint_path=ckpt,
-        progress=False,
-    )
+    learner, res = train_offline(bandit_job("td3_bc", cfg, learner_config={"hidden_dim": 32}, checkpoints=[ckpt]))
     torch.save({"weights": weights(learner), "evals": res.evals, "resumed_from": res.resumed_from}, out)
 
 

@@ -18,15 +18,15 @@ from cabi_core.agents.base import Batch
 from cabi_core.agents.bcq import BCQSeeds
 from cabi_core.agents.td3_bc import TD3BCSeeds
 from cabi_core.training.checkpoint import load_checkpoint
-from cabi_core.training.loop import train_offline, train_offline_seeds, train_seeds
+from cabi_core.training.job import train_offline, train_offline_seeds
+from cabi_core.training.loop import train_seeds
 from cabi_core.training.mixing import MixedSampler
 from tests.helpers import (
-    IMAGINED,
     REAL,
     SEEDS,
     SMALL,
     STACK_TRAIN,
-    Bandit,
+    bandit_job,
     max_gap,
     train_one_seed,
     train_stacked,
@@ -147,28 +147,26 @@ def test_refuses_what_cannot_be_stacked(tmp_path):
 
 def test_stacked_iql_matches_separate_learners_and_resumes_exactly(tmp_path):
     cfg = {"hidden_dim": 16, "max_steps": 40, "reward_scaling": "return_range"}
-    common = {
-        "env_factory": Bandit,
-        "learner_config": cfg,
-        "imagined": IMAGINED,
-        "episode_returns": np.array([-3.0, -1.0]),
-        "normalizer": lambda r: 100 * (r + 1),
-        "progress": False,
-    }
     tc = STACK_TRAIN.model_copy(update={"steps": 40})
+
+    def job(seeds=SEEDS, **fields):
+        return bandit_job(
+            "iql", tc, seeds, **{"learner_config": cfg, "episode_returns": np.array([-3.0, -1.0]), **fields}
+        )
+
     paths = [tmp_path / f"iql{s}.pt" for s in SEEDS]
-    full, _full_res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, **common)
+    full, _full_res = train_offline_seeds(job())
     for i, seed in enumerate(SEEDS):
-        alone, _alone_res = train_offline("iql", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)
+        alone, _alone_res = train_offline(job([seed]))
         assert rounding_gap(weights(full.member(i)), weights(alone)) < 1e-4
         assert alone.actor_opt.param_groups[0]["lr"] == pytest.approx(full.actor_opt.param_groups[0]["lr"])
-    train_offline_seeds("iql", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, stop_after=20, **common)
-    resumed, res = train_offline_seeds("iql", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, **common)
+    train_offline_seeds(job(checkpoints=paths), stop_after=20)
+    resumed, res = train_offline_seeds(job(checkpoints=paths))
     assert res[0].resumed_from == 20
     for i in range(len(SEEDS)):
         assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0
     with pytest.raises(ValueError, match="dropout"):
-        train_offline_seeds("iql", REAL, [0, 1], train_config=tc, **{**common, "learner_config": "adroit"})
+        train_offline_seeds(job([0, 1], learner_config="adroit"))
 
 
 def test_stacked_task_writes_each_seed_where_its_single_run_looks(tmp_path):
@@ -197,28 +195,23 @@ BCQ_SMALL = {"vae_hidden": (24, 24), "actor_hidden": (16, 16), "critic_hidden": 
 def test_stacked_bcq_matches_separate_learners_and_resumes_exactly(tmp_path, extra):
     """BCQ draws three noises per update; with each seed's generator in place of the global RNG
     the stack computes each seed's single run (also with the single learner's bf16 target path)."""
-    common = {
-        "env_factory": Bandit,
-        "learner_config": {**BCQ_SMALL, **extra},
-        "imagined": IMAGINED,
-        "normalizer": lambda r: 100 * (r + 1),
-        "progress": False,
-    }
     tc = STACK_TRAIN.model_copy(update={"steps": 40})
-    full, full_res = train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, **common)
+
+    def job(seeds=SEEDS, **fields):
+        return bandit_job("bcq", tc, seeds, learner_config={**BCQ_SMALL, **extra}, **fields)
+
+    full, full_res = train_offline_seeds(job())
     for i, seed in enumerate(SEEDS):
-        alone, alone_res = train_offline("bcq", REAL, train_config=tc.model_copy(update={"seed": seed}), **common)
+        alone, alone_res = train_offline(job([seed]))
         assert rounding_gap(weights(full.member(i)), weights(alone)) < 1e-5
         assert np.allclose([e["score"] for e in full_res[i].evals], [e["score"] for e in alone_res.evals], atol=1e-3)
         assert full.member(i).state_dict()["optimizers"].keys() == alone.state_dict()["optimizers"].keys()
     assert max_gap(weights(full.member(0)), weights(full.member(1))) > 0.05
     paths = [tmp_path / f"bcq{s}.pt" for s in SEEDS]
-    train_offline_seeds("bcq", REAL, SEEDS, train_config=tc, checkpoint_paths=paths, stop_after=20, **common)
-    continued, res = train_offline(
-        "bcq", REAL, train_config=tc.model_copy(update={"seed": SEEDS[2]}), checkpoint_path=paths[2], **common
-    )  # one seed goes on alone
+    train_offline_seeds(job(checkpoints=paths), stop_after=20)
+    continued, res = train_offline(job([SEEDS[2]], checkpoints=[paths[2]]))  # one seed goes on alone
     assert res.resumed_from == 20 and rounding_gap(weights(continued), weights(full.member(2))) < 1e-5
-    resumed, res = train_offline_seeds("bcq", REAL, SEEDS[:2], train_config=tc, checkpoint_paths=paths[:2], **common)
+    resumed, res = train_offline_seeds(job(SEEDS[:2], checkpoints=paths[:2]))
     assert res[0].resumed_from == 20
     for i in range(2):
         assert max_gap(weights(resumed.member(i)), weights(full.member(i))) == 0.0
@@ -326,3 +319,25 @@ def test_a_one_seed_stack_computes_the_single_learner(base):
     for net in want:
         for name in want[net]:
             torch.testing.assert_close(got[net][name], want[net][name], rtol=1e-5, atol=1e-6)
+
+
+def test_a_generated_dataset_gives_each_stacked_seed_its_own_draw():
+    """Each seed of a learner-alone stack trains on its own draw of a generated dataset, episode
+    returns included (IQL's return-range reward scale reads them), as that seed does alone."""
+    from cabi_core.pipeline.train_stage import RequestRun, TrainRequest
+    from cabi_core.training.job import build_run
+
+    request = TrainRequest(
+        task="riskworld-random",
+        base="iql",
+        steps=40,
+        learner_overrides={"reward_scaling": "return_range", "hidden_dim": 16},
+    )
+    together = RequestRun(request, [0, 1]).job(progress=False)
+    alone = RequestRun(request, [1]).job(progress=False)
+    stacked_seed, own = together.seeds[1], alone.seeds[0]
+    assert np.array_equal(stacked_seed.real.observations, own.real.observations)
+    assert np.array_equal(stacked_seed.episode_returns, own.episode_returns)
+    assert not np.array_equal(together.seeds[0].episode_returns, stacked_seed.episode_returns)
+    scales = [build_run(together, seed)[0].reward_scale for seed in together.seeds]
+    assert scales[1] == build_run(alone, own)[0].reward_scale != scales[0]

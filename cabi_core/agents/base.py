@@ -117,6 +117,16 @@ def mlp_forward(net: nn.Sequential, x: torch.Tensor, bf16: bool = False) -> torc
     return net[-1](h.float())
 
 
+def step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One step of ``optimizer`` on the gradient of ``loss`` with respect to its own parameters
+    only. The networks a loss runs through on its way (the critic under an actor's loss) get no
+    gradient, which they would only throw away, so no ``zero_grad`` is needed before a step."""
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for p, g in zip(params, torch.autograd.grad(loss, params), strict=True):
+        p.grad = g
+    optimizer.step()
+
+
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging: θ_target ← (1 − τ) θ_target + τ θ."""

@@ -11,8 +11,9 @@ Three parts, updated in this order on every batch:
 3. A perturbation model ξ(s, a) = clip(a + φ · max_a · tanh(f(s, a)), ±max_a) trained to
    maximise Q_1(s, ξ(s, D(s, z))).  φ bounds how far the policy may move from the VAE's samples.
 
-:class:`BCQSeeds` is the same update for S seeds at once (``stacked.py``), with the same loss
-functions (:func:`vae_loss_terms`, :func:`soft_clipped_target`), reading and writing
+:class:`BCQSeeds` is the same update for S seeds at once (``stacked.py``): one update sequence
+(:class:`BCQUpdate`) over the same loss functions (:func:`vae_loss_terms`,
+:func:`soft_clipped_target`), reading and writing
 :class:`BCQ`'s state format per seed.
 
 Acting: decode ``n_eval_candidates`` actions per state, perturb them, take the one with the
@@ -48,6 +49,7 @@ from cabi_core.agents.base import (
     mlp,
     mlp_forward,
     soft_update,
+    step,
     twin_critic_loss,
 )
 from cabi_core.agents.spec import LearnerSpec
@@ -166,7 +168,83 @@ class Critic(nn.Module):
         return mlp_forward(self.net, torch.cat([obs, act], dim=-1), bf16).squeeze(-1)
 
 
-class BCQ(Learner):
+class BCQUpdate:
+    """The BCQ update sequence (VAE → critics → perturbation → targets), written once over the
+    reduction: :class:`BCQ` runs it with ``ONE_SEED`` on its modules, :class:`BCQSeeds` with
+    ``PER_SEED`` on its stacked networks. A form says how its networks are called (``_vae_loss``,
+    ``_decode``, ``_perturb``, ``_q``; ``target``: the no-grad target computation, which
+    ``bf16_target`` may run in bfloat16) and where its noise comes from, drawn in this order: the
+    VAE's reparameterisation, the target's latent samples, the perturbation step's."""
+
+    config: BCQConfig
+    total_updates: int
+    actor: nn.Module
+    actor_target: nn.Module
+    critic1: nn.Module
+    critic2: nn.Module
+    critic1_target: nn.Module
+    critic2_target: nn.Module
+    vae_opt: torch.optim.Optimizer
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+
+    def _vae_loss(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def _decode(self, obs: torch.Tensor, target: bool = False) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _perturb(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _update(self, b: Batch, red: Reduction) -> dict[str, torch.Tensor]:
+        """One step on the preprocessed batch ``b``."""
+        c = self.config
+        self.total_updates += 1
+
+        # 1. Generative model of the behaviour policy.
+        vae_loss, recon_loss = self._vae_loss(b.observations, b.actions)
+        step(self.vae_opt, red.total(vae_loss))
+
+        # 2. Critics: soft clipped double Q, max over n sampled candidate next actions.
+        with torch.no_grad():
+            next_obs = b.next_observations.repeat_interleave(c.n_target_samples, dim=-2)  # (…, B·n, obs)
+            next_act = self._perturb(self.actor_target, next_obs, self._decode(next_obs, target=True), target=True)
+            tq1 = self._q(self.critic1_target, next_obs, next_act, target=True)
+            tq2 = self._q(self.critic2_target, next_obs, next_act, target=True)
+            target_q = soft_clipped_target(tq1, tq2, b.rewards, b.terminals, c)
+        q1 = self._q(self.critic1, b.observations, b.actions)
+        q2 = self._q(self.critic2, b.observations, b.actions)
+        critic_loss = twin_critic_loss(q1, q2, target_q, red)
+        step(self.critic_opt, red.total(critic_loss))
+
+        # 3. Perturbation model: improve the VAE's samples by Q_1, within ±φ.
+        with torch.no_grad():
+            sampled = self._decode(b.observations)
+        actor_loss = -red.mean(
+            self._q(self.critic1, b.observations, self._perturb(self.actor, b.observations, sampled))
+        )
+        step(self.actor_opt, red.total(actor_loss))
+
+        for target, source in (
+            (self.critic1_target, self.critic1),
+            (self.critic2_target, self.critic2),
+            (self.actor_target, self.actor),
+        ):
+            soft_update(target, source, c.tau)
+        return {
+            "vae_loss": vae_loss.detach(),
+            "recon_loss": recon_loss.detach(),
+            "critic_loss": critic_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+            "q1": red.mean(q1.detach()),
+        }
+
+
+class BCQ(BCQUpdate, Learner):
     name: ClassVar[str] = "bcq"
     config: BCQConfig
 
@@ -188,50 +266,19 @@ class BCQ(Learner):
         recon, mean, std = self.vae(obs, act)
         return vae_loss_terms(recon, mean, std, act, self.config, ONE_SEED)
 
+    _vae_loss = vae_loss
+
+    def _decode(self, obs: torch.Tensor, target: bool = False) -> torch.Tensor:
+        return self.vae.decode(obs, bf16=target and self.config.bf16_target)
+
+    def _perturb(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
+        return net(obs, act, bf16=target and self.config.bf16_target)
+
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
+        return net(obs, act, bf16=target and self.config.bf16_target)
+
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
-        c = self.config
-        b = self.preprocess(batch)
-        self.total_updates += 1
-
-        # 1. Generative model of the behaviour policy.
-        vae_loss, recon_loss = self.vae_loss(b.observations, b.actions)
-        self.vae_opt.zero_grad(set_to_none=True)
-        vae_loss.backward()
-        self.vae_opt.step()
-
-        # 2. Critics: soft clipped double Q, max over n sampled candidate next actions.
-        with torch.no_grad():
-            next_obs = b.next_observations.repeat_interleave(c.n_target_samples, dim=0)  # (B·n, obs)
-            lp = c.bf16_target
-            next_act = self.actor_target(next_obs, self.vae.decode(next_obs, bf16=lp), bf16=lp)
-            tq1 = self.critic1_target(next_obs, next_act, bf16=lp)
-            tq2 = self.critic2_target(next_obs, next_act, bf16=lp)
-            target_q = soft_clipped_target(tq1, tq2, b.rewards, b.terminals, c)
-        q1 = self.critic1(b.observations, b.actions)
-        q2 = self.critic2(b.observations, b.actions)
-        critic_loss = twin_critic_loss(q1, q2, target_q, ONE_SEED)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        # 3. Perturbation model: improve the VAE's samples by Q_1, within ±φ.
-        with torch.no_grad():
-            sampled = self.vae.decode(b.observations)
-        actor_loss = -ONE_SEED.mean(self.critic1(b.observations, self.actor(b.observations, sampled)))
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
-
-        soft_update(self.critic1_target, self.critic1, c.tau)
-        soft_update(self.critic2_target, self.critic2, c.tau)
-        soft_update(self.actor_target, self.actor, c.tau)
-        return {
-            "vae_loss": vae_loss.detach(),
-            "recon_loss": recon_loss.detach(),
-            "critic_loss": critic_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-            "q1": q1.detach().mean(),
-        }
+        return self._update(self.preprocess(batch), ONE_SEED)
 
     def candidates(self, obs: torch.Tensor, n: int) -> torch.Tensor:
         """n perturbed VAE samples per state, (B, n, act_dim) (normalised observations)."""
@@ -246,7 +293,7 @@ class BCQ(Learner):
         return cand[torch.arange(obs.shape[0], device=obs.device), best]
 
 
-class BCQSeeds(SeedStack):
+class BCQSeeds(BCQUpdate, SeedStack):
     """S BCQ seeds trained together (the contract is :class:`SeedStack`'s). Each seed's Generator
     supplies the three noises the single learner draws from the global RNG, in the single update's
     order: the VAE's reparameterisation (B, L), the target's latent samples (B·n, L), the
@@ -279,7 +326,7 @@ class BCQSeeds(SeedStack):
         self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
         self._load_adams(learners, ("vae_opt", "actor_opt", "critic_opt"))
 
-    def _net(self, net: StackedMLP, x: torch.Tensor, target: bool = False) -> torch.Tensor:
+    def _net(self, net: nn.Module, x: torch.Tensor, target: bool = False) -> torch.Tensor:
         if self.precision == "bf16":
             with autocast(self.device):
                 return net(x).float()
@@ -293,12 +340,12 @@ class BCQSeeds(SeedStack):
         z = self._noise(obs.shape[1], clip=True)
         return self.config.max_action * torch.tanh(self._net(self.decoder, torch.cat([obs, z], -1), target))
 
-    def _perturb(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
+    def _perturb(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
         c = self.config
         delta = c.phi * c.max_action * torch.tanh(self._net(net, torch.cat([obs, act], -1), target))
         return (act + delta).clamp(-c.max_action, c.max_action)
 
-    def _q(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor, target: bool = False) -> torch.Tensor:
         return self._net(net, torch.cat([obs, act], -1), target).squeeze(-1)
 
     def _vae_loss(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -309,54 +356,9 @@ class BCQSeeds(SeedStack):
         return vae_loss_terms(recon, mean, std, act, self.config, PER_SEED)  # (S,) each
 
     def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
-        """One BCQ step for every seed (VAE → critics → perturbation → targets); per-seed metrics (S,).
-        Each loss is a per-seed mean summed over seeds, so each seed gets exactly its own gradient."""
-        c = self.config
-        b = self._stack(batches)
-        self.total_updates += 1
-
-        vae_loss, recon_loss = self._vae_loss(b.observations, b.actions)
-        self.vae_opt.zero_grad(set_to_none=True)
-        PER_SEED.total(vae_loss).backward()
-        self.vae_opt.step()
-
-        with torch.no_grad():
-            next_obs = b.next_observations.repeat_interleave(c.n_target_samples, dim=1)  # (S, B·n, obs)
-            next_act = self._perturb(self.actor_target, next_obs, self._decode(next_obs, target=True), target=True)
-            tq1 = self._q(self.critic1_target, next_obs, next_act, target=True)
-            tq2 = self._q(self.critic2_target, next_obs, next_act, target=True)
-            target_q = soft_clipped_target(tq1, tq2, b.rewards, b.terminals, c)
-        q1 = self._q(self.critic1, b.observations, b.actions)
-        q2 = self._q(self.critic2, b.observations, b.actions)
-        critic_loss = twin_critic_loss(q1, q2, target_q, PER_SEED)
-        self.critic_opt.zero_grad(set_to_none=True)
-        PER_SEED.total(critic_loss).backward()
-        self.critic_opt.step()
-
-        with torch.no_grad():
-            sampled = self._decode(b.observations)
-        actor_loss = -PER_SEED.mean(
-            self._q(self.critic1, b.observations, self._perturb(self.actor, b.observations, sampled))
-        )
-        actor_params = list(self.actor.parameters())
-        # gradients for the perturbation model only: the critic's would be thrown away
-        for p, g in zip(actor_params, torch.autograd.grad(PER_SEED.total(actor_loss), actor_params), strict=False):
-            p.grad = g
-        self.actor_opt.step()
-
-        for target, source in (
-            (self.critic1_target, self.critic1),
-            (self.critic2_target, self.critic2),
-            (self.actor_target, self.actor),
-        ):
-            soft_update(target, source, c.tau)
-        return {
-            "vae_loss": vae_loss.detach(),
-            "recon_loss": recon_loss.detach(),
-            "critic_loss": critic_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-            "q1": PER_SEED.mean(q1.detach()),
-        }
+        """One BCQ step for every seed; per-seed metrics of shape (S,). Each loss is a per-seed mean
+        summed over seeds, so each seed gets exactly its own gradient."""
+        return self._update(self._stack(batches), PER_SEED)
 
     def _member_modules(self, i: int) -> dict:
         vae = {**self.encoder.member_state(i, prefix="encoder."), **self.decoder.member_state(i, prefix="decoder.")}

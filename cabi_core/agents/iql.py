@@ -26,8 +26,8 @@ decayed (rebuilt hopper-expert, seed 0, 100k steps: 32.8 at 10k, 1.7 at 60k, 21.
 normalised states the same run reached 93.6 at 80k and 114.3 at 100k. ``normalize_states=False``
 restores the official behaviour. The Adroit preset keeps raw states (official; not re-measured).
 
-:class:`IQLSeeds` is the same update for S seeds at once (``stacked.py``), with the same loss
-functions, reading and writing :class:`IQL`'s state format per seed; actor dropout (the Adroit
+:class:`IQLSeeds` is the same update for S seeds at once (``stacked.py``): one update sequence
+(:class:`IQLUpdate`) over the same loss functions, reading and writing :class:`IQL`'s state format per seed; actor dropout (the Adroit
 preset) is not stacked.
 """
 
@@ -50,6 +50,7 @@ from cabi_core.agents.base import (
     bellman_target,
     mlp,
     soft_update,
+    step,
 )
 from cabi_core.agents.spec import LearnerSpec
 from cabi_core.agents.stacked import (
@@ -143,7 +144,75 @@ class Value(nn.Module):
         return self.net(obs).squeeze(-1)
 
 
-class IQL(Learner):
+class IQLUpdate:
+    """The IQL update sequence (value → actor → critics → targets), written once over the
+    reduction: :class:`IQL` runs it with ``ONE_SEED`` on its modules, :class:`IQLSeeds` with
+    ``PER_SEED`` on its stacked networks. A form says only how its networks are called
+    (``_value``, ``_q``, ``_policy``); IQL draws no random numbers in its update."""
+
+    config: IQLConfig
+    total_updates: int
+    critic1: nn.Module
+    critic2: nn.Module
+    critic1_target: nn.Module
+    critic2_target: nn.Module
+    actor_opt: torch.optim.Optimizer
+    value_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+    actor_sched: torch.optim.lr_scheduler.LRScheduler
+
+    def _value(self, obs: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _policy(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        raise NotImplementedError
+
+    def _update(self, b: Batch, red: Reduction) -> dict[str, torch.Tensor]:
+        """One step on the preprocessed batch ``b``."""
+        c = self.config
+        self.total_updates += 1
+        with torch.no_grad():
+            target_q = torch.min(
+                self._q(self.critic1_target, b.observations, b.actions),
+                self._q(self.critic2_target, b.observations, b.actions),
+            )
+
+        # 1. Value: expectile regression onto the target critics.
+        value_loss = expectile_loss(target_q - self._value(b.observations), c.expectile, red)
+        step(self.value_opt, red.total(value_loss))
+
+        # 2. Actor: advantage-weighted regression with the updated value.
+        with torch.no_grad():
+            adv = target_q - self._value(b.observations)
+            weights = awr_weights(adv, c.beta)
+        log_prob = self._policy(b.observations).log_prob(b.actions).sum(-1)
+        actor_loss = awr_loss(weights, log_prob, red)
+        step(self.actor_opt, red.total(actor_loss))
+        self.actor_sched.step()
+
+        # 3. Critics: TD regression onto r + γ (1 − d) V(s').
+        with torch.no_grad():
+            td_target = bellman_target(b.rewards, b.terminals, c.discount, self._value(b.next_observations))
+        q1 = self._q(self.critic1, b.observations, b.actions)
+        q2 = self._q(self.critic2, b.observations, b.actions)
+        critic_loss = td_critic_loss(q1, q2, td_target, red)
+        step(self.critic_opt, red.total(critic_loss))
+
+        soft_update(self.critic1_target, self.critic1, c.tau)
+        soft_update(self.critic2_target, self.critic2, c.tau)
+        return {
+            "value_loss": value_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+            "critic_loss": critic_loss.detach(),
+            "adv_mean": red.mean(adv),
+            "q1": red.mean(q1.detach()),
+        }
+
+
+class IQL(IQLUpdate, Learner):
     name: ClassVar[str] = "iql"
     config: IQLConfig
 
@@ -163,61 +232,23 @@ class IQL(Learner):
         t_max = c.max_steps if c.actor_lr_schedule == "cosine" else 10**12
         self.actor_sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, T_max=max(1, t_max))
 
+    def _value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.value(obs)
+
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return net(obs, act)
+
+    def _policy(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        return self.actor(obs)
+
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
-        c = self.config
-        b = self.preprocess(batch)
-        self.total_updates += 1
-
-        with torch.no_grad():
-            target_q = torch.min(
-                self.critic1_target(b.observations, b.actions),
-                self.critic2_target(b.observations, b.actions),
-            )
-
-        # 1. Value: expectile regression onto the target critics.
-        v = self.value(b.observations)
-        adv = target_q - v
-        value_loss = expectile_loss(adv, c.expectile, ONE_SEED)
-        self.value_opt.zero_grad(set_to_none=True)
-        value_loss.backward()
-        self.value_opt.step()
-
-        # 2. Actor: advantage-weighted regression with the updated value.
-        with torch.no_grad():
-            adv = target_q - self.value(b.observations)
-            weights = awr_weights(adv, c.beta)
-        log_prob = self.actor(b.observations).log_prob(b.actions).sum(-1)
-        actor_loss = awr_loss(weights, log_prob, ONE_SEED)
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
-        self.actor_sched.step()
-
-        # 3. Critics: TD regression onto r + γ (1 − d) V(s').
-        with torch.no_grad():
-            td_target = bellman_target(b.rewards, b.terminals, c.discount, self.value(b.next_observations))
-        q1 = self.critic1(b.observations, b.actions)
-        q2 = self.critic2(b.observations, b.actions)
-        critic_loss = td_critic_loss(q1, q2, td_target, ONE_SEED)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-
-        soft_update(self.critic1_target, self.critic1, c.tau)
-        soft_update(self.critic2_target, self.critic2, c.tau)
-        return {
-            "value_loss": value_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-            "critic_loss": critic_loss.detach(),
-            "adv_mean": adv.mean(),
-            "q1": q1.detach().mean(),
-        }
+        return self._update(self.preprocess(batch), ONE_SEED)
 
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs).mean
 
 
-class IQLSeeds(SeedStack):
+class IQLSeeds(IQLUpdate, SeedStack):
     """S IQL seeds trained together (the contract is :class:`SeedStack`'s). IQL draws no random
     numbers in its update, so the generators only travel with the seeds."""
 
@@ -248,12 +279,15 @@ class IQLSeeds(SeedStack):
         self._load_adams(learners, ("actor_opt", "value_opt", "critic_opt"))
         self.actor_sched.load_state_dict(learners[0].actor_sched.state_dict())
 
-    def _net(self, net: StackedMLP, x: torch.Tensor) -> torch.Tensor:
+    def _net(self, net: nn.Module, x: torch.Tensor) -> torch.Tensor:
         with autocast(self.device, enabled=self.precision == "bf16"):
             out = net(x)
         return out.float()
 
-    def _q(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    def _value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self._net(self.value, obs).squeeze(-1)
+
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return self._net(net, torch.cat([obs, act], dim=-1)).squeeze(-1)
 
     def _policy(self, obs: torch.Tensor) -> torch.distributions.Normal:
@@ -262,50 +296,8 @@ class IQLSeeds(SeedStack):
         return torch.distributions.Normal(mean, std.expand_as(mean))
 
     def update(self, batches: Sequence[Batch]) -> dict[str, torch.Tensor]:
-        """One IQL step for every seed (value → actor → critics); per-seed metrics of shape (S,)."""
-        c = self.config
-        b = self._stack(batches)
-        self.total_updates += 1
-        with torch.no_grad():
-            target_q = torch.min(
-                self._q(self.critic1_target, b.observations, b.actions),
-                self._q(self.critic2_target, b.observations, b.actions),
-            )
-
-        v = self._net(self.value, b.observations).squeeze(-1)
-        value_loss = expectile_loss(target_q - v, c.expectile, PER_SEED)
-        self.value_opt.zero_grad(set_to_none=True)
-        PER_SEED.total(value_loss).backward()
-        self.value_opt.step()
-
-        with torch.no_grad():
-            adv = target_q - self._net(self.value, b.observations).squeeze(-1)
-            weights = awr_weights(adv, c.beta)
-        log_prob = self._policy(b.observations).log_prob(b.actions).sum(-1)
-        actor_loss = awr_loss(weights, log_prob, PER_SEED)
-        self.actor_opt.zero_grad(set_to_none=True)
-        PER_SEED.total(actor_loss).backward()
-        self.actor_opt.step()
-        self.actor_sched.step()
-
-        with torch.no_grad():
-            next_v = self._net(self.value, b.next_observations).squeeze(-1)
-            td_target = bellman_target(b.rewards, b.terminals, c.discount, next_v)
-        q1 = self._q(self.critic1, b.observations, b.actions)
-        q2 = self._q(self.critic2, b.observations, b.actions)
-        critic_loss = td_critic_loss(q1, q2, td_target, PER_SEED)
-        self.critic_opt.zero_grad(set_to_none=True)
-        PER_SEED.total(critic_loss).backward()
-        self.critic_opt.step()
-        soft_update(self.critic1_target, self.critic1, c.tau)
-        soft_update(self.critic2_target, self.critic2, c.tau)
-        return {
-            "value_loss": value_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-            "critic_loss": critic_loss.detach(),
-            "adv_mean": PER_SEED.mean(adv),
-            "q1": PER_SEED.mean(q1.detach()),
-        }
+        """One IQL step for every seed; per-seed metrics of shape (S,)."""
+        return self._update(self._stack(batches), PER_SEED)
 
     def _member_modules(self, i: int) -> dict:
         actor = {**self.actor.member_state(i, prefix="net."), "log_std": to_member(self.log_std.detach(), i)}

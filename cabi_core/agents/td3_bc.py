@@ -18,8 +18,8 @@ term covers the whole mixed batch, imagined rows included. Presets:
 :class:`TD3BCSeeds` is the same update for S seeds at once (one batched matmul per layer, see
 ``stacked.py``): each seed keeps its own networks, optimiser state, noise generator and sampler,
 and reads and writes :class:`TD3BC`'s own state format, so the unit of checkpointing stays one
-seed. Both forms compute their losses with the same functions (:func:`smoothed_target`,
-:func:`actor_loss`); in fp32 the stack computes what S separate :class:`TD3BC` runs compute, up
+seed. Both forms run one update sequence (:class:`TD3BCUpdate`) over the same loss functions
+(:func:`smoothed_target`, :func:`actor_loss`); in fp32 the stack computes what S separate :class:`TD3BC` runs compute, up
 to float rounding.
 """
 
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import ClassVar, Literal
 
 import torch
@@ -42,6 +43,7 @@ from cabi_core.agents.base import (
     bellman_target,
     mlp,
     soft_update,
+    step,
     twin_critic_loss,
 )
 from cabi_core.agents.spec import LearnerSpec
@@ -125,7 +127,65 @@ class Critic(nn.Module):
         return self.net(torch.cat([obs, act], dim=-1)).squeeze(-1)
 
 
-class TD3BC(Learner):
+class TD3BCUpdate:
+    """The TD3_BC update sequence, written once over the reduction: :class:`TD3BC` runs it with
+    ``ONE_SEED`` on its modules, :class:`TD3BCSeeds` with ``PER_SEED`` on its stacked networks.
+    A form says only how its networks are called (``_pi``, ``_q``) and where its noise comes from."""
+
+    config: TD3BCConfig
+    total_updates: int
+    actor: nn.Module
+    actor_target: nn.Module
+    critic1: nn.Module
+    critic2: nn.Module
+    critic1_target: nn.Module
+    critic2_target: nn.Module
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+
+    def _pi(self, net: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _update(self, b: Batch, raw_noise: torch.Tensor, red: Reduction) -> dict[str, torch.Tensor]:
+        """One step on the preprocessed batch ``b``; ``raw_noise`` ~ N(0, 1) shaped like its actions."""
+        c = self.config
+        self.total_updates += 1
+
+        # Critic: clipped double-Q target with target-policy smoothing.
+        with torch.no_grad():
+            target_q = smoothed_target(
+                b,
+                raw_noise,
+                partial(self._pi, self.actor_target),
+                partial(self._q, self.critic1_target),
+                partial(self._q, self.critic2_target),
+                c,
+            )
+        q1 = self._q(self.critic1, b.observations, b.actions)
+        q2 = self._q(self.critic2, b.observations, b.actions)
+        critic_loss = twin_critic_loss(q1, q2, target_q, red)
+        step(self.critic_opt, red.total(critic_loss))
+        metrics = {"critic_loss": critic_loss.detach(), "q1": red.mean(q1.detach())}
+
+        # Actor and targets, every policy_freq critic updates.
+        if actor_step(self.total_updates, c):
+            pi = self._pi(self.actor, b.observations)
+            loss, bc_loss = actor_loss(pi, self._q(self.critic1, b.observations, pi), b.actions, c, red)
+            step(self.actor_opt, red.total(loss))
+            for target, source in (
+                (self.critic1_target, self.critic1),
+                (self.critic2_target, self.critic2),
+                (self.actor_target, self.actor),
+            ):
+                soft_update(target, source, c.tau)
+            metrics.update(actor_loss=loss.detach(), bc_loss=bc_loss.detach())
+        return metrics
+
+
+class TD3BC(TD3BCUpdate, Learner):
     name: ClassVar[str] = "td3_bc"
     config: TD3BCConfig
 
@@ -142,36 +202,15 @@ class TD3BC(Learner):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
 
+    def _pi(self, net: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+        return net(obs)
+
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return net(obs, act)
+
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
-        c = self.config
         b = self.preprocess(batch)
-        self.total_updates += 1
-
-        # Critic: clipped double-Q target with target-policy smoothing.
-        with torch.no_grad():
-            target_q = smoothed_target(
-                b, host_randn(b.actions), self.actor_target, self.critic1_target, self.critic2_target, c
-            )
-        q1 = self.critic1(b.observations, b.actions)
-        q2 = self.critic2(b.observations, b.actions)
-        critic_loss = twin_critic_loss(q1, q2, target_q, ONE_SEED)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
-        metrics = {"critic_loss": critic_loss.detach(), "q1": q1.detach().mean()}
-
-        # Actor and targets, every policy_freq critic updates.
-        if actor_step(self.total_updates, c):
-            pi = self.actor(b.observations)
-            loss, bc_loss = actor_loss(pi, self.critic1(b.observations, pi), b.actions, c, ONE_SEED)
-            self.actor_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            self.actor_opt.step()
-            soft_update(self.critic1_target, self.critic1, c.tau)
-            soft_update(self.critic2_target, self.critic2, c.tau)
-            soft_update(self.actor_target, self.actor, c.tau)
-            metrics.update(actor_loss=loss.detach(), bc_loss=bc_loss.detach())
-        return metrics
+        return self._update(b, host_randn(b.actions), ONE_SEED)
 
     def _act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs)
@@ -180,7 +219,7 @@ class TD3BC(Learner):
 Precision = Literal["fp32", "bf16"]
 
 
-class TD3BCSeeds(SeedStack):
+class TD3BCSeeds(TD3BCUpdate, SeedStack):
     """S TD3_BC seeds trained together (the contract is :class:`SeedStack`'s); each seed's
     Generator supplies the target-policy noise the single learner draws from the global RNG."""
 
@@ -203,12 +242,12 @@ class TD3BCSeeds(SeedStack):
         self.critic_opt = torch.optim.Adam([*self.critic1.parameters(), *self.critic2.parameters()], lr=c.critic_lr)
         self._load_adams(learners, ("actor_opt", "critic_opt"))
 
-    def _pi(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
+    def _pi(self, net: nn.Module, obs: torch.Tensor) -> torch.Tensor:
         with autocast(self.device, enabled=self.precision == "bf16"):
             out = net(obs)
         return self.config.max_action * torch.tanh(out.float())
 
-    def _q(self, net: StackedMLP, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    def _q(self, net: nn.Module, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         with autocast(self.device, enabled=self.precision == "bf16"):
             out = net(torch.cat([obs, act], dim=-1))
         return out.float().squeeze(-1)
@@ -219,46 +258,10 @@ class TD3BCSeeds(SeedStack):
         Every loss is a per-seed mean over the batch, summed over seeds, so each seed's gradient is
         exactly its own loss's gradient (the seeds share no parameters).
         """
-        c = self.config
         b = self._stack(batches)
-        self.total_updates += 1
-
-        with torch.no_grad():
-            shape = b.actions.shape[1:]
-            raw_noise = torch.stack([torch.randn(shape, generator=g) for g in self.generators]).to(self.device)
-            target_q = smoothed_target(
-                b,
-                raw_noise,
-                lambda o: self._pi(self.actor_target, o),
-                lambda o, a: self._q(self.critic1_target, o, a),
-                lambda o, a: self._q(self.critic2_target, o, a),
-                c,
-            )
-        q1 = self._q(self.critic1, b.observations, b.actions)
-        q2 = self._q(self.critic2, b.observations, b.actions)
-        critic_loss = twin_critic_loss(q1, q2, target_q, PER_SEED)  # (S,)
-        self.critic_opt.zero_grad(set_to_none=True)
-        PER_SEED.total(critic_loss).backward()
-        self.critic_opt.step()
-        metrics = {"critic_loss": critic_loss.detach(), "q1": PER_SEED.mean(q1.detach())}
-
-        if actor_step(self.total_updates, c):
-            pi = self._pi(self.actor, b.observations)
-            loss, bc_loss = actor_loss(pi, self._q(self.critic1, b.observations, pi), b.actions, c, PER_SEED)
-            actor_params = list(self.actor.parameters())
-            # gradients for the actor only: the critic's weight gradients would be thrown away
-            grads = torch.autograd.grad(PER_SEED.total(loss), actor_params)
-            for p, g in zip(actor_params, grads, strict=False):
-                p.grad = g
-            self.actor_opt.step()
-            for target, source in (
-                (self.critic1_target, self.critic1),
-                (self.critic2_target, self.critic2),
-                (self.actor_target, self.actor),
-            ):
-                soft_update(target, source, c.tau)
-            metrics.update(actor_loss=loss.detach(), bc_loss=bc_loss.detach())
-        return metrics
+        shape = b.actions.shape[1:]
+        raw_noise = torch.stack([torch.randn(shape, generator=g) for g in self.generators]).to(self.device)
+        return self._update(b, raw_noise, PER_SEED)
 
     def _member_modules(self, i: int) -> dict:
         return {

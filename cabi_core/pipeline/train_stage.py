@@ -37,7 +37,8 @@ from cabi_core.pipeline.stages import committed_group
 from cabi_core.storage import store
 from cabi_core.training.checkpoint import previous_generation
 from cabi_core.training.evaluation import episode_seeds, evaluate
-from cabi_core.training.loop import TrainResult, derive_seed, save_results, train_offline, train_offline_seeds
+from cabi_core.training.job import SeedRun, TrainingJob, train_offline, train_offline_seeds
+from cabi_core.training.loop import TrainResult, derive_seed, save_results
 from cabi_core.training.mixing import load_imagined
 from cabi_core.training.recording import record_episode
 from cabi_core.training.settings import TrainConfig, TrainSettings
@@ -144,24 +145,30 @@ class CellRun:
     imagined = property(lambda self: self._load()[1])
     returns = property(lambda self: self._load()[2])
 
+    def seed_run(self) -> SeedRun:
+        """This cell's seed as a part of a training job: its data, settings and checkpoint."""
+        return SeedRun(self.train_config, self.real, self.imagined, self.returns, self.checkpoint, self.info)
+
+    def job(self, together: Sequence[CellRun] = (), precision: str = "fp32") -> TrainingJob:
+        """The training job of this cell, or of the cells ``together`` (this one first) that differ
+        only in their seed. ``restart_stale``: see :func:`checkpoint_path`, another run's file there
+        is left over."""
+        runs = together or [self]
+        return TrainingJob(
+            base=self.cfg.base,
+            seeds=tuple(run.seed_run() for run in runs),
+            env_factory=self.env_factory,
+            learner_config=self.learner_config,
+            normalizer=self.spec.normalized_score,
+            device=self.device,
+            precision=precision,
+            progress=False,
+            restart_stale=True,
+        )
+
     def train(self, group: zarr.Group, on_eval: OnEval | None = None, log: Log = log) -> dict[str, Any]:
         """Train (or continue) this cell's learner alone and write its group; returns its attrs."""
-        learner, result = train_offline(
-            self.cfg.base,
-            self.real,
-            env_factory=self.env_factory,
-            train_config=self.train_config,
-            learner_config=self.learner_config,
-            imagined=self.imagined,
-            episode_returns=self.returns,
-            normalizer=self.spec.normalized_score,
-            checkpoint_path=self.checkpoint,
-            progress=False,
-            run_info=self.info,
-            on_eval=on_eval,
-            restart_stale=True,  # see checkpoint_path: another run's file there is left over
-            device=self.device,
-        )
+        learner, result = train_offline(self.job(), on_eval=on_eval)
         return self.write(group, learner, result, log=log)
 
     def write(
@@ -210,23 +217,7 @@ def train_cells_stacked(
     # bf16 only when asked for, and possible
     precision = choose_precision(cast(PrecisionSetting, precision), guard_passed=False, device=first.device)
     log.info("training seeds %s of %s together (%s, on %s)", seeds, first.cfg.label, precision, first.device)
-    stack, results = train_offline_seeds(
-        first.cfg.base,
-        [r.real for r in runs],
-        seeds,
-        env_factory=first.env_factory,
-        train_config=first.train_config,
-        learner_config=first.learner_config,
-        imagined=[r.imagined for r in runs],
-        episode_returns=[r.returns for r in runs],
-        normalizer=first.spec.normalized_score,
-        checkpoint_paths=[r.checkpoint for r in runs],
-        precision=precision,
-        progress=False,
-        run_infos=[r.info for r in runs],
-        restart_stale=True,
-        device=first.device,
-    )
+    stack, results = train_offline_seeds(first.job(runs, precision))
     layout = stacked_layout(seeds, precision)
     return [
         run.write(group, stack.member(i), result, layout, log=log)
@@ -334,11 +325,13 @@ class TrainRequest(TrainSettings):
 
 class RequestRun:
     """A learner-alone run's set-up: the dataset, η, the learner config, the folder per seed and
-    the stored summary (the same for one seed and for seeds trained together)."""
+    the stored summary (the same for one seed and for seeds trained together). A generated dataset
+    is drawn per seed, so each seed of a stack trains on its own draw, as it would alone."""
 
-    def __init__(self, request: TrainRequest, seed: int) -> None:
+    def __init__(self, request: TrainRequest, seeds: Sequence[int]) -> None:
         r = self.r = request
-        self.data = self.load(seed)
+        self.seeds = [int(s) for s in seeds]
+        self.data = self.load(self.seeds[0])
         self.spec = spec = self.data.spec
         self.eta = r.eta if r.eta is not None else (spec.real_ratio(r.base) if r.imagined else 1.0)
         self.preset, self.learner_config = choose_learner(
@@ -370,7 +363,7 @@ class RequestRun:
             self.r.out, self.spec.name, self.r.base, self.preset, self.eta, self.r.imagined, self.r.steps, seed
         )
 
-    def log_start(self, log: Log, seeds: list[int]) -> None:
+    def log_start(self, log: Log) -> None:
         im = self.imagined
         log.info(
             "training %s (%s) on %s: %d real%s transitions, eta=%g, %d steps, seeds %s → %s",
@@ -381,8 +374,8 @@ class RequestRun:
             f" + {len(im)} imagined" if im is not None else "",
             self.eta,
             self.r.steps,
-            seeds,
-            self.where(seeds[0]).parent,
+            self.seeds,
+            self.where(self.seeds[0]).parent,
         )
 
     def finish(
@@ -415,15 +408,30 @@ class RequestRun:
             "resumed_from": result.resumed_from,
         }
 
-    def common(self) -> dict[str, Any]:
-        """The training arguments every seed shares."""
-        return {
-            "env_factory": self.env_factory,
-            "learner_config": self.learner_config,
-            "imagined": self.imagined,
-            "episode_returns": self.data.episode_returns,
-            "normalizer": self.spec.normalized_score,
-        }
+    def job(self, precision: str = "fp32", progress: bool = True, device: torch.device | None = None) -> TrainingJob:
+        """The training job of this run's seeds, each checkpointing in its own folder."""
+        generated = self.data.source == "generated"
+        datasets = [self.data] + [self.load(s) if generated else self.data for s in self.seeds[1:]]
+        return TrainingJob(
+            base=self.r.base,
+            seeds=tuple(
+                SeedRun(
+                    self.config(s),
+                    data.transitions,
+                    self.imagined,
+                    data.episode_returns,
+                    self.where(s) / "checkpoint.pt",
+                    self.info,
+                )
+                for s, data in zip(self.seeds, datasets, strict=True)
+            ),
+            env_factory=self.env_factory,
+            learner_config=self.learner_config,
+            normalizer=self.spec.normalized_score,
+            device=device,
+            precision=precision,
+            progress=progress,
+        )
 
 
 def train_request(
@@ -437,36 +445,14 @@ def train_request(
     """Train a learner alone for each seed: one seed on its own, several as one stacked computation
     (each seed's checkpoint, results.json and curve.csv where its single-seed run puts them, so a
     single-seed rerun of any seed continues from it), on ``device``. Returns each seed's summary."""
-    seeds = [int(s) for s in seeds]
-    run = RequestRun(TrainRequest.model_validate(request), seeds[0])
-    run.log_start(log, seeds)
-    if len(seeds) == 1:
-        learner, result = train_offline(
-            run.r.base,
-            run.data.transitions,
-            train_config=run.config(seeds[0]),
-            checkpoint_path=run.where(seeds[0]) / "checkpoint.pt",
-            progress=progress,
-            run_info=run.info,
-            device=device,
-            **run.common(),
-        )
-        return [run.finish(log, seeds[0], learner.config, result)]
-    real = [run.load(s).transitions for s in seeds] if run.data.source == "generated" else run.data.transitions
+    run = RequestRun(TrainRequest.model_validate(request), seeds)
+    run.log_start(log)
+    if len(run.seeds) == 1:
+        learner, result = train_offline(run.job(progress=progress, device=device))
+        return [run.finish(log, run.seeds[0], learner.config, result)]
     # the bf16 learner guard is pending
     precision = choose_precision(cast(PrecisionSetting, precision), guard_passed=False, device=device)
-    log.info("stacked seeds %s in %s on %s", seeds, precision, detect().summary())
-    stack, results = train_offline_seeds(
-        run.r.base,
-        real,
-        seeds,
-        train_config=run.config(seeds[0]),
-        checkpoint_paths=[run.where(s) / "checkpoint.pt" for s in seeds],
-        precision=precision,
-        progress=progress,
-        run_infos=[run.info] * len(seeds),
-        device=device,
-        **run.common(),
-    )
-    layout = stacked_layout(seeds, precision)
-    return [run.finish(log, s, stack.config, r, layout) for s, r in zip(seeds, results, strict=False)]
+    log.info("stacked seeds %s in %s on %s", run.seeds, precision, detect().summary())
+    stack, results = train_offline_seeds(run.job(precision, progress, device))
+    layout = stacked_layout(run.seeds, precision)
+    return [run.finish(log, s, stack.config, r, layout) for s, r in zip(run.seeds, results, strict=False)]

@@ -24,8 +24,8 @@ is set aside too (and seeds left with no step in common start over). The cell's 
 for that, since its checkpoint path belongs to one stage slot, where another run's file can only
 be left over from inputs that have since been recomputed.
 
-``train_offline`` / ``train_offline_seeds`` are the entry points of the stages: real (+ imagined)
-data, an environment factory and a normaliser in, the trained learner (or stack) and results out.
+What a run trains on and how it is set up is a job (:mod:`cabi_core.training.job`), whose
+``train_offline`` / ``train_offline_seeds`` build the learners and samplers and call this loop.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from cabi_core.agents import STACKED, Learner, LearnerConfig, make_learner, resolve_config
+from cabi_core.agents import STACKED, Learner
 from cabi_core.storage.faults import fault_point
 from cabi_core.training.checkpoint import (
     UnreadableCheckpoint,
@@ -55,11 +55,10 @@ from cabi_core.training.checkpoint import (
     set_aside,
     set_global_rng_state,
 )
-from cabi_core.training.evaluation import EnvFactory, EvaluationResult, Normalizer, evaluate
+from cabi_core.training.evaluation import EvaluationResult
 from cabi_core.training.fitting import fitting_states
 from cabi_core.training.mixing import MixedSampler
-from cabi_core.training.settings import TrainConfig, TrainSettings
-from cabi_core.transitions import Transitions
+from cabi_core.training.settings import TrainConfig
 
 log = logging.getLogger("cabi.training")
 
@@ -432,129 +431,6 @@ def train_seeds(
     infos = list(run_infos) if run_infos is not None else [{}] * len(learners)
     results = _loop(trainee, samplers, evaluator, configs, paths, infos, stop_after, progress, on_eval, restart_stale)
     return trainee.trained, results
-
-
-def build_run(
-    base: str,
-    real: Transitions,
-    imagined: Transitions | None,
-    train_config: TrainConfig,
-    learner_config: str | Mapping[str, Any] | LearnerConfig | None = None,
-    episode_returns: np.ndarray | None = None,
-    device: torch.device | None = None,
-) -> tuple[Learner, MixedSampler]:
-    """A run's learner (initialised from its seed, preprocessing fitted on the real data) and
-    its η-mixed sampler: the one recipe both the single and the stacked-seed layout start from.
-    Both are built on the CPU and then put on ``device`` (default the CPU), so a seed starts
-    from the same weights on every device."""
-    device = device or torch.device("cpu")
-    cfg = resolve_config(base, learner_config)
-    if "max_steps" in type(cfg).model_fields:
-        cfg = cfg.model_copy(update={"max_steps": train_config.steps})
-    c = train_config
-    learner = make_learner(base, real.obs_dim, real.act_dim, cfg, seed=derive_seed(c.seed, 2))
-    learner.prepare(real, episode_returns)
-    learner.to(device)
-    sampler = MixedSampler(
-        real, imagined, eta=c.eta, batch_size=c.batch_size, seed=derive_seed(c.seed, 3), device=device
-    )
-    return learner, sampler
-
-
-def make_evaluator(env_factory: EnvFactory, episodes: int, normalizer: Normalizer | None) -> Evaluator:
-    def evaluator(policy, eval_seed: int) -> EvaluationResult:
-        return evaluate(policy, env_factory, episodes=episodes, seed=eval_seed, normalizer=normalizer)
-
-    return evaluator
-
-
-def train_offline(
-    base: str,
-    real: Transitions,
-    *,
-    env_factory: EnvFactory,
-    train_config: TrainConfig,
-    learner_config: str | Mapping[str, Any] | LearnerConfig | None = None,
-    imagined: Transitions | None = None,
-    episode_returns: np.ndarray | None = None,
-    normalizer: Normalizer | None = None,
-    checkpoint_path: str | Path | None = None,
-    stop_after: int | None = None,
-    progress: bool = True,
-    run_info: Mapping[str, Any] | None = None,
-    on_eval: Callable[[dict[str, Any]], None] | None = None,
-    restart_stale: bool = False,
-    device: torch.device | None = None,
-) -> tuple[Learner, TrainResult]:
-    """Build the learner (IQL's cosine schedule set to the run's length), fit its preprocessing
-    on the real data, and train it on the η mix with seeded evaluations, on ``device``."""
-    learner, sampler = build_run(base, real, imagined, train_config, learner_config, episode_returns, device)
-    evaluator = make_evaluator(env_factory, train_config.eval_episodes, normalizer)
-    result = train(
-        learner,
-        sampler,
-        evaluator,
-        train_config,
-        checkpoint_path=checkpoint_path,
-        stop_after=stop_after,
-        progress=progress,
-        run_info=run_info,
-        on_eval=on_eval,
-        restart_stale=restart_stale,
-    )
-    return learner, result
-
-
-def per_seed(value: Any, n: int) -> list[Any]:
-    """One value for every seed, or already a list or tuple with one per seed."""
-    return list(value) if isinstance(value, (list, tuple)) else [value] * n
-
-
-def train_offline_seeds(
-    base: str,
-    real: Transitions | Sequence[Transitions],
-    seeds: Sequence[int],
-    *,
-    env_factory: EnvFactory,
-    train_config: TrainConfig | TrainSettings,
-    learner_config: str | Mapping[str, Any] | LearnerConfig | None = None,
-    imagined: Transitions | Sequence[Transitions | None] | None = None,
-    episode_returns: np.ndarray | Sequence[np.ndarray] | None = None,
-    normalizer: Normalizer | None = None,
-    checkpoint_paths: Sequence[str | Path] | None = None,
-    precision: str = "fp32",
-    stop_after: int | None = None,
-    progress: bool = True,
-    run_infos: Sequence[Mapping[str, Any]] | None = None,
-    on_eval: Callable[[int, dict[str, Any]], None] | None = None,
-    restart_stale: bool = False,
-    device: torch.device | None = None,
-) -> tuple[Any, list[TrainResult]]:
-    """:func:`train_offline` for several seeds trained together: each seed is built exactly as its
-    single-seed run would be (:func:`build_run`). ``real``, ``imagined`` and ``episode_returns``
-    are each one value for all seeds or a list with one per seed (generated datasets; each grid
-    cell's own imagined buffer)."""
-    configs = [train_config.for_seed(int(s)) for s in seeds]
-    n = len(configs)
-    runs = [
-        build_run(base, r, im, c, learner_config, ret, device)
-        for r, im, ret, c in zip(
-            per_seed(real, n), per_seed(imagined, n), per_seed(episode_returns, n), configs, strict=False
-        )
-    ]
-    return train_seeds(
-        [r[0] for r in runs],
-        [r[1] for r in runs],
-        make_evaluator(env_factory, train_config.eval_episodes, normalizer),
-        configs,
-        checkpoint_paths=checkpoint_paths,
-        precision=precision,
-        stop_after=stop_after,
-        progress=progress,
-        run_infos=run_infos,
-        on_eval=on_eval,
-        restart_stale=restart_stale,
-    )
 
 
 def save_results(result: TrainResult, out_dir: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
