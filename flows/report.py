@@ -38,9 +38,10 @@ from cabi_core.reporting.results_page import write_results
 from cabi_core.storage import objectstore
 
 
-def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, str]:
+def build_report(root: str | Path, out: str | Path | None = None, export: str | Path | None = None) -> dict[str, str]:
     """The report of a local root (into ``<root>/report`` by default) or an ``s3://`` root (read
-    from the bucket; written into ``--out``, by default ``./report``, a local folder)."""
+    from the bucket; written into ``--out``, by default ``./report``, a local folder); with
+    ``export``, the study's files too (``--export``), from the same model tables."""
     if objectstore.is_remote(str(root)):
         try:
             objectstore.check_root(str(root))
@@ -58,6 +59,7 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
             "flows.single or the grid wrote to"
         )
     out.mkdir(parents=True, exist_ok=True)
+    models = study_data.model_tables(root)
     written: dict[str, str] = {}
     results = tables.cell_results(root)
     results.to_csv(out / "cells.csv", index=False)
@@ -69,8 +71,8 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
         "comparison": beside_paper.method_comparison(results, sources),
         "k_sweep": beside_paper.k_sweep_beside_paper(tables.k_sweep_table(results), sources),
         "eta_grid": tables.eta_table(results),
-        "disagreement": beside_paper.disagreement_beside_paper(tables.disagreement_table(root), sources),
-        "prediction_error": beside_paper.prediction_error_beside_paper(tables.prediction_error_table(root), sources),
+        "disagreement": beside_paper.disagreement_beside_paper(models["disagreement"], sources),
+        "prediction_error": beside_paper.prediction_error_beside_paper(models["prediction-error"], sources),
         "model_error": tables.model_error_table(root),
     }
     for name, table in named.items():
@@ -85,6 +87,8 @@ def build_report(root: str | Path, out: str | Path | None = None) -> dict[str, s
     episodes = cell_page.write_episodes(results, out / "episodes")
     if episodes:
         written["episodes"] = str(episodes)
+    if export:
+        written.update(study_data.write_study(root, export, models))
     return written
 
 
@@ -113,9 +117,7 @@ def main(argv: list[str] | None = None) -> int:
             command = f"python -m flows.report --from-files {a.from_files} --results {a.results}"
             written = study_data.write_page(a.from_files, a.results, command)
         else:
-            written = build_report(a.root, a.out)
-            if a.export:
-                written.update(study_data.write_study(a.root, a.export))
+            written = build_report(a.root, a.out, a.export)
             if a.results:
                 command = f"python -m flows.report --root {a.root} --results {a.results}"
                 written.update(write_results(a.root, a.results, command))

@@ -168,8 +168,12 @@ def test_report_from_the_store(cell_root, tmp_path):
     assert len(imagined) and (imagined["elite_mse_forward"] > 0).all() and (imagined["elite_mse_backward"] > 0).all()
     assert all(__import__("json").loads(c)["task"] == "riskworld-random" for c in exported["settings"])
     assert exported["score"].tolist() == cells.set_index("cell_id").loc[exported["cell_id"], "score"].tolist()
+    models = study_data.read_model_tables(stem)  # Tables 8 and 9, as the report computed them
+    assert models["prediction-error"].loc["riskworld-random", "fwd_model"] == pytest.approx(row["fwd_model"], rel=1e-5)
+    assert ("riskworld-random", "cabi") in models["disagreement"].index
     page = study_data.results_page(stem, tmp_path / "page-curves.png", "python -m flows.report --from-files")
     assert "| riskworld-random |" in page and "CABI k=50+X" in page
+    assert "(Table 8)" in page and "(Table 9" in page
 
 
 def test_grid_inline_publishes_scores_and_figures(cell_root):

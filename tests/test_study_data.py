@@ -71,6 +71,30 @@ def test_the_page_is_rebuilt_from_the_files_alone(tmp_path):
     assert (tmp_path / "results-curves.png").stat().st_size > 1000 and written["figure"].endswith("-curves.png")
 
 
+def test_the_model_tables_are_read_back_onto_the_page_beside_the_papers(tmp_path):
+    """Tables 8 and 9 travel as two more files (computed from the models at export) and stand on
+    the page with the paper's columns beside ours (blank where the paper has no row)."""
+    stem = tmp_path / "toy"
+    _write_files(stem)
+    pd.DataFrame(
+        {"task": ["halfcheetah-random"], "fwd_model": [0.4321], "bwd_model": [0.5], "fwd_admitted": [0.1]}
+    ).to_csv(f"{stem}-prediction-error.csv", index=False)
+    pd.DataFrame({"task": ["halfcheetah-random"] * 2, "method": ["cabi", "bomi"], "f1": [0.0123, 1.5]}).to_csv(
+        f"{stem}-disagreement.csv", index=False
+    )
+    tables = study_data.read_model_tables(stem)
+    assert tables["disagreement"].index.names == ["task", "method"]
+    assert tables["prediction-error"].loc["halfcheetah-random", "fwd_model"] == pytest.approx(0.4321)
+    page = study_data.results_page(stem, tmp_path / "curves.png", "cmd")
+    table8 = page[page.index("(Table 8)") :].split("\n## ")[0]
+    assert "0.4321" in table8 and "paper fwd_model" in table8 and "rebuilt" in table8
+    table9 = page[page.index("(Table 9") :].split("\n## ")[0]
+    assert "| halfcheetah-random | cabi |" in table9 and "0.0123" in table9 and "paper f1" in table9
+    bare = tmp_path / "bare"  # a study without models: no model sections
+    _write_files(bare)
+    assert "(Table 8)" not in study_data.results_page(bare, tmp_path / "bare.png", "cmd")
+
+
 def test_a_missing_file_is_one_error(tmp_path):
     with pytest.raises(FileNotFoundError):
         study_data.read_study(tmp_path / "absent")

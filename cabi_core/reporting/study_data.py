@@ -8,11 +8,14 @@ written under ``docs/results/`` by ``flows.report --export``:
   final score (the evaluate stage's episodes), the data's source and size, the elites' mean
   hold-out MSE of both ensembles, the code version, the CPU and torch.
 - ``<name>-evaluations.csv``: one row per evaluation during training (cell id, step, score).
+- ``<name>-prediction-error.csv`` and ``<name>-disagreement.csv``: Tables 8 and 9 per dataset,
+  the only tables that need the fitted models, computed from them when the study is exported.
 
 :func:`results_page` builds the page from those files (no store, no model): X alone against
 CABI+X and BOMI+X with the exact permutation p beside the paper's rows, the Table 6 k sweep beside
-the paper's, the elites' hold-out MSE beside each score, and the learning curves with a marked
-step (the first study's 2·10⁴ updates) so an earlier budget is read off the same runs.
+the paper's, the elites' hold-out MSE beside each score, Tables 8 and 9 beside the paper's, and
+the learning curves with a marked step (the first study's 2·10⁴ updates) so an earlier budget is
+read off the same runs.
 """
 
 from __future__ import annotations
@@ -55,6 +58,19 @@ EVALUATION_COLUMNS = ["cell_id", "step", "score"]
 FIRST_STUDY_STEPS = 20_000  # the first study's learner budget, marked on the curves
 
 
+# Tables 8 and 9 as exported: file suffix → (the table's index columns, the page's title)
+MODEL_TABLES = {
+    "prediction-error": (1, "The models' one-step prediction error (Table 8)"),
+    "disagreement": (2, "The double check's disagreement per step (Table 9, Definition D.2)"),
+}
+
+
+def model_tables(root: str | Path) -> dict[str, pd.DataFrame]:
+    """Tables 8 and 9 of ``root``, computed from its committed models (the costly part of a
+    report: each pair of ensembles is loaded and run on up to 5·10⁴ rows)."""
+    return {"prediction-error": tables.prediction_error_table(root), "disagreement": tables.disagreement_table(root)}
+
+
 def export_study(root: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(cells, evaluations) of every committed cell under ``root``."""
     sources = tables.data_sources(root)
@@ -68,22 +84,38 @@ def export_study(root: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     return frame.reset_index(drop=True), evaluations.sort_values(["cell_id", "step"]).reset_index(drop=True)
 
 
-def write_study(root: str | Path, stem: str | Path) -> dict[str, str]:
-    """``<stem>-cells.csv`` and ``<stem>-evaluations.csv`` of ``root``; their paths by kind."""
+def write_study(root: str | Path, stem: str | Path, models: dict[str, pd.DataFrame] | None = None) -> dict[str, str]:
+    """``<stem>-cells.csv``, ``<stem>-evaluations.csv`` and the model tables of ``root`` (given as
+    ``models`` when a report already computed them); their paths by kind."""
     cells, evaluations = export_study(root)
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     paths = {"cells": f"{stem}-cells.csv", "evaluations": f"{stem}-evaluations.csv"}
     cells.to_csv(paths["cells"], index=False)
     evaluations.to_csv(paths["evaluations"], index=False, float_format="%.4f")
+    for name, table in (model_tables(root) if models is None else models).items():
+        if not table.empty:
+            paths[name] = f"{stem}-{name}.csv"
+            table.reset_index().to_csv(paths[name], index=False, float_format="%.6g")
     return paths
 
 
 def read_study(stem: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The two files :func:`write_study` wrote."""
+    """The cells and evaluations :func:`write_study` wrote."""
     cells = pd.read_csv(f"{stem}-cells.csv", keep_default_na=True)
     evaluations = pd.read_csv(f"{stem}-evaluations.csv")
     return cells, evaluations
+
+
+def read_model_tables(stem: str | Path) -> dict[str, pd.DataFrame]:
+    """The model tables :func:`write_study` wrote (none where the study had no models)."""
+    found = {}
+    for name, (index_columns, _) in MODEL_TABLES.items():
+        path = Path(f"{stem}-{name}.csv")
+        if path.exists():
+            frame = pd.read_csv(path)
+            found[name] = frame.set_index(list(frame.columns[:index_columns]))
+    return found
 
 
 def _cell_row(cell: Any, result: Any, sources: pd.DataFrame) -> dict[str, Any]:
@@ -318,6 +350,13 @@ def results_page(stem: str | Path, figure: str | Path, command: str, mark: int =
         ),
         *section("Each seed's models: the elites' mean hold-out MSE", models_table(cells)),
     ]
+    models = read_model_tables(stem)
+    beside = {
+        "prediction-error": beside_paper.prediction_error_beside_paper,
+        "disagreement": beside_paper.disagreement_beside_paper,
+    }
+    for name, table in models.items():
+        lines += section(MODEL_TABLES[name][1], beside[name](table, _sources(cells)))
     if plotted is not None:
         lines += ["## Learning curves", "", f"![learning curves]({Path(plotted).name})", ""]
     return "\n".join(lines)
