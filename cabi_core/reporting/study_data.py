@@ -58,10 +58,19 @@ EVALUATION_COLUMNS = ["cell_id", "step", "score"]
 FIRST_STUDY_STEPS = 20_000  # the first study's learner budget, marked on the curves
 
 
-# Tables 8 and 9 as exported: file suffix → (the table's index columns, the page's title)
+# Tables 8 and 9 as exported: file suffix → (the table's index columns, the page's title, how the
+# page puts the paper's numbers beside ours)
 MODEL_TABLES = {
-    "prediction-error": (1, "The models' one-step prediction error (Table 8)"),
-    "disagreement": (2, "The double check's disagreement per step (Table 9, Definition D.2)"),
+    "prediction-error": (
+        1,
+        "The models' one-step prediction error (Table 8)",
+        beside_paper.prediction_error_beside_paper,
+    ),
+    "disagreement": (
+        2,
+        "The double check's disagreement per step (Table 9, Definition D.2)",
+        beside_paper.disagreement_beside_paper,
+    ),
 }
 
 
@@ -110,7 +119,7 @@ def read_study(stem: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
 def read_model_tables(stem: str | Path) -> dict[str, pd.DataFrame]:
     """The model tables :func:`write_study` wrote (none where the study had no models)."""
     found = {}
-    for name, (index_columns, _) in MODEL_TABLES.items():
+    for name, (index_columns, _, _) in MODEL_TABLES.items():
         path = Path(f"{stem}-{name}.csv")
         if path.exists():
             frame = pd.read_csv(path)
@@ -350,13 +359,9 @@ def results_page(stem: str | Path, figure: str | Path, command: str, mark: int =
         ),
         *section("Each seed's models: the elites' mean hold-out MSE", models_table(cells)),
     ]
-    models = read_model_tables(stem)
-    beside = {
-        "prediction-error": beside_paper.prediction_error_beside_paper,
-        "disagreement": beside_paper.disagreement_beside_paper,
-    }
-    for name, table in models.items():
-        lines += section(MODEL_TABLES[name][1], beside[name](table, _sources(cells)))
+    for name, table in read_model_tables(stem).items():
+        _, title, beside = MODEL_TABLES[name]
+        lines += section(title, beside(table, _sources(cells)))
     if plotted is not None:
         lines += ["## Learning curves", "", f"![learning curves]({Path(plotted).name})", ""]
     return "\n".join(lines)
