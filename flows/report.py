@@ -17,7 +17,8 @@ imagined samples against the simulator, MuJoCo and RiskWorld), ``data_sources.cs
 cells recorded an episode (``--record-episode``), ``episodes/*.gif`` with ``episodes/episodes.md``.
 ``--export STEM`` writes the study's results as data: ``STEM-cells.csv`` (per cell: settings,
 final score, data source, the elites' hold-out MSE, code version, hardware) and
-``STEM-evaluations.csv`` (per evaluation); ``--from-files STEM --results FILE`` writes the study's
+``STEM-evaluations.csv`` (per evaluation), added to the files already at STEM (the cells the
+store does not hold keep their rows; ``--replace`` writes the store's only); ``--from-files STEM --results FILE`` writes the study's
 page from those two files alone, without the store (``cabi_core.reporting.study_data``).
 ``--results FILE`` with ``--root`` writes a study's results page there (``cabi_core.reporting.results_page``: X alone
 against CABI+X beside the paper, Tables 8 and 9, budgets and stage times) with its learning-curve
@@ -38,7 +39,9 @@ from cabi_core.reporting.results_page import write_results
 from cabi_core.storage import objectstore
 
 
-def build_report(root: str | Path, out: str | Path | None = None, export: str | Path | None = None) -> dict[str, str]:
+def build_report(
+    root: str | Path, out: str | Path | None = None, export: str | Path | None = None, keep: bool = True
+) -> dict[str, str]:
     """The report of a local root (into ``<root>/report`` by default) or an ``s3://`` root (read
     from the bucket; written into ``--out``, by default ``./report``, a local folder); with
     ``export``, the study's files too (``--export``), from the same model tables."""
@@ -88,8 +91,13 @@ def build_report(root: str | Path, out: str | Path | None = None, export: str | 
     if episodes:
         written["episodes"] = str(episodes)
     if export:
-        written.update(study_data.write_study(root, export, models))
+        written.update(study_data.write_study(root, export, models, keep=keep, log=_to_stderr))
     return written
+
+
+def _to_stderr(message: str) -> None:
+    """Notes go to stderr: stdout carries the JSON of what was written."""
+    print(message, file=sys.stderr)
 
 
 def _write(table: pd.DataFrame, out: Path, name: str) -> None:
@@ -109,6 +117,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--export", metavar="STEM", help="write the study's results as data: STEM-cells.csv, STEM-evaluations.csv"
     )
+    p.add_argument(
+        "--replace",
+        action="store_true",
+        help="with --export: write this store's cells only (by default the cells the files at STEM "
+        "hold and the store does not are kept)",
+    )
     a = p.parse_args(argv)
     try:
         if a.from_files:
@@ -117,11 +131,11 @@ def main(argv: list[str] | None = None) -> int:
             command = f"python -m flows.report --from-files {a.from_files} --results {a.results}"
             written = study_data.write_page(a.from_files, a.results, command)
         else:
-            written = build_report(a.root, a.out, a.export)
+            written = build_report(a.root, a.out, a.export, keep=not a.replace)
             if a.results:
                 command = f"python -m flows.report --root {a.root} --results {a.results}"
                 written.update(write_results(a.root, a.results, command))
-    except FileNotFoundError as err:
+    except (FileNotFoundError, study_data.StudyMergeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(json.dumps(written))

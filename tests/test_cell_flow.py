@@ -168,6 +168,14 @@ def test_report_from_the_store(cell_root, tmp_path):
     assert len(imagined) and (imagined["elite_mse_forward"] > 0).all() and (imagined["elite_mse_backward"] > 0).all()
     assert all(__import__("json").loads(c)["task"] == "riskworld-random" for c in exported["settings"])
     assert exported["score"].tolist() == cells.set_index("cell_id").loc[exported["cell_id"], "score"].tolist()
+    # each cell names the bytes it trained on: RiskWorld draws its data per seed
+    assert exported["data_digest"].str.fullmatch("[0-9a-f]{16}").all()
+    assert (exported.groupby("seed")["data_digest"].nunique() == 1).all()
+    assert exported["data_digest"].nunique() == exported["seed"].nunique()
+    notes: list[str] = []
+    study_data.write_study(cell_root, stem, models=study_data.read_model_tables(stem), log=notes.append)
+    assert notes == [f"{stem}-cells.csv: 0 cells kept from the file (not in this store), {len(cells)} from the store"]
+    assert study_data.read_study(stem)[0].equals(exported)  # exported again: the same cells, none twice
     models = study_data.read_model_tables(stem)  # Tables 8 and 9, as the report computed them
     assert models["prediction-error"].loc["riskworld-random", "fwd_model"] == pytest.approx(row["fwd_model"], rel=1e-5)
     assert ("riskworld-random", "cabi") in models["disagreement"].index

@@ -65,9 +65,13 @@ def test_the_page_is_rebuilt_from_the_files_alone(tmp_path):
     assert "10.2" in row and "15.1" in row  # the paper's TD3_BC -> CABI+TD3_BC on halfcheetah-random
     sweep_head = next(line for line in page.splitlines() if line.startswith("| dataset | k=0"))
     assert sweep_head.startswith("| dataset | k=0 | k=20 | k=100 |") and "paper k=20" in sweep_head
-    at_mark = [line for line in page.splitlines() if line.startswith("| halfcheetah-random | td3_bc")][-1]
+    at_section = page[page.index("## The same runs at 20,000 updates") :].split("\n## ")[0]
+    at_mark = next(line for line in at_section.splitlines() if line.startswith("| halfcheetah-random | td3_bc"))
     assert beside_paper.mean_std(cabi / 2) in at_mark  # 20k of 40k updates: half the final score
     assert "abc1234def"[:10] in page and "AMD EPYC" in page and "40,000" in page
+    held = page[page.index("## The cells these files hold") :].split("\n## ")[0]
+    assert "| halfcheetah-random | td3_bc | cabi | 20 | 0 1 2 | abc1234def | AMD EPYC | — |" in held
+    assert len([line for line in held.splitlines() if line.startswith("| halfcheetah-random")]) == len(SCORES)
     assert (tmp_path / "results-curves.png").stat().st_size > 1000 and written["figure"].endswith("-curves.png")
 
 
@@ -132,3 +136,72 @@ def test_an_arm_run_twice_for_a_seed_counts_the_seed_once():
     assert row["seeds"] == "2 / 0 / 2"
     assert row["BOMI+X"] == beside_paper.mean_std(np.array([3.0, 5.0]))  # the method's own cells
     assert row["X"] == beside_paper.mean_std(np.array([1.0, 2.0]))
+
+
+def _store_export(k_scores: dict[int, list[float]], data_rows: int = 100_000) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Cells and evaluations as a store of these k values would export them (ids as in the files)."""
+    cells = pd.DataFrame(
+        [
+            {
+                "cell_id": f"hc-k{k}-s{seed}",
+                "task": "halfcheetah-random",
+                "seed": seed,
+                "base": "td3_bc",
+                "method": "cabi",
+                "k": float(k),
+                "score": score,
+                "steps": 40_000,
+                "data_source": "rebuilt",
+                "data_rows": data_rows,
+                "data_digest": "0123456789abcdef",
+            }
+            for k, scores in k_scores.items()
+            for seed, score in enumerate(scores)
+        ]
+    ).reindex(columns=study_data.CELL_COLUMNS)
+    evaluations = pd.DataFrame(
+        [{"cell_id": c, "step": 40_000, "score": s} for c, s in zip(cells["cell_id"], cells["score"], strict=True)]
+    )
+    return cells, evaluations
+
+
+def test_an_export_onto_a_studys_files_keeps_the_cells_its_store_lacks(tmp_path, monkeypatch):
+    """A study resumed on a new machine: the cells committed as data from the lost store stay,
+    with their evaluations; a cell in both takes the store's rows; the store's new k is added."""
+    stem = tmp_path / "study"
+    _write_files(stem)  # k = 0, 20, 100 from the first machine (no digest column yet)
+    pd.DataFrame({"task": ["halfcheetah-random"], "fwd_model": [0.5]}).to_csv(
+        f"{stem}-prediction-error.csv", index=False
+    )
+    old_evaluations = pd.read_csv(f"{stem}-evaluations.csv")
+    cells, evaluations = _store_export({10: [13.0, 13.5, 14.0], 20: [20.0, 21.0, 22.0]})
+    monkeypatch.setattr(study_data, "export_study", lambda root: (cells, evaluations))
+    models = {"prediction-error": pd.DataFrame({"fwd_model": [0.25]}, index=pd.Index(["hopper-medium"], name="task"))}
+    notes: list[str] = []
+    study_data.write_study("unused-root", stem, models=models, log=notes.append)
+    assert notes == [f"{stem}-cells.csv: 6 cells kept from the file (not in this store), 6 from the store"]
+    merged, merged_evaluations = study_data.read_study(stem)
+    by_k = merged.groupby("k")["score"].apply(list).to_dict()
+    assert by_k == {0.0: SCORES[0], 10.0: [13.0, 13.5, 14.0], 20.0: [20.0, 21.0, 22.0], 100.0: SCORES[100]}
+    kept_ids = {f"hc-k{k}-s{s}" for k in (0, 100) for s in range(3)}
+    kept_curves = merged_evaluations[merged_evaluations["cell_id"].isin(kept_ids)].reset_index(drop=True)
+    old_curves = old_evaluations[old_evaluations["cell_id"].isin(kept_ids)].sort_values(["cell_id", "step"])
+    assert kept_curves.equals(old_curves.reset_index(drop=True))  # the kept cells' curves, whole
+    assert set(merged_evaluations.loc[merged_evaluations["cell_id"].str.contains("k20"), "score"]) == {20.0, 21.0, 22.0}
+    table8 = study_data.read_model_tables(stem)["prediction-error"]["fwd_model"].to_dict()
+    assert table8 == {"halfcheetah-random": 0.5, "hopper-medium": 0.25}  # the file's row stays beside the store's
+
+    study_data.write_study("unused-root", stem, models=models, keep=False, log=notes.append)
+    assert set(study_data.read_study(stem)[0]["cell_id"]) == set(cells["cell_id"])  # replaced: the store's only
+
+
+def test_cells_of_other_data_are_not_merged_and_nothing_is_written(tmp_path, monkeypatch):
+    stem = tmp_path / "study"
+    _write_files(stem)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    monkeypatch.setattr(study_data, "export_study", lambda root: _store_export({10: [1.0]}, data_rows=1_000_000))
+    computed = []
+    monkeypatch.setattr(study_data, "model_tables", lambda root: computed.append(root) or {})
+    with pytest.raises(study_data.StudyMergeError, match="halfcheetah-random: the files' cells read data_rows 100000"):
+        study_data.write_study("unused-root", stem)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before and computed == []

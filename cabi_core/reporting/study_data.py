@@ -20,7 +20,9 @@ read off the same runs.
 
 from __future__ import annotations
 
+import hashlib
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +49,7 @@ CELL_COLUMNS = [
     "steps",
     "data_source",
     "data_rows",
+    "data_digest",
     "elite_mse_forward",
     "elite_mse_backward",
     "git_commit",
@@ -86,27 +89,96 @@ def export_study(root: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     cells: list[dict[str, Any]] = []
     for path in tables.iter_cell_stores(root):
         group = store.open_root(path, mode="r")
-        cells += [_cell_row(group, result, sources) for _, result in tables.committed_groups(group, "results")]
+        datasets = tables.datasets_by_token(path)
+        cells += [
+            _cell_row(group, result, sources, datasets) for _, result in tables.committed_groups(group, "results")
+        ]
     curves = tables.cell_curves(root)
     evaluations = curves[EVALUATION_COLUMNS] if not curves.empty else pd.DataFrame(columns=EVALUATION_COLUMNS)
     frame = pd.DataFrame(cells, columns=CELL_COLUMNS).sort_values(["task", "method", "k", "seed"], na_position="first")
     return frame.reset_index(drop=True), evaluations.sort_values(["cell_id", "step"]).reset_index(drop=True)
 
 
-def write_study(root: str | Path, stem: str | Path, models: dict[str, pd.DataFrame] | None = None) -> dict[str, str]:
+def write_study(
+    root: str | Path,
+    stem: str | Path,
+    models: dict[str, pd.DataFrame] | None = None,
+    keep: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, str]:
     """``<stem>-cells.csv``, ``<stem>-evaluations.csv`` and the model tables of ``root`` (given as
-    ``models`` when a report already computed them); their paths by kind."""
+    ``models`` when a report already computed them); their paths by kind.
+
+    ``keep``: the files already at ``stem`` keep every cell the store does not hold (see
+    :func:`merge_cells`), so a study resumed on a new machine, its first store lost, adds its
+    cells to those it committed as data instead of dropping them."""
     cells, evaluations = export_study(root)
+    merging = keep and Path(f"{stem}-cells.csv").exists()
+    if merging:  # checked before the model tables, the costly part
+        cells, evaluations, kept = merge_cells(stem, cells, evaluations)
+        log(
+            f"{stem}-cells.csv: {kept} cells kept from the file (not in this store), {len(cells) - kept} from the store"
+        )
+    models = model_tables(root) if models is None else models
+    if merging:
+        models = merge_model_tables(stem, models)
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     paths = {"cells": f"{stem}-cells.csv", "evaluations": f"{stem}-evaluations.csv"}
     cells.to_csv(paths["cells"], index=False)
     evaluations.to_csv(paths["evaluations"], index=False, float_format="%.4f")
-    for name, table in (model_tables(root) if models is None else models).items():
+    for name, table in models.items():
         if not table.empty:
             paths[name] = f"{stem}-{name}.csv"
             table.reset_index().to_csv(paths[name], index=False, float_format="%.6g")
     return paths
+
+
+class StudyMergeError(ValueError):
+    """The store's cells and the files' cells of one dataset trained on different data."""
+
+
+def merge_cells(
+    stem: str | Path, cells: pd.DataFrame, evaluations: pd.DataFrame
+) -> tuple[pd.DataFrame, pd.DataFrame, int]:
+    """A store's export joined to the study's files at ``stem``: (cells, evaluations, the number of
+    cells kept from the files).
+
+    A cell id is a digest of the cell's resolved settings, so a cell in both is the same cell and
+    takes the store's rows; a cell only in the files keeps its rows and its evaluations. Refused
+    where a dataset's kept cells and the store's cells read different data (another source, row
+    count or digest): their scores would not compare."""
+    old_cells, old_evaluations = read_study(stem)
+    old_cells = old_cells.reindex(columns=CELL_COLUMNS)
+    kept = old_cells[~old_cells["cell_id"].isin(cells["cell_id"])]
+    _check_same_data(kept, cells)
+    merged = pd.concat([kept, cells], ignore_index=True) if len(kept) else cells
+    merged = merged.sort_values(["task", "method", "k", "seed"], na_position="first").reset_index(drop=True)
+    kept_evaluations = old_evaluations[old_evaluations["cell_id"].isin(kept["cell_id"])]
+    evaluations = pd.concat([kept_evaluations, evaluations], ignore_index=True)
+    return merged, evaluations.sort_values(["cell_id", "step"]).reset_index(drop=True), len(kept)
+
+
+def merge_model_tables(stem: str | Path, models: dict[str, pd.DataFrame]) -> dict[str, pd.DataFrame]:
+    """Tables 8 and 9 of a store joined to those at ``stem``: a row (a dataset, or a dataset and
+    method) the store computed replaces the file's; the file's other rows stay."""
+    out = dict(models)
+    for name, old in read_model_tables(stem).items():
+        new = models.get(name, pd.DataFrame())
+        out[name] = old if new.empty else pd.concat([old[~old.index.isin(new.index)], new]).sort_index()
+    return out
+
+
+def _check_same_data(kept: pd.DataFrame, cells: pd.DataFrame) -> None:
+    for task in sorted(set(kept["task"]) & set(cells["task"])):
+        for column in ("data_source", "data_rows", "data_digest"):
+            before = {str(v) for v in kept.loc[kept["task"] == task, column].dropna()}
+            now = {str(v) for v in cells.loc[cells["task"] == task, column].dropna()}
+            if before and now and before != now:
+                raise StudyMergeError(
+                    f"{task}: the files' cells read {column} {', '.join(sorted(before))} and this store's "
+                    f"{', '.join(sorted(now))}; export to another STEM, or pass --replace to drop the files' cells"
+                )
 
 
 def read_study(stem: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -127,9 +199,10 @@ def read_model_tables(stem: str | Path) -> dict[str, pd.DataFrame]:
     return found
 
 
-def _cell_row(cell: Any, result: Any, sources: pd.DataFrame) -> dict[str, Any]:
+def _cell_row(cell: Any, result: Any, sources: pd.DataFrame, datasets: dict[str, Any]) -> dict[str, Any]:
     attrs = dict(result.attrs)
     cfg, summary = attrs["cell"], attrs["summary"]
+    train = _train_group(cell, summary)
     imagination = cfg.get("imagination") or {}
     prov = attrs.get("provenance") or {}
     hardware = prov.get("hardware") or {}
@@ -150,7 +223,8 @@ def _cell_row(cell: Any, result: Any, sources: pd.DataFrame) -> dict[str, Any]:
         "steps": cfg["train"]["steps"],
         "data_source": None if source is None else source["source"],
         "data_rows": None if source is None else source["transitions"],
-        **_elite_mse(cell, summary),
+        "data_digest": _data_digest(datasets.get(str(_inputs(train).get("data")))),
+        **_elite_mse(cell, train),
         "git_commit": prov.get("git_commit"),
         "cpu": hardware.get("cpu"),
         "torch": prov.get("torch"),
@@ -158,12 +232,26 @@ def _cell_row(cell: Any, result: Any, sources: pd.DataFrame) -> dict[str, Any]:
     }
 
 
-def _elite_mse(cell: Any, summary: dict[str, Any]) -> dict[str, float | None]:
-    """The elites' mean hold-out MSE of the ensembles this cell's imagined buffer came from,
-    found through its groups' input tokens (evaluate → train → imagine → elites)."""
-    out: dict[str, float | None] = {"elite_mse_forward": None, "elite_mse_backward": None}
+def _train_group(cell: Any, summary: dict[str, Any]) -> Any:
+    """The train group the cell's final evaluation read (through its input token), or None."""
     evaluate = _group(cell, summary.get("evaluate_group"))
-    train = tables.committed_group_by_token(cell, "train", _inputs(evaluate).get("train"))
+    return tables.committed_group_by_token(cell, "train", _inputs(evaluate).get("train"))
+
+
+def _data_digest(dataset: Any) -> str | None:
+    """A short digest of the dataset group a cell trained on, from the array checksums its commit
+    recorded: two exports whose cells carry one digest trained on the same bytes, whichever
+    machine rebuilt or imported the data."""
+    sums = dataset.attrs.get("checksums") if dataset is not None else None
+    if not sums:
+        return None
+    return hashlib.sha256(json.dumps(sums, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _elite_mse(cell: Any, train: Any) -> dict[str, float | None]:
+    """The elites' mean hold-out MSE of the ensembles this cell's imagined buffer came from,
+    found through its groups' input tokens (train → imagine → elites)."""
+    out: dict[str, float | None] = {"elite_mse_forward": None, "elite_mse_backward": None}
     imagine = tables.committed_group_by_token(cell, "imagine", _inputs(train).get("imagined"))
     for direction in ("forward", "backward"):
         elites = tables.committed_group_by_token(
@@ -264,6 +352,24 @@ def k_sweep(cells: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.Data
     return beside_paper.k_sweep_beside_paper(sweep, _sources(cells) if sources is None else sources)
 
 
+def coverage(cells: pd.DataFrame) -> pd.DataFrame:
+    """What the files hold: per dataset, learner, method and k, the seeds, and the code, CPU and
+    data digest they came from (files added to from several stores may differ in these)."""
+
+    def joined(values: pd.Series, width: int | None = None) -> str:
+        found = sorted({str(v)[:width] for v in values.dropna()})
+        return ", ".join(found) or "—"
+
+    frame = cells.assign(k=cells["k"].fillna(-1))  # a method without k groups on its own
+    table = frame.groupby(["task", "base", "method", "k"]).agg(
+        seeds=("seed", lambda v: " ".join(str(int(x)) for x in sorted(v))),
+        code=("git_commit", lambda v: joined(v, 10)),
+        cpu=("cpu", joined),
+        data=("data_digest", lambda v: joined(v, 8)),
+    )
+    return table.rename(index=lambda k: "—" if k == -1 else f"{k:g}", level="k")
+
+
 def models_table(cells: pd.DataFrame) -> pd.DataFrame:
     """Each cell's score beside its ensembles' elite hold-out MSE, so a bad model is seen first."""
     columns = ["task", "seed", "method", "k", "score", "elite_mse_forward", "elite_mse_backward"]
@@ -316,6 +422,7 @@ def plot_curves(cells: pd.DataFrame, evaluations: pd.DataFrame, out: str | Path,
         ax.legend(fontsize=7)
     fig.tight_layout()
     out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
@@ -362,6 +469,7 @@ def results_page(stem: str | Path, figure: str | Path, command: str, mark: int =
     for name, table in read_model_tables(stem).items():
         _, title, beside = MODEL_TABLES[name]
         lines += section(title, beside(table, _sources(cells)))
+    lines += section("The cells these files hold", coverage(cells.reindex(columns=CELL_COLUMNS)))
     if plotted is not None:
         lines += ["## Learning curves", "", f"![learning curves]({Path(plotted).name})", ""]
     return "\n".join(lines)

@@ -257,7 +257,7 @@ def _committed_by_token(group: Any, family: str) -> dict[str, Any]:
     return {g.attrs["token"]: g for _, g in committed_groups(group, family)}
 
 
-def _datasets_by_token(path: Path | StorePath) -> dict[str, Any]:
+def datasets_by_token(path: Path | StorePath) -> dict[str, Any]:
     """The committed dataset groups beside a cell store, by commit token."""
     data = path.parent / "data.zarr"
     return _committed_by_token(store.open_root(data, mode="r"), "dataset") if data.exists() else {}
@@ -278,7 +278,7 @@ def prediction_error_table(
     rows, seen = [], set()
     for path in iter_cell_stores(root):
         cell = store.open_root(path, mode="r")
-        data = _datasets_by_token(path)
+        data = datasets_by_token(path)
         names = ("dynamics-forward", "dynamics-backward", "elites-forward", "elites-backward")
         fitted = {n: _committed_by_token(cell, n) for n in names}
         for imagined in _committed_by_token(cell, "imagine").values():
@@ -344,7 +344,7 @@ def disagreement_d2_stats(
     rows, seen = [], set()
     for path in iter_cell_stores(root):
         cell = store.open_root(path, mode="r")
-        data = _datasets_by_token(path)
+        data = datasets_by_token(path)
         fitted = {n: _committed_by_token(cell, n) for n in MODEL_NAMES}
         for imagined in _committed_by_token(cell, "imagine").values():
             cfg, inputs = imagined.attrs["config"], imagined.attrs.get("inputs", {})
