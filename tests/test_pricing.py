@@ -163,3 +163,20 @@ def test_runs_on_the_servers_machine_share_its_cores_with_the_orchestration():
     assert shared_machine_wall(jobs, 2, cores=2, orchestration=0.2) == pytest.approx(200.0 / 0.9)
     # more runs than cores: they share what is left
     assert shared_machine_wall(jobs, 4, cores=2, orchestration=0.0) == pytest.approx(200.0)
+
+
+def test_a_dataset_with_no_file_is_named_beside_the_price():
+    """Priced at D4RL's size for want of a file: the plan says so, once per dataset, and not for
+    a file it read, a generated set or a cell already done."""
+    from flows.grid.pricing import PUBLISHED_SIZE, CellEstimate, unfound_data
+
+    cells = [
+        CellEstimate("halfcheetah-random/td3_bc/cabi/seed0", 1_000_000, PUBLISHED_SIZE, {}, task="halfcheetah-random"),
+        CellEstimate("halfcheetah-random/td3_bc/cabi/seed1", 1_000_000, PUBLISHED_SIZE, {}, task="halfcheetah-random"),
+        CellEstimate("hopper-random/td3_bc/cabi/seed0", 1_000_000, PUBLISHED_SIZE, {}, done=True, task="hopper-random"),
+        CellEstimate("door-human/iql/cabi/seed0", 6729, "file door.hdf5", {}, task="door-human"),
+        CellEstimate("riskworld-random/td3_bc/cabi/seed0", 10_000, "generated", {}, task="riskworld-random"),
+    ]
+    lines = unfound_data(cells)
+    assert len(lines) == 1 and lines[0].startswith("halfcheetah-random: no data file on this machine")
+    assert "1,000,000 rows" in lines[0] and "python -m flows.rebuild --task halfcheetah-random" in lines[0]

@@ -33,7 +33,7 @@ from flows.command_line import default_root, parse_overrides
 from flows.grid.catalog import GRID_DEPLOYMENTS
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams
-from flows.grid.pricing import hours, plan, rates_cache, startup_seconds
+from flows.grid.pricing import hours, plan, rates_cache, startup_seconds, unfound_data
 from flows.model_cli import MappingFlag, add_model_flags, given_fields
 from flows.server import ServerUnreachable, command_server
 
@@ -161,6 +161,8 @@ def print_plan(params: GridParams) -> int:
     with pd.option_context("display.width", 200, "display.max_columns", 30, "display.max_rows", 500):
         print("minutes per stage (upper bounds: early stopping and short episodes only shorten them)")
         print(frame.round(2).to_string(index=False))
+    for line in unfound_data(result["cells"]):
+        print(f"warning: {line}")
     print(
         f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done, {result['runs']} runs to go; "
         f"{hours(result['cpu_seconds'])} of run time, each run's {hours(result['startup_seconds'])} start-up "

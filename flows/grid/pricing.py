@@ -62,6 +62,7 @@ APPROX_ROWS: dict[str, int] = {
     "pen-expert": 500_000,
 }
 DEFAULT_ROWS = 1_000_000
+PUBLISHED_SIZE = "D4RL size"  # where dataset_rows found no file
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,7 @@ class CellEstimate:
     rows_source: str
     stages: dict[str, float]  # stage → seconds
     done: bool = False
+    task: str = ""
 
     @property
     def seconds(self) -> float:
@@ -105,7 +107,21 @@ def dataset_rows(task: str, dataset_dir: str | None = None) -> tuple[int, str]:
                 return int(f["rewards"].shape[0]), f"file {path}"
     except Exception:  # any failure falls back to the published size
         pass
-    return APPROX_ROWS.get(spec.name, DEFAULT_ROWS), "D4RL size"
+    return APPROX_ROWS.get(spec.name, DEFAULT_ROWS), PUBLISHED_SIZE
+
+
+def unfound_data(cells: list[CellEstimate]) -> list[str]:
+    """A line per dataset priced at D4RL's published size because no file of it is on this
+    machine: its cells stop at import-dataset unless they may download it, and a rebuilt set's
+    size is what its ``--steps`` made it, so the price may be far off (10⁶ rows priced for a
+    rebuilt 10⁵ prices its models 10× too high)."""
+    found = {e.task: e.rows for e in cells if e.rows_source == PUBLISHED_SIZE and not e.done}
+    return [
+        f"{task}: no data file on this machine, priced at D4RL's size ({rows:,} rows); its cells stop at "
+        f"import-dataset unless they may download it. Offline: python -m flows.rebuild --task {task}, then "
+        "price again"
+        for task, rows in sorted(found.items())
+    ]
 
 
 def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = False) -> dict[str, float]:
@@ -344,7 +360,7 @@ def plan(
                 rows_of[cfg.task] = dataset_rows(cfg.task, dataset_dir)
             rows, source = rows_of[cfg.task]
             stages = _fit_once(cfg, stage_seconds(cfg, rows, rates[key], stacked=len(unit) > 1), fitted)
-            estimate = CellEstimate(cfg.label, rows, source, stages, done=cell_id(cfg) in (done or set()))
+            estimate = CellEstimate(cfg.label, rows, source, stages, cell_id(cfg) in (done or set()), cfg.task)
             estimates.append(estimate)
             unit_seconds += estimate.seconds
         if unit_seconds:
