@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -123,13 +124,16 @@ def main(argv: list[str] | None = None) -> int:
         help="with --export: write this store's cells only (by default the cells the files at STEM "
         "hold and the store does not are kept)",
     )
+    p.add_argument("--title", help="with --from-files: the page's heading (default: Results)")
     a = p.parse_args(argv)
     try:
         if a.from_files:
             if not a.results:
                 p.error("--from-files builds a results page: give --results FILE")
             command = f"python -m flows.report --from-files {a.from_files} --results {a.results}"
-            written = study_data.write_page(a.from_files, a.results, command)
+            if a.title:
+                command += f" --title {shlex.quote(a.title)}"
+            written = study_data.write_page(a.from_files, a.results, command, title=a.title or "Results")
         else:
             written = build_report(a.root, a.out, a.export, keep=not a.replace)
             if a.results:

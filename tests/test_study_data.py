@@ -55,8 +55,9 @@ def test_the_page_is_rebuilt_from_the_files_alone(tmp_path):
     stem.parent.mkdir()
     _write_files(stem)
     out = tmp_path / "results.md"
-    written = study_data.write_page(stem, out, "python -m flows.report --from-files toy --results results.md")
+    written = study_data.write_page(stem, out, "python -m flows.report --from-files toy --results results.md", "Toy")
     page = out.read_text()
+    assert page.startswith("# Toy\n")
     x, cabi, bomi = (np.array(SCORES[k]) for k in (0, 20, 100))
     row = next(line for line in page.splitlines() if line.startswith("| halfcheetah-random | td3_bc"))
     assert beside_paper.mean_std(x) in row and beside_paper.mean_std(cabi) in row and beside_paper.mean_std(bomi) in row

@@ -428,7 +428,9 @@ def plot_curves(cells: pd.DataFrame, evaluations: pd.DataFrame, out: str | Path,
     return out
 
 
-def results_page(stem: str | Path, figure: str | Path, command: str, mark: int = FIRST_STUDY_STEPS) -> str:
+def results_page(
+    stem: str | Path, figure: str | Path, command: str, mark: int = FIRST_STUDY_STEPS, title: str = "Results"
+) -> str:
     """The study's page (Markdown) from its two files; the curve figure is written to ``figure``."""
     cells, evaluations = read_study(stem)
     plotted = plot_curves(cells, evaluations, figure, mark)
@@ -442,7 +444,7 @@ def results_page(stem: str | Path, figure: str | Path, command: str, mark: int =
         return [f"## {title}", "", *([note, ""] if note else []), body, ""]
 
     lines = [
-        "# Results",
+        f"# {title}",
         "",
         f"Generated from `{Path(stem).name}-cells.csv` and `{Path(stem).name}-evaluations.csv` by `{command}`;",
         "nothing here is typed by hand, and the store is not needed.",
@@ -475,9 +477,9 @@ def results_page(stem: str | Path, figure: str | Path, command: str, mark: int =
     return "\n".join(lines)
 
 
-def write_page(stem: str | Path, out: str | Path, command: str) -> dict[str, str]:
+def write_page(stem: str | Path, out: str | Path, command: str, title: str = "Results") -> dict[str, str]:
     """The page at ``out`` and its figure beside it (``<out stem>-curves.png``)."""
     out = Path(out)
     figure = out.with_name(f"{out.stem}-curves.png")
-    out.write_text(results_page(stem, figure, command))
+    out.write_text(results_page(stem, figure, command, title=title))
     return {"results": str(out), "figure": str(figure)}
