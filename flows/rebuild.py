@@ -73,21 +73,19 @@ def rebuild_flow(
     return ref
 
 
+def input_flag(name: str) -> str:
+    """The command-line flag of a recipe's input (``expert_policy`` → ``--expert-policy``)."""
+    return "--" + name.replace("_", "-")
+
+
 def check_inputs(task: str, policy: str | None, expert_policy: str | None, human_file: str | None) -> str:
     """The dataset's recipe, once the files it needs are named and exist; raises RebuildError
     (one line) otherwise, so a command line is refused before any flow or server starts."""
     spec = get_spec(task)
     recipe = recipes.recipe_for(spec.name)
-    needs = {
-        "policy": [("--policy", policy, "an mlp-policy/1 .npz")],
-        "adroit-expert": [("--policy", policy, "an mlp-policy/1 .npz")],
-        "medium-expert": [
-            ("--policy", policy, "the medium mlp-policy/1 .npz"),
-            ("--expert-policy", expert_policy, "the expert one"),
-        ],
-        "cloned": [("--human-file", human_file, f"{spec.task}-v0_demos_clipped.hdf5")],
-    }.get(recipe, [])
-    for flag, given, what in needs:
+    given_by_input = {"policy": policy, "expert_policy": expert_policy, "human_file": human_file}
+    for name, what in recipes.needed_inputs(spec.name):
+        given, flag = given_by_input[name], input_flag(name)
         if not given:
             raise recipes.RebuildError(f"{spec.name} needs {flag} FILE ({what})")
         if not Path(given).is_file():

@@ -62,6 +62,8 @@ def build_report(
             f"{root} holds no cell store (no <dataset>/seed<N>.zarr below it): give the --root that "
             "flows.single or the grid wrote to"
         )
+    if export and keep:  # refused before any table is computed or written
+        study_data.check_mergeable(root, export)
     out.mkdir(parents=True, exist_ok=True)
     models = study_data.model_tables(root)
     written: dict[str, str] = {}
@@ -126,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--title", help="with --from-files: the page's heading (default: Results)")
     a = p.parse_args(argv)
+    if a.replace and not a.export:
+        p.error("--replace goes with --export")
+    if a.title and not a.from_files:
+        p.error("--title goes with --from-files")
     try:
         if a.from_files:
             if not a.results:

@@ -59,6 +59,9 @@ def test_dataset_rows_from_the_file_or_the_published_size(tmp_path, monkeypatch)
     rows, source = dataset_rows("hopper-random")
     assert rows == 1500 and "rebuilt" in source
     assert dataset_rows("riskworld-random")[1] == "generated"
+    (tmp_path / "rebuilt" / "hopper-medium.hdf5").write_bytes(b"not an HDF5 file")  # found, but unreadable
+    rows, source = dataset_rows("hopper-medium")
+    assert rows == 1_000_000 and source.startswith("D4RL size (no row count in ") and source.endswith(".hdf5)")
 
 
 def test_plan_measures_rates_once_and_caches_them(tmp_path):
@@ -179,4 +182,13 @@ def test_a_dataset_with_no_file_is_named_beside_the_price():
     ]
     lines = unfound_data(cells)
     assert len(lines) == 1 and lines[0].startswith("halfcheetah-random: no data file on this machine")
-    assert "1,000,000 rows" in lines[0] and "python -m flows.rebuild --task halfcheetah-random" in lines[0]
+    assert "1,000,000 rows" in lines[0] and "python -m flows.rebuild --task halfcheetah-random, then" in lines[0]
+    # each recipe's own files; a human set cannot be rebuilt at all
+    hints = {
+        task: unfound_data([CellEstimate(task, 10, PUBLISHED_SIZE, {}, task=task)])[0]
+        for task in ("hopper-medium", "walker2d-medium-expert", "pen-cloned", "door-human")
+    }
+    assert "--task hopper-medium --policy FILE, then" in hints["hopper-medium"]
+    assert "--policy FILE --expert-policy FILE" in hints["walker2d-medium-expert"]
+    assert "--task pen-cloned --human-file FILE" in hints["pen-cloned"]
+    assert "door-human cannot be rebuilt" in hints["door-human"] and "flows.rebuild" not in hints["door-human"]

@@ -49,8 +49,9 @@ def test_random_hopper(tmp_path):
     assert md["stands_for"] == "hopper-random-v0" and md["rows"] == 600
     ds = load_dataset("hopper-random", dataset_dir=tmp_path, download=False)
     assert ds.source == "rebuilt" and len(ds.transitions) == 599 - raw.timeouts[:-1].sum()
-    again = rebuild("hopper-random", steps=600, out=tmp_path / "b", seed=3)
-    np.testing.assert_array_equal(read_d4rl_file(again.path).actions, raw.actions)  # seeded
+    again = read_d4rl_file(rebuild("hopper-random", steps=600, out=tmp_path / "b", seed=3).path)
+    for name in ("observations", "actions", "rewards", "terminals", "timeouts"):  # seeded: the same bytes
+        np.testing.assert_array_equal(getattr(again, name), getattr(raw, name))
 
 
 def test_expert_hopper_from_policy(tmp_path, shared_dir):

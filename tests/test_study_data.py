@@ -153,8 +153,8 @@ def _store_export(k_scores: dict[int, list[float]], data_rows: int = 100_000) ->
                 "score": score,
                 "steps": 40_000,
                 "data_source": "rebuilt",
-                "data_rows": data_rows,
-                "data_digest": "0123456789abcdef",
+                "data_rows": str(data_rows),  # tables.data_sources joins a dataset's values as text
+                "data_digest": "0123456789012345",  # digits only: a CSV reader would take it for a number
             }
             for k, scores in k_scores.items()
             for seed, score in enumerate(scores)
@@ -206,3 +206,67 @@ def test_cells_of_other_data_are_not_merged_and_nothing_is_written(tmp_path, mon
     with pytest.raises(study_data.StudyMergeError, match="halfcheetah-random: the files' cells read data_rows 100000"):
         study_data.write_study("unused-root", stem)
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before and computed == []
+
+
+def test_the_files_and_the_store_spell_the_same_data_alike(tmp_path, monkeypatch):
+    """A blank row count elsewhere in the file makes the column float (99900.0), and a digest of
+    digits reads back as a number unless read as text: neither may refuse the same data."""
+    stem = tmp_path / "study"
+    cells, evaluations = _store_export({10: [13.0, 13.5]})
+    blank = cells.iloc[[0]].assign(cell_id="door", task="door-human", data_rows=None, data_digest=None)
+    pd.concat([cells, blank]).to_csv(f"{stem}-cells.csv", index=False)
+    evaluations.to_csv(f"{stem}-evaluations.csv", index=False)
+    more, more_evaluations = _store_export({20: [20.0, 21.0]})
+    monkeypatch.setattr(study_data, "export_study", lambda root: (more, more_evaluations))
+    study_data.write_study("unused-root", stem, models={}, log=lambda _: None)
+    merged = study_data.read_study(stem)[0]
+    assert len(merged) == 5 and set(merged["data_digest"].dropna()) == {"0123456789012345"}
+    study_data.write_study("unused-root", stem, models={}, log=lambda _: None)  # and again, from its own output
+    assert len(study_data.read_study(stem)[0]) == 5
+
+
+def test_a_generated_dataset_is_compared_seed_by_seed(tmp_path, monkeypatch):
+    """RiskWorld draws its data per seed: other seeds' digests differ and still merge; the same
+    seed's must agree."""
+    stem = tmp_path / "study"
+    cells, evaluations = _store_export({0: [1.0, 2.0]})
+    cells = cells.assign(task="riskworld-random", data_source="generated", data_digest=["aa", "bb"])
+    cells.to_csv(f"{stem}-cells.csv", index=False)
+    evaluations.to_csv(f"{stem}-evaluations.csv", index=False)
+    later = cells.assign(cell_id=["c2", "c3"], seed=[2, 3], data_digest=["cc", "dd"])
+    monkeypatch.setattr(study_data, "export_study", lambda root: (later, evaluations.iloc[:0]))
+    study_data.write_study("unused-root", stem, models={}, log=lambda _: None)
+    assert sorted(study_data.read_study(stem)[0]["seed"]) == [0, 1, 2, 3]
+    redrawn = cells.assign(cell_id=["c4", "c5"], data_digest=["aa", "zz"])  # seed 1 drew other data
+    monkeypatch.setattr(study_data, "export_study", lambda root: (redrawn, evaluations.iloc[:0]))
+    with pytest.raises(study_data.StudyMergeError, match="riskworld-random seed 1: the files' cells read data_digest"):
+        study_data.write_study("unused-root", stem, models={})
+
+
+def test_replace_drops_the_replaced_studys_model_tables(tmp_path, monkeypatch):
+    stem = tmp_path / "study"
+    _write_files(stem)
+    pd.DataFrame({"task": ["halfcheetah-random"], "method": ["cabi"], "f1": [9.9]}).to_csv(
+        f"{stem}-disagreement.csv", index=False
+    )
+    monkeypatch.setattr(study_data, "export_study", lambda root: _store_export({10: [1.0]}))
+    study_data.write_study("unused-root", stem, models={"disagreement": pd.DataFrame()}, keep=False)
+    assert study_data.read_model_tables(stem) == {}
+    assert "(Table 9" not in study_data.results_page(stem, tmp_path / "c.png", "cmd")
+
+
+def test_the_report_flags_that_go_together(tmp_path, capsys):
+    from flows.report import main
+
+    for argv, message in (
+        (["--root", str(tmp_path), "--replace"], "--replace goes with --export"),
+        (["--root", str(tmp_path), "--title", "T"], "--title goes with --from-files"),
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+    stem = tmp_path / "toy"
+    _write_files(stem)
+    assert main(["--from-files", str(stem), "--results", str(tmp_path / "page.md"), "--title", "Toy study"]) == 0
+    page = (tmp_path / "page.md").read_text()
+    assert page.startswith("# Toy study\n") and "--title 'Toy study'" in page

@@ -5,24 +5,29 @@ results needs is small. :func:`export_study` reads a store's committed cells int
 written under ``docs/results/`` by ``flows.report --export``:
 
 - ``<name>-cells.csv``: one row per cell: its settings as the resolved cell config (JSON), the
-  final score (the evaluate stage's episodes), the data's source and size, the elites' mean
-  hold-out MSE of both ensembles, the code version, the CPU and torch.
+  final score (the evaluate stage's episodes), the data's source and size and a digest of its
+  bytes, the elites' mean hold-out MSE of both ensembles, the code version, the CPU and torch.
 - ``<name>-evaluations.csv``: one row per evaluation during training (cell id, step, score).
 - ``<name>-prediction-error.csv`` and ``<name>-disagreement.csv``: Tables 8 and 9 per dataset,
   the only tables that need the fitted models, computed from them when the study is exported.
+
+An export onto files already there adds to them (:func:`merge_cells`): a study can outlive the
+store that computed its first cells, and a store that read other data than those cells is
+refused.
 
 :func:`results_page` builds the page from those files (no store, no model): X alone against
 CABI+X and BOMI+X with the exact permutation p beside the paper's rows, the Table 6 k sweep beside
 the paper's, the elites' hold-out MSE beside each score, Tables 8 and 9 beside the paper's, and
 the learning curves with a marked step (the first study's 2·10⁴ updates) so an earlier budget is
-read off the same runs.
+read off the same runs, and what the files hold (seeds per dataset and k, with their code, CPU
+and data digest).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -114,7 +119,7 @@ def write_study(
     cells to those it committed as data instead of dropping them."""
     cells, evaluations = export_study(root)
     merging = keep and Path(f"{stem}-cells.csv").exists()
-    if merging:  # checked before the model tables, the costly part
+    if merging:  # checked before any model table this call computes, the costly part
         cells, evaluations, kept = merge_cells(stem, cells, evaluations)
         log(
             f"{stem}-cells.csv: {kept} cells kept from the file (not in this store), {len(cells) - kept} from the store"
@@ -127,10 +132,13 @@ def write_study(
     paths = {"cells": f"{stem}-cells.csv", "evaluations": f"{stem}-evaluations.csv"}
     cells.to_csv(paths["cells"], index=False)
     evaluations.to_csv(paths["evaluations"], index=False, float_format="%.4f")
-    for name, table in models.items():
+    for name in MODEL_TABLES:
+        table, path = models.get(name, pd.DataFrame()), Path(f"{stem}-{name}.csv")
         if not table.empty:
-            paths[name] = f"{stem}-{name}.csv"
-            table.reset_index().to_csv(paths[name], index=False, float_format="%.6g")
+            paths[name] = str(path)
+            table.reset_index().to_csv(path, index=False, float_format="%.6g")
+        elif not keep:  # the replaced study's table would stand on the page beside these cells
+            path.unlink(missing_ok=True)
     return paths
 
 
@@ -169,22 +177,55 @@ def merge_model_tables(stem: str | Path, models: dict[str, pd.DataFrame]) -> dic
     return out
 
 
+def check_mergeable(root: str | Path, stem: str | Path) -> None:
+    """Raise :class:`StudyMergeError` where ``root``'s cells could not join the files at ``stem``
+    (cheap: the cells' attributes only), so a report refuses before it fits any table."""
+    if Path(f"{stem}-cells.csv").exists():
+        merge_cells(stem, *export_study(root))
+
+
 def _check_same_data(kept: pd.DataFrame, cells: pd.DataFrame) -> None:
-    for task in sorted(set(kept["task"]) & set(cells["task"])):
+    """Each dataset's data, as both sides name it, must agree; a generated dataset (RiskWorld) is
+    drawn per seed, so its digest is compared seed by seed."""
+    for key, before_rows, now_rows in _data_groups(kept, cells):
         for column in ("data_source", "data_rows", "data_digest"):
-            before = {str(v) for v in kept.loc[kept["task"] == task, column].dropna()}
-            now = {str(v) for v in cells.loc[cells["task"] == task, column].dropna()}
+            before = {_identity(v) for v in before_rows[column].dropna()}
+            now = {_identity(v) for v in now_rows[column].dropna()}
             if before and now and before != now:
                 raise StudyMergeError(
-                    f"{task}: the files' cells read {column} {', '.join(sorted(before))} and this store's "
+                    f"{key}: the files' cells read {column} {', '.join(sorted(before))} and this store's "
                     f"{', '.join(sorted(now))}; export to another STEM, or pass --replace to drop the files' cells"
                 )
 
 
+def _data_groups(kept: pd.DataFrame, cells: pd.DataFrame) -> Iterator[tuple[str, pd.DataFrame, pd.DataFrame]]:
+    """(name, kept rows, store rows) per dataset, or per dataset and seed where it is generated."""
+    for task in sorted(set(kept["task"]) & set(cells["task"])):
+        before, now = kept[kept["task"] == task], cells[cells["task"] == task]
+        if "generated" not in {str(v) for v in pd.concat([before, now])["data_source"].dropna()}:
+            yield task, before, now
+            continue
+        for seed in sorted(set(before["seed"]) & set(now["seed"])):
+            yield f"{task} seed {seed}", before[before["seed"] == seed], now[now["seed"] == seed]
+
+
+def _identity(value: Any) -> str:
+    """A value as both sides spell it: a row count read back from a CSV with blanks is a float."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return str(int(number)) if number.is_integer() else str(value)
+
+
+# identifiers that a CSV reader would take for numbers (a hex digest of digits only, say)
+_TEXT_COLUMNS = {"cell_id": str, "data_digest": str, "git_commit": str}
+
+
 def read_study(stem: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The cells and evaluations :func:`write_study` wrote."""
-    cells = pd.read_csv(f"{stem}-cells.csv", keep_default_na=True)
-    evaluations = pd.read_csv(f"{stem}-evaluations.csv")
+    cells = pd.read_csv(f"{stem}-cells.csv", keep_default_na=True, dtype=_TEXT_COLUMNS)
+    evaluations = pd.read_csv(f"{stem}-evaluations.csv", dtype={"cell_id": str})
     return cells, evaluations
 
 
@@ -436,8 +477,8 @@ def results_page(
     plotted = plot_curves(cells, evaluations, figure, mark)
     commits = sorted({str(c)[:10] for c in cells["git_commit"].dropna()})
     cpus = sorted({str(c) for c in cells["cpu"].dropna()})
-    steps = sorted({int(s) for s in cells["steps"]})
-    episodes = sorted({int(e) for e in cells["final_episodes"]})
+    steps = sorted({int(s) for s in cells["steps"].dropna()})
+    episodes = sorted({int(e) for e in cells["final_episodes"].dropna()})
 
     def section(title: str, table: pd.DataFrame, note: str = "") -> list[str]:
         body = tables.markdown(table) if not table.empty else "(no cell of this kind yet)"
@@ -469,8 +510,8 @@ def results_page(
         *section("Each seed's models: the elites' mean hold-out MSE", models_table(cells)),
     ]
     for name, table in read_model_tables(stem).items():
-        _, title, beside = MODEL_TABLES[name]
-        lines += section(title, beside(table, _sources(cells)))
+        _, heading, beside = MODEL_TABLES[name]
+        lines += section(heading, beside(table, _sources(cells)))
     lines += section("The cells these files hold", coverage(cells.reindex(columns=CELL_COLUMNS)))
     if plotted is not None:
         lines += ["## Learning curves", "", f"![learning curves]({Path(plotted).name})", ""]

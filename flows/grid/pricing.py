@@ -35,6 +35,7 @@ import torch
 
 from cabi_core.agents import STACKED, make_learner, resolve_config
 from cabi_core.datasets.locate import locate
+from cabi_core.datasets.rebuilding.recipes import RebuildError, needed_inputs
 from cabi_core.datasets.registry import get_spec
 from cabi_core.hardware import detect
 from cabi_core.imagination import ImaginationModels, imagine
@@ -44,6 +45,7 @@ from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import cell_id, digest
 from cabi_core.training.mixing import MixedSampler
 from cabi_core.transitions import Transitions
+from flows.rebuild import input_flag
 
 # Transitions after D4RL's qlearning_dataset step (v0 files; timeout rows and the last row dropped);
 # human sets: demo rows.
@@ -100,14 +102,18 @@ def dataset_rows(task: str, dataset_dir: str | None = None) -> tuple[int, str]:
     spec = get_spec(task)
     if spec.domain == "toy":
         return 10_000, "generated"
+    published = APPROX_ROWS.get(spec.name, DEFAULT_ROWS)
     try:  # the file a cell would read (a folder, $CABI_DATASET_DIR, a rebuilt copy, …), never a download
         path = locate(spec, dataset_dir=dataset_dir, download=False, progress=False).path
+    except Exception:  # not on this machine
+        return published, PUBLISHED_SIZE
+    try:
         with h5py.File(path, "r") as f:
             if "rewards" in f:
                 return int(f["rewards"].shape[0]), f"file {path}"
-    except Exception:  # any failure falls back to the published size
+    except Exception:  # a file it cannot read is priced at the published size, and says so
         pass
-    return APPROX_ROWS.get(spec.name, DEFAULT_ROWS), PUBLISHED_SIZE
+    return published, f"{PUBLISHED_SIZE} (no row count in {path})"
 
 
 def unfound_data(cells: list[CellEstimate]) -> list[str]:
@@ -118,10 +124,20 @@ def unfound_data(cells: list[CellEstimate]) -> list[str]:
     found = {e.task: e.rows for e in cells if e.rows_source == PUBLISHED_SIZE and not e.done}
     return [
         f"{task}: no data file on this machine, priced at D4RL's size ({rows:,} rows); its cells stop at "
-        f"import-dataset unless they may download it. Offline: python -m flows.rebuild --task {task}, then "
-        "price again"
+        f"import-dataset unless they may download it. {_offline_hint(task)}"
         for task, rows in sorted(found.items())
     ]
+
+
+def _offline_hint(task: str) -> str:
+    """How to make the dataset here without a download: its rebuild command with the files its
+    recipe needs, or why it cannot be rebuilt."""
+    try:
+        inputs = needed_inputs(task)
+    except RebuildError as err:
+        return f"Offline: {err}"
+    files = "".join(f" {input_flag(name)} FILE" for name, _ in inputs)
+    return f"Offline: python -m flows.rebuild --task {task}{files}, then price again"
 
 
 def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = False) -> dict[str, float]:

@@ -73,6 +73,18 @@ def recipe_for(name: str) -> str:
     }[spec.kind]
 
 
+def needed_inputs(name: str) -> list[tuple[str, str]]:
+    """(input, what it names) of each file the dataset's recipe reads: ``policy``,
+    ``expert_policy`` or ``human_file``; RebuildError for the human sets, which cannot be rebuilt."""
+    spec = get_spec(name)
+    return {
+        "policy": [("policy", "an mlp-policy/1 .npz")],
+        "adroit-expert": [("policy", "an mlp-policy/1 .npz")],
+        "medium-expert": [("policy", "the medium mlp-policy/1 .npz"), ("expert_policy", "the expert one")],
+        "cloned": [("human_file", f"{spec.task}-v0_demos_clipped.hdf5")],
+    }.get(recipe_for(spec.name), [])
+
+
 def default_steps(spec: DatasetSpec) -> int:
     """D4RL's sizes: 1M rows; Adroit pen expert/cloned 500k (5000 × 100)."""
     if spec.domain == "adroit" and spec.task == "pen":
