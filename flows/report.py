@@ -94,7 +94,8 @@ def build_report(
     if episodes:
         written["episodes"] = str(episodes)
     if export:
-        written.update(study_data.write_study(root, export, models, keep=keep, log=_to_stderr))
+        exported = study_data.write_study(root, export, models, keep=keep, log=_to_stderr)
+        written.update({f"export-{kind}": path for kind, path in exported.items()})  # beside the report's own
     return written
 
 

@@ -134,7 +134,9 @@ def test_report_from_the_store(cell_root, tmp_path):
 
     for cfg in (tiny_cell(seed=0), tiny_cell(seed=1), tiny_cell(seed=0, k=50)):  # cached when already run
         run_cell(cfg, cell_root)
-    written = build_report(cell_root, tmp_path)
+    written = build_report(cell_root, tmp_path, export=tmp_path / "first-export" / "tiny")
+    assert written["cells"] == str(tmp_path / "cells.csv")  # the report's own table, and the export's beside it
+    assert written["export-cells"] == str(tmp_path / "first-export" / "tiny-cells.csv")
     cells = __import__("pandas").read_csv(written["cells"])
     k20 = cells[cells["k"] == 20]
     assert {0, 1} <= set(k20["seed"]) and len(k20) == k20["seed"].nunique()

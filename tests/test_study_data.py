@@ -270,3 +270,15 @@ def test_the_report_flags_that_go_together(tmp_path, capsys):
     assert main(["--from-files", str(stem), "--results", str(tmp_path / "page.md"), "--title", "Toy study"]) == 0
     page = (tmp_path / "page.md").read_text()
     assert page.startswith("# Toy study\n") and "--title 'Toy study'" in page
+
+
+def test_an_empty_store_exported_onto_the_files_leaves_them_as_they_were(tmp_path, monkeypatch):
+    """A new machine's store before its first cell: the export keeps every row, written as before."""
+    stem = tmp_path / "study"
+    monkeypatch.setattr(study_data, "export_study", lambda root: _store_export({0: [1.25, 2.5]}))
+    study_data.write_study("unused-root", stem, models={}, log=lambda _: None)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    empty = (pd.DataFrame(columns=study_data.CELL_COLUMNS), pd.DataFrame(columns=study_data.EVALUATION_COLUMNS))
+    monkeypatch.setattr(study_data, "export_study", lambda root: empty)
+    study_data.write_study("unused-root", stem, models={}, log=lambda _: None)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before

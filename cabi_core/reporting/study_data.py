@@ -160,11 +160,18 @@ def merge_cells(
     old_cells = old_cells.reindex(columns=CELL_COLUMNS)
     kept = old_cells[~old_cells["cell_id"].isin(cells["cell_id"])]
     _check_same_data(kept, cells)
-    merged = pd.concat([kept, cells], ignore_index=True) if len(kept) else cells
+    merged = _joined(kept, cells)
     merged = merged.sort_values(["task", "method", "k", "seed"], na_position="first").reset_index(drop=True)
     kept_evaluations = old_evaluations[old_evaluations["cell_id"].isin(kept["cell_id"])]
-    evaluations = pd.concat([kept_evaluations, evaluations], ignore_index=True)
+    evaluations = _joined(kept_evaluations, evaluations)
     return merged, evaluations.sort_values(["cell_id", "step"]).reset_index(drop=True), len(kept)
+
+
+def _joined(first: pd.DataFrame, second: pd.DataFrame) -> pd.DataFrame:
+    """Both frames' rows; an empty side (a store with no cell yet is untyped) leaves the other's
+    dtypes, so the file is written as it was read."""
+    parts = [frame for frame in (first, second) if len(frame)]
+    return pd.concat(parts, ignore_index=True) if len(parts) > 1 else (parts or [second])[0].reset_index(drop=True)
 
 
 def merge_model_tables(stem: str | Path, models: dict[str, pd.DataFrame]) -> dict[str, pd.DataFrame]:
