@@ -31,10 +31,12 @@ from cabi_core.hardware import device_info
 from cabi_core.imagination import ImaginationConfig
 from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
+from cabi_core.models.fit_state import FitCheckpoint, checkpoint_interval
 from cabi_core.pipeline import stages
 from cabi_core.pipeline.layout import StageRef
 from cabi_core.pipeline.train_stage import (
     CellRun,
+    checkpoint_path,
     drop_checkpoint,
     evaluate_cell,
     record_cell_episode,
@@ -122,11 +124,18 @@ def fit_dynamics_task(
     cfg = DynamicsConfig.model_validate(config)
     where = torch.device(device)
 
+    # the stage's key names the fit: a checkpoint left by inputs since recomputed is set aside
+    checkpoint = FitCheckpoint(checkpoint_path(ref), {"stage_key": ref.key}, checkpoint_interval())
+
     def compute(group: zarr.Group) -> dict[str, Any]:
         with stage_progress(cfg.epochs, f"dynamics {direction}", unit="epoch") as bar:
-            return stages.fit_dynamics_stage(group, data, direction, cfg, seed, bar.update_to, run_logger(), where)
+            return stages.fit_dynamics_stage(
+                group, data, direction, cfg, seed, bar.update_to, run_logger(), where, checkpoint
+            )
 
-    return run_stage(ref, compute, where)
+    result = run_stage(ref, compute, where)
+    drop_checkpoint(checkpoint.path)  # the group holds the fit now
+    return result
 
 
 @task(name="select-elites", **STAGE_TASK)

@@ -87,3 +87,29 @@ def test_kill_and_rerun(point, tmp_path, api_url, reference):
 @pytest.mark.parametrize("point", [p for p in ALL if p not in QUICK])
 def test_kill_and_rerun_everywhere(point, tmp_path, api_url, reference):
     check_kill_and_rerun(point, tmp_path, api_url, reference)
+
+
+def test_a_dynamics_fit_killed_mid_way_continues_from_its_checkpoint(tmp_path, api_url, reference):
+    """With a checkpoint after every batch, a kill while the third is written (the first
+    ensemble's fit) leaves the second; the rerun continues the fit from it, to the artefacts of
+    the uninterrupted run (whose fits, at the default interval, wrote none)."""
+    expected_summary, expected_groups = reference
+    root = tmp_path / "root"
+    env = {**cli_env(tmp_path, api_url), "CABI_FIT_CHECKPOINT_SECONDS": "0"}
+    killed = run_quick_cell(root, {**env, "CABI_FAULT_AT": "checkpoint:3"})
+    assert killed.returncode == -9
+    assert not any(group.split("/")[1].startswith("dynamics") for group in committed_groups(root))
+    rerun = run_quick_cell(root, env)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    after = committed_groups(root)
+    for group, state in expected_groups.items():
+        assert after[group]["checksums"] == state["checksums"], group
+    assert last_json(rerun.stdout)["score"] == expected_summary["score"]
+    seed = store.open_root(root / "riskworld-random" / "seed0.zarr", mode="r")
+    resumed = {
+        stage: seed[f"{stage}/{slot}"].attrs["report"]["resumed_from"]
+        for stage in ("dynamics-forward", "dynamics-backward")
+        for slot in seed[stage].group_keys()
+    }
+    assert resumed["dynamics-forward"] == [[0, 2]] and resumed["dynamics-backward"] == []
+    assert not list((root / "riskworld-random" / "checkpoints").rglob("dynamics-*.pt"))  # dropped once kept

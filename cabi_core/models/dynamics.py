@@ -27,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
 from cabi_core.hardware import autocast, choose_precision
+from cabi_core.models.fit_state import FitCheckpoint, FitState
 from cabi_core.transitions import Transitions
 
 Direction = Literal["forward", "backward"]
@@ -351,6 +352,7 @@ class FitReport:
     seconds: float
     samples_per_second: float
     precision: str = "fp32"  # what training ran in (config.precision resolved on this CPU)
+    resumed_from: list[list[int]] = field(default_factory=list)  # [epoch, batch] of each resume from a checkpoint
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -366,6 +368,7 @@ def fit_dynamics(
     seed: int = 0,
     progress: ProgressFn | None = None,
     device: torch.device | None = None,
+    checkpoint: FitCheckpoint | None = None,
 ) -> tuple[DynamicsModel, FitReport]:
     """Fit an ensemble on ``data`` in one direction; keep each member's best hold-out snapshot.
 
@@ -373,13 +376,15 @@ def fit_dynamics(
     ``num_elites`` members with the lowest hold-out MSE of the mean at their kept snapshot.
     ``device`` (default the CPU) holds the data and the network; the initial weights and every
     batch's rows are drawn on the CPU, so a seed starts from the same weights on every device.
+    With ``checkpoint`` the fit saves its state every ``checkpoint.every_s`` seconds and a rerun
+    continues from it, to the same result (:mod:`cabi_core.models.fit_state`); the caller
+    removes the file once the model is kept.
     """
     config = config or DynamicsConfig()
     device = device or torch.device("cpu")
     if len(data) < 2:
         raise ValueError(f"need at least 2 transitions to fit dynamics, got {len(data)}")
     train, hold = split_holdout(data, config, seed)
-    n_hold = len(hold)
     gen = torch.Generator().manual_seed(seed + 1)
     torch.manual_seed(seed)
     x_train, y_train = (t.to(device) for t in make_training_pairs(train, direction))
@@ -393,53 +398,69 @@ def fit_dynamics(
     precision = training_precision(config, device)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, gamma=config.lr_decay)
     e, n = config.ensemble_size, len(x_train)
-    best = [math.inf] * e
-    best_epoch = [-1] * e
-    snapshots = [net.member_state(m) for m in range(e)]
-    train_curve: list[float] = []
-    hold_curve: list[list[float]] = []
-    stale = 0
+    restored = checkpoint.restore(net, optimiser, scheduler) if checkpoint is not None else None
+    if restored is None:
+        state = FitState([math.inf] * e, [-1] * e, [net.member_state(m) for m in range(e)])
+    else:
+        state, epoch_rng = restored
+        gen.set_state(epoch_rng)
     start = time.perf_counter()
-    samples = 0
-    for epoch in range(config.epochs):
-        loss_sum, steps = 0.0, 0
-        for idx in _epoch_batches(n, e, config, gen):
+
+    def elapsed() -> float:
+        return state.seconds + time.perf_counter() - start
+
+    while state.epoch < config.epochs and not state.stopped:
+        epoch_rng = gen.get_state()  # the epoch's order is drawn again from here on a resume
+        for idx in itertools.islice(_epoch_batches(n, e, config, gen), state.batch, None):
             idx = idx.to(device)
             loss = _train_step(net, optimiser, x_train[idx], y_train[idx], config, precision)
-            loss_sum, steps, samples = loss_sum + loss, steps + 1, samples + idx.numel()
+            state.loss_sum += loss
+            state.batch += 1
+            state.samples += idx.numel()
+            if checkpoint is not None and checkpoint.due():
+                checkpoint.save(state, net, optimiser, scheduler, epoch_rng, elapsed())
         scheduler.step()
-        mse = _member_mse(net, x_hold, y_hold)
-        improved = False
-        for m in range(e):
-            if mse[m] < best[m]:
-                best[m], best_epoch[m], improved = mse[m], epoch, True
-                snapshots[m] = net.member_state(m)
-        train_curve.append(loss_sum / max(steps, 1))
-        hold_curve.append(mse)
+        _end_epoch(state, net, _member_mse(net, x_hold, y_hold), config)
         if progress is not None:
-            progress(epoch, train_curve[-1], float(np.mean(sorted(best)[: config.num_elites])))
-        stale = 0 if improved else stale + 1
-        if config.early_stop_patience is not None and stale >= config.early_stop_patience:
-            break
-    seconds = time.perf_counter() - start
+            progress(state.epoch - 1, state.train_curve[-1], float(np.mean(sorted(state.best)[: config.num_elites])))
+        if checkpoint is not None and checkpoint.due():
+            checkpoint.save(state, net, optimiser, scheduler, gen.get_state(), elapsed())
+    seconds = elapsed()
     for m in range(e):
-        net.load_member_state(m, snapshots[m])
+        net.load_member_state(m, state.snapshots[m])
+    best = [float(b) for b in state.best]
     elites = rank_elites(best, config.num_elites)
-    model = DynamicsModel(direction, data.obs_dim, data.act_dim, config, net.eval(), elites, [float(b) for b in best])
+    model = DynamicsModel(direction, data.obs_dim, data.act_dim, config, net.eval(), elites, best)
     report = FitReport(
-        epochs_run=len(train_curve),
-        train_loss=train_curve,
-        holdout_mse=hold_curve,
-        best_holdout_mse=[float(b) for b in best],
-        best_epoch=best_epoch,
+        epochs_run=len(state.train_curve),
+        train_loss=state.train_curve,
+        holdout_mse=state.holdout_curve,
+        best_holdout_mse=best,
+        best_epoch=state.best_epoch,
         elites=elites,
         train_samples=len(train),
-        holdout_samples=n_hold,
+        holdout_samples=len(hold),
         seconds=seconds,
-        samples_per_second=samples / max(seconds, 1e-9),
+        samples_per_second=state.samples / max(seconds, 1e-9),
         precision=precision,
+        resumed_from=state.resumed_from,
     )
     return model, report
+
+
+def _end_epoch(state: FitState, net: GaussianEnsemble, mse: list[float], config: DynamicsConfig) -> None:
+    """Keep each improved member's snapshot, record the curves, count epochs without progress."""
+    improved = False
+    for m, err in enumerate(mse):
+        if err < state.best[m]:
+            state.best[m], state.best_epoch[m], improved = err, state.epoch, True
+            state.snapshots[m] = net.member_state(m)
+    state.train_curve.append(state.loss_sum / max(state.batch, 1))
+    state.holdout_curve.append(mse)
+    state.stale = 0 if improved else state.stale + 1
+    patience = config.early_stop_patience
+    state.stopped = patience is not None and state.stale >= patience
+    state.epoch, state.batch, state.loss_sum = state.epoch + 1, 0, 0.0
 
 
 def _make_optimiser(net: GaussianEnsemble, config: DynamicsConfig) -> torch.optim.Optimizer:

@@ -33,6 +33,7 @@ from cabi_core.models.dynamics import (
     reselect_elites,
     split_holdout,
 )
+from cabi_core.models.fit_state import FitCheckpoint
 from cabi_core.pipeline.layout import StageRef
 from cabi_core.storage import store
 
@@ -116,8 +117,10 @@ def fit_dynamics_stage(
     progress: Progress,
     log: Log = log,
     device: torch.device | None = None,
+    checkpoint: FitCheckpoint | None = None,
 ) -> dict[str, Any]:
-    """Fit one direction's ensemble on the committed dataset."""
+    """Fit one direction's ensemble on the committed dataset; with ``checkpoint``, continue a
+    fit of this stage that was killed (its caller removes the file once the group is committed)."""
     transitions = store.read_transitions(committed_group(data))
     model, report = fit_dynamics(
         transitions,
@@ -126,8 +129,11 @@ def fit_dynamics_stage(
         seed,
         progress=lambda e, loss, mse: progress(e + 1, loss=f"{loss:.3f}", holdout_mse=f"{mse:.4f}"),
         device=device,
+        checkpoint=checkpoint,
     )
     log.info("%s ensemble: %d epochs, %.0f samples/s", direction, report.epochs_run, report.samples_per_second)
+    for epoch, batch in report.resumed_from:
+        log.info("%s ensemble: continued from its checkpoint at epoch %d, batch %d", direction, epoch, batch)
     attrs = _commit_model(group, model, report, seed)
     attrs["summary"] = {"epochs": report.epochs_run, "samples_per_second": report.samples_per_second}
     return attrs

@@ -64,8 +64,9 @@ def stacked_layout(seeds: Sequence[int], precision: str) -> dict[str, Any]:
 
 
 def checkpoint_path(ref: StageRef) -> Path:
-    """Where training checkpoints live while the stage runs: next to a local store, or under
-    ``$CABI_CHECKPOINT_DIR`` (default ~/.cache/cabi/checkpoints) for a remote root.
+    """Where a stage's checkpoints (a learner's, a dynamics fit's) live while it runs: next to a
+    local store, or under ``$CABI_CHECKPOINT_DIR`` (default ~/.cache/cabi/checkpoints) for a
+    remote root.
 
     The path belongs to the stage's slot, and the run id in the file holds the stage key (which
     changes whenever an input is recomputed), so a file there of another run can only be left
