@@ -62,8 +62,8 @@ def build_report(
             f"{root} holds no cell store (no <dataset>/seed<N>.zarr below it): give the --root that "
             "flows.single or the grid wrote to"
         )
-    if export and keep:  # refused before any table is computed or written
-        study_data.check_mergeable(root, export)
+    # refused before any table is computed or written
+    prepared = study_data.study_cells(root, export, keep) if export else None
     out.mkdir(parents=True, exist_ok=True)
     models = study_data.model_tables(root)
     written: dict[str, str] = {}
@@ -94,7 +94,7 @@ def build_report(
     if episodes:
         written["episodes"] = str(episodes)
     if export:
-        exported = study_data.write_study(root, export, models, keep=keep, log=_to_stderr)
+        exported = study_data.write_study(root, export, models, keep=keep, log=_to_stderr, prepared=prepared)
         written.update({f"export-{kind}": path for kind, path in exported.items()})  # beside the report's own
     return written
 

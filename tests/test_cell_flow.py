@@ -186,6 +186,33 @@ def test_report_from_the_store(cell_root, tmp_path):
     assert "(Table 8)" in page and "(Table 9" in page
 
 
+def test_an_export_onto_other_data_is_refused_before_any_table(cell_root, tmp_path, monkeypatch):
+    """flows.report --export onto files whose cells of the same dataset read other data stops
+    before Tables 8 and 9 (the costly part) and writes nothing there."""
+    from cabi_core.reporting import study_data
+    from flows.report import build_report
+
+    run_cell(tiny_cell(seed=0), cell_root)  # cached when already run
+    mine = tmp_path / "mine"
+    study_data.write_study(cell_root, mine, models={}, log=lambda _: None)
+    cells, evaluations = study_data.read_study(mine)
+    other = cells.head(1).assign(cell_id="elsewhere", data_rows=cells["data_rows"].iloc[0] + 1)
+    stem = tmp_path / "study" / "theirs"
+    stem.parent.mkdir()
+    other.to_csv(f"{stem}-cells.csv", index=False)
+    evaluations.head(0).to_csv(f"{stem}-evaluations.csv", index=False)
+    before = {p.name: p.read_bytes() for p in stem.parent.iterdir()}
+
+    def no_tables(root):
+        raise AssertionError("Tables 8 and 9 computed before the refusal")
+
+    monkeypatch.setattr(study_data, "model_tables", no_tables)
+    with pytest.raises(study_data.StudyMergeError, match="data_rows"):
+        build_report(cell_root, tmp_path / "out", export=stem)
+    assert {p.name: p.read_bytes() for p in stem.parent.iterdir()} == before
+    assert not (tmp_path / "out").exists()
+
+
 def test_grid_inline_publishes_scores_and_figures(cell_root):
     """The grid flow over two methods: one cell reused (Cached stages), one new; the score
     table, the report and the figures as artifacts; the Figure 4 panels on disk."""

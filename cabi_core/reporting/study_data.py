@@ -28,6 +28,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -104,34 +105,55 @@ def export_study(root: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     return frame.reset_index(drop=True), evaluations.sort_values(["cell_id", "step"]).reset_index(drop=True)
 
 
+@dataclass(frozen=True)
+class StudyCells:
+    """A store's cells and evaluations as an export writes them; ``kept``: how many of them came
+    from the files already at the stem (None: nothing was merged, no file or ``keep`` off)."""
+
+    cells: pd.DataFrame
+    evaluations: pd.DataFrame
+    kept: int | None = None
+
+
+def study_cells(root: str | Path, stem: str | Path, keep: bool = True) -> StudyCells:
+    """``root``'s cells, joined to the files at ``stem`` where ``keep`` (see :func:`merge_cells`).
+
+    Cheap (the cells' attributes only) and raises :class:`StudyMergeError` where the two read
+    other data, so a report calls it before it computes any table, then hands it to
+    :func:`write_study`."""
+    cells, evaluations = export_study(root)
+    if not (keep and Path(f"{stem}-cells.csv").exists()):
+        return StudyCells(cells, evaluations)
+    return StudyCells(*merge_cells(stem, cells, evaluations))
+
+
 def write_study(
     root: str | Path,
     stem: str | Path,
     models: dict[str, pd.DataFrame] | None = None,
     keep: bool = True,
     log: Callable[[str], None] = print,
+    prepared: StudyCells | None = None,
 ) -> dict[str, str]:
     """``<stem>-cells.csv``, ``<stem>-evaluations.csv`` and the model tables of ``root`` (given as
-    ``models`` when a report already computed them); their paths by kind.
+    ``models`` when a report already computed them, its cells as ``prepared``); their paths by kind.
 
     ``keep``: the files already at ``stem`` keep every cell the store does not hold (see
     :func:`merge_cells`), so a study resumed on a new machine, its first store lost, adds its
     cells to those it committed as data instead of dropping them."""
-    cells, evaluations = export_study(root)
-    merging = keep and Path(f"{stem}-cells.csv").exists()
-    if merging:  # checked before any model table this call computes, the costly part
-        cells, evaluations, kept = merge_cells(stem, cells, evaluations)
-        log(
-            f"{stem}-cells.csv: {kept} cells kept from the file (not in this store), {len(cells) - kept} from the store"
-        )
+    if prepared is None:  # before any model table, the costly part
+        prepared = study_cells(root, stem, keep)
+    if prepared.kept is not None:
+        stored = len(prepared.cells) - prepared.kept
+        log(f"{stem}-cells.csv: {prepared.kept} cells kept from the file (not in this store), {stored} from the store")
     models = model_tables(root) if models is None else models
-    if merging:
+    if prepared.kept is not None:
         models = merge_model_tables(stem, models)
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     paths = {"cells": f"{stem}-cells.csv", "evaluations": f"{stem}-evaluations.csv"}
-    cells.to_csv(paths["cells"], index=False)
-    evaluations.to_csv(paths["evaluations"], index=False, float_format="%.4f")
+    prepared.cells.to_csv(paths["cells"], index=False)
+    prepared.evaluations.to_csv(paths["evaluations"], index=False, float_format="%.4f")
     for name in MODEL_TABLES:
         table, path = models.get(name, pd.DataFrame()), Path(f"{stem}-{name}.csv")
         if not table.empty:
@@ -182,13 +204,6 @@ def merge_model_tables(stem: str | Path, models: dict[str, pd.DataFrame]) -> dic
         new = models.get(name, pd.DataFrame())
         out[name] = old if new.empty else pd.concat([old[~old.index.isin(new.index)], new]).sort_index()
     return out
-
-
-def check_mergeable(root: str | Path, stem: str | Path) -> None:
-    """Raise :class:`StudyMergeError` where ``root``'s cells could not join the files at ``stem``
-    (cheap: the cells' attributes only), so a report refuses before it fits any table."""
-    if Path(f"{stem}-cells.csv").exists():
-        merge_cells(stem, *export_study(root))
 
 
 def _check_same_data(kept: pd.DataFrame, cells: pd.DataFrame) -> None:
