@@ -9,14 +9,15 @@ trained are skipped) and everything the loop has gathered: each member's best sn
 curves, the early-stopping count. A resumed fit therefore ends with the same weights, elites and
 curves as one never interrupted, to the bit (the tests check it).
 
-A checkpoint names the fit it belongs to (direction, seed, settings, data size and the caller's
-``run`` info, e.g. the stage's key); a file of another fit, or one that does not load, is set
-aside beside it with a warning and the fit starts from the beginning.
+A checkpoint names the fit it belongs to by its caller's ``run`` info, which must tell fits
+apart: the pipeline gives the stage's key, which changes with the fit's settings and whenever
+its data are committed anew (the file itself lives in its seed's and direction's slot). A file
+of another fit, or one that does not load, is set aside beside it with a warning and the fit
+starts from the beginning.
 """
 
 from __future__ import annotations
 
-import logging
 import os
 import time
 from dataclasses import dataclass, field, fields
@@ -26,8 +27,6 @@ from typing import Any
 import torch
 
 from cabi_core.training.checkpoint import UnreadableCheckpoint, load_checkpoint, save_checkpoint, set_aside
-
-log = logging.getLogger("cabi.dynamics")
 
 FORMAT = "cabi-dynamics-fit/1"
 
@@ -39,8 +38,8 @@ DEFAULT_EVERY_S = 60.0
 
 
 def checkpoint_interval() -> float:
-    """Seconds between a fit's checkpoints: ``$CABI_FIT_CHECKPOINT_SECONDS`` or the default (0:
-    after every batch, which the kill tests use)."""
+    """Seconds between a fit's checkpoints: ``$CABI_FIT_CHECKPOINT_SECONDS`` (0 checkpoints after
+    every batch, as the kill tests do), else ``DEFAULT_EVERY_S``."""
     raw = os.environ.get("CABI_FIT_CHECKPOINT_SECONDS")
     if raw is None:
         return DEFAULT_EVERY_S
@@ -126,7 +125,6 @@ class FitCheckpoint:
         loop["snapshots"] = [{k: v.to(device) for k, v in snap.items()} for snap in loop["snapshots"]]
         state = FitState(**loop)
         state.resumed_from.append([state.epoch, state.batch])
-        log.info("dynamics fit resumed at epoch %d, batch %d (%s)", state.epoch, state.batch, self.path)
         return state, saved["epoch_rng"]
 
     def _usable(self) -> dict[str, Any] | None:
