@@ -57,13 +57,18 @@ def reference(tmp_path_factory, api_url):
     return last_json(out.stdout), committed_groups(tmp / "root")
 
 
-def check_kill_and_rerun(point: str, tmp_path: Path, api_url: str, reference) -> None:
+def check_kill_and_rerun(
+    point: str, tmp_path: Path, api_url: str, reference, env: dict[str, str] | None = None
+) -> dict[str, dict]:
+    """Kill a quick cell at ``point``, rerun it (both with ``env`` added) and check it; the
+    groups committed before the kill."""
     expected_summary, expected_groups = reference
     root = tmp_path / "root"
-    killed = run_quick_cell(root, {**cli_env(tmp_path, api_url), "CABI_FAULT_AT": point})
+    env = {**cli_env(tmp_path, api_url), **(env or {})}
+    killed = run_quick_cell(root, {**env, "CABI_FAULT_AT": point})
     assert killed.returncode == -9, f"{point} was never reached (rc {killed.returncode})"
     before = committed_groups(root)
-    rerun = run_quick_cell(root, cli_env(tmp_path, api_url))
+    rerun = run_quick_cell(root, env)
     assert rerun.returncode == 0, f"rerun after {point} failed:\n{rerun.stderr[-3000:]}"
     after = committed_groups(root)
     for group, state in before.items():  # nothing committed before the kill was recomputed
@@ -76,6 +81,7 @@ def check_kill_and_rerun(point: str, tmp_path: Path, api_url: str, reference) ->
         train = store.open_root(root / "riskworld-random" / "seed0.zarr", mode="r")["train"]
         (slot,) = list(train.group_keys())
         assert train[slot].attrs["summary"]["resumed_from"] == 150, point  # from its last checkpoint
+    return before
 
 
 @pytest.mark.parametrize("point", QUICK)
@@ -93,18 +99,9 @@ def test_a_dynamics_fit_killed_mid_way_continues_from_its_checkpoint(tmp_path, a
     """With a checkpoint after every batch, a kill while the third is written (the first
     ensemble's fit) leaves the second; the rerun continues the fit from it, to the artefacts of
     the uninterrupted run (whose fits, at the default interval, wrote none)."""
-    expected_summary, expected_groups = reference
+    before = check_kill_and_rerun("checkpoint:3", tmp_path, api_url, reference, {"CABI_FIT_CHECKPOINT_SECONDS": "0"})
+    assert not any(group.split("/")[1].startswith("dynamics") for group in before)
     root = tmp_path / "root"
-    env = {**cli_env(tmp_path, api_url), "CABI_FIT_CHECKPOINT_SECONDS": "0"}
-    killed = run_quick_cell(root, {**env, "CABI_FAULT_AT": "checkpoint:3"})
-    assert killed.returncode == -9
-    assert not any(group.split("/")[1].startswith("dynamics") for group in committed_groups(root))
-    rerun = run_quick_cell(root, env)
-    assert rerun.returncode == 0, rerun.stderr[-3000:]
-    after = committed_groups(root)
-    for group, state in expected_groups.items():
-        assert after[group]["checksums"] == state["checksums"], group
-    assert last_json(rerun.stdout)["score"] == expected_summary["score"]
     seed = store.open_root(root / "riskworld-random" / "seed0.zarr", mode="r")
     resumed = {
         stage: seed[f"{stage}/{slot}"].attrs["report"]["resumed_from"]
