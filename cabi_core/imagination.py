@@ -33,6 +33,11 @@ draws fresh start states from the real data), so rounds whose every sample the F
 out are skipped (``skip_discarded_rounds``): the kept buffer has the same distribution at a
 fraction of the cost.
 
+The filter draws no random number and rounds are drawn in order, so configs that differ only in
+their filter (a k sweep; CABI beside BOMI and EV-k) roll out the very same samples: round r of a
+k = 20 run is round r of a k = 10 run. ``imagine_together`` rolls out once, for the config whose
+FIFO keeps the most rounds, and gives each config the buffer ``imagine`` would make of it alone.
+
 The rollouts run where the models are (their device); every random number (start states, elite
 choices, model and policy noise) is drawn from the one CPU generator and moved there, so a seed
 rolls out from the same draws on every device.
@@ -41,7 +46,7 @@ rolls out from the same draws on every device.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -106,6 +111,12 @@ class ImaginationConfig(BaseModel):
         return method_label(self.method, self.keep_percent)
 
     @property
+    def filter_name(self) -> str:
+        """The filter in words, k included (the label leaves CABI's k to a column of its own):
+        ``cabi k=20``, ``ev20``, ``bomi``."""
+        return f"cabi k={self.keep_percent:g}" if self.method == "cabi" else self.label
+
+    @property
     def directions(self) -> tuple[str, ...]:
         return {"forward": ("forward",), "reverse": ("backward",)}.get(self.method, ("forward", "backward"))
 
@@ -160,6 +171,29 @@ class ImaginationModels:
 ProgressFn = Callable[[int, int], None]  # (round done, rounds total)
 
 
+def rollout_signature(config: ImaginationConfig) -> dict:
+    """What decides a config's rollouts, as opposed to what it keeps of them (its filter, and how
+    many rounds its FIFO takes): configs with equal signatures roll out the same samples from the
+    same random draws (the filter draws none, and rounds are drawn in order), so one rollout
+    serves them all and each keeps its own share of it."""
+    kept = {"method", "keep_percent", "rounds", "capacity", "skip_discarded_rounds"}
+    return {
+        **config.model_dump(mode="json", exclude=kept),
+        "directions": list(config.directions),
+        "checked_by": list(config.model_directions),  # the double check draws from the other model
+        "spread": _needs_spread(config),  # every elite evaluated on every row
+    }
+
+
+def shares_rollouts(a: ImaginationConfig, b: ImaginationConfig) -> bool:
+    """Whether ``b`` keeps a share of ``a``'s rollouts: a k sweep, and CABI beside BOMI and EV-k."""
+    return rollout_signature(a) == rollout_signature(b)
+
+
+def _needs_spread(config: ImaginationConfig) -> bool:
+    return config.method == "ev" or config.reward_penalty > 0
+
+
 def imagine(
     data: Transitions,
     models: ImaginationModels,
@@ -174,22 +208,90 @@ def imagine(
     ``variance`` (elite-mean variance; NaN unless computed), ``round`` and ``elite`` (the
     member of the generating ensemble that produced the sample).
     """
-    config = config or ImaginationConfig()
-    models.require(config)
+    return imagine_together(data, models, [config or ImaginationConfig()], seed, progress)[0]
+
+
+def imagine_together(
+    data: Transitions,
+    models: ImaginationModels,
+    configs: Sequence[ImaginationConfig],
+    seed: int = 0,
+    progress: ProgressFn | None = None,
+) -> list[Transitions]:
+    """The buffers of several configs that share their rollouts (:func:`shares_rollouts`), from
+    one rollout: each equals what :func:`imagine` makes of it alone, sample for sample. The rounds
+    run are the most any config's FIFO keeps; a config takes the rounds its own FIFO keeps."""
+    if not configs:
+        raise ValueError("imagine_together needs at least one config")
+    first = configs[0]
+    for config in configs:
+        if not shares_rollouts(first, config):
+            raise ValueError(
+                f"{config.filter_name} does not share {first.filter_name}'s rollouts: "
+                "only the filter and the amounts kept may differ"
+            )
+        models.require(config)
     gen = torch.Generator().manual_seed(seed)
-    parts: list[Transitions] = []
-    total = config.effective_rounds()
+    rounds = [c.effective_rounds() for c in configs]
+    parts: list[list[Transitions]] = [[] for _ in configs]
+    total = max(rounds)
     for r in range(total):
-        for direction in config.directions:
-            parts.extend(_rollout(data, models, config, direction, r, gen))
+        for direction in first.directions:
+            for step in _rollout(data, models, first, direction, r, gen):
+                for config, taken, out in zip(configs, rounds, parts, strict=True):
+                    if r < taken:
+                        out.append(step.kept(config))
         if progress is not None:
             progress(r + 1, total)
+    return [_newest(out, config.capacity, data) for config, out in zip(configs, parts, strict=True)]
+
+
+def _newest(parts: list[Transitions], capacity: int, data: Transitions) -> Transitions:
+    """The FIFO's content: the newest ``capacity`` samples of ``parts``."""
     if not parts:
         return _empty(data)
     buffer = Transitions.concat(parts)
-    if len(buffer) > config.capacity:
-        buffer = buffer.take(slice(len(buffer) - config.capacity, None))
+    if len(buffer) > capacity:
+        buffer = buffer.take(slice(len(buffer) - capacity, None))
     return buffer
+
+
+@dataclass
+class StepCandidates:
+    """Every sample of one rollout step, before any filter: what each config's filter picks from."""
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor  # penalised, as every config of one rollout shares its penalty
+    next_states: torch.Tensor
+    deviation: torch.Tensor | None
+    variance: torch.Tensor | None
+    elites: torch.Tensor  # the generating member of each row
+    direction: str
+    step: int
+    round_index: int
+
+    def kept(self, config: ImaginationConfig) -> Transitions:
+        """The rows ``config``'s filter keeps, in row order, in host memory."""
+        n = len(self.states)
+        score = {"cabi": self.deviation, "ev": self.variance}.get(config.method)
+        rows = keep_smallest(score, config.kept_per_step(), n).to(self.states.device)
+        nan = torch.full((n,), float("nan"), device=self.states.device)
+        return Transitions(
+            _host(self.states[rows]),
+            _host(self.actions[rows]),
+            _host(self.rewards[rows]),
+            _host(self.next_states[rows]),
+            np.zeros(len(rows), np.float32),
+            extras={
+                "direction": np.full(len(rows), DIRECTION_CODES[self.direction], np.int8),
+                "step": np.full(len(rows), self.step, np.int16),
+                "deviation": _host(nan if self.deviation is None else self.deviation, rows),
+                "variance": _host(nan if self.variance is None else self.variance, rows),
+                "round": np.full(len(rows), self.round_index, np.int32),
+                "elite": _host(self.elites[rows]).astype(np.int8),
+            },
+        )
 
 
 def _rollout(
@@ -199,8 +301,9 @@ def _rollout(
     direction: str,
     round_index: int,
     gen: torch.Generator,
-) -> list[Transitions]:
-    """One round in one direction: H steps from ``rollout_batch`` real start states."""
+) -> Iterator[StepCandidates]:
+    """One round in one direction: H steps from ``rollout_batch`` real start states, every
+    sample of each step (the filter is the caller's)."""
     forward = direction == "forward"
     model = models.forward_model if forward else models.backward_model
     checker = models.backward_model if forward else models.forward_model
@@ -212,10 +315,8 @@ def _rollout(
     starts = torch.randint(len(pool), (config.rollout_batch,), generator=gen)
     device = model.device
     anchor = torch.as_tensor(pool)[starts].to(device)
-    keep = config.kept_per_step()
     model_elites = torch.as_tensor(model.elites).to(device)
-    out: list[Transitions] = []
-    need_spread = config.method == "ev" or config.reward_penalty > 0
+    need_spread = _needs_spread(config)
     for step in range(1, horizon + 1):
         actions = policy.sample(anchor, gen)
         elite_pos = torch.randint(model.num_elites, (len(anchor),), generator=gen).to(device)
@@ -227,29 +328,20 @@ def _rollout(
         if config.reward_penalty > 0:
             assert uncertainty is not None  # need_spread holds
             reward = reward - config.reward_penalty * uncertainty
-        score = {"cabi": deviation, "ev": variance}.get(config.method)
-        rows = keep_smallest(score, keep, len(anchor)).to(device)
         states, next_states = (anchor, other) if forward else (other, anchor)
-        nan = torch.full((len(anchor),), float("nan"), device=device)
-        out.append(
-            Transitions(
-                _host(states[rows]),
-                _host(actions[rows]),
-                _host(reward[rows]),
-                _host(next_states[rows]),
-                np.zeros(len(rows), np.float32),
-                extras={
-                    "direction": np.full(len(rows), DIRECTION_CODES[direction], np.int8),
-                    "step": np.full(len(rows), step, np.int16),
-                    "deviation": _host(nan if deviation is None else deviation, rows),
-                    "variance": _host(nan if variance is None else variance, rows),
-                    "round": np.full(len(rows), round_index, np.int32),
-                    "elite": _host(model_elites[elite_pos[rows]]).astype(np.int8),
-                },
-            )
+        yield StepCandidates(
+            states,
+            actions,
+            reward,
+            next_states,
+            deviation,
+            variance,
+            model_elites[elite_pos],
+            direction,
+            step,
+            round_index,
         )
         anchor = other  # continue from every next state, rejected ones too
-    return out
 
 
 def _host(values: torch.Tensor, rows: torch.Tensor | None = None) -> np.ndarray:

@@ -3,7 +3,8 @@ has models: one cell (:mod:`flows.single`), the grid (through the cell flow) and
 study (:mod:`flows.riskworld`).
 
     dynamics-<d> → elites-<d> → cvae-<d>   for each direction d (forward, backward)
-    imagine                                with every model fitted above
+    imagine                                with every model fitted above (and, from the same
+                                           rollout, the buffers of filters that share it)
 
 Each stage is one Prefect task committing one Zarr group (:mod:`cabi_core.pipeline.layout`); its slot and
 key hash its config, its seed and its input groups, so the seeds below are part of every model
@@ -20,12 +21,12 @@ as a RiskWorld cell of seed s would at the same settings.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 from pydantic import BaseModel
 
-from cabi_core.imagination import ImaginationConfig
+from cabi_core.imagination import ImaginationConfig, shares_rollouts
 from cabi_core.pipeline.layout import Committed, StageRef, stage_ref
 from cabi_core.storage import store
 from flows.transient import with_retries
@@ -38,6 +39,9 @@ def model_seeds(seed: int, index: int) -> tuple[int, int]:
     see the module docstring for why it is this formula."""
     base = 1000 * seed + 10 * index
     return base, base + 1
+
+
+StageRunner = Callable[..., Committed]  # (stage task, its ref, its other arguments) → the commit
 
 
 def run_committed(stage_task: Callable[..., Any], ref: StageRef, *args: Any) -> Committed:
@@ -61,14 +65,16 @@ def fit_models(
     max_action: list[float],
     seed: int,
     device: str = "cpu",
+    run: StageRunner = run_committed,
 ) -> dict[str, Committed]:
     """Per direction: the dynamics ensemble, its elites and the rollout CVAE, committed in
     ``store_path`` and computed on ``device`` (a resolved device; no part of any key); returns
-    them by stage name (``dynamics-forward``, ``elites-forward``, …)."""
+    them by stage name (``dynamics-forward``, ``elites-forward``, …). ``run`` runs each stage
+    (another runner only reads the store: :mod:`flows.grid.committed`)."""
     models: dict[str, Committed] = {}
     for i, d in enumerate(directions):
         dyn_seed, cvae_seed = model_seeds(seed, i)
-        dyn = run_committed(
+        dyn = run(
             fit_dynamics_task,
             stage_ref(f"dynamics-{d}", store_path, {"config": dynamics, "seed": dyn_seed}, {"data": data}),
             data.ref,
@@ -77,7 +83,7 @@ def fit_models(
             dyn_seed,
             device,
         )
-        elites = run_committed(
+        elites = run(
             select_elites_task,
             stage_ref(f"elites-{d}", store_path, {"seed": dyn_seed}, {"data": data, "dynamics": dyn}),
             data.ref,
@@ -85,7 +91,7 @@ def fit_models(
             dyn_seed,
             device,
         )
-        model = run_committed(
+        model = run(
             fit_cvae_task,
             stage_ref(f"cvae-{d}", store_path, {"config": cvae, "seed": cvae_seed}, {"data": data}),
             data.ref,
@@ -106,15 +112,27 @@ def imagine(
     config: ImaginationConfig,
     seed: int,
     device: str = "cpu",
+    also: Sequence[ImaginationConfig] = (),
+    run: StageRunner = run_committed,
 ) -> Committed:
     """The imagined buffer of ``config`` from the fitted ``models``, committed in ``store_path``
-    and rolled out on ``device``."""
-    return run_committed(
+    and rolled out on ``device``. Those of ``also`` that share its rollouts (other k values, BOMI,
+    EV-k) and are not committed yet come from the same rollout, each in the group its own stage
+    would use, so rolling out once serves every filter of a dataset and seed."""
+    siblings = [c for c in dict.fromkeys(also) if c != config and shares_rollouts(config, c)]
+    inputs = {"data": data, **models}
+    return run(
         imagine_task,
-        stage_ref("imagine", store_path, {"config": config, "seed": seed}, {"data": data, **models}),
+        imagine_ref(store_path, config, seed, inputs),
         data.ref,
         {k: v.ref for k, v in models.items()},
         config.model_dump(mode="json"),
         seed,
         device,
+        [{"ref": imagine_ref(store_path, c, seed, inputs), "config": c.model_dump(mode="json")} for c in siblings],
     )
+
+
+def imagine_ref(store_path: str, config: ImaginationConfig, seed: int, inputs: dict[str, Committed]) -> StageRef:
+    """Where the imagine stage of ``config`` lives and what key says it is done."""
+    return stage_ref("imagine", store_path, {"config": config, "seed": seed}, inputs)

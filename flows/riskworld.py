@@ -117,8 +117,9 @@ def riskworld_flow(study: RiskWorldStudy) -> dict:
     )
     models = fit_models(data, store_path, DIRECTIONS, study.dynamics, study.cvae, [MAX_ACTION, MAX_ACTION], seed)
     groups = {"dataset": data.ref}
-    for label in study.methods:
-        groups[label] = imagine(data, models, store_path, study.imagination(label), seed).ref
+    imaginations = [study.imagination(label) for label in study.methods]
+    for label, config in zip(study.methods, imaginations, strict=True):
+        groups[label] = imagine(data, models, store_path, config, seed, also=imaginations).ref
     result = report_task(groups, str(study.out), seed, study.env)
     (study.out / "study.json").write_text(json.dumps(study.model_dump(mode="json"), indent=2))
     return result

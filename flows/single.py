@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import torch
@@ -28,6 +29,7 @@ from pydantic import Field
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.datasets.registry import get_spec
 from cabi_core.hardware import device_info, resolve_device
+from cabi_core.imagination import ImaginationConfig
 from cabi_core.pipeline.config import CellConfig, CellRequest, DeviceSetting
 from cabi_core.pipeline.layout import Committed, StageRef, cell_id, cell_store, data_store, stage_ref
 from cabi_core.pipeline.stages import dataset_fingerprint
@@ -36,7 +38,7 @@ from cabi_core.reporting.settings_page import cell_settings
 from cabi_core.storage import store
 from cabi_core.storage.lease import stage_lease
 from cabi_core.training.recording import FRAME_SIZE, MAX_FRAMES, RecordingUnavailable, check_recordable
-from flows.chain import fit_models, imagine, run_committed
+from flows.chain import StageRunner, fit_models, imagine, run_committed
 from flows.cli_types import error_line, seed_int, thread_count
 from flows.command_line import check_dataset, check_root, default_root, parse_overrides
 from flows.model_cli import MappingFlag, add_model_flags, given_fields
@@ -83,16 +85,20 @@ def cell_flow(
     dataset_file: str | None = None,
     device: DeviceSetting = "auto",
     record_episode: bool = False,
+    imagine_with: list[ImaginationConfig] | None = None,
 ) -> dict[str, Any]:
     """Every stage of one cell, on ``device`` (resolved here, on the machine that runs the cell);
     returns the evaluate stage's summary plus the store location. ``record_episode`` renders one
     episode of the final evaluation; it is checked here, before the first stage, so a machine
-    that cannot render refuses it before training rather than after."""
+    that cannot render refuses it before training rather than after. ``imagine_with``: the
+    imagination of other cells of this dataset and seed (a grid's other k values) whose buffers
+    this cell's rollout makes too, when they share it."""
     cfg = CellConfig.model_validate(cell)
     if record_episode:
         check_recordable(cfg.task)
     where = run_device(device)
-    return finish_cell(cfg, prepare_cell(cfg, root, dataset_dir, dataset_file, where), where, record_episode)
+    prepared = prepare_cell(cfg, root, dataset_dir, dataset_file, where, imagine_with or ())
+    return finish_cell(cfg, prepared, where, record_episode)
 
 
 def run_device(setting: str) -> str:
@@ -116,12 +122,16 @@ def prepare_cell(
     dataset_dir: str | None = None,
     dataset_file: str | None = None,
     device: str = "cpu",
+    imagine_with: Sequence[ImaginationConfig] = (),
+    run: StageRunner = run_committed,
 ) -> Prepared:
     """The stages before the agent: dataset, models and imagination (none for a plain learner),
-    the models fitted and rolled out on the resolved ``device``."""
+    the models fitted and rolled out on the resolved ``device``; the buffers of ``imagine_with``
+    that share this cell's rollout are made from it (:func:`flows.chain.imagine`). ``run`` runs
+    each stage (:func:`flows.chain.run_committed`; ``--plan`` passes one that only reads the store)."""
     seed, cell_path = cfg.seed, cell_store(root, cfg.task, cfg.seed)
     fingerprint = dataset_fingerprint(cfg.task, seed, dataset_dir, dataset_file)
-    data = run_committed(
+    data = run(
         import_dataset_task,
         stage_ref("dataset", data_store(root, cfg.task), fingerprint),
         cfg.task,
@@ -132,9 +142,9 @@ def prepare_cell(
     imagined = None
     if cfg.imagination is not None:
         models = fit_models(
-            data, cell_path, _directions(cfg), cfg.dynamics, cfg.cvae, _max_action(cfg.task), seed, device
+            data, cell_path, _directions(cfg), cfg.dynamics, cfg.cvae, _max_action(cfg.task), seed, device, run
         )
-        imagined = imagine(data, models, cell_path, cfg.imagination, seed, device)
+        imagined = imagine(data, models, cell_path, cfg.imagination, seed, device, imagine_with, run)
     train_inputs = {"data": data, **({"imagined": imagined} if imagined else {})}
     train = stage_ref(
         "train", cell_path, {"base": cfg.base, "train": cfg.train, "seed": seed, "task": cfg.task}, train_inputs
@@ -202,18 +212,20 @@ def seeds_flow(
     precision: str = "fp32",
     device: DeviceSetting = "auto",
     record_episode: bool = False,
+    imagine_with: list[ImaginationConfig] | None = None,
 ) -> list[dict[str, Any]]:
     """Cells that differ only in their seed, their agents trained together (one stacked
     computation, ``cabi_core.agents.stacked``). Each cell keeps its own stages and groups, so the
     unit of caching is still the cell: a cell run alone afterwards finds everything Cached, and a
-    cell trained alone before is left as it is."""
+    cell trained alone before is left as it is. ``imagine_with`` as for :func:`cell_flow`, for
+    every seed."""
     cfgs = [CellConfig.model_validate(c) for c in cells]
     if len({c.model_copy(update={"seed": 0}).model_dump_json() for c in cfgs}) != 1:
         raise ValueError("seeds_flow takes cells that differ only in their seed")
     if record_episode:
         check_recordable(cfgs[0].task)
     where = run_device(device)
-    prepared = [prepare_cell(c, root, dataset_dir, device=where) for c in cfgs]
+    prepared = [prepare_cell(c, root, dataset_dir, device=where, imagine_with=imagine_with or ()) for c in cfgs]
     if sum(not stage_is_committed(p.train) for p in prepared) >= 2:
         # a re-run of finished cells shows only Cached stages, not an empty stacked task
         _train_together(cfgs, prepared, precision, where)

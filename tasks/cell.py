@@ -167,18 +167,73 @@ def fit_cvae_task(
 
 @task(name="imagine", **STAGE_TASK)
 def imagine_task(
-    ref: StageRef, data: StageRef, models: dict[str, StageRef], config: dict, seed: int, device: str = "cpu"
+    ref: StageRef,
+    data: StageRef,
+    models: dict[str, StageRef],
+    config: dict,
+    seed: int,
+    device: str = "cpu",
+    also: list[dict] | None = None,
 ) -> dict:
     """Roll out with the method's directions and filter; ``models`` maps 'dynamics-forward',
-    'elites-forward', 'cvae-forward' (and the backward ones) to their refs."""
-    cfg = ImaginationConfig.model_validate(config)
+    'elites-forward', 'cvae-forward' (and the backward ones) to their refs. ``also`` (``{"ref",
+    "config"}`` items) are stages of configs that share these rollouts: those not yet committed
+    are computed from the same rollout and committed exactly as their own stage would commit
+    them, so their cells then find them done."""
+    cfg, ref = ImaginationConfig.model_validate(config), StageRef.model_validate(ref)
     where = torch.device(device)
+    siblings = [(StageRef.model_validate(a["ref"]), ImaginationConfig.model_validate(a["config"])) for a in also or []]
+    if siblings and not stage_is_committed(ref):
+        with ExitStack() as leases:
+            todo = _leased_uncommitted([(ref, cfg), *siblings], leases)
+            if len(todo) >= 2 and todo[0][0] == ref:
+                return _imagine_together(todo, data, models, seed, where)[0]
+    # alone, or already done: the stage's own path (after any leases are let go)
 
     def compute(group: zarr.Group) -> dict[str, Any]:
-        with stage_progress(cfg.effective_rounds(), f"imagine {cfg.method}", unit="round") as bar:
-            return stages.imagine_stage(group, data, models, cfg, seed, bar.update_to, run_logger(), where)
+        with stage_progress(cfg.effective_rounds(), f"imagine {cfg.filter_name}", unit="round") as bar:
+            return stages.imagine_stages([group], data, models, [cfg], seed, bar.update_to, run_logger(), where)[0]
 
     return run_stage(ref, compute, where)
+
+
+def _leased_uncommitted(
+    stages_: list[tuple[StageRef, ImaginationConfig]], leases: ExitStack
+) -> list[tuple[StageRef, ImaginationConfig, Held]]:
+    """The stages not yet committed, each with its lease (taken in one order, so two runs that
+    share rollouts cannot deadlock), the first of ``stages_`` first."""
+    held: dict[tuple[str, str], Held] = {}
+    for ref, _ in sorted(stages_, key=lambda s: (s[0].store, s[0].group)):
+        if (ref.store, ref.group) not in held:
+            held[ref.store, ref.group] = leases.enter_context(stage_lease(ref.store, ref.group))
+    todo, seen = [], set()
+    for ref, cfg in stages_:
+        if (ref.store, ref.group) not in seen and not stage_is_committed(ref):
+            todo.append((ref, cfg, held[ref.store, ref.group]))
+        seen.add((ref.store, ref.group))
+    return todo
+
+
+def _imagine_together(
+    todo: list[tuple[StageRef, ImaginationConfig, Held]],
+    data: StageRef,
+    models: dict[str, StageRef],
+    seed: int,
+    device: torch.device,
+) -> list[dict]:
+    groups = [store.begin_group(store.open_root(ref.store), ref.group) for ref, _, _ in todo]
+    cfgs = [cfg for _, cfg, _ in todo]
+    rounds = max(c.effective_rounds() for c in cfgs)
+    run_logger().info("imagine: one rollout for %s", ", ".join(c.filter_name for c in cfgs))
+    started = time.time()
+    with stage_progress(rounds, f"imagine {', '.join(c.filter_name for c in cfgs)}", unit="round") as bar:
+        attrs = stages.imagine_stages(groups, data, models, cfgs, seed, bar.update_to, run_logger(), device)
+    for _, _, held in todo:  # every lease checked before the first commit: none of them half-done
+        held.ensure_held()
+    return [
+        _commit_computed(ref, group, a, started, device, held)
+        for (ref, _, held), group, a in zip(todo, groups, attrs, strict=True)
+    ]
 
 
 @task(name="train-agent", **STAGE_TASK)

@@ -463,3 +463,73 @@ def test_a_failed_grid_does_not_replace_the_last_complete_table(cell_root, share
         )
     table_artifacts = [a for a in attached if a.type == "table"]
     assert table_artifacts and all(a.key is None and "INCOMPLETE" in (a.description or "") for a in table_artifacts)
+
+
+def test_a_grids_k_sweep_rolls_out_once_per_seed(cell_root, tmp_path):
+    """Two k values of one seed: the first cell's imagine stage rolls out once for both and
+    commits both buffers; the second cell finds its own Cached, equal to what it makes alone."""
+    from flows.grid import grid_flow
+
+    state = grid_flow(
+        datasets=["riskworld-random"],
+        seeds=[3],
+        k=[20, 100],
+        preset="quick",
+        overrides=CELL_OVERRIDES,
+        root=str(cell_root),
+        return_state=True,
+    )
+    assert state.is_completed(), state
+    cells = store.open_root(str(cell_root / "riskworld-random" / "seed3.zarr"), mode="r")
+    imagined = {g.attrs["config"]["keep_percent"]: g for _, g in cells["imagine"].groups()}
+    assert set(imagined) == {20.0, 100.0}
+    assert imagined[20.0].attrs["rolled_out_with"] == ["cabi k=100"]
+    assert imagined[100.0].attrs["rolled_out_with"] == ["cabi k=20"]
+    assert imagined[20.0].attrs["started_at"] == imagined[100.0].attrs["started_at"]  # one computation
+
+    alone, run = run_cell(tiny_cell(seed=3, k=100), tmp_path / "alone")
+    assert Counter(task_states(run, STAGES))[("imagine", "Completed")] == 1
+    solo = store.open_root(alone["store"], mode="r")
+    (slot,) = list(solo["imagine"].group_keys())
+    shared, own = store.read_transitions(imagined[100.0]), store.read_transitions(solo[f"imagine/{slot}"])
+    assert f"imagine/{slot}" == imagined[100.0].path  # the group the cell's own stage uses
+    np.testing.assert_array_equal(shared.next_observations, own.next_observations)
+    np.testing.assert_array_equal(shared.rewards, own.rewards)
+    np.testing.assert_array_equal(shared.extras["deviation"], own.extras["deviation"])
+    assert alone["score"] == pytest.approx(next(s["score"] for s in state.result()["scores"] if s["k"] == 100))
+
+
+def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path, monkeypatch, capsys):
+    """A grid started before: its committed models, buffers and agents cost nothing in ``--plan``;
+    a stage downstream of one the store lost is priced again, one beside it is not."""
+    from flows.grid import GridParams
+    from flows.grid.cli import print_plan
+    from flows.grid.committed import committed_stages
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    run_cell(tiny_cell(seed=4), cell_root)
+    root = tmp_path / "root"
+    shutil.copytree(cell_root / "riskworld-random", root / "riskworld-random")
+    fits = {f"fit-{kind}-{d}" for kind in ("dynamics", "cvae") for d in ("forward", "backward")}
+    assert committed_stages(tiny_cell(seed=4), str(root)) == fits | {"imagine", "train-agent"}
+    assert committed_stages(tiny_cell(seed=4, k=37), str(root)) == fits  # a new k: its models only
+    assert committed_stages(tiny_cell(seed=8), str(root)) == set()
+
+    seed4 = root / "riskworld-random" / "seed4.zarr"
+    (ensemble,) = [p for p in (seed4 / "dynamics-backward").iterdir() if p.is_dir()]
+    shutil.rmtree(ensemble)
+    assert committed_stages(tiny_cell(seed=4), str(root)) == fits - {"fit-dynamics-backward"}
+
+    params = GridParams(
+        datasets=["riskworld-random"], seeds=[4], k=[20, 37], preset="quick", overrides=CELL_OVERRIDES, root=str(root)
+    )
+    assert print_plan(params) == 0
+    out = capsys.readouterr().out
+    table = out.split("minutes per stage")[1].splitlines()
+    header = table[1].split()
+    k20, k37 = (line.split() for line in table if "riskworld-random/td3_bc/cabi/seed4" in line)
+    assert k20[-1] == "done" and " ".join(k37[-3:]) == "3 stages held"
+    price = {name: float(k37[header.index(name)]) for name in header if name.startswith("fit-") or name == "imagine"}
+    # the k = 37 cell refits the lost ensemble and imagines; the done cell claims none of that work
+    assert price.pop("fit-dynamics-backward") > 0 and price.pop("imagine") > 0
+    assert set(price.values()) == {0.0}

@@ -164,3 +164,30 @@ def test_recording_is_a_grid_flag_and_refused_for_a_dataset_without_a_renderer()
     assert params_from_args(parser.parse_args(["--datasets", "door-human"])).record_episode is False
     with pytest.raises(ValueError, match="riskworld-random has no renderer"):
         GridParams(datasets=["riskworld-random"], record_episode=True)
+
+
+def test_a_unit_imagines_with_the_filters_that_share_its_seeds_rollouts():
+    from flows.grid.sharing import imagine_with
+
+    params = GridParams(
+        datasets=["riskworld-random"],
+        seeds=[0, 1],
+        methods=["cabi", "bomi", "forward"],
+        k=[20, 50],
+        preset="quick",
+        seed_layout="stacked",
+    )
+    cells, units = params.cells(), params.units()
+    by_name = {u[0].imagination.filter_name: u for u in units}
+    assert set(by_name) == {"cabi k=20", "cabi k=50", "bomi", "forward"} and all(len(u) == 2 for u in units)
+    shared = [im.filter_name for im in imagine_with(by_name["cabi k=20"], cells)]
+    assert shared == ["bomi", "cabi k=50"]  # forward rolls out one direction: another rollout
+    assert imagine_with(by_name["forward"], cells) == []
+    # a filter only one of the unit's seeds has is not rolled out for: it would be work for no cell
+    k50_seed0 = [c for c in cells if c.imagination.filter_name == "cabi k=50" and c.seed == 0]
+    assert imagine_with(by_name["cabi k=20"], by_name["cabi k=20"] + k50_seed0) == []
+    # nor one whose models differ
+    longer = GridParams(
+        datasets=["riskworld-random"], seeds=[0, 1], k=[50], preset="quick", overrides={"dynamics": {"epochs": 2}}
+    ).cells()
+    assert imagine_with(by_name["cabi k=20"], by_name["cabi k=20"] + longer) == []

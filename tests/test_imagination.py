@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine, penalty_uncertainty
+from cabi_core.imagination import (
+    ImaginationConfig,
+    ImaginationModels,
+    imagine,
+    imagine_together,
+    penalty_uncertainty,
+    shares_rollouts,
+)
 from cabi_core.methods import method_label, names_own_k, parse_method, split_method, takes_k
 from cabi_core.models.cvae import CVAEConfig, fit_rollout_policy
 from cabi_core.models.dynamics import DynamicsConfig, DynamicsModel, GaussianEnsemble, fit_dynamics
@@ -239,3 +246,32 @@ def test_the_method_rule_parses_labels_and_says_which_take_k():
     assert method_label("ev", 20.0) == "ev20" and method_label("ev5") == "ev5" and method_label("cabi", 20.0) == "cabi"
     assert ImaginationConfig(**parse_method("ev20")).label == "ev20"
     assert ImaginationConfig(method="bomi").label == "bomi"
+
+
+def test_configs_that_differ_in_what_they_keep_share_one_rollout(setup):
+    data, models = setup
+    amounts = {"rounds": 50, "capacity": 1500, "forward_horizon": 1, "backward_horizon": 2}
+    configs = [
+        cfg("cabi", keep_percent=10, **amounts),
+        cfg("cabi", keep_percent=20, **amounts),
+        cfg("cabi", keep_percent=50, **{**amounts, "capacity": 4000}),
+        cfg("bomi", **amounts),
+        cfg("ev30", **amounts),
+        cfg("cabi", keep_percent=0, **amounts),
+    ]
+    assert len({c.effective_rounds() for c in configs}) == 6  # every config takes its own number of rounds
+    rounds = []
+
+    together = imagine_together(data, models, configs, seed=11, progress=lambda r, total: rounds.append(total))
+    assert set(rounds) == {max(c.effective_rounds() for c in configs)}
+    for config, buffer in zip(configs, together, strict=True):
+        alone = imagine(data, models, config, seed=11)
+        assert len(buffer) == len(alone) == min(config.capacity, config.effective_rounds() * config.yield_per_round())
+        for name in ("observations", "actions", "rewards", "next_observations", "terminals"):
+            np.testing.assert_array_equal(getattr(buffer, name), getattr(alone, name))
+        for name, values in alone.extras.items():
+            np.testing.assert_array_equal(buffer.extras[name], values)
+    assert not shares_rollouts(configs[0], cfg("forward", **amounts))
+    assert not shares_rollouts(configs[0], cfg("cabi", keep_percent=10, **{**amounts, "forward_horizon": 2}))
+    with pytest.raises(ValueError, match="does not share"):
+        imagine_together(data, models, [configs[0], cfg("cabi", **{**amounts, "rollout_batch": 400})])

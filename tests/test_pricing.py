@@ -83,17 +83,23 @@ def test_plan_measures_rates_once_and_caches_them(tmp_path):
 
 
 def test_cells_that_share_a_seeds_models_pay_for_fitting_them_once(tmp_path):
-    """k values (and η) of one seed reuse its committed models: only the first cell is priced for
-    fitting them; another seed, or a method whose chain orders the directions otherwise, pays."""
+    """k values (and η) of one seed reuse its committed models and its rollout: only the first cell
+    is priced for fitting them and for rolling out, at the rounds the smallest k keeps; another
+    seed, or a method whose chain orders the directions otherwise, pays."""
     cells = [
         CellRequest(task="riskworld-random", seed=seed, preset="quick", k=k).resolve()
-        for seed, k in ((0, 20), (0, 50), (1, 20))
+        for seed, k in ((0, 20), (0, 100), (1, 20))
     ] + [CellRequest(task="riskworld-random", seed=0, preset="quick", method="reverse").resolve()]
     out = plan(cells, parallelism=1, cache=tmp_path / "rates.json", log=lambda _: None)
     fits = [sum(v for k, v in e.stages.items() if k.startswith("fit-")) for e in out["cells"]]
     assert fits[0] > 0 and fits[1] == 0 and fits[2] == pytest.approx(fits[0])
     assert fits[3] > 0  # reverse fits its backward model as the chain's first direction: another seed
-    assert all(e.stages["imagine"] > 0 for e in out["cells"])
+    imagine = [e.stages["imagine"] for e in out["cells"]]
+    assert imagine[1] == 0 and imagine[0] == pytest.approx(imagine[2]) and imagine[3] > 0
+    assert cells[0].imagination.effective_rounds() > cells[1].imagination.effective_rounds()
+    # the k = 100 cell first: it rolls out for the k = 20 one too, so it is priced at k = 20's rounds
+    swapped = plan([cells[1], cells[0]], parallelism=1, cache=tmp_path / "rates.json", log=lambda _: None)
+    assert [e.stages["imagine"] for e in swapped["cells"]] == [pytest.approx(imagine[0]), 0]
 
 
 def test_grid_plan_cli_runs_without_a_server_and_writes_nothing_under_its_root(tmp_path, capsys, monkeypatch):

@@ -23,7 +23,7 @@ import zarr
 from cabi_core.datasets import describe, load_dataset
 from cabi_core.datasets.locate import locate, sha256_file
 from cabi_core.datasets.registry import get_spec
-from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine
+from cabi_core.imagination import ImaginationConfig, ImaginationModels, imagine_together
 from cabi_core.models.cvae import CVAEConfig, RolloutPolicy, fit_rollout_policy
 from cabi_core.models.dynamics import (
     Direction,
@@ -202,26 +202,33 @@ def imagination_models(models: Mapping[str, Any], device: torch.device | None = 
     return pieces
 
 
-def imagine_stage(
-    group: zarr.Group,
+def imagine_stages(
+    groups: list[zarr.Group],
     data: Any,
     models: Mapping[str, Any],
-    cfg: ImaginationConfig,
+    cfgs: list[ImaginationConfig],
     seed: int,
     progress: Progress,
     log: Log = log,
     device: torch.device | None = None,
-) -> dict[str, Any]:
-    """Roll out with the method's directions, filter, and store the buffer."""
+) -> list[dict[str, Any]]:
+    """Roll out once with the configs' shared directions and store each config's filtered
+    buffer in its group (a k sweep's buffers, or CABI's beside BOMI's, from one rollout)."""
     pieces = imagination_models(models, device)
     transitions = store.read_transitions(committed_group(data))
-    buffer = imagine(transitions, pieces, cfg, seed, progress=lambda r, total: progress(r))
-    store.write_transitions(group, buffer)
-    log.info("%s: %d imagined transitions", cfg.method, len(buffer))
-    return {
-        "config": cfg,
-        "samples": len(buffer),
-        "seed": seed,
-        "direction_codes": {"forward": 0, "backward": 1},
-        "summary": {"samples": len(buffer)},
-    }
+    buffers = imagine_together(transitions, pieces, cfgs, seed, progress=lambda r, total: progress(r))
+    out = []
+    for group, cfg, buffer in zip(groups, cfgs, buffers, strict=True):
+        store.write_transitions(group, buffer)
+        log.info("%s: %d imagined transitions", cfg.filter_name, len(buffer))
+        out.append(
+            {
+                "config": cfg,
+                "samples": len(buffer),
+                "seed": seed,
+                "direction_codes": {"forward": 0, "backward": 1},
+                "rolled_out_with": [c.filter_name for c in cfgs if c is not cfg],
+                "summary": {"samples": len(buffer)},
+            }
+        )
+    return out

@@ -25,12 +25,14 @@ from typing import TYPE_CHECKING, Any, cast
 import pandas as pd
 import torch
 
+from cabi_core.pipeline.layout import cell_id
 from cabi_core.reporting.tables import cell_results
 from cabi_core.storage import objectstore
 from cabi_core.storage.objectstore import StorePath
 from flows.cli_types import error_line
 from flows.command_line import default_root, parse_overrides
 from flows.grid.catalog import GRID_DEPLOYMENTS
+from flows.grid.committed import committed_stages
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams
 from flows.grid.pricing import hours, plan, rates_cache, startup_seconds, unfound_data
@@ -132,12 +134,19 @@ def print_plan(params: GridParams) -> int:
     """The ``--plan`` dry run: no server, no stage, nothing under the root; the rates it measures
     are kept in the machine's cache (:func:`rates_cache`), named on the last line of text."""
     root = params.root or default_root()
+    cells = params.cells()
     done = set(cell_results(root)["cell_id"]) if _store_exists(root) else set()
+    # a grid started before: the stages its store holds are not priced again
+    committed = (
+        {cell_id(c): committed_stages(c, root, params.dataset_dir) for c in cells if cell_id(c) not in done}
+        if _store_exists(root)
+        else {}
+    )
     # inline runs one cell at a time unless told otherwise; dispatched cells go as wide as the workers
     slots = params.parallelism or (1 if params.mode == "inline" else (os.cpu_count() or 1))
     cache = rates_cache()
     result = plan(
-        params.cells(),
+        cells,
         parallelism=slots,
         dataset_dir=params.dataset_dir,
         cache=cache,
@@ -145,6 +154,7 @@ def print_plan(params: GridParams) -> int:
         units=params.units(),
         precision=params.seed_precision,
         startup=startup_seconds(cache),
+        committed=committed,
     )
     frame = pd.DataFrame(
         [
@@ -153,7 +163,7 @@ def print_plan(params: GridParams) -> int:
                 "rows": e.rows,
                 **{k: v / 60 for k, v in e.stages.items()},
                 "total_h": e.seconds / 3600,
-                "status": "done" if e.done else "to run",
+                "status": "done" if e.done else f"{len(e.committed)} stages held" if e.committed else "to run",
             }
             for e in result["cells"]
         ]

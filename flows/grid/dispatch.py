@@ -41,11 +41,13 @@ from prefect.exceptions import ObjectNotFound
 from prefect.runtime import flow_run
 from prefect.states import Crashed, State
 
+from cabi_core.imagination import ImaginationConfig
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import cell_id, cell_store
 from cabi_core.storage import store
 from flows.grid.parameters import GridParams
 from flows.grid.progress import Outcome, unit_label
+from flows.grid.sharing import imagine_with
 from flows.single import cell_flow, cell_run_name, seeds_flow, seeds_run_name
 from flows.transient import is_transient_error, is_transient_state, with_retries
 from tasks.run_log import run_logger
@@ -62,9 +64,13 @@ def inline_all(
     units: list[list[CellConfig]], root: str, params: GridParams, parallelism: int, outcome: Outcome
 ) -> None:
     """The units as subflows of this run, ``parallelism`` at a time in threads."""
+    cells = [c for unit in units for c in unit]
     with ThreadPoolExecutor(max_workers=parallelism) as pool:
         futures = {
-            pool.submit(contextvars.copy_context().run, _inline, unit, root, params, outcome): unit for unit in units
+            pool.submit(
+                contextvars.copy_context().run, _inline, unit, root, params, outcome, imagine_with(unit, cells)
+            ): unit
+            for unit in units
         }
         for future in as_completed(futures):
             try:
@@ -75,7 +81,9 @@ def inline_all(
                 outcome.completed(summaries)
 
 
-def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outcome) -> list[dict[str, Any]]:
+def _inline(
+    unit: list[CellConfig], root: str, params: GridParams, outcome: Outcome, shared: list[ImaginationConfig]
+) -> list[dict[str, Any]]:
     def run() -> list[dict[str, Any]]:
         if len(unit) == 1:
             return [
@@ -85,6 +93,7 @@ def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outc
                     dataset_dir=params.dataset_dir,
                     device=params.device,
                     record_episode=params.record_episode,
+                    imagine_with=shared,
                 )
             ]
         return seeds_flow(
@@ -94,6 +103,7 @@ def _inline(unit: list[CellConfig], root: str, params: GridParams, outcome: Outc
             precision=params.seed_precision,
             device=params.device,
             record_episode=params.record_episode,
+            imagine_with=shared,
         )
 
     def count() -> None:
@@ -122,9 +132,11 @@ class Dispatcher:
         self.pending: dict[Any, tuple[list[CellConfig], int]] = {}
         self.leftover: dict[str, Any] = {}
         self.adopted = 0
+        self.cells: list[CellConfig] = []
 
     def run(self, units: list[list[CellConfig]]) -> None:
         params = self.params
+        self.cells = [c for unit in units for c in unit]
         self.leftover = with_retries(
             lambda: adoptable_runs(
                 self.client, [params.cell_deployment, params.seeds_deployment], params.lost_seconds, self.log
@@ -159,6 +171,9 @@ class Dispatcher:
             parameters["device"] = self.params.device
         if self.params.record_episode:  # likewise: runs without a recording keep their parameters
             parameters["record_episode"] = True
+        shared = imagine_with(unit, self.cells)
+        if shared:  # likewise: a grid without a sweep keeps its runs' parameters
+            parameters["imagine_with"] = [im.model_dump(mode="json") for im in shared]
         return name, parameters
 
     def submit(self, unit: list[CellConfig], attempt: int) -> None:

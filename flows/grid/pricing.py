@@ -3,7 +3,8 @@
 A cell's cost is fixed by its config and its dataset's size, so it can be priced before anything
 runs. Each stage's budget is counted in the unit its code loops over — ensemble steps
 (epochs × ⌈train rows / batch⌉), CVAE steps (the ``max_steps`` bound), imagination rounds (the
-rounds the FIFO keeps), learner updates, and environment steps for the evaluations (every
+rounds the FIFO keeps; once for the cells that share a rollout, at the most rounds any of them
+keeps), learner updates, and environment steps for the evaluations (every
 episode at full length) — and priced with rates measured by running the real code briefly
 (:func:`calibrate`: one ensemble epoch on synthetic rows of the task's shape, 30 CVAE steps, one
 rollout step per direction at the configured rollout batch, 30 learner updates, 300 env steps
@@ -24,7 +25,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -38,13 +39,14 @@ from cabi_core.datasets.locate import locate
 from cabi_core.datasets.rebuilding.recipes import RebuildError, needed_inputs
 from cabi_core.datasets.registry import get_spec
 from cabi_core.hardware import detect
-from cabi_core.imagination import ImaginationModels, imagine
+from cabi_core.imagination import ImaginationModels, imagine, rollout_signature
 from cabi_core.models.cvae import fit_rollout_policy
 from cabi_core.models.dynamics import fit_dynamics, holdout_size
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import cell_id, digest
 from cabi_core.training.mixing import MixedSampler
 from cabi_core.transitions import Transitions
+from flows.grid.sharing import rollout_key
 from flows.rebuild import input_flag
 
 # Transitions after D4RL's qlearning_dataset step (v0 files; timeout rows and the last row dropped);
@@ -88,9 +90,10 @@ class CellEstimate:
     label: str
     rows: int
     rows_source: str
-    stages: dict[str, float]  # stage → seconds
+    stages: dict[str, float]  # stage → seconds (0 for a stage the store already holds)
     done: bool = False
     task: str = ""
+    committed: frozenset[str] = frozenset()  # the stages the store already holds
 
     @property
     def seconds(self) -> float:
@@ -140,9 +143,12 @@ def _offline_hint(task: str) -> str:
     return f"Offline: python -m flows.rebuild --task {task}{files}, then price again"
 
 
-def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = False) -> dict[str, float]:
+def stage_seconds(
+    cfg: CellConfig, rows: int, rates: Rates, stacked: bool = False, imagine_rounds: int | None = None
+) -> dict[str, float]:
     """Each stage's budget divided by its measured rate; ``stacked``: this cell's share of a
-    stacked-seed training (its updates at the stack's seed-updates/s)."""
+    stacked-seed training (its updates at the stack's seed-updates/s); ``imagine_rounds``: the
+    rounds its rollout runs when it serves other cells too (default: its own FIFO's)."""
     spec = get_spec(cfg.task)
     out: dict[str, float] = {}
     if cfg.imagination is not None:
@@ -154,7 +160,8 @@ def stage_seconds(cfg: CellConfig, rows: int, rates: Rates, stacked: bool = Fals
         steps_per_round = sum(
             {"forward": im.forward_horizon, "backward": im.backward_horizon}[d] for d in im.directions
         )
-        out["imagine"] = im.effective_rounds() * steps_per_round * rates.imagination_step_s
+        rounds = im.effective_rounds() if imagine_rounds is None else imagine_rounds
+        out["imagine"] = rounds * steps_per_round * rates.imagination_step_s
     t = cfg.train
     evals = math.ceil(t.steps / t.eval_every)
     updates = rates.stacked_seed_updates if stacked and rates.stacked_seed_updates else rates.learner_updates
@@ -254,7 +261,8 @@ def rates_key(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> str:
         "dynamics": cfg.dynamics,
         "cvae": cfg.cvae,
         "train": cfg.train.model_dump(exclude={"steps"}),
-        "imagination": _one_step(cfg.imagination) if cfg.imagination else None,
+        # a rollout step costs what its rollout does, whatever its filter keeps: a k sweep measures once
+        "imagination": rollout_signature(_one_step(cfg.imagination)) if cfg.imagination else None,
         "threads": torch.get_num_threads(),
         "cpu": hw.cpu,
         "bf16": hw.bf16,
@@ -358,29 +366,38 @@ def plan(
     units: list[list[CellConfig]] | None = None,
     precision: str = "fp32",
     startup: float = 0.0,
+    committed: Mapping[str, set[str]] | None = None,
 ) -> dict[str, Any]:
     """Per-cell stage estimates and the grid's wall time on ``parallelism`` units at a time (as
     many machines, or cores of one). ``units`` (default: one per cell) are what runs as one flow:
     a unit of S > 1 cells trains its seeds together, so it is priced with the stacked rate and
-    scheduled as one job. ``startup``: the seconds each unit's run pays before its first stage."""
+    scheduled as one job. ``startup``: the seconds each unit's run pays before its first stage.
+    ``committed`` (by cell id: the stages a store holds, :mod:`flows.grid.committed`) are priced at 0."""
     units = units or [[c] for c in cells]
     rates = measured_rates([(u[0], len(u)) if len(u) > 1 else u[0] for u in units], cache, log, precision)
     rows_of: dict[str, tuple[int, str]] = {}
-    estimates, durations = [], []
-    fitted: set[tuple[str, ...]] = set()
-    for unit in units:
-        key = rates_key(unit[0], len(unit), precision)
-        unit_seconds = 0.0
-        for cfg in unit:
-            if cfg.task not in rows_of:
-                rows_of[cfg.task] = dataset_rows(cfg.task, dataset_dir)
-            rows, source = rows_of[cfg.task]
-            stages = _fit_once(cfg, stage_seconds(cfg, rows, rates[key], stacked=len(unit) > 1), fitted)
-            estimate = CellEstimate(cfg.label, rows, source, stages, cell_id(cfg) in (done or set()), cfg.task)
-            estimates.append(estimate)
-            unit_seconds += estimate.seconds
-        if unit_seconds:
-            durations.append(unit_seconds + startup)
+
+    def rows(task: str) -> int:
+        if task not in rows_of:
+            rows_of[task] = dataset_rows(task, dataset_dir)
+        return rows_of[task][0]
+
+    estimates = []
+    unit_seconds = [0.0] * len(units)
+    unit_rates = [rates[rates_key(unit[0], len(unit), precision)] for unit in units]
+    held = committed or {}
+    for i, cfg, stages in priced_stages(units, unit_rates, rows, held, done):
+        estimate = CellEstimate(
+            cfg.label,
+            *rows_of[cfg.task],
+            stages,
+            cell_id(cfg) in (done or set()),
+            cfg.task,
+            frozenset(held.get(cell_id(cfg), set())),
+        )
+        estimates.append(estimate)
+        unit_seconds[i] += estimate.seconds
+    durations = [seconds + startup for seconds in unit_seconds if seconds]
     return {
         "cells": estimates,
         "rates": {k: r.to_dict() for k, r in rates.items()},
@@ -405,15 +422,52 @@ def model_stage_key(cfg: CellConfig, stage: str) -> tuple[str, ...]:
     return (cfg.task, str(cfg.seed), kind, direction, str(position), config.model_dump_json())
 
 
-def _fit_once(cfg: CellConfig, stages: dict[str, float], fitted: set[tuple[str, ...]]) -> dict[str, float]:
-    """``stages`` with the fitting stages an earlier cell of the grid already priced at 0 (the
-    cell reuses that cell's committed models), the others recorded in ``fitted``."""
+def priced_stages(
+    units: list[list[CellConfig]],
+    unit_rates: list[Rates],
+    rows: Callable[[str], int],
+    committed: Mapping[str, set[str]] | None = None,
+    done: set[str] | None = None,
+) -> Iterator[tuple[int, CellConfig, dict[str, float]]]:
+    """(unit index, cell, its stage seconds) in the grid's order, with the work cells share
+    priced once: a model stage at the first cell to run that fits it, a rollout at the first of
+    the cells to run that share it (:mod:`flows.grid.sharing`), for the rounds the most of them
+    keeps; a stage in ``committed`` (by cell id) costs nothing. A cell in ``done`` runs nothing,
+    so it is priced as it would be alone and claims no shared work."""
+    held, finished = committed or {}, done or set()
+    to_imagine = [
+        c for unit in units for c in unit if cell_id(c) not in finished and "imagine" not in held.get(cell_id(c), set())
+    ]
+    rounds: dict[str, int] = {}
+    for c in to_imagine:
+        if (key := rollout_key(c)) is not None and c.imagination is not None:
+            rounds[key] = max(rounds.get(key, 0), c.imagination.effective_rounds())
+    priced: set[tuple[str, ...]] = set()
+    for i, (unit, rates) in enumerate(zip(units, unit_rates, strict=True)):
+        for cfg in unit:
+            if cell_id(cfg) in finished:
+                yield i, cfg, stage_seconds(cfg, rows(cfg.task), rates, len(unit) > 1)
+                continue
+            key = rollout_key(cfg)
+            stages = stage_seconds(cfg, rows(cfg.task), rates, len(unit) > 1, rounds.get(key) if key else None)
+            stages = {k: 0.0 if k in held.get(cell_id(cfg), set()) else v for k, v in stages.items()}
+            yield i, cfg, _priced_once(cfg, stages, priced)
+
+
+def _priced_once(cfg: CellConfig, stages: dict[str, float], priced: set[tuple[str, ...]]) -> dict[str, float]:
+    """``stages`` with the shared stages an earlier cell of the grid already priced at 0 (the
+    cell reuses what that cell committed), the others recorded in ``priced``."""
     out = dict(stages)
-    for stage in [name for name in stages if name.startswith("fit-")]:
-        key = model_stage_key(cfg, stage)
-        if key in fitted:
+    for stage in stages:
+        if stage.startswith("fit-"):
+            key = model_stage_key(cfg, stage)
+        elif stage == "imagine":
+            key = ("imagine", str(rollout_key(cfg)))
+        else:
+            continue
+        if key in priced:
             out[stage] = 0.0
-        fitted.add(key)
+        priced.add(key)
     return out
 
 
@@ -436,18 +490,16 @@ def cached_unit_seconds(
     if any(key not in known for key in keys):
         return None
     rows_of: dict[str, int] = {}
-    fitted: set[tuple[str, ...]] = set()
-    out = []
-    for unit, key in zip(units, keys, strict=False):
-        rates = Rates(**known[key])
-        seconds = 0.0
-        for cfg in unit:
-            if cfg.task not in rows_of:
-                rows_of[cfg.task] = dataset_rows(cfg.task, dataset_dir)[0]
-            stages = _fit_once(cfg, stage_seconds(cfg, rows_of[cfg.task], rates, stacked=len(unit) > 1), fitted)
-            if cell_id(cfg) not in (done or set()):
-                seconds += sum(stages.values())
-        out.append(seconds)
+
+    def rows(task: str) -> int:
+        if task not in rows_of:
+            rows_of[task] = dataset_rows(task, dataset_dir)[0]
+        return rows_of[task]
+
+    out = [0.0] * len(units)
+    for i, cfg, stages in priced_stages(units, [Rates(**known[key]) for key in keys], rows, done=done):
+        if cell_id(cfg) not in (done or set()):
+            out[i] += sum(stages.values())
     return out
 
 
