@@ -100,6 +100,17 @@ def test_cells_that_share_a_seeds_models_pay_for_fitting_them_once(tmp_path):
     # the k = 100 cell first: it rolls out for the k = 20 one too, so it is priced at k = 20's rounds
     swapped = plan([cells[1], cells[0]], parallelism=1, cache=tmp_path / "rates.json", log=lambda _: None)
     assert [e.stages["imagine"] for e in swapped["cells"]] == [pytest.approx(imagine[0]), 0]
+    # the k = 20 buffer already in the store: the k = 100 cell rolls out alone, for its own rounds
+    held = plan(
+        cells,
+        parallelism=1,
+        cache=tmp_path / "rates.json",
+        log=lambda _: None,
+        committed={cell_id(cells[0]): {"imagine"}},
+    )
+    k20, k100 = (e.stages["imagine"] for e in held["cells"][:2])
+    rounds = [c.imagination.effective_rounds() for c in cells[:2]]
+    assert k20 == 0 and k100 == pytest.approx(imagine[0] * rounds[1] / rounds[0])
 
 
 def test_grid_plan_cli_runs_without_a_server_and_writes_nothing_under_its_root(tmp_path, capsys, monkeypatch):

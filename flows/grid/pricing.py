@@ -450,8 +450,9 @@ def priced_stages(
                 continue
             key = rollout_key(cfg)
             stages = stage_seconds(cfg, rows(cfg.task), rates, len(unit) > 1, rounds.get(key) if key else None)
-            stages = {k: 0.0 if k in held.get(cell_id(cfg), set()) else v for k, v in stages.items()}
-            yield i, cfg, _priced_once(cfg, stages, priced)
+            own = held.get(cell_id(cfg), set())  # a stage the store holds claims no shared work
+            to_run = _priced_once(cfg, {k: v for k, v in stages.items() if k not in own}, priced)
+            yield i, cfg, {k: to_run.get(k, 0.0) for k in stages}
 
 
 def _priced_once(cfg: CellConfig, stages: dict[str, float], priced: set[tuple[str, ...]]) -> dict[str, float]:
