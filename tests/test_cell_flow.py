@@ -3,6 +3,8 @@ deleting one stage's group reruns that stage and the ones after it only."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import shutil
 import time
 from collections import Counter
@@ -499,12 +501,15 @@ def test_a_grids_k_sweep_rolls_out_once_per_seed(cell_root, tmp_path):
     assert alone["score"] == pytest.approx(next(s["score"] for s in state.result()["scores"] if s["k"] == 100))
 
 
-def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path, monkeypatch, capsys):
+def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path, monkeypatch):
     """A grid started before: its committed models, buffers and agents cost nothing in ``--plan``;
     a stage downstream of one the store lost is priced again, one beside it is not."""
+    from cabi_core.pipeline.layout import cell_id
+    from cabi_core.reporting.tables import cell_results
     from flows.grid import GridParams
     from flows.grid.cli import print_plan
     from flows.grid.committed import committed_stages
+    from flows.grid.pricing import plan
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     run_cell(tiny_cell(seed=4), cell_root)
@@ -523,13 +528,19 @@ def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path
     params = GridParams(
         datasets=["riskworld-random"], seeds=[4], k=[20, 37], preset="quick", overrides=CELL_OVERRIDES, root=str(root)
     )
-    assert print_plan(params) == 0
-    out = capsys.readouterr().out
-    table = out.split("minutes per stage")[1].splitlines()
-    header = table[1].split()
+    # not capsys: a Prefect console handler made while it captures would outlive it
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        assert print_plan(params) == 0
+    table = out.getvalue().split("minutes per stage")[1].splitlines()
     k20, k37 = (line.split() for line in table if "riskworld-random/td3_bc/cabi/seed4" in line)
     assert k20[-1] == "done" and " ".join(k37[-3:]) == "3 stages held"
-    price = {name: float(k37[header.index(name)]) for name in header if name.startswith("fit-") or name == "imagine"}
+    # the prices themselves (the table rounds a quick cell's seconds away)
+    cells = params.cells()
+    held = {cell_id(c): committed_stages(c, str(root)) for c in cells}
+    done = set(cell_results(str(root))["cell_id"])
+    assert cell_id(cells[0]) in done and cells[1].imagination.keep_percent == 37
+    priced = plan(cells, parallelism=1, cache=tmp_path / "rates.json", committed=held, done=done, log=lambda _: None)
+    price = {k: v for k, v in priced["cells"][1].stages.items() if k.startswith("fit-") or k == "imagine"}
     # the k = 37 cell refits the lost ensemble and imagines; the done cell claims none of that work
     assert price.pop("fit-dynamics-backward") > 0 and price.pop("imagine") > 0
     assert set(price.values()) == {0.0}

@@ -136,7 +136,7 @@ def test_a_cell_asked_for_the_cpu_hands_it_to_every_stage(tmp_path, prefect_harn
 
     spy(stages, "fit_dynamics", lambda args, out: str(out[0].device))
     spy(stages, "fit_rollout_policy", lambda args, out: str(out[0].network.max_action.device))
-    spy(stages, "imagine", lambda args, out: str(args[1].forward_model.device))
+    spy(stages, "imagine_together", lambda args, out: str(args[1].forward_model.device))
     spy(train_stage, "train_offline", lambda args, out: str(out[0].device))
     spy(train_stage, "load_learner", lambda args, out: str(out[0].device))
     cfg = CellRequest(task="riskworld-random", preset="quick", overrides=TINY).resolve()
