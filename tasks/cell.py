@@ -197,15 +197,22 @@ def imagine_task(
     return run_stage(ref, compute, where)
 
 
+def leased_in_order(refs: list[StageRef], leases: ExitStack) -> dict[tuple[str, str], Held]:
+    """The lease of every ref's group, by (store, group) (seeds share group names), held until
+    ``leases`` closes; taken in one order, so two runs that lease overlapping groups cannot deadlock."""
+    held: dict[tuple[str, str], Held] = {}
+    for ref in sorted(refs, key=lambda r: (r.store, r.group)):
+        if (ref.store, ref.group) not in held:
+            held[ref.store, ref.group] = leases.enter_context(stage_lease(ref.store, ref.group))
+    return held
+
+
 def _leased_uncommitted(
     stages_: list[tuple[StageRef, ImaginationConfig]], leases: ExitStack
 ) -> list[tuple[StageRef, ImaginationConfig, Held]]:
-    """The stages not yet committed, each with its lease (taken in one order, so two runs that
-    share rollouts cannot deadlock), the first of ``stages_`` first."""
-    held: dict[tuple[str, str], Held] = {}
-    for ref, _ in sorted(stages_, key=lambda s: (s[0].store, s[0].group)):
-        if (ref.store, ref.group) not in held:
-            held[ref.store, ref.group] = leases.enter_context(stage_lease(ref.store, ref.group))
+    """The stages not yet committed, each with its lease (:func:`leased_in_order`), the first of
+    ``stages_`` first."""
+    held = leased_in_order([ref for ref, _ in stages_], leases)
     todo, seen = [], set()
     for ref, cfg in stages_:
         if (ref.store, ref.group) not in seen and not stage_is_committed(ref):
@@ -272,9 +279,7 @@ def train_agents_task(
         for r, d, im, c in zip(refs, datas, imagined, cells, strict=False)
     ]
     with ExitStack() as leases:
-        held: dict[tuple[str, str], Held] = {}  # by (store, group): seeds share group names
-        for run in sorted(runs, key=lambda r: (r.ref.store, r.ref.group)):  # one order: no deadlock
-            held[run.ref.store, run.ref.group] = leases.enter_context(stage_lease(run.ref.store, run.ref.group))
+        held = leased_in_order([run.ref for run in runs], leases)
         todo = [r for r in runs if not stage_is_committed(r.ref)]
         if len(todo) >= 2:
             return _train_stacked(todo, precision, held)

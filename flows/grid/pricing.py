@@ -18,6 +18,7 @@ from D4RL's published sizes (``APPROX_ROWS``; human sets approximate).
 
 from __future__ import annotations
 
+import functools
 import heapq
 import json
 import math
@@ -375,21 +376,15 @@ def plan(
     ``committed`` (by cell id: the stages a store holds, :mod:`flows.grid.committed`) are priced at 0."""
     units = units or [[c] for c in cells]
     rates = measured_rates([(u[0], len(u)) if len(u) > 1 else u[0] for u in units], cache, log, precision)
-    rows_of: dict[str, tuple[int, str]] = {}
-
-    def rows(task: str) -> int:
-        if task not in rows_of:
-            rows_of[task] = dataset_rows(task, dataset_dir)
-        return rows_of[task][0]
-
+    rows_of = functools.cache(lambda task: dataset_rows(task, dataset_dir))
     estimates = []
     unit_seconds = [0.0] * len(units)
     unit_rates = [rates[rates_key(unit[0], len(unit), precision)] for unit in units]
     held = committed or {}
-    for i, cfg, stages in priced_stages(units, unit_rates, rows, held, done):
+    for i, cfg, stages in priced_stages(units, unit_rates, lambda task: rows_of(task)[0], held, done):
         estimate = CellEstimate(
             cfg.label,
-            *rows_of[cfg.task],
+            *rows_of(cfg.task),
             stages,
             cell_id(cfg) in (done or set()),
             cfg.task,
@@ -490,13 +485,7 @@ def cached_unit_seconds(
     keys = [rates_key(unit[0], len(unit), precision) for unit in units]
     if any(key not in known for key in keys):
         return None
-    rows_of: dict[str, int] = {}
-
-    def rows(task: str) -> int:
-        if task not in rows_of:
-            rows_of[task] = dataset_rows(task, dataset_dir)[0]
-        return rows_of[task]
-
+    rows = functools.cache(lambda task: dataset_rows(task, dataset_dir)[0])
     out = [0.0] * len(units)
     for i, cfg, stages in priced_stages(units, [Rates(**known[key]) for key in keys], rows, done=done):
         if cell_id(cfg) not in (done or set()):
