@@ -508,7 +508,7 @@ def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path
     from cabi_core.reporting.tables import cell_results
     from flows.grid import GridParams
     from flows.grid.cli import print_plan
-    from flows.grid.committed import committed_stages
+    from flows.grid.committed import stage_progress
     from flows.grid.pricing import plan
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
@@ -516,14 +516,20 @@ def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path
     root = tmp_path / "root"
     shutil.copytree(cell_root / "riskworld-random", root / "riskworld-random")
     fits = {f"fit-{kind}-{d}" for kind in ("dynamics", "cvae") for d in ("forward", "backward")}
-    assert committed_stages(tiny_cell(seed=4), str(root)) == fits | {"imagine", "train-agent"}
-    assert committed_stages(tiny_cell(seed=4, k=37), str(root)) == fits  # a new k: its models only
-    assert committed_stages(tiny_cell(seed=8), str(root)) == set()
+
+    def committed_stages(cell) -> set[str]:
+        held = stage_progress(cell, str(root))
+        assert set(held.values()) <= {1.0}  # no checkpoint of a stage in flight: only committed stages
+        return set(held)
+
+    assert committed_stages(tiny_cell(seed=4)) == fits | {"imagine", "train-agent"}
+    assert committed_stages(tiny_cell(seed=4, k=37)) == fits  # a new k: its models only
+    assert committed_stages(tiny_cell(seed=8)) == set()
 
     seed4 = root / "riskworld-random" / "seed4.zarr"
     (ensemble,) = [p for p in (seed4 / "dynamics-backward").iterdir() if p.is_dir()]
     shutil.rmtree(ensemble)
-    assert committed_stages(tiny_cell(seed=4), str(root)) == fits - {"fit-dynamics-backward"}
+    assert committed_stages(tiny_cell(seed=4)) == fits - {"fit-dynamics-backward"}
 
     params = GridParams(
         datasets=["riskworld-random"], seeds=[4], k=[20, 37], preset="quick", overrides=CELL_OVERRIDES, root=str(root)
@@ -536,10 +542,10 @@ def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path
     assert k20[-1] == "done" and " ".join(k37[-3:]) == "3 stages held"
     # the prices themselves (the table rounds a quick cell's seconds away)
     cells = params.cells()
-    held = {cell_id(c): committed_stages(c, str(root)) for c in cells}
+    held = {cell_id(c): stage_progress(c, str(root)) for c in cells}
     done = set(cell_results(str(root))["cell_id"])
     assert cell_id(cells[0]) in done and cells[1].imagination.keep_percent == 37
-    priced = plan(cells, parallelism=1, cache=tmp_path / "rates.json", committed=held, done=done, log=lambda _: None)
+    priced = plan(cells, parallelism=1, cache=tmp_path / "rates.json", progress=held, done=done, log=lambda _: None)
     price = {k: v for k, v in priced["cells"][1].stages.items() if k.startswith("fit-") or k == "imagine"}
     # the k = 37 cell refits the lost ensemble and imagines; the done cell claims none of that work
     assert price.pop("fit-dynamics-backward") > 0 and price.pop("imagine") > 0

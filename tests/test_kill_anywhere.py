@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from cabi_core.storage import store
-from tests.helpers import cli_env, committed_groups, last_json, run_quick_cell
+from tests.helpers import QUICK_CELL_ARGS, cli_env, committed_groups, last_json, run_quick_cell
 
 QUICK = ["commit:5", "checkpoint:1", "update:200", "array:40"]
 ALL = [
@@ -110,3 +110,32 @@ def test_a_dynamics_fit_killed_mid_way_continues_from_its_checkpoint(tmp_path, a
     }
     assert resumed["dynamics-forward"] == [[0, 2]] and resumed["dynamics-backward"] == []
     assert not list((root / "riskworld-random" / "checkpoints").rglob("dynamics-*.pt"))  # dropped once kept
+
+
+def test_a_plan_counts_what_a_killed_cells_checkpoints_hold(tmp_path, api_url):
+    """``--plan`` after a kill prices only what is left: killed between learner updates (its last
+    checkpoint at step 150 of 300), the cell's models and buffer are held and half its updates
+    done; killed while its first ensemble fits (a checkpoint after every batch), that fit's
+    batches so far are done."""
+    from flows.grid.committed import stage_progress
+    from flows.single import MAPPING_FLAGS, CellJob, build_parser, given_fields
+
+    cfg = CellJob(**given_fields(build_parser().parse_args(QUICK_CELL_ARGS), CellJob, MAPPING_FLAGS)).resolve()
+    env = cli_env(tmp_path, api_url)
+    root = tmp_path / "learner"
+    assert run_quick_cell(root, {**env, "CABI_FAULT_AT": "update:200"}).returncode == -9
+    progress = stage_progress(cfg, str(root))
+    assert progress.pop("train-agent") == pytest.approx(150 / 300)
+    assert progress == dict.fromkeys(progress, 1.0) and len(progress) == 5  # four fits and the buffer
+
+    root = tmp_path / "fit"
+    killed = run_quick_cell(root, {**env, "CABI_FAULT_AT": "checkpoint:3", "CABI_FIT_CHECKPOINT_SECONDS": "0"})
+    assert killed.returncode == -9
+    progress = stage_progress(cfg, str(root))
+    rows = store.open_root(root / "riskworld-random" / "data.zarr", mode="r")["dataset"]
+    (slot,) = list(rows.group_keys())
+    n = rows[slot].attrs["summary"]["transitions"] - 1000  # the hold-out: 1000 rows of 10 000
+    batches = -(-n // cfg.dynamics.batch_size)
+    # the third checkpoint was killed before its rename: the second, after two batches of epoch 0
+    assert progress.pop("fit-dynamics-forward") == pytest.approx(2 / (cfg.dynamics.epochs * batches))
+    assert set(progress.values()) <= {1.0}

@@ -106,11 +106,30 @@ def test_cells_that_share_a_seeds_models_pay_for_fitting_them_once(tmp_path):
         parallelism=1,
         cache=tmp_path / "rates.json",
         log=lambda _: None,
-        committed={cell_id(cells[0]): {"imagine"}},
+        progress={cell_id(cells[0]): {"imagine": 1.0}},
     )
     k20, k100 = (e.stages["imagine"] for e in held["cells"][:2])
     rounds = [c.imagination.effective_rounds() for c in cells[:2]]
     assert k20 == 0 and k100 == pytest.approx(imagine[0] * rounds[1] / rounds[0])
+
+
+def test_a_plan_takes_off_the_share_of_a_stage_its_checkpoint_holds(tmp_path):
+    """A learner checkpointed at 40 % of its updates costs 60 % of its training; an ensemble fit
+    a quarter done, three quarters, once for the cells that share it; the other stages in full."""
+    cells = [CellRequest(task="riskworld-random", seed=0, preset="quick", k=k).resolve() for k in (20, 100)]
+    cache = tmp_path / "rates.json"
+    full = plan(cells, parallelism=1, cache=cache, log=lambda _: None)["cells"]
+    # as the store reports them: a shared fit's checkpoint and commit are every sharing cell's
+    models = {"fit-dynamics-forward": 0.25, "fit-cvae-forward": 1.0}
+    shares = {cell_id(cells[0]): {"train-agent": 0.4, **models}, cell_id(cells[1]): models}
+    part = plan(cells, parallelism=1, cache=cache, log=lambda _: None, progress=shares)["cells"]
+    assert part[0].stages["train-agent"] == pytest.approx(0.6 * full[0].stages["train-agent"])
+    assert part[0].stages["fit-dynamics-forward"] == pytest.approx(0.75 * full[0].stages["fit-dynamics-forward"])
+    assert part[0].stages["fit-cvae-forward"] == 0 and part[0].committed == {"fit-cvae-forward"}
+    assert part[0].stages["fit-dynamics-backward"] == pytest.approx(full[0].stages["fit-dynamics-backward"])
+    assert part[1].stages == full[1].stages  # the k = 100 cell: its own learner, the shared fits priced once
+    assert part[1].committed == {"fit-cvae-forward"} and part[1].progress["fit-dynamics-forward"] == 0.25
+    assert part[0].seconds < full[0].seconds
 
 
 def test_grid_plan_cli_runs_without_a_server_and_writes_nothing_under_its_root(tmp_path, capsys, monkeypatch):
@@ -127,6 +146,28 @@ def test_grid_plan_cli_runs_without_a_server_and_writes_nothing_under_its_root(t
     cache = tmp_path / "cache" / "cabi" / "estimates" / "rates.json"
     assert cache.exists() and f"kept in {cache}" in out
     assert not root.exists()  # a dry run: the root is neither created nor written
+
+
+def test_a_plan_says_when_its_rates_were_measured_on_a_busy_machine_and_remeasures_them(tmp_path, capsys, monkeypatch):
+    from flows.grid import main
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    args = ["--plan", "--datasets", "riskworld-random", "--seeds", "0", "--preset", "quick", "--root", str(tmp_path)]
+    assert main(args) == 0
+    cache = tmp_path / "cache" / "cabi" / "estimates" / "rates.json"
+    known = json.loads(cache.read_text())
+    (key,) = [k for k in known if not k.startswith("startup:")]
+    assert isinstance(known[key]["load_per_core"], float)  # the load as it was measured
+    known[key]["load_per_core"] = 3.0  # as if measured beside three cores' worth of other work
+    cache.write_text(json.dumps(known))
+    capsys.readouterr()
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "1 of the 1 rate measurements" in out and "load up to 3.0 per core" in out and "--remeasure" in out
+    assert main([*args, "--remeasure"]) == 0
+    assert "measuring stage rates" in capsys.readouterr().out
+    assert json.loads(cache.read_text())[key]["load_per_core"] != 3.0  # measured again, in place
+    assert main(["--remeasure"]) == 2 and "goes with --plan" in capsys.readouterr().err
 
 
 def test_grid_cli_starts_from_a_deployment_and_takes_per_dataset_learners(tmp_path, capsys):

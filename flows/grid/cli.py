@@ -32,10 +32,10 @@ from cabi_core.storage.objectstore import StorePath
 from flows.cli_types import error_line
 from flows.command_line import default_root, parse_overrides
 from flows.grid.catalog import GRID_DEPLOYMENTS
-from flows.grid.committed import committed_stages
+from flows.grid.committed import stage_progress
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams
-from flows.grid.pricing import hours, plan, rates_cache, startup_seconds, unfound_data
+from flows.grid.pricing import CellEstimate, hours, plan, rates_cache, startup_seconds, unfound_data
 from flows.model_cli import MappingFlag, add_model_flags, given_fields
 from flows.server import ServerUnreachable, command_server
 
@@ -114,6 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="dry run: print each cell's estimated time and the grid's, from rates measured here",
     )
+    p.add_argument(
+        "--remeasure",
+        action="store_true",
+        help="with --plan: measure this grid's stage rates again, over those kept (taken on a busy machine)",
+    )
     return p
 
 
@@ -130,15 +135,25 @@ def params_from_args(a: argparse.Namespace) -> GridParams:
     return GridParams(**{**start, **given})
 
 
-def print_plan(params: GridParams) -> int:
+def plan_status(e: CellEstimate) -> str:
+    """A cell's status column: done, to run, or what the store holds of it (``4 stages held,
+    train-agent 60%`` for a learner checkpointed at 60 % of its updates)."""
+    if e.done:
+        return "done"
+    parts = [f"{len(e.committed)} stages held"] if e.committed else []
+    parts += [f"{stage} {share:.0%}" for stage, share in sorted(e.progress.items()) if share < 1.0]
+    return ", ".join(parts) or "to run"
+
+
+def print_plan(params: GridParams, remeasure: bool = False) -> int:
     """The ``--plan`` dry run: no server, no stage, nothing under the root; the rates it measures
     are kept in the machine's cache (:func:`rates_cache`), named on the last line of text."""
     root = params.root or default_root()
     cells = params.cells()
     done = set(cell_results(root)["cell_id"]) if _store_exists(root) else set()
     # a grid started before: the stages its store holds are not priced again
-    committed = (
-        {cell_id(c): committed_stages(c, root, params.dataset_dir) for c in cells if cell_id(c) not in done}
+    progress = (
+        {cell_id(c): stage_progress(c, root, params.dataset_dir) for c in cells if cell_id(c) not in done}
         if _store_exists(root)
         else {}
     )
@@ -154,7 +169,8 @@ def print_plan(params: GridParams) -> int:
         units=params.units(),
         precision=params.seed_precision,
         startup=startup_seconds(cache),
-        committed=committed,
+        progress=progress,
+        remeasure=remeasure,
     )
     frame = pd.DataFrame(
         [
@@ -163,7 +179,7 @@ def print_plan(params: GridParams) -> int:
                 "rows": e.rows,
                 **{k: v / 60 for k, v in e.stages.items()},
                 "total_h": e.seconds / 3600,
-                "status": "done" if e.done else f"{len(e.committed)} stages held" if e.committed else "to run",
+                "status": plan_status(e),
             }
             for e in result["cells"]
         ]
@@ -173,6 +189,12 @@ def print_plan(params: GridParams) -> int:
         print(frame.round(2).to_string(index=False))
     for line in unfound_data(result["cells"]):
         print(f"warning: {line}")
+    if busy := result["busy_rates"]:
+        print(
+            f"warning: {len(busy)} of the {len(result['rates'])} rate measurements behind these prices were taken "
+            f"while other work held the cores (load up to {max(busy):.1f} per core on {os.cpu_count()}): they price "
+            "a shared machine, too high for an idle one; measure again with --plan --remeasure when it is idle"
+        )
     print(
         f"\n{len(result['cells'])} cells, {sum(e.done for e in result['cells'])} done, {result['runs']} runs to go; "
         f"{hours(result['cpu_seconds'])} of run time, each run's {hours(result['startup_seconds'])} start-up "
@@ -212,8 +234,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error_line(err)}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
+    if a.remeasure and not a.plan:
+        print("error: --remeasure goes with --plan (it measures the rates a plan prices with)", file=sys.stderr)
+        return 2
     if a.plan:
-        return print_plan(params)
+        return print_plan(params, remeasure=a.remeasure)
     try:
         with command_server():
             state = cast("State[Any]", grid_flow(**params.model_dump(), return_state=True))

@@ -27,7 +27,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +67,10 @@ APPROX_ROWS: dict[str, int] = {
     "pen-expert": 500_000,
 }
 DEFAULT_ROWS = 1_000_000
+# Above this load per core (other processes' work, read as measuring starts) the rates are the
+# speed of a shared machine: a calibration beside two running learners measured a stacked
+# learner at a quarter of its idle speed on a 2-core AMD EPYC.
+BUSY_LOAD_PER_CORE = 0.5
 PUBLISHED_SIZE = "D4RL size"  # where dataset_rows found no file
 
 
@@ -81,6 +85,12 @@ class Rates:
     env_steps: float  # environment steps with the learner's policy acting
     stacked_seed_updates: float | None = None  # seed-updates/s with ``stack`` seeds trained together
     stack: int = 1
+    load_per_core: float | None = None  # the machine's 1-min load average per core as they were measured
+
+    @property
+    def busy(self) -> bool:
+        """Measured while other work held the cores: every price from them is too high."""
+        return self.load_per_core is not None and self.load_per_core > BUSY_LOAD_PER_CORE
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -94,7 +104,11 @@ class CellEstimate:
     stages: dict[str, float]  # stage → seconds (0 for a stage the store already holds)
     done: bool = False
     task: str = ""
-    committed: frozenset[str] = frozenset()  # the stages the store already holds
+    progress: Mapping[str, float] = field(default_factory=dict)  # stage → share the store holds (1: committed)
+
+    @property
+    def committed(self) -> set[str]:
+        return {stage for stage, share in self.progress.items() if share >= 1.0}
 
     @property
     def seconds(self) -> float:
@@ -185,6 +199,7 @@ def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates
     # why: gymnasium and MuJoCo only when rates are calibrated, not for a --plan from cached rates
     from cabi_core.envs import make_env
 
+    load = os.getloadavg()[0] / (os.cpu_count() or 1)
     spec = get_spec(cfg.task)
     o, a = spec.obs_dim, spec.act_dim
     dyn = cfg.dynamics.model_copy(update={"epochs": 1, "early_stop_patience": None})
@@ -219,7 +234,7 @@ def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates
             obs, _ = env.reset()
     env_rate = 300 / (time.perf_counter() - t0)
     env.close()
-    return Rates(ens_rate, cvae_rate, step_s, upd_rate, env_rate, stacked, stack)
+    return Rates(ens_rate, cvae_rate, step_s, upd_rate, env_rate, stacked, stack, round(load, 2))
 
 
 def probe_learners(cfg: CellConfig, data: Any, n: int) -> tuple[list[Any], list[Any]]:
@@ -278,9 +293,11 @@ def measured_rates(
     cache: str | Path | None = None,
     log=print,
     precision: str = "fp32",
+    remeasure: bool = False,
 ) -> dict[str, Rates]:
-    """Rates per :func:`rates_key`, measured once and kept in ``cache`` (a JSON file). An item
-    ``(cell, S)`` asks for the rates of S such cells' seeds trained together."""
+    """Rates per :func:`rates_key`, measured once and kept in ``cache`` (a JSON file); with
+    ``remeasure``, measured again over what the cache holds (rates taken on a busy machine). An
+    item ``(cell, S)`` asks for the rates of S such cells' seeds trained together."""
     path = Path(cache) if cache else None
     known: dict[str, dict] = json.loads(path.read_text()) if path and path.exists() else {}
     out: dict[str, Rates] = {}
@@ -289,7 +306,7 @@ def measured_rates(
         key = rates_key(cfg, stack, precision)
         if key in out:
             continue
-        if key not in known:
+        if key not in known or remeasure:
             extra = f", {stack} seeds stacked in {precision}" if stack > 1 else ""
             log(f"measuring stage rates for {cfg.task} ({cfg.base}, {cfg.preset}{extra}) …")
             known[key] = calibrate(cfg, stack, precision).to_dict()
@@ -367,20 +384,23 @@ def plan(
     units: list[list[CellConfig]] | None = None,
     precision: str = "fp32",
     startup: float = 0.0,
-    committed: Mapping[str, set[str]] | None = None,
+    progress: Mapping[str, Mapping[str, float]] | None = None,
+    remeasure: bool = False,
 ) -> dict[str, Any]:
     """Per-cell stage estimates and the grid's wall time on ``parallelism`` units at a time (as
     many machines, or cores of one). ``units`` (default: one per cell) are what runs as one flow:
     a unit of S > 1 cells trains its seeds together, so it is priced with the stacked rate and
     scheduled as one job. ``startup``: the seconds each unit's run pays before its first stage.
-    ``committed`` (by cell id: the stages a store holds, :mod:`flows.grid.committed`) are priced at 0."""
+    ``progress`` (by cell id: the share of each stage a store holds, :mod:`flows.grid.committed`)
+    is taken off: a committed stage costs 0, one a checkpoint holds half of, half. ``busy_rates``
+    in the result: the load per core of each measurement taken on a busy machine."""
     units = units or [[c] for c in cells]
-    rates = measured_rates([(u[0], len(u)) if len(u) > 1 else u[0] for u in units], cache, log, precision)
+    rates = measured_rates([(u[0], len(u)) if len(u) > 1 else u[0] for u in units], cache, log, precision, remeasure)
     rows_of = functools.cache(lambda task: dataset_rows(task, dataset_dir))
     estimates = []
     unit_seconds = [0.0] * len(units)
     unit_rates = [rates[rates_key(unit[0], len(unit), precision)] for unit in units]
-    held = committed or {}
+    held = progress or {}
     for i, cfg, stages in priced_stages(units, unit_rates, lambda task: rows_of(task)[0], held, done):
         estimate = CellEstimate(
             cfg.label,
@@ -388,7 +408,7 @@ def plan(
             stages,
             cell_id(cfg) in (done or set()),
             cfg.task,
-            frozenset(held.get(cell_id(cfg), set())),
+            dict(held.get(cell_id(cfg), {})),
         )
         estimates.append(estimate)
         unit_seconds[i] += estimate.seconds
@@ -396,6 +416,7 @@ def plan(
     return {
         "cells": estimates,
         "rates": {k: r.to_dict() for k, r in rates.items()},
+        "busy_rates": [r.load_per_core for r in rates.values() if r.busy],
         "parallelism": parallelism,
         "cpu_seconds": sum(durations),
         "wall_seconds": makespan(durations, parallelism),
@@ -421,18 +442,21 @@ def priced_stages(
     units: list[list[CellConfig]],
     unit_rates: list[Rates],
     rows: Callable[[str], int],
-    committed: Mapping[str, set[str]] | None = None,
+    progress: Mapping[str, Mapping[str, float]] | None = None,
     done: set[str] | None = None,
 ) -> Iterator[tuple[int, CellConfig, dict[str, float]]]:
     """(unit index, cell, its stage seconds) in the grid's order, with the work cells share
     priced once: a model stage at the first cell to run that fits it, a rollout at the first of
     the cells to run that share it (:mod:`flows.grid.sharing`), for the rounds the most of them
-    keeps; a stage in ``committed`` (by cell id) costs nothing. A cell in ``done`` runs nothing,
-    so it is priced as it would be alone and claims no shared work."""
-    held, finished = committed or {}, done or set()
-    to_imagine = [
-        c for unit in units for c in unit if cell_id(c) not in finished and "imagine" not in held.get(cell_id(c), set())
-    ]
+    keeps. A stage's share in ``progress`` (by cell id) is taken off its price: a committed one
+    costs nothing and claims no shared work. A cell in ``done`` runs nothing, so it is priced as
+    it would be alone and claims no shared work either."""
+    held, finished = progress or {}, done or set()
+
+    def share(cfg: CellConfig, stage: str) -> float:
+        return min(1.0, held.get(cell_id(cfg), {}).get(stage, 0.0))
+
+    to_imagine = [c for unit in units for c in unit if cell_id(c) not in finished and share(c, "imagine") < 1.0]
     rounds: dict[str, int] = {}
     for c in to_imagine:
         if (key := rollout_key(c)) is not None and c.imagination is not None:
@@ -445,9 +469,8 @@ def priced_stages(
                 continue
             key = rollout_key(cfg)
             stages = stage_seconds(cfg, rows(cfg.task), rates, len(unit) > 1, rounds.get(key) if key else None)
-            own = held.get(cell_id(cfg), set())  # a stage the store holds claims no shared work
-            to_run = _priced_once(cfg, {k: v for k, v in stages.items() if k not in own}, priced)
-            yield i, cfg, {k: to_run.get(k, 0.0) for k in stages}
+            to_run = _priced_once(cfg, {k: v for k, v in stages.items() if share(cfg, k) < 1.0}, priced)
+            yield i, cfg, {k: to_run.get(k, 0.0) * (1.0 - share(cfg, k)) for k in stages}
 
 
 def _priced_once(cfg: CellConfig, stages: dict[str, float], priced: set[tuple[str, ...]]) -> dict[str, float]:
