@@ -68,8 +68,8 @@ APPROX_ROWS: dict[str, int] = {
 }
 DEFAULT_ROWS = 1_000_000
 # Above this load per core (other processes' work, read as measuring starts) the rates are the
-# speed of a shared machine: a calibration beside two running learners measured a stacked
-# learner at a quarter of its idle speed on a 2-core AMD EPYC.
+# speed of a shared machine: on a 2-core AMD EPYC, a calibration beside two running units of
+# five stacked TD3_BC seeds measured their stacked rate at under 40 % of what they trained at.
 BUSY_LOAD_PER_CORE = 0.5
 PUBLISHED_SIZE = "D4RL size"  # where dataset_rows found no file
 
