@@ -152,6 +152,13 @@ def prepare_cell(
     return Prepared(data, imagined, train)
 
 
+def evaluate_ref(cfg: CellConfig, trained: Committed) -> StageRef:
+    """The final evaluation's stage: its episodes and seed, over the committed agent."""
+    return stage_ref(
+        "evaluate", trained.ref.store, {"episodes": cfg.train.final_eval_episodes, "seed": cfg.seed}, {"train": trained}
+    )
+
+
 def finish_cell(cfg: CellConfig, prepared: Prepared, device: str = "cpu", record: bool = False) -> dict[str, Any]:
     """The agent (reused when a stacked-seed stage has trained it), the evaluation, the recorded
     episode if asked for, and the record."""
@@ -166,12 +173,7 @@ def finish_cell(cfg: CellConfig, prepared: Prepared, device: str = "cpu", record
     )
     scored = run_committed(
         evaluate_task,
-        stage_ref(
-            "evaluate",
-            prepared.train.store,
-            {"episodes": cfg.train.final_eval_episodes, "seed": cfg.seed},
-            {"train": trained},
-        ),
+        evaluate_ref(cfg, trained),
         trained.ref,
         cfg.model_dump(mode="json"),
         device,

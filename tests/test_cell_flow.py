@@ -503,9 +503,9 @@ def test_a_grids_k_sweep_rolls_out_once_per_seed(cell_root, tmp_path):
 
 def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path, monkeypatch):
     """A grid started before: its committed models, buffers and agents cost nothing in ``--plan``;
-    a stage downstream of one the store lost is priced again, one beside it is not."""
+    a stage downstream of one the store lost is priced again, one beside it is not, and a cell
+    whose result was written before the loss is no longer done."""
     from cabi_core.pipeline.layout import cell_id
-    from cabi_core.reporting.tables import cell_results
     from flows.grid import GridParams
     from flows.grid.cli import print_plan
     from flows.grid.committed import stage_progress
@@ -522,31 +522,41 @@ def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path
         assert set(held.values()) <= {1.0}  # no checkpoint of a stage in flight: only committed stages
         return set(held)
 
-    assert committed_stages(tiny_cell(seed=4)) == fits | {"imagine", "train-agent"}
+    assert committed_stages(tiny_cell(seed=4)) == fits | {"imagine", "train-agent", "evaluate"}
     assert committed_stages(tiny_cell(seed=4, k=37)) == fits  # a new k: its models only
     assert committed_stages(tiny_cell(seed=8)) == set()
+
+    params = GridParams(
+        datasets=["riskworld-random"], seeds=[4], k=[20, 37], preset="quick", overrides=CELL_OVERRIDES, root=str(root)
+    )
+    cells = params.cells()
+    assert cells[1].imagination.keep_percent == 37
+
+    def statuses() -> list[str]:
+        # not capsys: a Prefect console handler made while it captures would outlive it
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            assert print_plan(params) == 0
+        table = out.getvalue().split("minutes per stage")[1].splitlines()
+        rows = [line.split() for line in table if "riskworld-random/td3_bc/cabi/seed4" in line]
+        return ["done" if row[-1] == "done" else " ".join(row[-3:]) for row in rows]
+
+    def prices() -> list[dict[str, float]]:
+        """Each cell's price of its fits and rollout (the table rounds a quick cell's seconds away)."""
+        held = {cell_id(c): stage_progress(c, str(root)) for c in cells}
+        done = {c for c, stages in held.items() if stages.get("evaluate") == 1.0}
+        priced = plan(cells, parallelism=1, cache=tmp_path / "rates.json", progress=held, done=done, log=lambda _: None)
+        return [{k: v for k, v in e.stages.items() if k.startswith("fit-") or k == "imagine"} for e in priced["cells"]]
+
+    assert statuses() == ["done", "4 stages held"]
+    k37 = prices()[1]  # its own rollout: the done k = 20 cell claims none of that work
+    assert k37.pop("imagine") > 0 and set(k37.values()) == {0.0}
 
     seed4 = root / "riskworld-random" / "seed4.zarr"
     (ensemble,) = [p for p in (seed4 / "dynamics-backward").iterdir() if p.is_dir()]
     shutil.rmtree(ensemble)
     assert committed_stages(tiny_cell(seed=4)) == fits - {"fit-dynamics-backward"}
-
-    params = GridParams(
-        datasets=["riskworld-random"], seeds=[4], k=[20, 37], preset="quick", overrides=CELL_OVERRIDES, root=str(root)
-    )
-    # not capsys: a Prefect console handler made while it captures would outlive it
-    with contextlib.redirect_stdout(io.StringIO()) as out:
-        assert print_plan(params) == 0
-    table = out.getvalue().split("minutes per stage")[1].splitlines()
-    k20, k37 = (line.split() for line in table if "riskworld-random/td3_bc/cabi/seed4" in line)
-    assert k20[-1] == "done" and " ".join(k37[-3:]) == "3 stages held"
-    # the prices themselves (the table rounds a quick cell's seconds away)
-    cells = params.cells()
-    held = {cell_id(c): stage_progress(c, str(root)) for c in cells}
-    done = set(cell_results(str(root))["cell_id"])
-    assert cell_id(cells[0]) in done and cells[1].imagination.keep_percent == 37
-    priced = plan(cells, parallelism=1, cache=tmp_path / "rates.json", progress=held, done=done, log=lambda _: None)
-    price = {k: v for k, v in priced["cells"][1].stages.items() if k.startswith("fit-") or k == "imagine"}
-    # the k = 37 cell refits the lost ensemble and imagines; the done cell claims none of that work
-    assert price.pop("fit-dynamics-backward") > 0 and price.pop("imagine") > 0
-    assert set(price.values()) == {0.0}
+    # the k = 20 cell's result record stands, but its run would refit, imagine and train again
+    assert statuses() == ["3 stages held", "3 stages held"]
+    k20, k37 = prices()
+    assert k20.pop("fit-dynamics-backward") > 0 and k20.pop("imagine") > 0 and set(k20.values()) == {0.0}
+    assert set(k37.values()) == {0.0}  # the refit and the rollout are k = 20's, shared

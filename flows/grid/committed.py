@@ -35,7 +35,7 @@ HELD = 1.0  # the share done of a committed stage
 IN_FLIGHT_MOST = 0.999  # a stage in flight is never held: its commit is still to be written
 
 # a run's stage refs (``StageRef.stage``) by the names ``--plan`` prices them under
-PRICED_AS = {"imagine": "imagine", "train": "train-agent"}
+PRICED_AS = {"imagine": "imagine", "train": "train-agent", "evaluate": "evaluate"}
 
 
 class StoreProbe:
@@ -72,16 +72,16 @@ def _committed_token(ref: StageRef) -> str | None:
 def stage_progress(cfg: CellConfig, root: str, dataset_dir: str | None = None) -> dict[str, float]:
     """The share done (0–1) of each stage of ``cfg`` that the store under ``root`` holds work of,
     by its ``--plan`` name (``fit-dynamics-forward``, ``fit-cvae-backward``, ``imagine``,
-    ``train-agent``): 1 for a committed stage, the checkpoint's share for one in flight; a stage
+    ``train-agent``, ``evaluate``: the cell is done when that is held): 1 for a committed stage, the checkpoint's share for one in flight; a stage
     with nothing done is absent. Empty when the cell's dataset is not on this machine."""
-    from flows.single import prepare_cell  # why: the cell flow's chain, loaded only when a root exists
+    from flows.single import evaluate_ref, prepare_cell  # why: the cell flow's chain, loaded only when a root exists
 
     probe = StoreProbe()
     try:
         prepared = prepare_cell(cfg, root, dataset_dir, run=probe)
     except DatasetError:
         return {}
-    probe.look(prepared.train)
+    probe.look(evaluate_ref(cfg, Committed(prepared.train, probe.look(prepared.train))))
     out = {name: HELD for stage in probe.done if (name := _priced_name(stage)) is not None}
     for stage, ref in probe.ready.items():
         name = _priced_name(stage)
