@@ -176,6 +176,13 @@ def test_report_from_the_store(cell_root, tmp_path):
     assert exported["data_digest"].str.fullmatch("[0-9a-f]{16}").all()
     assert (exported.groupby("seed")["data_digest"].nunique() == 1).all()
     assert exported["data_digest"].nunique() == exported["seed"].nunique()
+    # each cell's stage times, read from the groups it used: a seed's models are its k values'
+    minutes = exported[study_data.STAGE_MINUTES]
+    assert (minutes[["minutes_train", "minutes_evaluate"]] > 0).all().all()
+    assert (minutes.loc[imagined.index, study_data.STAGE_MINUTES[:5]] > 0).all().all()
+    assert minutes.loc[exported["method"] == "none", "minutes_imagine"].isna().all()
+    fits = imagined.groupby("seed")["minutes_dynamics_forward"].nunique()
+    assert (fits == 1).all()
     notes: list[str] = []
     study_data.write_study(cell_root, stem, models=study_data.read_model_tables(stem), log=notes.append)
     assert notes == [f"{stem}-cells.csv: 0 cells kept from the file (not in this store), {len(cells)} from the store"]
@@ -186,6 +193,8 @@ def test_report_from_the_store(cell_root, tmp_path):
     page = study_data.results_page(stem, tmp_path / "page-curves.png", "python -m flows.report --from-files")
     assert "| riskworld-random |" in page and "CABI k=50+X" in page
     assert "(Table 8)" in page and "(Table 9" in page
+    timing = page.split("## Wall time of each stage")[1].split("## ")[0]
+    assert "| dynamics forward |" in timing and "no cell of this kind" not in timing
 
 
 def test_an_export_onto_other_data_is_refused_before_any_table(cell_root, tmp_path, monkeypatch):

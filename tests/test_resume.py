@@ -35,8 +35,11 @@ def test_stop_and_resume_is_bitwise_identical(base, tmp_path):
     assert not part.completed and part.steps == 20
     _, part = train_tiny(base, ckpt, stop_after=40)  # resumed once, stopped again
     assert part.resumed_from == 20 and part.steps == 40
+    saved = load_checkpoint(ckpt)["seconds"]  # both processes' training, up to step 40
     resumed, res = train_tiny(base, ckpt)
     assert res.completed and res.resumed_from == 40
+    # the time counts every process: the third's own on top of what the checkpoint carried
+    assert 0 < saved <= part.seconds and res.seconds > saved
 
     assert_bitwise_equal(full, resumed)
     assert res.evals == full_res.evals  # same evaluation records, incl. training metrics

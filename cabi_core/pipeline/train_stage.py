@@ -204,6 +204,7 @@ class CellRun:
                 "final_score": result.final_score,
                 "last_mean_score": result.last_mean_score,
                 "resumed_from": result.resumed_from,
+                "train_seconds": result.seconds,
             },
         }
 
@@ -407,6 +408,7 @@ class RequestRun:
             "last_mean_score": result.last_mean_score,
             "evals": len(result.evals),
             "resumed_from": result.resumed_from,
+            "train_seconds": result.seconds,
         }
 
     def job(self, precision: str = "fp32", progress: bool = True, device: torch.device | None = None) -> TrainingJob:

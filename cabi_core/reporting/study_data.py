@@ -39,6 +39,16 @@ from cabi_core.methods import method_label
 from cabi_core.reporting import beside_paper, tables
 from cabi_core.storage import store
 
+# the wall minutes of the stages a cell read, for a price to be checked against
+STAGE_MINUTES = [
+    "minutes_dynamics_forward",
+    "minutes_dynamics_backward",
+    "minutes_cvae_forward",
+    "minutes_cvae_backward",
+    "minutes_imagine",
+    "minutes_train",
+    "minutes_evaluate",
+]
 CELL_COLUMNS = [
     "cell_id",
     "task",
@@ -58,6 +68,7 @@ CELL_COLUMNS = [
     "data_digest",
     "elite_mse_forward",
     "elite_mse_backward",
+    *STAGE_MINUTES,
     "git_commit",
     "cpu",
     "torch",
@@ -288,6 +299,7 @@ def _cell_row(cell: Any, result: Any, sources: pd.DataFrame, datasets: dict[str,
         "data_rows": None if source is None else source["transitions"],
         "data_digest": _data_digest(datasets.get(str(_inputs(train).get("data")))),
         **_elite_mse(cell, train),
+        **_stage_minutes(cell, train, _group(cell, summary.get("evaluate_group"))),
         "git_commit": prov.get("git_commit"),
         "cpu": hardware.get("cpu"),
         "torch": prov.get("torch"),
@@ -323,6 +335,38 @@ def _elite_mse(cell: Any, train: Any) -> dict[str, float | None]:
         if elites is not None:
             out[f"elite_mse_{direction}"] = float(elites.attrs["summary"]["elite_mse"])
     return out
+
+
+def _stage_minutes(cell: Any, train: Any, evaluate: Any) -> dict[str, float | None]:
+    """The wall minutes of each stage whose group the cell read, found through the input tokens.
+
+    A fit's report counts every process that fitted it (its checkpoints carry the time); a
+    learner's summary does the same (``train_seconds``), and a learner trained before it did is
+    counted only when it was never resumed: its group's own time is then the whole. Groups that
+    cells share (a seed's models, a rollout made for several filters, a stacked training) give
+    each of them the same time."""
+    imagine = tables.committed_group_by_token(cell, "imagine", _inputs(train).get("imagined"))
+    made = _inputs(imagine)
+    out: dict[str, float | None] = {}
+    for kind in ("dynamics", "cvae"):
+        for direction in ("forward", "backward"):
+            fit = tables.committed_group_by_token(cell, f"{kind}-{direction}", made.get(f"{kind}-{direction}"))
+            report = dict(fit.attrs.get("report") or {}) if fit is not None else {}
+            out[f"minutes_{kind}_{direction}"] = _minutes(report.get("seconds", _own_seconds(fit)))
+    out["minutes_imagine"] = _minutes(_own_seconds(imagine))
+    summary = dict(train.attrs.get("summary") or {}) if train is not None else {}
+    whole = summary.get("train_seconds", _own_seconds(train) if summary.get("resumed_from") is None else None)
+    out["minutes_train"] = _minutes(whole)
+    out["minutes_evaluate"] = _minutes(_own_seconds(evaluate))
+    return out
+
+
+def _own_seconds(group: Any) -> float | None:
+    return group.attrs.get("seconds") if group is not None else None
+
+
+def _minutes(seconds: float | None) -> float | None:
+    return None if seconds is None else float(seconds) / 60
 
 
 def _group(cell: Any, name: str | None) -> Any:
@@ -444,6 +488,17 @@ def models_table(cells: pd.DataFrame) -> pd.DataFrame:
     )
 
 
+def stage_minutes_table(cells: pd.DataFrame) -> pd.DataFrame:
+    """Median wall minutes of each stage over the seeds of a dataset, learner, method and k."""
+    frame = cells.reindex(columns=CELL_COLUMNS)
+    if frame[STAGE_MINUTES].isna().all().all():
+        return pd.DataFrame()
+    frame = frame.assign(k=frame["k"].fillna(-1))
+    table = frame.groupby(["task", "base", "method", "k"])[STAGE_MINUTES].median()
+    table.columns = [c.removeprefix("minutes_").replace("_", " ") for c in table.columns]
+    return table.rename(index=lambda k: "—" if k == -1 else f"{k:g}", level="k").round(1)
+
+
 def curves_at(cells: pd.DataFrame, evaluations: pd.DataFrame, step: int) -> pd.DataFrame:
     """The arms' scores at the evaluation nearest ``step`` (mean ± std over seeds)."""
     merged = evaluations.merge(cells[["cell_id", "task", "base", "method", "k"]], on="cell_id")
@@ -534,6 +589,13 @@ def results_page(
     for name, table in read_model_tables(stem).items():
         _, heading, beside = MODEL_TABLES[name]
         lines += section(heading, beside(table, _sources(cells)))
+    lines += section(
+        "Wall time of each stage (median minutes over seeds)",
+        stage_minutes_table(cells),
+        "As each stage ran, on the CPU above beside whatever else the machine ran; a seed's models "
+        "serve every k of it, and seeds trained together each show the stack's time. Blank: not "
+        "recorded (a learner resumed before its checkpoints carried their time).",
+    )
     lines += section("The cells these files hold", coverage(cells.reindex(columns=CELL_COLUMNS)))
     if plotted is not None:
         lines += ["## Learning curves", "", f"![learning curves]({Path(plotted).name})", ""]

@@ -34,6 +34,7 @@ import json
 import logging
 import os
 import random
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +76,10 @@ class TrainResult:
     evals: list[dict[str, Any]] = field(default_factory=list)  # every evaluation, in order
     resumed_from: int | None = None  # step of the checkpoint this process started from
     last_evals: int = 10
+    # wall seconds of training (updates and evaluations) over every process that trained this
+    # run: the earlier ones up to the checkpoint the next continued from, so a price can be
+    # checked against a run that was interrupted
+    seconds: float = 0.0
 
     @property
     def final_score(self) -> float | None:
@@ -94,6 +99,7 @@ class TrainResult:
             "last_mean_score": self.last_mean_score,
             "last_evals": self.last_evals,
             "resumed_from": self.resumed_from,
+            "seconds": self.seconds,
             "evals": self.evals,
         }
 
@@ -312,16 +318,21 @@ def _loop(
     if paths is not None:
         states = fitting_states(load_common(paths, run_ids, restart_stale), trainee.learners, paths)
     evals: list[list[dict[str, Any]]] = [[] for _ in range(n)]
-    step, resumed_from = 0, None
+    step, resumed_from, before = 0, None, 0.0
     if states is not None:
         for sampler, state in zip(samplers, states, strict=False):
             sampler.load_state_dict(state["sampler"])
         step = resumed_from = int(states[0]["step"])
         evals = [list(s["evals"]) for s in states]
+        before = float(states[0].get("seconds", 0.0))  # absent from checkpoints that predate it
     trainee.start(states)
+    started = time.perf_counter()
+
+    def seconds() -> float:
+        return before + time.perf_counter() - started
 
     def results(completed: bool) -> list[TrainResult]:
-        return [TrainResult(step, completed, e, resumed_from, c0.last_evals) for e in evals]
+        return [TrainResult(step, completed, e, resumed_from, c0.last_evals, seconds()) for e in evals]
 
     bar = tqdm(
         total=c0.steps,
@@ -354,6 +365,7 @@ def _loop(
                                 "sampler": samplers[i].state_dict(),
                                 "rng": trainee.rng_state(i),
                                 "evals": evals[i],
+                                "seconds": seconds(),
                             },
                             trainee.keep_previous,
                         )
