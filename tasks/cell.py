@@ -31,7 +31,7 @@ from cabi_core.hardware import device_info
 from cabi_core.imagination import ImaginationConfig
 from cabi_core.models.cvae import CVAEConfig
 from cabi_core.models.dynamics import DynamicsConfig
-from cabi_core.models.fit_state import FitCheckpoint, checkpoint_interval
+from cabi_core.models.fit_state import FitCheckpoint, checkpoint_interval, stage_run
 from cabi_core.pipeline import stages
 from cabi_core.pipeline.layout import StageRef
 from cabi_core.pipeline.train_stage import (
@@ -125,7 +125,7 @@ def fit_dynamics_task(
     where = torch.device(device)
 
     # the stage's key names the fit: a checkpoint left by inputs since recomputed is set aside
-    checkpoint = FitCheckpoint(checkpoint_path(ref), {"stage_key": ref.key}, checkpoint_interval())
+    checkpoint = FitCheckpoint(checkpoint_path(ref), stage_run(ref.key), checkpoint_interval())
 
     def compute(group: zarr.Group) -> dict[str, Any]:
         with stage_progress(cfg.epochs, f"dynamics {direction}", unit="epoch") as bar:

@@ -517,7 +517,7 @@ def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path
     from cabi_core.pipeline.layout import cell_id
     from flows.grid import GridParams
     from flows.grid.cli import print_plan
-    from flows.grid.committed import stage_progress
+    from flows.grid.committed import held_shares
     from flows.grid.pricing import plan
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
@@ -527,7 +527,7 @@ def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path
     fits = {f"fit-{kind}-{d}" for kind in ("dynamics", "cvae") for d in ("forward", "backward")}
 
     def committed_stages(cell) -> set[str]:
-        held = stage_progress(cell, str(root))
+        held = held_shares(cell, str(root))
         assert set(held.values()) <= {1.0}  # no checkpoint of a stage in flight: only committed stages
         return set(held)
 
@@ -551,7 +551,7 @@ def test_a_plan_prices_only_the_stages_a_store_does_not_hold(cell_root, tmp_path
 
     def prices() -> list[dict[str, float]]:
         """Each cell's price of its fits and rollout (the table rounds a quick cell's seconds away)."""
-        held = {cell_id(c): stage_progress(c, str(root)) for c in cells}
+        held = {cell_id(c): held_shares(c, str(root)) for c in cells}
         done = {c for c, stages in held.items() if stages.get("evaluate") == 1.0}
         priced = plan(cells, parallelism=1, cache=tmp_path / "rates.json", progress=held, done=done, log=lambda _: None)
         return [{k: v for k, v in e.stages.items() if k.startswith("fit-") or k == "imagine"} for e in priced["cells"]]

@@ -117,21 +117,21 @@ def test_a_plan_counts_what_a_killed_cells_checkpoints_hold(tmp_path, api_url):
     checkpoint at step 150 of 300), the cell's models and buffer are held and half its updates
     done; killed while its first ensemble fits (a checkpoint after every batch), that fit's
     batches so far are done."""
-    from flows.grid.committed import stage_progress
+    from flows.grid.committed import held_shares
     from flows.single import MAPPING_FLAGS, CellJob, build_parser, given_fields
 
     cfg = CellJob(**given_fields(build_parser().parse_args(QUICK_CELL_ARGS), CellJob, MAPPING_FLAGS)).resolve()
     env = cli_env(tmp_path, api_url)
     root = tmp_path / "learner"
     assert run_quick_cell(root, {**env, "CABI_FAULT_AT": "update:200"}).returncode == -9
-    progress = stage_progress(cfg, str(root))
+    progress = held_shares(cfg, str(root))
     assert progress.pop("train-agent") == pytest.approx(150 / 300)
     assert progress == dict.fromkeys(progress, 1.0) and len(progress) == 5  # four fits and the buffer
 
     root = tmp_path / "fit"
     killed = run_quick_cell(root, {**env, "CABI_FAULT_AT": "checkpoint:3", "CABI_FIT_CHECKPOINT_SECONDS": "0"})
     assert killed.returncode == -9
-    progress = stage_progress(cfg, str(root))
+    progress = held_shares(cfg, str(root))
     rows = store.open_root(root / "riskworld-random" / "data.zarr", mode="r")["dataset"]
     (slot,) = list(rows.group_keys())
     n = rows[slot].attrs["summary"]["transitions"] - 1000  # the hold-out: 1000 rows of 10 000

@@ -52,6 +52,11 @@ def checkpoint_interval() -> float:
     return seconds
 
 
+def stage_run(stage_key: str) -> dict[str, Any]:
+    """The run info a pipeline stage's fit checkpoints under: its stage key."""
+    return {"stage_key": stage_key}
+
+
 @dataclass
 class FitState:
     """What the fitting loop carries from one batch to the next, besides the torch objects."""

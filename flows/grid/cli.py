@@ -31,7 +31,7 @@ from cabi_core.storage.objectstore import StorePath
 from flows.cli_types import error_line
 from flows.command_line import default_root, parse_overrides
 from flows.grid.catalog import GRID_DEPLOYMENTS
-from flows.grid.committed import HELD, stage_progress
+from flows.grid.committed import HELD, held_shares
 from flows.grid.flow import grid_flow
 from flows.grid.parameters import GridParams
 from flows.grid.pricing import CellEstimate, hours, plan, rates_cache, startup_seconds, unfound_data
@@ -151,7 +151,7 @@ def print_plan(params: GridParams, remeasure: bool = False) -> int:
     cells = params.cells()
     # a grid started before: the stages its store holds are not priced again, and a cell is done
     # when its evaluation is held under the keys its run would expect now
-    progress = {cell_id(c): stage_progress(c, root, params.dataset_dir) for c in cells} if _store_exists(root) else {}
+    progress = {cell_id(c): held_shares(c, root, params.dataset_dir) for c in cells} if _store_exists(root) else {}
     done = {cell for cell, stages in progress.items() if stages.get("evaluate") == HELD}
     # inline runs one cell at a time unless told otherwise; dispatched cells go as wide as the workers
     slots = params.parallelism or (1 if params.mode == "inline" else (os.cpu_count() or 1))

@@ -24,6 +24,7 @@ from typing import Any
 from cabi_core.datasets.errors import DatasetError
 from cabi_core.models.dynamics import holdout_size
 from cabi_core.models.fit_state import FORMAT as FIT_FORMAT
+from cabi_core.models.fit_state import stage_run
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import Committed, StageRef
 from cabi_core.pipeline.train_stage import checkpoint_path
@@ -69,12 +70,13 @@ def _committed_token(ref: StageRef) -> str | None:
     return store.committed_token(root, ref.group, ref.key)
 
 
-def stage_progress(cfg: CellConfig, root: str, dataset_dir: str | None = None) -> dict[str, float]:
+def held_shares(cfg: CellConfig, root: str, dataset_dir: str | None = None) -> dict[str, float]:
     """The share done (0–1) of each stage of ``cfg`` that the store under ``root`` holds work of,
     by its ``--plan`` name (``fit-dynamics-forward``, ``fit-cvae-backward``, ``imagine``,
-    ``train-agent``, ``evaluate``: the cell is done when that is held): 1 for a committed stage, the checkpoint's share for one in flight; a stage
-    with nothing done is absent. Empty when the cell's dataset is not on this machine."""
-    from flows.single import evaluate_ref, prepare_cell  # why: the cell flow's chain, loaded only when a root exists
+    ``train-agent``, ``evaluate``: the cell is done when that is held): 1 for a committed stage,
+    the checkpoint's share for one in flight; a stage with nothing done is absent. Empty when
+    the cell's dataset is not on this machine."""
+    from flows.single import evaluate_ref, prepare_cell  # why: the cell flow's chain, only when a root exists
 
     probe = StoreProbe()
     try:
@@ -107,7 +109,7 @@ def _checkpoint_share(cfg: CellConfig, ref: StageRef, data: StageRef) -> float:
         return min(1.0, max(steps, default=0) / cfg.train.steps)
     if ref.stage.startswith("dynamics-"):
         (saved,) = _readable(path) or [{}]
-        if saved.get("format") != FIT_FORMAT or saved.get("run") != {"stage_key": ref.key}:
+        if saved.get("format") != FIT_FORMAT or saved.get("run") != stage_run(ref.key):
             return 0.0
         loop = saved["loop"]
         if loop["stopped"]:
