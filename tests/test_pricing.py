@@ -250,3 +250,24 @@ def test_a_dataset_with_no_file_is_named_beside_the_price():
     assert "--policy FILE --expert-policy FILE" in hints["walker2d-medium-expert"]
     assert "--task pen-cloned --human-file FILE" in hints["pen-cloned"]
     assert "door-human cannot be rebuilt" in hints["door-human"] and "flows.rebuild" not in hints["door-human"]
+
+
+def test_the_load_a_measurement_records_is_other_processes_work():
+    """A process spinning on one core shows in the share the plan reads; the plan's own sleep does not."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from flows.grid.pricing import others_load_per_core
+
+    spinner = subprocess.Popen(
+        [sys.executable, "-c", "import time\nend = time.time() + 30\nwhile time.time() < end: pass"]
+    )
+    try:
+        time.sleep(0.5)  # let it start spinning
+        busy = others_load_per_core()
+    finally:
+        spinner.kill()
+        spinner.wait()
+    assert busy is not None and 0.8 / (os.cpu_count() or 1) <= busy <= 1.0

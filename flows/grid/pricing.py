@@ -67,8 +67,8 @@ APPROX_ROWS: dict[str, int] = {
     "pen-expert": 500_000,
 }
 DEFAULT_ROWS = 1_000_000
-# Above this load per core (other processes' work, read as measuring starts) the rates are the
-# speed of a shared machine: on a 2-core AMD EPYC, a calibration beside two running units of
+# Above this load per core (the cores other processes keep busy as measuring starts) the rates
+# are the speed of a shared machine: on a 2-core AMD EPYC, a calibration beside two running units of
 # five stacked TD3_BC seeds measured their stacked rate at under 40 % of what they trained at.
 BUSY_LOAD_PER_CORE = 0.5
 PUBLISHED_SIZE = "D4RL size"  # where dataset_rows found no file
@@ -85,7 +85,7 @@ class Rates:
     env_steps: float  # environment steps with the learner's policy acting
     stacked_seed_updates: float | None = None  # seed-updates/s with ``stack`` seeds trained together
     stack: int = 1
-    load_per_core: float | None = None  # the machine's 1-min load average per core as they were measured
+    load_per_core: float | None = None  # share of the cores other processes kept busy as measuring began
 
     @property
     def busy(self) -> bool:
@@ -199,7 +199,7 @@ def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates
     # why: gymnasium and MuJoCo only when rates are calibrated, not for a --plan from cached rates
     from cabi_core.envs import make_env
 
-    load = os.getloadavg()[0] / (os.cpu_count() or 1)
+    load = others_load_per_core()
     spec = get_spec(cfg.task)
     o, a = spec.obs_dim, spec.act_dim
     dyn = cfg.dynamics.model_copy(update={"epochs": 1, "early_stop_patience": None})
@@ -234,7 +234,28 @@ def calibrate(cfg: CellConfig, stack: int = 1, precision: str = "fp32") -> Rates
             obs, _ = env.reset()
     env_rate = 300 / (time.perf_counter() - t0)
     env.close()
-    return Rates(ens_rate, cvae_rate, step_s, upd_rate, env_rate, stacked, stack, round(load, 2))
+    return Rates(ens_rate, cvae_rate, step_s, upd_rate, env_rate, stacked, stack, load)
+
+
+def others_load_per_core(window: float = 1.0) -> float | None:
+    """The share of the cores that other processes keep busy, sampled over ``window`` seconds
+    while this one sleeps (Linux ``/proc/stat``; None where it cannot be read). Not the load
+    average: a plan that has just measured one cell's rates would read its own work in that."""
+    try:
+        before = _busy_ticks()
+        time.sleep(window)
+        after = _busy_ticks()
+    except (OSError, ValueError, IndexError):
+        return None
+    share = (after - before) / os.sysconf("SC_CLK_TCK") / window / (os.cpu_count() or 1)
+    return round(min(share, 1.0), 2)  # ticks counted across the window's edges can add a hundredth
+
+
+def _busy_ticks() -> int:
+    """Clock ticks all cores spent busy (user, nice, system, irq, softirq, steal) since boot."""
+    with open("/proc/stat") as f:
+        user, nice, system, _idle, _iowait, irq, softirq, steal = (int(v) for v in f.readline().split()[1:9])
+    return user + nice + system + irq + softirq + steal
 
 
 def probe_learners(cfg: CellConfig, data: Any, n: int) -> tuple[list[Any], list[Any]]:
