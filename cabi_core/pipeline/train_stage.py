@@ -78,6 +78,11 @@ def checkpoint_path(ref: StageRef) -> Path:
     return base / digest(ref.store) / f"{ref.group.replace('/', '-')}.pt"
 
 
+def cell_run_info(ref: StageRef) -> dict[str, str]:
+    """The run info a cell's learner checkpoints under: its train stage's key."""
+    return {"key": ref.key}
+
+
 def drop_checkpoint(path: Path) -> None:
     """Remove a finished stage's checkpoint and the older generation a stacked run keeps (files
     set aside as unreadable or stale stay, for whoever reads the warning that named them)."""
@@ -121,7 +126,7 @@ class CellRun:
         self.train_config: TrainConfig = cfg.train.for_seed(cfg.seed)
         self.learner_config = cell_learner_config(cfg, self.spec.domain)
         self.checkpoint = checkpoint_path(ref)
-        self.info = {"key": ref.key}
+        self.info = cell_run_info(ref)
         self._data: tuple[Any, Any, np.ndarray] | None = None
         self._reals = {} if reals is None else reals  # (store, group) → (real transitions, episode returns)
 

@@ -27,9 +27,10 @@ from cabi_core.models.fit_state import FORMAT as FIT_FORMAT
 from cabi_core.models.fit_state import stage_run
 from cabi_core.pipeline.config import CellConfig
 from cabi_core.pipeline.layout import Committed, StageRef
-from cabi_core.pipeline.train_stage import checkpoint_path
+from cabi_core.pipeline.train_stage import cell_run_info, checkpoint_path
 from cabi_core.storage import store
 from cabi_core.training.checkpoint import UnreadableCheckpoint, load_checkpoint, previous_generation
+from cabi_core.training.loop import run_id
 
 NOT_DONE = "not-committed"  # an input token no commit writes: its stage's key cannot be committed
 HELD = 1.0  # the share done of a committed stage
@@ -105,7 +106,8 @@ def _checkpoint_share(cfg: CellConfig, ref: StageRef, data: StageRef) -> float:
     stopping has ended it). CVAE fits and rollouts keep no checkpoint."""
     path = checkpoint_path(ref)
     if ref.stage == "train":
-        steps = [s["step"] for s in _readable(path, previous_generation(path)) if _run_key(s) == ref.key]
+        run = run_id(cfg.train.for_seed(cfg.seed), cell_run_info(ref))  # what the loop continues
+        steps = [s["step"] for s in _readable(path, previous_generation(path)) if s.get("run") == run]
         return min(1.0, max(steps, default=0) / cfg.train.steps)
     if ref.stage.startswith("dynamics-"):
         (saved,) = _readable(path) or [{}]
@@ -128,9 +130,3 @@ def _readable(*paths: Path) -> list[dict[str, Any]]:
         except (FileNotFoundError, UnreadableCheckpoint):
             continue
     return out
-
-
-def _run_key(state: dict[str, Any]) -> str | None:
-    run = state.get("run")
-    info = run.get("info") if isinstance(run, dict) else None
-    return info.get("key") if isinstance(info, dict) else None
