@@ -66,6 +66,15 @@ def test_the_page_is_rebuilt_from_the_files_alone(tmp_path):
     assert "10.2" in row and "15.1" in row  # the paper's TD3_BC -> CABI+TD3_BC on halfcheetah-random
     sweep_head = next(line for line in page.splitlines() if line.startswith("| dataset | k=0"))
     assert sweep_head.startswith("| dataset | k=0 | k=20 | k=100 |") and "paper k=20" in sweep_head
+    against = page[page.index("## Each arm against X alone") :].split("\n## ")[0]
+    arm_rows = [line for line in against.splitlines() if line.startswith("| halfcheetah-random")]
+    assert [row.split(" | ")[2:4] for row in arm_rows] == [["CABI+X", "20"], ["BOMI+X", "100"]]  # by k
+    for row, scores, paper_value, paper_diff in (
+        (arm_rows[0], cabi, "15.1", "+4.9"),
+        (arm_rows[1], bomi, "11.4", "+1.2"),
+    ):
+        assert f"| {scores.mean() - x.mean():+.1f} | {beside_paper.permutation_p_value(scores, x):.3f} |" in row
+        assert row.endswith(f"| {paper_value} | {paper_diff} |") and "| 3 / 3 |" in row
     at_section = page[page.index("## The same runs at 20,000 updates") :].split("\n## ")[0]
     at_mark = next(line for line in at_section.splitlines() if line.startswith("| halfcheetah-random | td3_bc"))
     assert beside_paper.mean_std(cabi / 2) in at_mark  # 20k of 40k updates: half the final score

@@ -37,6 +37,7 @@ import pandas as pd
 
 from cabi_core.methods import method_label
 from cabi_core.reporting import beside_paper, tables
+from cabi_core.reporting import paper_results as paper
 from cabi_core.storage import store
 
 # the wall minutes of the stages a cell read, for a price to be checked against
@@ -446,6 +447,51 @@ def arms_table(cells: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.D
     return pd.DataFrame(rows).set_index("dataset") if rows else pd.DataFrame()
 
 
+def _k_of(row: pd.Series) -> float:
+    """The share an arm keeps, as Table 6 counts it: the plain learner keeps none, BOMI all."""
+    if row["method"] == "none":
+        return 0.0
+    if row["method"] == "bomi":
+        return 100.0
+    return float(row["k"]) if row["method"] == "cabi" and pd.notna(row["k"]) else np.nan
+
+
+def arms_against_x(cells: pd.DataFrame) -> pd.DataFrame:
+    """Every arm a dataset ran against its X alone: mean ± std, Δ and the exact permutation p,
+    with the paper's Table 6 value of the same k beside it (TD3_BC only). The arms table tests
+    only CABI+X; the k sweep's other values (BOMI's collapse among them) need their own p."""
+    if cells.empty:
+        return pd.DataFrame()
+    frame = one_cell_per_seed(cells.assign(arm=cells.apply(_arm_of, axis=1), arm_k=cells.apply(_k_of, axis=1)))
+    rows = []
+    for (task, base), part in frame.groupby(["task", "base"]):
+        x = part.loc[part["arm"] == "X", "score"].to_numpy(float)
+        paper_k = paper.K_SWEEP.get(task, {}) if base == "td3_bc" else {}
+        arms = part[part["arm"] != "X"].groupby("arm")
+        for arm, arm_part in sorted(arms, key=lambda item: float(item[1]["arm_k"].iloc[0])):
+            k = float(arm_part["arm_k"].iloc[0])
+            scores = arm_part["score"].to_numpy(float)
+            paper_value = paper_k.get(k)
+            rows.append(
+                {
+                    "dataset": task,
+                    "learner": base,
+                    "arm": arm,
+                    "k": f"{k:g}",
+                    "seeds": f"{len(scores)} / {len(x)}",
+                    "score": beside_paper.mean_std(scores),
+                    "X": beside_paper.mean_std(x) if len(x) else "—",
+                    "Δ": f"{scores.mean() - x.mean():+.1f}" if len(x) else "—",
+                    "p": f"{beside_paper.permutation_p_value(scores, x):.3f}"
+                    if len(x) > 1 and len(scores) > 1
+                    else "—",
+                    "paper": f"{paper_value:.1f}" if paper_value is not None else "—",
+                    "paper Δ": f"{paper_value - paper_k[0.0]:+.1f}" if paper_value is not None else "—",
+                }
+            )
+    return pd.DataFrame(rows).set_index("dataset") if rows else pd.DataFrame()
+
+
 def k_sweep(cells: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.DataFrame:
     """Table 6: mean ± std per dataset and k (the datasets that ran more than two k values), the
     paper's CABI+TD3_BC row beside it."""
@@ -579,6 +625,13 @@ def results_page(
             "permutation test of CABI+X against X over seeds.",
         ),
         *section("The k sweep (Table 6), beside the paper's CABI+TD3_BC row", k_sweep(cells)),
+        *section(
+            "Each arm against X alone",
+            arms_against_x(cells),
+            "Δ and p of every k a dataset ran against its k = 0 (the exact two-sided permutation test; "
+            "with 5 seeds against 5 the smallest p is 2/252 = 0.008); paper: Table 6's CABI+TD3_BC "
+            "value of the same k and its difference from k = 0.",
+        ),
         *section(
             f"The same runs at {mark:,} updates",
             curves_at(cells, evaluations, mark),
