@@ -291,3 +291,24 @@ def test_an_empty_store_exported_onto_the_files_leaves_them_as_they_were(tmp_pat
     monkeypatch.setattr(study_data, "export_study", lambda root: empty)
     study_data.write_study("unused-root", stem, models={}, log=lambda _: None)
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_the_curves_go_in_ks_order_and_an_arm_keeps_its_colour_on_every_dataset(tmp_path):
+    """k = 100 after k = 20 (not after k = 10 as text sorts), BOMI as a method counted at 100, and
+    a one-directional rollout, which has no k, last."""
+    stem = tmp_path / "toy"
+    _write_files(stem)
+    cells, evaluations = study_data.read_study(stem)
+    hopper = cells[cells["k"].isin([0.0, 100.0])].assign(task="hopper-medium", cell_id=lambda f: "h" + f["cell_id"])
+    hopper.loc[hopper["k"] == 100.0, ["method", "k"]] = ["bomi", np.nan]
+    forward = hopper[hopper["method"] == "bomi"].assign(method="forward", cell_id=lambda f: "f" + f["cell_id"])
+    cells = pd.concat([cells, hopper, forward], ignore_index=True)
+    hopper_evaluations = evaluations.assign(cell_id="h" + evaluations["cell_id"])
+    forward_evaluations = hopper_evaluations.assign(cell_id="f" + hopper_evaluations["cell_id"])
+    lines = study_data.curve_lines(cells, pd.concat([evaluations, hopper_evaluations, forward_evaluations]))
+    labels = {task: [(label, colour) for label, colour, _ in curves] for task, curves in lines.items()}
+    assert labels["halfcheetah-random"] == [("X alone", 0), ("k = 20", 1), ("k = 100", 2)]
+    assert labels["hopper-medium"] == [("X alone", 0), ("k = 100", 2), ("forward", 3)]
+    _, _, bomi = lines["hopper-medium"][1]
+    final = cells[(cells["task"] == "hopper-medium") & (cells["method"] == "bomi")]["score"].mean()
+    assert bomi.loc[40_000] == pytest.approx(final)  # the mean over seeds at the last evaluation

@@ -558,27 +558,46 @@ def curves_at(cells: pd.DataFrame, evaluations: pd.DataFrame, step: int) -> pd.D
     return wide[first + sorted(c for c in wide.columns if c not in first)]
 
 
+def curve_lines(cells: pd.DataFrame, evaluations: pd.DataFrame) -> dict[str, list[tuple[str, int, pd.Series]]]:
+    """Per dataset, the mean score over seeds at each evaluation step of every arm, as (legend
+    label, colour index, series) in k's order: the plain learner is k = 0, BOMI 100, and a method
+    without k (a one-directional rollout) comes after them. An arm keeps its colour index on every
+    dataset, so one k reads alike across panels."""
+    merged = evaluations.merge(cells[["cell_id", "task", "method", "k"]], on="cell_id")
+    if merged.empty:
+        return {}
+    merged["arm"] = merged.apply(_arm_of, axis=1)
+    merged["arm_k"] = merged.apply(_k_of, axis=1)
+    order = merged.drop_duplicates("arm").sort_values(["arm_k", "arm"], na_position="last")
+    labels = {
+        arm: "X alone" if arm == "X" else (f"k = {k:g}" if pd.notna(k) else arm.removesuffix("+X"))
+        for arm, k in zip(order["arm"], order["arm_k"], strict=True)
+    }
+    lines: dict[str, list[tuple[str, int, pd.Series]]] = {}
+    for task, part in sorted(merged.groupby("task")):
+        lines[str(task)] = [
+            (labels[arm], index, part[part["arm"] == arm].groupby("step")["score"].mean())
+            for index, arm in enumerate(labels)
+            if arm in set(part["arm"])
+        ]
+    return lines
+
+
 def plot_curves(cells: pd.DataFrame, evaluations: pd.DataFrame, out: str | Path, mark: int) -> Path | None:
-    """Mean score per evaluation of each (dataset, k) over seeds, the ``mark`` step drawn."""
+    """The ``curve_lines`` of every dataset, a panel each, the ``mark`` step drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    merged = evaluations.merge(cells[["cell_id", "task", "method", "k"]], on="cell_id")
-    if merged.empty:
+    lines = curve_lines(cells, evaluations)
+    if not lines:
         return None
-    merged["label"] = [
-        "X alone" if (m == "none" or k == 0) else f"k = {k:g}"
-        for m, k in zip(merged["method"], merged["k"], strict=True)
-    ]
-    tasks = sorted(merged["task"].unique())
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
-    for ax, task in zip(axes[0], tasks, strict=True):
-        part = merged[merged["task"] == task]
-        for label, curve in part.groupby("label"):
-            mean = curve.groupby("step")["score"].mean()
-            ax.plot(mean.index, mean.to_numpy(), label=str(label))
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, axes = plt.subplots(1, len(lines), figsize=(5 * len(lines), 3.6), squeeze=False)
+    for ax, (task, curves) in zip(axes[0], lines.items(), strict=True):
+        for label, colour, mean in curves:
+            ax.plot(mean.index, mean.to_numpy(), label=label, color=cycle[colour % len(cycle)])
         ax.axvline(mark, color="grey", linestyle=":", linewidth=1)
         ax.set_title(task)
         ax.set_xlabel("updates")
