@@ -312,3 +312,17 @@ def test_the_curves_go_in_ks_order_and_an_arm_keeps_its_colour_on_every_dataset(
     _, _, bomi = lines["hopper-medium"][1]
     final = cells[(cells["task"] == "hopper-medium") & (cells["method"] == "bomi")]["score"].mean()
     assert bomi.loc[40_000] == pytest.approx(final)  # the mean over seeds at the last evaluation
+
+
+def test_each_seeds_models_stand_beside_that_seeds_scores(tmp_path):
+    """The seed's hold-out MSE, then its final score in every arm, X's included, in k's order."""
+    stem = tmp_path / "toy"
+    _write_files(stem)
+    cells, _ = study_data.read_study(stem)
+    cells.loc[cells["k"] == 0.0, ["elite_mse_forward", "elite_mse_backward"]] = np.nan  # X fits no model
+    table = study_data.models_table(cells)
+    assert list(table.columns) == ["elite_mse_forward", "elite_mse_backward", "X", "k=20", "k=100"]
+    row = table.loc[("halfcheetah-random", "td3_bc", 2)]
+    assert row["elite_mse_forward"] == pytest.approx(2.1) and row["elite_mse_backward"] == pytest.approx(2.2)
+    assert (row["X"], row["k=20"], row["k=100"]) == ("12.0", "16.5", "10.0")  # SCORES' third seed
+    assert study_data.models_table(cells[cells["k"] == 0.0]).empty  # no seed fitted a model

@@ -523,15 +523,30 @@ def coverage(cells: pd.DataFrame) -> pd.DataFrame:
     return table.rename(index=lambda k: "—" if k == -1 else f"{k:g}", level="k")
 
 
+def _arm_order(frame: pd.DataFrame) -> dict[str, str]:
+    """Each arm of ``frame`` (its ``arm`` and ``arm_k`` columns) and its short label, in k's order:
+    the plain learner (k = 0) first, BOMI (100) after CABI's k, a method without k last."""
+    order = frame.drop_duplicates("arm").sort_values(["arm_k", "arm"], na_position="last")
+    return {
+        arm: "X" if arm == "X" else (f"k={k:g}" if pd.notna(k) else arm.removesuffix("+X"))
+        for arm, k in zip(order["arm"], order["arm_k"], strict=True)
+    }
+
+
 def models_table(cells: pd.DataFrame) -> pd.DataFrame:
-    """Each cell's score beside its ensembles' elite hold-out MSE, so a bad model is seen first."""
-    columns = ["task", "seed", "method", "k", "score", "elite_mse_forward", "elite_mse_backward"]
-    frame = cells[cells["method"] != "none"][columns]
-    return frame.groupby(["task", "seed"]).agg(
-        elite_mse_forward=("elite_mse_forward", "first"),
-        elite_mse_backward=("elite_mse_backward", "first"),
-        cells=("k", "count"),
-    )
+    """Each seed's ensembles' elite hold-out MSE, with the final score of every arm of that seed
+    beside it (X's too), so that a seed whose models fit badly is seen before its Δ is read."""
+    frame = one_cell_per_seed(cells.assign(arm=cells.apply(_arm_of, axis=1), arm_k=cells.apply(_k_of, axis=1)))
+    fitted = frame[frame["elite_mse_forward"].notna() | frame["elite_mse_backward"].notna()]
+    if fitted.empty:
+        return pd.DataFrame()
+    # A seed's models serve every learner of it, so the learner is a row, not a column.
+    keys = ["task", "base", "seed"]
+    table = fitted.groupby(keys)[["elite_mse_forward", "elite_mse_backward"]].first()
+    scores = frame.pivot_table(index=keys, columns="arm", values="score", aggfunc="first")
+    for arm, label in _arm_order(frame).items():
+        table[label] = scores[arm].reindex(table.index).map(lambda v: "" if pd.isna(v) else f"{v:.1f}")
+    return table
 
 
 def stage_minutes_table(cells: pd.DataFrame) -> pd.DataFrame:
@@ -568,11 +583,7 @@ def curve_lines(cells: pd.DataFrame, evaluations: pd.DataFrame) -> dict[str, lis
         return {}
     merged["arm"] = merged.apply(_arm_of, axis=1)
     merged["arm_k"] = merged.apply(_k_of, axis=1)
-    order = merged.drop_duplicates("arm").sort_values(["arm_k", "arm"], na_position="last")
-    labels = {
-        arm: "X alone" if arm == "X" else (f"k = {k:g}" if pd.notna(k) else arm.removesuffix("+X"))
-        for arm, k in zip(order["arm"], order["arm_k"], strict=True)
-    }
+    labels = {arm: "X alone" if arm == "X" else label.replace("=", " = ") for arm, label in _arm_order(merged).items()}
     lines: dict[str, list[tuple[str, int, pd.Series]]] = {}
     for task, part in sorted(merged.groupby("task")):
         lines[str(task)] = [
@@ -656,7 +667,11 @@ def results_page(
             curves_at(cells, evaluations, mark),
             "The evaluation nearest that step of every run above (the dotted line in the figure).",
         ),
-        *section("Each seed's models: the elites' mean hold-out MSE", models_table(cells)),
+        *section(
+            "Each seed's models: the elites' mean hold-out MSE, beside the seed's scores",
+            models_table(cells),
+            "Final score of each arm of the seed, so that a seed whose models fit badly is seen first.",
+        ),
     ]
     for name, table in read_model_tables(stem).items():
         _, heading, beside = MODEL_TABLES[name]
