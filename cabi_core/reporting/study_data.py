@@ -396,18 +396,44 @@ def _sources(cells: pd.DataFrame) -> pd.DataFrame:
 PAPER_ARMS = ("X", "CABI+X", "BOMI+X")
 
 
+def _k_of(row: pd.Series) -> float:
+    """The share an arm keeps, as Table 6 counts it: the plain learner keeps none, BOMI all."""
+    if row["method"] == "none":
+        return 0.0
+    if row["method"] == "bomi":
+        return 100.0
+    return float(row["k"]) if row["method"] == "cabi" and pd.notna(row["k"]) else np.nan
+
+
 def _arm_of(row: pd.Series) -> str:
     """The column a cell's score goes in: the paper's three arms, or its method's own label."""
-    k = row["k"] if pd.notna(row["k"]) else None
-    if row["method"] == "none" or (row["method"] == "cabi" and k == 0):
+    k = _k_of(row)
+    if k == 0:
         return "X"
-    if row["method"] == "bomi" or (row["method"] == "cabi" and k == 100):
+    if k == 100:
         return "BOMI+X"
-    if row["method"] == "cabi" and k == beside_paper.CABI_K:
+    if k == beside_paper.CABI_K:
         return "CABI+X"
     if row["method"] == "cabi":
         return f"CABI k={k:g}+X"
-    return f"{method_label(row['method'], k)}+X"
+    return f"{method_label(row['method'], row['k'] if pd.notna(row['k']) else None)}+X"
+
+
+def _with_arms(frame: pd.DataFrame) -> pd.DataFrame:
+    """``frame`` with each row's arm and the k that arm keeps (``arm``, ``arm_k``)."""
+    if frame.empty:
+        return frame.assign(arm=pd.Series(dtype=object), arm_k=pd.Series(dtype=float))
+    return frame.assign(arm=frame.apply(_arm_of, axis=1), arm_k=frame.apply(_k_of, axis=1))
+
+
+def _arm_order(frame: pd.DataFrame) -> dict[str, str]:
+    """Each arm of ``frame`` (its ``arm`` and ``arm_k`` columns) and its short label, in k's order:
+    the plain learner (k = 0) first, BOMI (100) after CABI's k, a method without k last."""
+    order = frame.drop_duplicates("arm").sort_values(["arm_k", "arm"], na_position="last")
+    return {
+        arm: "X" if arm == "X" else (f"k={k:g}" if pd.notna(k) else arm.removesuffix("+X"))
+        for arm, k in zip(order["arm"], order["arm_k"], strict=True)
+    }
 
 
 def one_cell_per_seed(frame: pd.DataFrame) -> pd.DataFrame:
@@ -447,28 +473,20 @@ def arms_table(cells: pd.DataFrame, sources: pd.DataFrame | None = None) -> pd.D
     return pd.DataFrame(rows).set_index("dataset") if rows else pd.DataFrame()
 
 
-def _k_of(row: pd.Series) -> float:
-    """The share an arm keeps, as Table 6 counts it: the plain learner keeps none, BOMI all."""
-    if row["method"] == "none":
-        return 0.0
-    if row["method"] == "bomi":
-        return 100.0
-    return float(row["k"]) if row["method"] == "cabi" and pd.notna(row["k"]) else np.nan
-
-
 def arms_against_x(cells: pd.DataFrame) -> pd.DataFrame:
     """Every arm a dataset ran against its X alone: mean ± std, Δ and the exact permutation p,
     with the paper's Table 6 value of the same k beside it (TD3_BC only). The arms table tests
     only CABI+X; the k sweep's other values (BOMI's collapse among them) need their own p."""
     if cells.empty:
         return pd.DataFrame()
-    frame = one_cell_per_seed(cells.assign(arm=cells.apply(_arm_of, axis=1), arm_k=cells.apply(_k_of, axis=1)))
+    frame = one_cell_per_seed(_with_arms(cells))
+    order = [arm for arm in _arm_order(frame) if arm != "X"]
     rows = []
     for (task, base), part in frame.groupby(["task", "base"]):
         x = part.loc[part["arm"] == "X", "score"].to_numpy(float)
         paper_k = paper.K_SWEEP.get(task, {}) if base == "td3_bc" else {}
-        arms = part[part["arm"] != "X"].groupby("arm")
-        for arm, arm_part in sorted(arms, key=lambda item: float(item[1]["arm_k"].iloc[0])):
+        for arm in (a for a in order if a in set(part["arm"])):
+            arm_part = part[part["arm"] == arm]
             k = float(arm_part["arm_k"].iloc[0])
             scores = arm_part["score"].to_numpy(float)
             paper_value = paper_k.get(k)
@@ -477,7 +495,7 @@ def arms_against_x(cells: pd.DataFrame) -> pd.DataFrame:
                     "dataset": task,
                     "learner": base,
                     "arm": arm,
-                    "k": f"{k:g}",
+                    "k": f"{k:g}" if pd.notna(k) else "—",
                     "seeds": f"{len(scores)} / {len(x)}",
                     "score": beside_paper.mean_std(scores),
                     "X": beside_paper.mean_std(x) if len(x) else "—",
@@ -523,20 +541,10 @@ def coverage(cells: pd.DataFrame) -> pd.DataFrame:
     return table.rename(index=lambda k: "—" if k == -1 else f"{k:g}", level="k")
 
 
-def _arm_order(frame: pd.DataFrame) -> dict[str, str]:
-    """Each arm of ``frame`` (its ``arm`` and ``arm_k`` columns) and its short label, in k's order:
-    the plain learner (k = 0) first, BOMI (100) after CABI's k, a method without k last."""
-    order = frame.drop_duplicates("arm").sort_values(["arm_k", "arm"], na_position="last")
-    return {
-        arm: "X" if arm == "X" else (f"k={k:g}" if pd.notna(k) else arm.removesuffix("+X"))
-        for arm, k in zip(order["arm"], order["arm_k"], strict=True)
-    }
-
-
 def models_table(cells: pd.DataFrame) -> pd.DataFrame:
     """Each seed's ensembles' elite hold-out MSE, with the final score of every arm of that seed
     beside it (X's too), so that a seed whose models fit badly is seen before its Δ is read."""
-    frame = one_cell_per_seed(cells.assign(arm=cells.apply(_arm_of, axis=1), arm_k=cells.apply(_k_of, axis=1)))
+    frame = one_cell_per_seed(_with_arms(cells))
     fitted = frame[frame["elite_mse_forward"].notna() | frame["elite_mse_backward"].notna()]
     if fitted.empty:
         return pd.DataFrame()
@@ -581,15 +589,15 @@ def curve_lines(cells: pd.DataFrame, evaluations: pd.DataFrame) -> dict[str, lis
     merged = evaluations.merge(cells[["cell_id", "task", "method", "k"]], on="cell_id")
     if merged.empty:
         return {}
-    merged["arm"] = merged.apply(_arm_of, axis=1)
-    merged["arm_k"] = merged.apply(_k_of, axis=1)
+    merged = _with_arms(merged)
     labels = {arm: "X alone" if arm == "X" else label.replace("=", " = ") for arm, label in _arm_order(merged).items()}
     lines: dict[str, list[tuple[str, int, pd.Series]]] = {}
     for task, part in sorted(merged.groupby("task")):
+        present = set(part["arm"])
         lines[str(task)] = [
             (labels[arm], index, part[part["arm"] == arm].groupby("step")["score"].mean())
             for index, arm in enumerate(labels)
-            if arm in set(part["arm"])
+            if arm in present
         ]
     return lines
 
