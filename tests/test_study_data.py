@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -326,3 +327,18 @@ def test_each_seeds_models_stand_beside_that_seeds_scores(tmp_path):
     assert row["elite_mse_forward"] == pytest.approx(2.1) and row["elite_mse_backward"] == pytest.approx(2.2)
     assert (row["X"], row["k=20"], row["k=100"]) == ("12.0", "16.5", "10.0")  # SCORES' third seed
     assert study_data.models_table(cells[cells["k"] == 0.0]).empty  # no seed fitted a model
+
+
+def test_the_committed_study_page_is_what_its_committed_files_give(tmp_path):
+    """`docs/results.md` is regenerated from `docs/results/study2-*` by the command its header names.
+
+    A page edited by hand, or files re-exported without regenerating the page, differ here.
+    """
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    committed = (docs / "results.md").read_text()
+    command = committed.splitlines()[2].split("by `", 1)[1].split("`;", 1)[0]
+    title = committed.splitlines()[0].removeprefix("# ")
+    out = tmp_path / "results.md"
+    study_data.write_page(docs / "results" / "study2", out, command, title=title)
+    assert out.read_text() == committed
+    assert (tmp_path / "results-curves.png").stat().st_size > 0
