@@ -41,6 +41,9 @@ def test_makespan_packs_longest_first():
     assert makespan([4, 3, 3, 2], 2) == 6.0
     assert makespan([5, 1, 1], 4) == 5.0
     assert makespan([1.0] * 10, 1) == 10.0
+    assert makespan([], 2, busy=[3.0]) == 3.0  # a job running alone
+    assert makespan([4.0], 2, busy=[1.0, 2.0]) == 5.0  # waits for the first worker to free
+    assert makespan([4.0, 1.0], 1, busy=[2.0, 2.0]) == 6.0  # more running than slots: each holds one
 
 
 def test_dataset_rows_from_the_file_or_the_published_size(tmp_path, monkeypatch):

@@ -85,6 +85,7 @@ def _inline(
     unit: list[CellConfig], root: str, params: GridParams, outcome: Outcome, shared: list[ImaginationConfig]
 ) -> list[dict[str, Any]]:
     def run() -> list[dict[str, Any]]:
+        outcome.began(unit)
         if len(unit) == 1:
             return [
                 cell_flow(
@@ -180,6 +181,7 @@ class Dispatcher:
         """Adopt an earlier grid's run of ``unit`` (first attempt only), else create one."""
         name, parameters = self.parameters(unit)
         waiting = self.leftover.pop(parameters_key(parameters), None) if attempt == 0 else None
+        self.outcome.began(unit)
         if waiting is not None:
             self.pending[waiting.id] = (unit, attempt)
             self.adopted += 1

@@ -26,7 +26,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -384,11 +384,14 @@ def shared_machine_wall(
     return makespan(durations, slots) / per_run
 
 
-def makespan(durations: list[float], slots: int) -> float:
-    """Wall time of independent jobs on ``slots`` workers, longest first to the freest worker."""
-    if not durations:
+def makespan(durations: list[float], slots: int, busy: Sequence[float] = ()) -> float:
+    """Wall time of independent jobs on ``slots`` workers, longest first to the freest worker;
+    ``busy``: the seconds left to jobs already running, each holding a worker until then."""
+    if not durations and not busy:
         return 0.0
-    free = [0.0] * max(1, min(slots, len(durations)))
+    n = max(1, slots, len(busy))
+    free = [*busy, *[0.0] * (n - len(busy))]
+    heapq.heapify(free)
     for d in sorted(durations, reverse=True):
         heapq.heappush(free, heapq.heappop(free) + d)
     return max(free)

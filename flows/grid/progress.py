@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
@@ -27,7 +27,11 @@ def unit_label(unit: list[CellConfig]) -> str:
 class GridProgress:
     """Cells done / total and an ETA, in the grid's log and its progress artifact. The ETA comes
     from the ``--plan`` rates when every one is already measured (cached under the root), else
-    from the wall time per cell finished so far (cells already in the store not counted)."""
+    from the wall time per cell finished so far (cells already in the store not counted).
+
+    With plan rates, a unit's clock starts when the grid hands it on (``began``): a unit in flight
+    is owed its plan less the time it has run, so the ETA falls as the last units near their end
+    instead of standing at their whole price; a unit past its plan is owed nothing and named."""
 
     def __init__(
         self,
@@ -43,6 +47,7 @@ class GridProgress:
         self.total = sum(len(u) for u in units)
         self.parallelism, self.planned, self.already = parallelism, planned, already
         self.finished: set[str] = set()
+        self.started: dict[int, float] = {}  # unit index -> monotonic time the grid handed it on
         self.failed = 0
         self.t0 = time.monotonic()
         self.artifact = None
@@ -58,6 +63,12 @@ class GridProgress:
             lambda: cached_unit_seconds(units, rates_cache(), params.dataset_dir, params.seed_precision, done=already)
         )
         return cls(units, parallelism, artifact_key("grid-progress", name), planned, already)
+
+    def began(self, ids: list[str]) -> None:
+        """The unit of these cells was handed on; a retry of it keeps its first start."""
+        unit = next((i for i, unit in enumerate(self.units) if unit == ids), None)
+        if unit is not None:
+            self.started.setdefault(unit, time.monotonic())
 
     def record(self, ids: list[str], failed: bool = False) -> None:
         self.finished.update(ids)
@@ -79,12 +90,21 @@ class GridProgress:
         if not left:
             return "0 s"
         if self.planned is not None:
-            return f"{hours(makespan([self.planned[i] for i in left], self.parallelism))} (--plan rates)"
+            return self._planned_eta(left)
         fresh = len(self.finished - self.already)
         if not fresh:
             return "after the first cell"
         todo = sum(len(set(self.units[i]) - self.finished - self.already) for i in left)
         return hours((time.monotonic() - self.t0) / fresh * todo)
+
+    def _planned_eta(self, left: list[int]) -> str:
+        planned, now = cast(list[float], self.planned), time.monotonic()
+        owed = {i: planned[i] - (now - self.started[i]) for i in left if i in self.started}
+        waiting = [planned[i] for i in left if i not in self.started]
+        wall = makespan(waiting, self.parallelism, busy=[max(s, 0.0) for s in owed.values()])
+        late = sum(s < 0 for s in owed.values())
+        past = f", {late} unit{'s' if late > 1 else ''} past {'their' if late > 1 else 'its'} plan" if late else ""
+        return f"{hours(wall)} (--plan rates{past})"
 
 
 def _safe(call: Callable[[], Any]) -> Any:
@@ -122,6 +142,10 @@ class Outcome:
     failures: list[dict[str, Any]] = field(default_factory=list)
     retried: int = 0
     on_scores: Callable[[list[dict[str, Any]]], None] | None = None  # every summary so far, as cells finish
+
+    def began(self, unit: list[CellConfig]) -> None:
+        if self.progress is not None:
+            self.progress.began([cell_id(c) for c in unit])
 
     def completed(self, summaries: list[dict[str, Any]]) -> None:
         self.summaries.extend(summaries)
