@@ -73,7 +73,7 @@ def test_plan_seconds_come_only_from_rates_already_measured(tmp_path):
     assert cached_unit_seconds(units, cache, done=done)[1] == 0.0
 
 
-def test_a_grid_starts_each_units_clock_as_it_hands_the_unit_on(monkeypatch):
+def test_an_inline_grid_starts_each_units_clock_as_a_thread_takes_it_up(monkeypatch):
     """Inline, the clock starts when a thread takes the unit up, and a unit that fails has one too."""
     from flows.grid import dispatch
     from flows.grid.progress import Outcome

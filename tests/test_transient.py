@@ -318,3 +318,51 @@ def test_a_run_left_running_by_a_stopped_machine_is_crashed_and_created_again(mo
         assert state.is_crashed() and "without a heartbeat" in state.message
         assert client.read_flow_run(fresh.id).state.is_running()  # adopted and left alone
         assert client.read_flow_run(beating.id).state.is_running()
+
+
+def test_a_dispatched_units_clock_starts_when_a_poll_first_finds_it_running(monkeypatch, no_server):
+    """All runs are created at once, but a unit still queued for a worker is owed its whole price:
+    its clock starts at the poll that first sees it Running, and a later poll does not restart it."""
+    from prefect.states import Running, Scheduled
+
+    from cabi_core.pipeline.layout import cell_id
+    from flows.grid import GridParams, GridProgress, Outcome, dispatch
+
+    params = GridParams(
+        datasets=["hopper-medium", "door-human"], seeds=[0], preset="quick", mode="dispatch", poll_seconds=0.01
+    )
+    cells = {c.task: c for c in params.cells()}
+    states = {  # what each poll reads, in order: door-human waits two polls for a worker
+        "hopper-medium": [Running(), Running(), Running(), Completed()],
+        "door-human": [Scheduled(), Scheduled(), Running(), Running(), Completed()],
+    }
+    fake = FakeDispatch({task: [Scheduled()] for task in states})
+    polls: list[int] = []
+    label_of: dict = {}
+
+    def read_runs(client, ids):
+        polls.append(len(polls))
+        for i in ids:
+            run = fake.runs[i]
+            task = label_of.setdefault(i, run.name.rsplit("-", 1)[0])
+            run.state = states[task].pop(0)
+        return [fake.runs[i] for i in ids]
+
+    units = [[cells["hopper-medium"]], [cells["door-human"]]]
+    progress = GridProgress(units, parallelism=2, key=None, planned=[10.0, 10.0], already=set())
+    began_at: dict[str, list[int]] = {}
+    original = progress.began
+    monkeypatch.setattr(
+        progress, "began", lambda ids: (began_at.setdefault(ids[0], []).append(len(polls)), original(ids))
+    )
+    monkeypatch.setattr(dispatch, "run_deployment", fake.run_deployment)
+    monkeypatch.setattr(dispatch, "_read_runs", read_runs)
+    monkeypatch.setattr(dispatch, "adoptable_runs", lambda client, names, lost, log: {})
+    monkeypatch.setattr(dispatch, "cell_summary", lambda cell, root: summary(cell))
+    outcome = Outcome(progress=progress)
+    dispatch.dispatch_all(units, "/unused", params, outcome)
+
+    hopper, door = (cell_id(cells[t]) for t in ("hopper-medium", "door-human"))
+    assert began_at[hopper][0] == 1 and began_at[door][0] == 3  # the first poll that read Running
+    assert len(began_at[door]) == 2 and sorted(progress.started) == [0, 1]  # seen twice, started once
+    assert sorted(s["task"] for s in outcome.summaries) == ["door-human", "hopper-medium"]

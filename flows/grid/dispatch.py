@@ -181,7 +181,6 @@ class Dispatcher:
         """Adopt an earlier grid's run of ``unit`` (first attempt only), else create one."""
         name, parameters = self.parameters(unit)
         waiting = self.leftover.pop(parameters_key(parameters), None) if attempt == 0 else None
-        self.outcome.began(unit)
         if waiting is not None:
             self.pending[waiting.id] = (unit, attempt)
             self.adopted += 1
@@ -217,6 +216,8 @@ class Dispatcher:
                 f"Pending for more than {self.params.stuck_seconds:.0f} s: its worker died while submitting it",
                 self.log,
             )
+        if run.state is not None and run.state.is_running():  # a worker has it: its clock starts
+            self.outcome.began(self.pending[run.id][0])
         if run.state is None or not run.state.is_final():
             return
         unit, attempt = self.pending.pop(run.id)

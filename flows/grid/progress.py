@@ -29,7 +29,8 @@ class GridProgress:
     from the ``--plan`` rates when every one is already measured (cached under the root), else
     from the wall time per cell finished so far (cells already in the store not counted).
 
-    With plan rates, a unit's clock starts when the grid hands it on (``began``): a unit in flight
+    With plan rates, a unit's clock starts when it starts to run (``began``: inline when a thread
+    takes it up, dispatched when a poll first finds its run Running on a worker): a unit in flight
     is owed its plan less the time it has run, so the ETA falls as the last units near their end
     instead of standing at their whole price; a unit past its plan is owed nothing and named."""
 
@@ -47,7 +48,7 @@ class GridProgress:
         self.total = sum(len(u) for u in units)
         self.parallelism, self.planned, self.already = parallelism, planned, already
         self.finished: set[str] = set()
-        self.started: dict[int, float] = {}  # unit index -> monotonic time the grid handed it on
+        self.started: dict[int, float] = {}  # unit index -> monotonic time it started to run
         self.failed = 0
         self.t0 = time.monotonic()
         self.artifact = None
@@ -65,7 +66,7 @@ class GridProgress:
         return cls(units, parallelism, artifact_key("grid-progress", name), planned, already)
 
     def began(self, ids: list[str]) -> None:
-        """The unit of these cells was handed on; a retry of it keeps its first start."""
+        """The unit of these cells started to run; a retry of it keeps its first start."""
         unit = next((i for i, unit in enumerate(self.units) if unit == ids), None)
         if unit is not None:
             self.started.setdefault(unit, time.monotonic())
