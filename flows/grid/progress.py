@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any
 
 from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
@@ -45,6 +45,7 @@ class GridProgress:
         """``key``: the progress artifact's (None: no artifact); ``planned``: each unit's estimated
         seconds (None: none cached); ``already``: ids of cells committed before the grid began."""
         self.units = [[cell_id(c) for c in unit] for unit in units]
+        self.index = {tuple(ids): i for i, ids in enumerate(self.units)}  # a unit's cells -> its place
         self.total = sum(len(u) for u in units)
         self.parallelism, self.planned, self.already = parallelism, planned, already
         self.finished: set[str] = set()
@@ -67,7 +68,7 @@ class GridProgress:
 
     def began(self, ids: list[str]) -> None:
         """The unit of these cells started to run; a retry of it keeps its first start."""
-        unit = next((i for i, unit in enumerate(self.units) if unit == ids), None)
+        unit = self.index.get(tuple(ids))
         if unit is not None:
             self.started.setdefault(unit, time.monotonic())
 
@@ -91,15 +92,15 @@ class GridProgress:
         if not left:
             return "0 s"
         if self.planned is not None:
-            return self._planned_eta(left)
+            return self._planned_eta(self.planned, left)
         fresh = len(self.finished - self.already)
         if not fresh:
             return "after the first cell"
         todo = sum(len(set(self.units[i]) - self.finished - self.already) for i in left)
         return hours((time.monotonic() - self.t0) / fresh * todo)
 
-    def _planned_eta(self, left: list[int]) -> str:
-        planned, now = cast(list[float], self.planned), time.monotonic()
+    def _planned_eta(self, planned: list[float], left: list[int]) -> str:
+        now = time.monotonic()
         owed = {i: planned[i] - (now - self.started[i]) for i in left if i in self.started}
         waiting = [planned[i] for i in left if i not in self.started]
         wall = makespan(waiting, self.parallelism, busy=[max(s, 0.0) for s in owed.values()])
