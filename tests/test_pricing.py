@@ -76,6 +76,8 @@ def test_plan_measures_rates_once_and_caches_them(tmp_path):
     stored = json.loads(cache.read_text())
     assert len(stored) == 1
     rate = next(iter(stored.values()))
+    load = rate.pop("load_per_core")  # the machine's, not a rate: an idle machine measures 0
+    assert load is None or load >= 0
     assert all(v > 0 for v in rate.values() if v is not None)
     again = plan(cells, parallelism=1, cache=cache, log=lines.append)
     assert len(lines) == 1  # cached: nothing measured
